@@ -1,0 +1,211 @@
+"""Distributed formation controllers of the paper and the usual baselines.
+
+Each controller exists twice:
+
+- as a *global* callable object ``ctrl(q, v, theta) -> (u, theta_dot)`` on batch-first arrays
+  ``(..., N, 3)`` of positions and measured velocities (what the integrators use), and
+- as a *local* function of what agent i knows: its own velocity :math:`v_i`, its own parameters
+  and, for each neighbour j, the relative position :math:`r_{ij} = q_j - q_i` with the edge's
+  :math:`d_k, K_k` (what the policies use).
+
+Note :math:`B_{ik} z_k = q_i - q_j = -r_{ij}` whatever the orientation of edge k, so
+
+.. math:: \\nabla_{q_i} H_s = -\\sum_{j \\in \\mathcal N_i} K_{ij}
+    (\\|r_{ij}\\|^\\ell - d_{ij}^\\ell) \\|r_{ij}\\|^{\\ell-2} r_{ij}.
+
+The controllers output a 3-vector per agent, as eq. (5) does; on a planar agent the z-component
+only changes the constraint force :math:`\\lambda_i`, never the motion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .dynamics import EdgeOps, damping_regressor, grad_spring_energy
+from .params import DAMPING_MODELS, AgentParams, Formation, _per_agent_vec3
+
+CONTROLLERS = ("ida-pbc", "adaptive", "gradient", "zero")
+
+
+@dataclass(frozen=True, eq=False)
+class Controller:
+    """Base class. ``model`` holds the parameters the controller *believes* (nominal values)."""
+
+    formation: Formation
+    model: AgentParams
+    ops: EdgeOps = field(init=False, repr=False)
+
+    adaptive = False
+    name = "controller"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "ops", EdgeOps(self.formation.edges, self.model.n_agents))
+
+    def __call__(self, q: np.ndarray, v: np.ndarray, theta: np.ndarray | None = None):
+        """Return ``(u, theta_dot)`` from positions ``q`` and velocities ``v`` (..., N, 3).
+
+        ``theta_dot`` is ``None`` for non-adaptive controllers. Velocities are measured, so a
+        wrong nominal mass only enters through the gravity compensation.
+        """
+        return self.force(q, v, theta), None
+
+    def force(self, q, v, theta=None) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def gravity_compensation(self) -> np.ndarray:
+        """:math:`\\nabla P_i = m_i g_i`, shape (N, 3)."""
+        return self.model.m[:, None] * self.model.g
+
+
+@dataclass(frozen=True, eq=False)
+class ZeroController(Controller):
+    """:math:`u = 0`."""
+
+    name = "zero"
+
+    def force(self, q, v, theta=None):
+        return np.zeros(np.broadcast_shapes(q.shape, v.shape))
+
+
+@dataclass(frozen=True, eq=False)
+class IdaPbc(Controller):
+    """IDA-PBC with known damping (paper eq. (5)).
+
+    .. math:: u_i = \\nabla P_i + (R_i(v_i) - R_{di}) v_i - \\nabla_{q_i} H_s
+    """
+
+    name = "ida-pbc"
+
+    def force(self, q, v, theta=None):
+        m = self.model
+        R_v = m.c * damping_regressor(v, m.damping)
+        return self.gravity_compensation() + (R_v - m.R_d) * v - grad_spring_energy(
+            q, self.formation, self.ops
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Adaptive(Controller):
+    """Adaptive IDA-PBC (paper eqs. (13)-(14)) with a diagonal estimate :math:`\\theta_i \\in \\mathbb{R}^3`.
+
+    .. math::
+        u_i = \\nabla P_i + (\\mathrm{diag}(\\theta_i)\\xi_i(v_i) - R_{di}) v_i - \\nabla_{q_i} H_s,
+        \\qquad \\dot\\theta_{ij} = -\\gamma_{ij}\\, \\xi_{ij}(v_i)\\, v_{ij}^2 .
+
+    Parameters
+    ----------
+    regressor : str
+        Damping model whose regressor :math:`\\xi` is used (default: the model's own).
+    gamma : scalar, (N,) or (N, 3)
+        Adaptation gains :math:`\\Gamma_R` (diagonal), > 0. The paper uses 1.
+    theta0 : scalar, (N,) or (N, 3)
+        Initial estimate :math:`\\Theta_R(0)`; the paper uses 0.
+    """
+
+    regressor: str | None = None
+    gamma: np.ndarray | float = 1.0
+    theta0: np.ndarray | float = 0.0
+
+    adaptive = True
+    name = "adaptive"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        n = self.model.n_agents
+        reg = self.model.damping if self.regressor is None else self.regressor
+        if reg not in DAMPING_MODELS:
+            raise ValueError(f"Adaptive.regressor must be one of {DAMPING_MODELS}, got {reg!r}")
+        gamma = _per_agent_vec3("Adaptive.gamma", self.gamma, n)
+        if np.any(~np.isfinite(gamma)) or np.any(gamma <= 0):
+            raise ValueError(f"Adaptive.gamma must be finite and > 0, got {gamma.tolist()}")
+        theta0 = _per_agent_vec3("Adaptive.theta0", self.theta0, n)
+        object.__setattr__(self, "regressor", reg)
+        object.__setattr__(self, "gamma", gamma)
+        object.__setattr__(self, "theta0", theta0)
+
+    def __call__(self, q, v, theta=None):
+        m = self.model
+        if theta is None:
+            theta = self.theta0
+        xi = damping_regressor(v, self.regressor)
+        u = self.gravity_compensation() + (theta * xi - m.R_d) * v - grad_spring_energy(
+            q, self.formation, self.ops
+        )
+        return u, -self.gamma * xi * v * v
+
+    def force(self, q, v, theta=None):
+        return self(q, v, theta)[0]
+
+
+@dataclass(frozen=True, eq=False)
+class Gradient(Controller):
+    """Distance-gradient law with damping injection, the usual non-pH baseline.
+
+    .. math:: u_i = \\nabla P_i - k_{v,i} v_i - \\nabla_{q_i} H_s
+
+    ``k_v`` (scalar, (N,) or (N, 3), > 0) defaults to :math:`R_{di}`. The plant's own damping is
+    not cancelled.
+    """
+
+    k_v: np.ndarray | float | None = None
+    name = "gradient"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        k_v = self.model.R_d if self.k_v is None else _per_agent_vec3(
+            "Gradient.k_v", self.k_v, self.model.n_agents
+        )
+        if np.any(~np.isfinite(k_v)) or np.any(k_v <= 0):
+            raise ValueError(f"Gradient.k_v must be finite and > 0, got {np.asarray(k_v).tolist()}")
+        object.__setattr__(self, "k_v", np.asarray(k_v, dtype=np.float64))
+
+    def force(self, q, v, theta=None):
+        return self.gravity_compensation() - self.k_v * v - grad_spring_energy(
+            q, self.formation, self.ops
+        )
+
+
+def make_controller(name: str, formation: Formation, model: AgentParams, **kwargs) -> Controller:
+    """Build a controller by name: one of :data:`CONTROLLERS`."""
+    classes = {"ida-pbc": IdaPbc, "adaptive": Adaptive, "gradient": Gradient, "zero": ZeroController}
+    if name not in classes:
+        raise ValueError(f"controller must be one of {CONTROLLERS}, got {name!r}")
+    return classes[name](formation, model, **kwargs)
+
+
+# --- local (per-agent) forms ------------------------------------------------------------------
+
+
+def spring_force_local(r: np.ndarray, d: np.ndarray, K: np.ndarray, ell: int) -> np.ndarray:
+    """:math:`-\\nabla_{q_i} H_s` from the neighbours' relative positions ``r`` (k_i, 3)."""
+    r = np.asarray(r, dtype=np.float64)
+    n2 = np.sum(r * r, axis=-1)
+    if ell == 2:
+        coef = K * (n2 - d * d)
+    else:
+        nr = np.sqrt(n2)
+        coef = K * (nr**ell - d**ell) * nr ** (ell - 2)
+    return np.sum(coef[..., None] * r, axis=-2)
+
+
+def ida_pbc_local(v_i, r, d, K, ell, m_i, g_i, c_i, R_d_i, damping) -> np.ndarray:
+    """Agent i's IDA-PBC force from its own velocity and its neighbours' relative positions."""
+    v_i = np.asarray(v_i, dtype=np.float64)
+    R_v = c_i * damping_regressor(v_i, damping)
+    return m_i * np.asarray(g_i) + (R_v - R_d_i) * v_i + spring_force_local(r, d, K, ell)
+
+
+def adaptive_local(v_i, r, d, K, ell, m_i, g_i, theta_i, R_d_i, regressor, gamma_i):
+    """Agent i's adaptive force and estimate derivative ``(u_i, theta_dot_i)``."""
+    v_i = np.asarray(v_i, dtype=np.float64)
+    xi = damping_regressor(v_i, regressor)
+    u = m_i * np.asarray(g_i) + (theta_i * xi - R_d_i) * v_i + spring_force_local(r, d, K, ell)
+    return u, -gamma_i * xi * v_i * v_i
+
+
+def gradient_local(v_i, r, d, K, ell, m_i, g_i, k_v_i) -> np.ndarray:
+    """Agent i's distance-gradient force with damping injection."""
+    v_i = np.asarray(v_i, dtype=np.float64)
+    return m_i * np.asarray(g_i) - k_v_i * v_i + spring_force_local(r, d, K, ell)
