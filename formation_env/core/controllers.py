@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .dynamics import EdgeOps, damping_regressor, grad_spring_energy
+from .dynamics import EdgeOps, damping_regressor, grad_spring_energy, to_body
 from .params import DAMPING_MODELS, AgentParams, Formation, _per_agent_vec3
 
 CONTROLLERS = ("ida-pbc", "adaptive", "gradient", "zero")
@@ -43,16 +43,25 @@ class Controller:
     def __post_init__(self) -> None:
         object.__setattr__(self, "ops", EdgeOps(self.formation.edges, self.model.n_agents))
 
-    def __call__(self, q: np.ndarray, v: np.ndarray, theta: np.ndarray | None = None):
+    def __call__(self, q: np.ndarray, v: np.ndarray, theta: np.ndarray | None = None, yaw=None):
         """Return ``(u, theta_dot)`` from positions ``q`` and velocities ``v`` (..., N, 3).
 
         ``theta_dot`` is ``None`` for non-adaptive controllers. Velocities are measured, so a
-        wrong nominal mass only enters through the gravity compensation.
+        wrong nominal mass only enters through the gravity compensation. The axis-wise terms
+        (damping cancellation and injection, the estimate) act along each agent's body axes,
+        turned by ``yaw`` (..., N) about z (``None``: world axes).
         """
-        return self.force(q, v, theta), None
+        vb = to_body(v, yaw)
+        axis, theta_dot = self.axis_terms(vb, theta)
+        u = self.gravity_compensation() + to_body(axis, yaw, inverse=True)
+        return u - grad_spring_energy(q, self.formation, self.ops), theta_dot
 
-    def force(self, q, v, theta=None) -> np.ndarray:  # pragma: no cover - abstract
+    def axis_terms(self, vb: np.ndarray, theta):  # pragma: no cover - abstract
+        """Body-axis part of the force, and the estimate's derivative (or None)."""
         raise NotImplementedError
+
+    def force(self, q, v, theta=None, yaw=None) -> np.ndarray:
+        return self(q, v, theta, yaw)[0]
 
     def gravity_compensation(self) -> np.ndarray:
         """:math:`\\nabla P_i = m_i g_i`, shape (N, 3)."""
@@ -65,8 +74,8 @@ class ZeroController(Controller):
 
     name = "zero"
 
-    def force(self, q, v, theta=None):
-        return np.zeros(np.broadcast_shapes(q.shape, v.shape))
+    def __call__(self, q, v, theta=None, yaw=None):
+        return np.zeros(np.broadcast_shapes(q.shape, v.shape)), None
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,12 +87,9 @@ class IdaPbc(Controller):
 
     name = "ida-pbc"
 
-    def force(self, q, v, theta=None):
+    def axis_terms(self, vb, theta):
         m = self.model
-        R_v = m.c * damping_regressor(v, m.damping)
-        return self.gravity_compensation() + (R_v - m.R_d) * v - grad_spring_energy(
-            q, self.formation, self.ops
-        )
+        return (m.c * damping_regressor(vb, m.damping) - m.R_d) * vb, None
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,18 +131,11 @@ class Adaptive(Controller):
         object.__setattr__(self, "gamma", gamma)
         object.__setattr__(self, "theta0", theta0)
 
-    def __call__(self, q, v, theta=None):
-        m = self.model
+    def axis_terms(self, vb, theta):
         if theta is None:
             theta = self.theta0
-        xi = damping_regressor(v, self.regressor)
-        u = self.gravity_compensation() + (theta * xi - m.R_d) * v - grad_spring_energy(
-            q, self.formation, self.ops
-        )
-        return u, -self.gamma * xi * v * v
-
-    def force(self, q, v, theta=None):
-        return self(q, v, theta)[0]
+        xi = damping_regressor(vb, self.regressor)
+        return (theta * xi - self.model.R_d) * vb, -self.gamma * xi * vb * vb
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,10 +160,8 @@ class Gradient(Controller):
             raise ValueError(f"Gradient.k_v must be finite and > 0, got {np.asarray(k_v).tolist()}")
         object.__setattr__(self, "k_v", np.asarray(k_v, dtype=np.float64))
 
-    def force(self, q, v, theta=None):
-        return self.gravity_compensation() - self.k_v * v - grad_spring_energy(
-            q, self.formation, self.ops
-        )
+    def axis_terms(self, vb, theta):
+        return -self.k_v * vb, None
 
 
 def make_controller(name: str, formation: Formation, model: AgentParams, **kwargs) -> Controller:

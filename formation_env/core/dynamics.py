@@ -63,17 +63,33 @@ class EdgeOps:
 
 def velocity(p: np.ndarray, m: np.ndarray) -> np.ndarray:
     """:math:`v_i = p_i / m_i`."""
-    return p / m[:, None]
+    return p / m[..., None]
+
+
+def to_body(v: np.ndarray, yaw: np.ndarray | None, inverse: bool = False) -> np.ndarray:
+    """Rotate world vectors ``v`` (..., N, 3) into each agent's body frame (yaw ``psi_i`` about z).
+
+    ``inverse=True`` rotates body vectors back to the world frame. ``yaw=None`` is the identity.
+    """
+    if yaw is None:
+        return v
+    c, s = np.cos(yaw), np.sin(yaw)
+    if inverse:
+        s = -s
+    out = np.array(v, dtype=np.float64, copy=True)
+    out[..., 0] = c * v[..., 0] + s * v[..., 1]
+    out[..., 1] = -s * v[..., 0] + c * v[..., 1]
+    return out
 
 
 def kinetic_energy(p: np.ndarray, m: np.ndarray) -> np.ndarray:
     """:math:`\\sum_i \\|p_i\\|^2 / (2 m_i)`, shape ``(...,)``."""
-    return 0.5 * np.sum(p * p / m[:, None], axis=(-2, -1))
+    return 0.5 * np.sum(p * p / m[..., None], axis=(-2, -1))
 
 
 def potential_energy(q: np.ndarray, agents: AgentParams) -> np.ndarray:
     """:math:`\\sum_i m_i g_i^\\top q_i`, shape ``(...,)``."""
-    return np.sum(agents.m[:, None] * agents.g * q, axis=(-2, -1))
+    return np.sum(agents.m[..., None] * agents.g * q, axis=(-2, -1))
 
 
 def hamiltonian(q: np.ndarray, p: np.ndarray, agents: AgentParams) -> np.ndarray:
@@ -128,15 +144,26 @@ def damping_regressor(v: np.ndarray, model: str) -> np.ndarray:
     raise ValueError(f"damping model must be one of paper, quadratic, linear, none; got {model!r}")
 
 
-def damping_force(v: np.ndarray, c: np.ndarray, model: str) -> np.ndarray:
-    """:math:`R_i(v_i) v_i = \\mathrm{diag}(c_i)\\, \\xi_i(v_i)\\, v_i` (the force is its negative)."""
-    return c * damping_regressor(v, model) * v
+def damping_force(v: np.ndarray, c: np.ndarray, model: str, yaw=None) -> np.ndarray:
+    """:math:`R_i(v_i) v_i = \\mathrm{diag}(c_i)\\, \\xi_i(v_i)\\, v_i` (the force is its negative).
+
+    The damping acts along each agent's body axes: with ``yaw`` (..., N) given, ``v`` is turned into
+    the body frame, damped axis-wise, and the force turned back (``None``: body = world axes).
+    """
+    if yaw is None:
+        return c * damping_regressor(v, model) * v
+    vb = to_body(v, yaw)
+    return to_body(c * damping_regressor(vb, model) * vb, yaw, inverse=True)
 
 
 def plant_acceleration(
-    q: np.ndarray, p: np.ndarray, u: np.ndarray, agents: AgentParams
+    q: np.ndarray, p: np.ndarray, u: np.ndarray, agents: AgentParams, yaw=None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Right-hand side of the constrained plant for a given total input ``u``.
+
+    ``agents`` may carry batch-shaped ``m`` (..., N) and ``c`` (..., N, 3) (any object with the
+    fields of :class:`AgentParams`); ``yaw`` (..., N) turns the damping axes (see
+    :func:`damping_force`).
 
     Returns
     -------
@@ -148,7 +175,7 @@ def plant_acceleration(
         Constraint force :math:`\\lambda_i` (0 for free agents).
     """
     v = velocity(p, agents.m)
-    f = u - agents.m[:, None] * agents.g - damping_force(v, agents.c, agents.damping)
+    f = u - agents.m[..., None] * agents.g - damping_force(v, agents.c, agents.damping, yaw)
     planar = agents.planar
     lam = np.where(planar, -f[..., 2], 0.0)
     f[..., planar, 2] = 0.0

@@ -37,10 +37,15 @@ class State(NamedTuple):
 
 
 class StepInfo(NamedTuple):
-    """Quantities at the start of a step: total input ``u`` (..., N, 3) and ``lam`` (..., N)."""
+    """Quantities at the start of a step.
+
+    ``u`` (..., N, 3) total input after saturation, ``lam`` (..., N) constraint force, ``u_ref``
+    (..., N, 3) the controller's own force (zeros without a controller).
+    """
 
     u: np.ndarray
     lam: np.ndarray
+    u_ref: np.ndarray
 
 
 def saturate(u: np.ndarray, u_sat, free_mask: np.ndarray) -> np.ndarray:
@@ -53,7 +58,8 @@ def saturate(u: np.ndarray, u_sat, free_mask: np.ndarray) -> np.ndarray:
         return u
     act = np.where(free_mask, u, 0.0)
     norm = np.sqrt(np.sum(act * act, axis=-1, keepdims=True))
-    scale = np.minimum(1.0, np.asarray(u_sat, dtype=np.float64)[..., None] / np.maximum(norm, 1e-300))
+    limit = np.asarray(u_sat, dtype=np.float64)[..., None]
+    scale = np.minimum(1.0, limit / np.maximum(norm, 1e-300))
     return np.where(free_mask, u * scale, u)
 
 
@@ -63,48 +69,58 @@ def rates(
     controller: Controller | None,
     u_ext: np.ndarray | None = None,
     u_sat=None,
+    *,
+    yaw: np.ndarray | None = None,
+    apply_controller: bool = True,
 ):
-    """Time derivative of the state and the step info ``(u, lam)``."""
+    """Time derivative of the state and the step info.
+
+    ``agents`` may carry batch-shaped ``m`` and ``c``; ``yaw`` (..., N) turns each agent's
+    damping axes (body frame). With ``apply_controller=False`` the controller is only evaluated
+    (its estimate integrates along the trajectory, its force is reported as ``u_ref``) and the
+    input is ``u_ext`` alone.
+    """
     q, p, theta, _ = state
     theta_dot = None
+    u_ref = np.zeros_like(q)
     if controller is not None:
-        v = p / agents.m[:, None]
+        v = p / agents.m[..., None]
         v[..., agents.planar, 2] = 0.0
-        u, theta_dot = controller(q, v, theta)
-        if u_ext is not None:
-            u = u + u_ext
-    elif u_ext is not None:
-        u = np.broadcast_to(u_ext, q.shape).astype(np.float64)
-    else:
-        u = np.zeros_like(q)
+        u_ref, theta_dot = controller(q, v, theta, yaw)
+    u = u_ref if apply_controller else np.zeros_like(q)
+    if u_ext is not None:
+        u = u + u_ext
     fm = agents.free_mask
     u = saturate(u, u_sat, fm)
-    qdot, pdot, lam = plant_acceleration(q, p, u, agents)
+    qdot, pdot, lam = plant_acceleration(q, p, u, agents, yaw)
     v = qdot
     act = np.where(fm, u, 0.0)
     acc_dot = np.stack(
         [
             np.sum(v * agents.R_d * v, axis=(-2, -1)),
-            np.sum(v * damping_force(v, agents.c, agents.damping), axis=(-2, -1)),
+            np.sum(v * damping_force(v, agents.c, agents.damping, yaw), axis=(-2, -1)),
             np.sum(act * act, axis=(-2, -1)),
         ],
         axis=-1,
     )
     if theta_dot is None:
         theta_dot = np.zeros_like(theta)
-    return State(qdot, pdot, theta_dot, acc_dot), StepInfo(u, lam)
+    return State(qdot, pdot, theta_dot, acc_dot), StepInfo(u, lam, u_ref)
 
 
 def _axpy(x: State, h: float, k: State) -> State:
     return State(*(a + h * b for a, b in zip(x, k, strict=True)))
 
 
-def rk4_step(state: State, h: float, agents, controller, u_ext=None, u_sat=None):
-    """One classical Runge-Kutta step of size ``h``; returns ``(new_state, info_at_start)``."""
-    k1, info = rates(state, agents, controller, u_ext, u_sat)
-    k2, _ = rates(_axpy(state, 0.5 * h, k1), agents, controller, u_ext, u_sat)
-    k3, _ = rates(_axpy(state, 0.5 * h, k2), agents, controller, u_ext, u_sat)
-    k4, _ = rates(_axpy(state, h, k3), agents, controller, u_ext, u_sat)
+def rk4_step(state: State, h: float, agents, controller, u_ext=None, u_sat=None, **kw):
+    """One classical Runge-Kutta step of size ``h``; returns ``(new_state, info_at_start)``.
+
+    ``kw`` (``yaw``, ``apply_controller``) is passed to :func:`rates`.
+    """
+    k1, info = rates(state, agents, controller, u_ext, u_sat, **kw)
+    k2, _ = rates(_axpy(state, 0.5 * h, k1), agents, controller, u_ext, u_sat, **kw)
+    k3, _ = rates(_axpy(state, 0.5 * h, k2), agents, controller, u_ext, u_sat, **kw)
+    k4, _ = rates(_axpy(state, h, k3), agents, controller, u_ext, u_sat, **kw)
     new = State(
         *(
             x + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d)
@@ -114,11 +130,11 @@ def rk4_step(state: State, h: float, agents, controller, u_ext=None, u_sat=None)
     return new, info
 
 
-def euler_step(state: State, h: float, agents, controller, u_ext=None, u_sat=None):
+def euler_step(state: State, h: float, agents, controller, u_ext=None, u_sat=None, **kw):
     """Semi-implicit (symplectic) Euler: momentum first, then position with the new momentum."""
-    k, info = rates(state, agents, controller, u_ext, u_sat)
+    k, info = rates(state, agents, controller, u_ext, u_sat, **kw)
     p = state.p + h * k.p
-    v = p / agents.m[:, None]
+    v = p / agents.m[..., None]
     v[..., agents.planar, 2] = 0.0
     q = state.q + h * v
     new = State(q, p, state.theta + h * k.theta, state.acc + h * k.acc)
@@ -128,10 +144,11 @@ def euler_step(state: State, h: float, agents, controller, u_ext=None, u_sat=Non
 STEPPERS = {"rk4": rk4_step, "euler": euler_step}
 
 
-def step(state: State, h: float, agents, controller, u_ext=None, u_sat=None, method: str = "rk4"):
-    """One integrator step with ``method`` in :data:`METHODS`."""
+def step(state: State, h: float, agents, controller, u_ext=None, u_sat=None, method: str = "rk4",
+         **kw):
+    """One integrator step with ``method`` in :data:`METHODS` (``kw`` as for :func:`rates`)."""
     try:
         stepper = STEPPERS[method]
     except KeyError:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}") from None
-    return stepper(state, h, agents, controller, u_ext, u_sat)
+    return stepper(state, h, agents, controller, u_ext, u_sat, **kw)

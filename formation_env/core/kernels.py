@@ -51,8 +51,13 @@ def _xi(v, model):
 
 @_njit
 def _deriv(q, p, th, uext, m, planar, g, c, R_d, damp, kind, cm, cg, cc, cRd, creg, gamma,
-           k_v, ei, ej, d, K, ell, usat, has_sat, dq, dp, dth, dacc, u_out, lam_out, grad):
-    """Derivatives of one batch element; fills dq, dp, dth (N,3), dacc (3,), u_out, lam_out."""
+           k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy, sy, dq, dp, dth, dacc, u_out,
+           uref_out, lam_out, grad):
+    """Derivatives of one batch element (see :func:`formation_env.core.integrate.rates`).
+
+    ``m`` (N,), ``c`` (N, 3) are this element's plant parameters; ``cy``, ``sy`` (N,) the cosine
+    and sine of each agent's yaw (used when ``rot``).
+    """
     n = q.shape[0]
     ne = ei.shape[0]
     for a in range(n):
@@ -80,27 +85,57 @@ def _deriv(q, p, th, uext, m, planar, g, c, R_d, damp, kind, cm, cg, cc, cRd, cr
     a_rd = 0.0
     a_r = 0.0
     a_u = 0.0
+    v = np.empty(3)
+    vb = np.empty(3)
+    ub = np.empty(3)
+    rb = np.empty(3)
     for a in range(n):
         nfree = 2 if planar[a] else 3
-        # controller, from the measured velocity
         for x in range(3):
-            v = p[a, x] / m[a]
-            if planar[a] and x == 2:
-                v = 0.0
+            v[x] = p[a, x] / m[a]
+        if planar[a]:
+            v[2] = 0.0
+        if rot:
+            vb[0] = cy[a] * v[0] + sy[a] * v[1]
+            vb[1] = -sy[a] * v[0] + cy[a] * v[1]
+            vb[2] = v[2]
+        else:
+            for x in range(3):
+                vb[x] = v[x]
+        # controller: body-axis terms ub, then gravity compensation and springs
+        for x in range(3):
             if kind == 1:
-                u = cm[a] * cg[a, x] + (cc[a, x] * _xi(v, creg) - cRd[a, x]) * v - grad[a, x]
+                ub[x] = (cc[a, x] * _xi(vb[x], creg) - cRd[a, x]) * vb[x]
                 dth[a, x] = 0.0
             elif kind == 2:
-                xv = _xi(v, creg)
-                u = cm[a] * cg[a, x] + (th[a, x] * xv - cRd[a, x]) * v - grad[a, x]
-                dth[a, x] = -gamma[a, x] * xv * v * v
+                xv = _xi(vb[x], creg)
+                ub[x] = (th[a, x] * xv - cRd[a, x]) * vb[x]
+                dth[a, x] = -gamma[a, x] * xv * vb[x] * vb[x]
             elif kind == 3:
-                u = cm[a] * cg[a, x] - k_v[a, x] * v - grad[a, x]
+                ub[x] = -k_v[a, x] * vb[x]
                 dth[a, x] = 0.0
             else:
-                u = 0.0
+                ub[x] = 0.0
                 dth[a, x] = 0.0
-            u_out[a, x] = u + uext[a, x]
+            rb[x] = c[a, x] * _xi(vb[x], damp) * vb[x]
+        if rot:
+            u0 = cy[a] * ub[0] - sy[a] * ub[1]
+            u1 = sy[a] * ub[0] + cy[a] * ub[1]
+            ub[0] = u0
+            ub[1] = u1
+            r0 = cy[a] * rb[0] - sy[a] * rb[1]
+            r1 = sy[a] * rb[0] + cy[a] * rb[1]
+            rb[0] = r0
+            rb[1] = r1
+        for x in range(3):
+            if kind != 0:
+                uref_out[a, x] = cm[a] * cg[a, x] + ub[x] - grad[a, x]
+            else:
+                uref_out[a, x] = 0.0
+            if apply:
+                u_out[a, x] = uref_out[a, x] + uext[a, x]
+            else:
+                u_out[a, x] = uext[a, x]
         if has_sat:
             nrm2 = 0.0
             for x in range(nfree):
@@ -112,18 +147,14 @@ def _deriv(q, p, th, uext, m, planar, g, c, R_d, damp, kind, cm, cg, cc, cRd, cr
                     u_out[a, x] *= s
         # plant
         for x in range(3):
-            v = p[a, x] / m[a]
-            if planar[a] and x == 2:
-                v = 0.0
-            rv = c[a, x] * _xi(v, damp) * v
-            f = u_out[a, x] - m[a] * g[a, x] - rv
+            f = u_out[a, x] - m[a] * g[a, x] - rb[x]
             if planar[a] and x == 2:
                 lam_out[a] = -f
                 f = 0.0
-            dq[a, x] = v
+            dq[a, x] = v[x]
             dp[a, x] = f
-            a_rd += v * R_d[a, x] * v
-            a_r += v * rv
+            a_rd += v[x] * R_d[a, x] * v[x]
+            a_r += v[x] * rb[x]
             if x < nfree:
                 a_u += u_out[a, x] * u_out[a, x]
         if not planar[a]:
@@ -135,11 +166,13 @@ def _deriv(q, p, th, uext, m, planar, g, c, R_d, damp, kind, cm, cg, cc, cRd, cr
 
 @_njit
 def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, damp, kind, cm, cg,
-              cc, cRd, creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, u_first, lam_first):
+              cc, cRd, creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy, sy,
+              u_first, uref_first, lam_first):
     """Advance a batch (B, N, 3) in place by ``n_steps`` steps of size ``h``.
 
-    ``u_first``/``lam_first`` (B, N, 3)/(B, N) receive the input and constraint force at the
-    start of the first step.
+    ``m`` (B, N) and ``c`` (B, N, 3) are per element, ``cy``/``sy`` (B, N). ``u_first``,
+    ``uref_first`` (B, N, 3) and ``lam_first`` (B, N) receive the input, the controller's force
+    and the constraint force at the start of the first step.
     """
     nb = q.shape[0]
     n = q.shape[1]
@@ -159,20 +192,24 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
     sp = np.empty((n, 3))
     st = np.empty((n, 3))
     uu = np.empty((n, 3))
+    ur = np.empty((n, 3))
     ll = np.empty(n)
     for b in range(nb):
+        mb = m[b]
+        cb = c[b]
         for s in range(n_steps):
-            _deriv(q[b], p[b], th[b], uext[b], m, planar, g, c, R_d, damp, kind, cm, cg, cc, cRd,
-                   creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, k1q, k1p, k1t, k1a,
-                   uu, ll, grad)
+            _deriv(q[b], p[b], th[b], uext[b], mb, planar, g, cb, R_d, damp, kind, cm, cg, cc,
+                   cRd, creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy[b],
+                   sy[b], k1q, k1p, k1t, k1a, uu, ur, ll, grad)
             if s == 0:
                 u_first[b] = uu
+                uref_first[b] = ur
                 lam_first[b] = ll
             if method == 1:  # semi-implicit Euler
                 for a in range(n):
                     for x in range(3):
                         p[b, a, x] += h * k1p[a, x]
-                        v = p[b, a, x] / m[a]
+                        v = p[b, a, x] / mb[a]
                         if planar[a] and x == 2:
                             v = 0.0
                         q[b, a, x] += h * v
@@ -180,7 +217,6 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
                 for x in range(3):
                     acc[b, x] += h * k1a[x]
                 continue
-            # accumulate the RK4 combination in (sq, sp, st) as increments
             for a in range(n):
                 for x in range(3):
                     sq[a, x] = k1q[a, x]
@@ -199,9 +235,9 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
                         qs[a, x] = q[b, a, x] + w * src_q[a, x]
                         ps[a, x] = p[b, a, x] + w * src_p[a, x]
                         ts[a, x] = th[b, a, x] + w * src_t[a, x]
-                _deriv(qs, ps, ts, uext[b], m, planar, g, c, R_d, damp, kind, cm, cg, cc, cRd,
-                       creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, kq, kp, kt, ka, uu,
-                       ll, grad)
+                _deriv(qs, ps, ts, uext[b], mb, planar, g, cb, R_d, damp, kind, cm, cg, cc, cRd,
+                       creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy[b],
+                       sy[b], kq, kp, kt, ka, uu, ur, ll, grad)
                 wt = 2.0 if stage < 2 else 1.0
                 for a in range(n):
                     for x in range(3):
@@ -232,9 +268,12 @@ class CompiledLoop:
         n = agents.n_agents
         self.n_agents = n
         f64 = np.float64
-        self.plant = (np.ascontiguousarray(agents.m, f64), np.ascontiguousarray(agents.planar),
-                      np.ascontiguousarray(agents.g, f64), np.ascontiguousarray(agents.c, f64),
-                      np.ascontiguousarray(agents.R_d, f64), DAMPING_CODE[agents.damping])
+        self.m = np.ascontiguousarray(agents.m, f64)
+        self.c = np.ascontiguousarray(agents.c, f64)
+        self.planar = np.ascontiguousarray(agents.planar)
+        self.g = np.ascontiguousarray(agents.g, f64)
+        self.R_d = np.ascontiguousarray(agents.R_d, f64)
+        self.damp = DAMPING_CODE[agents.damping]
         model = agents if controller is None else controller.model
         gamma = np.ones((n, 3))
         k_v = np.ascontiguousarray(model.R_d, f64)
@@ -252,27 +291,44 @@ class CompiledLoop:
             k_v = np.ascontiguousarray(np.broadcast_to(controller.k_v, (n, 3)), f64)
         else:
             raise TypeError(f"no compiled form for controller {type(controller).__name__}")
-        if controller is not None and controller.formation is not formation:
+        if controller is not None:
             formation = controller.formation
         self.ctrl = (kind, np.ascontiguousarray(model.m, f64), np.ascontiguousarray(model.g, f64),
                      np.ascontiguousarray(model.c, f64), np.ascontiguousarray(model.R_d, f64),
                      creg, gamma, k_v)
         e = formation.edges
         self.edges = (np.ascontiguousarray(e[:, 0]), np.ascontiguousarray(e[:, 1]),
-                      np.ascontiguousarray(formation.d, f64), np.ascontiguousarray(formation.K, f64),
-                      int(formation.ell))
+                      np.ascontiguousarray(formation.d, f64),
+                      np.ascontiguousarray(formation.K, f64), int(formation.ell))
         self.has_sat = u_sat is not None
         self.usat = (np.ascontiguousarray(np.broadcast_to(np.asarray(u_sat, f64), (n,)))
                      if u_sat is not None else np.zeros(n))
 
-    def advance(self, q, p, theta, acc, n_steps: int, h: float, method: str = "rk4", u_ext=None):
-        """Advance (B, N, 3) arrays in place; returns ``(u, lam)`` at the start."""
+    def advance(self, q, p, theta, acc, n_steps: int, h: float, method: str = "rk4", u_ext=None,
+                *, m=None, c=None, yaw=None, apply_controller: bool = True):
+        """Advance (B, N, 3) arrays in place; returns ``(u, lam, u_ref)`` at the start.
+
+        ``m`` (B, N) and ``c`` (B, N, 3) override the plant's masses and damping coefficients per
+        batch element; ``yaw`` (B, N) turns each agent's damping axes (body frame).
+        """
         nb = q.shape[0]
+        n = self.n_agents
         if u_ext is None:
             u_ext = np.zeros_like(q)
+        m = np.broadcast_to(self.m if m is None else m, (nb, n))
+        c = np.broadcast_to(self.c if c is None else c, (nb, n, 3))
+        rot = yaw is not None
+        if rot:
+            yaw = np.broadcast_to(yaw, (nb, n))
+            cy, sy = np.cos(yaw), np.sin(yaw)
+        else:
+            cy = sy = np.zeros((1, 1))
+            cy = np.broadcast_to(cy, (nb, n))
+            sy = cy
         u0 = np.empty_like(q)
+        ur0 = np.empty_like(q)
         lam0 = np.empty(q.shape[:2])
-        integrate(q, p, theta, acc, int(n_steps), float(h), METHOD_CODE[method], u_ext,
-                  *self.plant, *self.ctrl, *self.edges, self.usat, self.has_sat, u0, lam0)
-        assert u0.shape[0] == nb
-        return u0, lam0
+        integrate(q, p, theta, acc, int(n_steps), float(h), METHOD_CODE[method], u_ext, m,
+                  self.planar, self.g, c, self.R_d, self.damp, *self.ctrl, *self.edges,
+                  self.usat, self.has_sat, bool(apply_controller), rot, cy, sy, u0, ur0, lam0)
+        return u0, lam0, ur0

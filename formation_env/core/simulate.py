@@ -161,8 +161,8 @@ def simulate(
         """Advance ``n`` steps; return the new state and the (u, lam) at its start."""
         if use_numba:
             st = State(*(a.copy() for a in st))
-            u, lam = loop.advance(st.q, st.p, st.theta, st.acc, n, dt, method)
-            return st, StepInfo(u.reshape(lead + u.shape[1:]), lam.reshape(lead + lam.shape[1:]))
+            u, lam, ur = loop.advance(st.q, st.p, st.theta, st.acc, n, dt, method)
+            return st, StepInfo(*(a.reshape(lead + a.shape[1:]) for a in (u, lam, ur)))
         info = None
         for _ in range(n):
             st, inf = step(st, dt, agents, controller, None, u_sat, method)

@@ -1,0 +1,269 @@
+"""Command line ``formation-env``: simulate a scenario, reproduce the paper's figures.
+
+Usage::
+
+    formation-env simulate --scenario paper_tetrahedron --controller adaptive --out run.npz
+    formation-env reproduce --out-dir figures/
+    python -m formation_env --help
+
+Adding a subcommand: write ``_add_<name>(sub)`` (builds its parser with ``sub.add_parser`` and
+``set_defaults(func=_cmd_<name>)``) and ``_cmd_<name>(args) -> int`` (the exit code), then list
+``_add_<name>`` in :data:`SUBCOMMANDS`. Shared options (integrator, backend, progress) come from
+:func:`add_integrator_args` and :func:`add_progress_arg`; errors the parser cannot see (a bad
+combination of options) go through ``args.parser.error(msg)``, which exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from .core.controllers import CONTROLLERS
+from .core.integrate import METHODS
+from .core.params import DAMPING_MODELS
+from .core.presets import PRESETS
+from .core.simulate import BACKENDS, DEFAULT_DT, SimulationDiverged
+
+PROG = "formation-env"
+
+# --- argument types ------------------------------------------------------------------------------
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite float > 0."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (np.isfinite(x) and x > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return x
+
+
+def scenario_name(text: str) -> str:
+    """argparse type: a preset name or ``random_<N>`` with N >= 2."""
+    if text in PRESETS:
+        return text
+    m = re.fullmatch(r"random_(\d+)", text)
+    if m and int(m.group(1)) >= 2:
+        return text
+    raise argparse.ArgumentTypeError(
+        f"unknown scenario {text!r}: choose one of {', '.join(sorted(PRESETS))} "
+        "or random_<N> with an integer N >= 2"
+    )
+
+
+# --- shared option groups --------------------------------------------------------------------------
+
+
+def add_integrator_args(p: argparse.ArgumentParser, *, t_final: float = 30.0) -> None:
+    """``--t-final --dt --method --backend``: the options of :func:`~formation_env.core.simulate`."""
+    g = p.add_argument_group("integrator")
+    g.add_argument("--t-final", type=positive_float, default=t_final, metavar="S",
+                   help="simulated time, s (default: %(default)s)")
+    g.add_argument("--dt", type=positive_float, default=DEFAULT_DT, metavar="S",
+                   help="integrator step, s (default: %(default)g)")
+    g.add_argument("--method", choices=METHODS, default="rk4",
+                   help="integrator (default: %(default)s; euler is semi-implicit)")
+    g.add_argument("--backend", choices=BACKENDS, default="auto",
+                   help="auto uses the compiled (numba) integrator when available (default: auto)")
+
+
+def add_progress_arg(p: argparse.ArgumentParser) -> None:
+    """``--progress/--no-progress``; default: a bar when stderr is a terminal."""
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="show a progress bar (default: when stderr is a terminal)")
+
+
+def want_progress(args: argparse.Namespace) -> bool:
+    """Resolve ``--progress``: explicit choice, else whether stderr is a tty (and tqdm exists)."""
+    try:
+        import tqdm  # noqa: F401
+    except ImportError:
+        if args.progress:
+            args.parser.error("--progress needs tqdm: pip install 'formation-env[plot]'")
+        return False
+    if args.progress is None:
+        return sys.stderr.isatty()
+    return bool(args.progress)
+
+
+def check_dt(args: argparse.Namespace) -> None:
+    """Reject a ``--dt`` longer than ``--t-final`` (it would integrate zero steps)."""
+    if args.dt > args.t_final:
+        args.parser.error(f"--dt ({args.dt:g} s) must not exceed --t-final ({args.t_final:g} s)")
+
+
+# --- simulate --------------------------------------------------------------------------------------
+
+
+def _add_simulate(sub) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="integrate one closed loop and write its trajectory to an .npz file",
+        description="Integrate a scenario's closed loop under one controller, write the recorded "
+                    "Trajectory (t, q, p, e, dist_err, lam, u, V, H, dissipated, effort and, for "
+                    "the adaptive controller, theta) to an .npz file, and print a summary.",
+    )
+    p.add_argument("--scenario", type=scenario_name, default="paper_tetrahedron",
+                   help=f"a preset ({', '.join(sorted(PRESETS))}) or random_<N> "
+                        "(default: %(default)s)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of a random_<N> scenario (default 0); only for random_<N>")
+    p.add_argument("--controller", choices=CONTROLLERS, default="ida-pbc",
+                   help="default: %(default)s")
+    p.add_argument("--damping", choices=DAMPING_MODELS, default=None,
+                   help="plant damping model (default: the scenario's own; paper for "
+                        "paper_tetrahedron)")
+    add_integrator_args(p)
+    p.add_argument("--record-dt", type=positive_float, default=0.01, metavar="S",
+                   help="sampling period of the record, s, rounded to a multiple of --dt "
+                        "(default: %(default)s)")
+    p.add_argument("--gamma", type=positive_float, default=1.0,
+                   help="adaptation gain Gamma_R = gamma I (adaptive only; default: %(default)s)")
+    p.add_argument("--theta0", type=float, default=0.0,
+                   help="initial estimate Theta_R(0) = theta0 I (adaptive only; default: "
+                        "%(default)s)")
+    p.add_argument("--u-sat", type=positive_float, default=None, metavar="N",
+                   help="saturate each agent's actuated force to this norm, N (default: none)")
+    p.add_argument("--out", type=Path, default=Path("run.npz"),
+                   help="output .npz file (default: %(default)s)")
+    add_progress_arg(p)
+    p.set_defaults(func=_cmd_simulate, parser=p)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from .core.presets import make_scenario
+    from .core.simulate import simulate
+
+    check_dt(args)
+    if args.seed is not None and not args.scenario.startswith("random_"):
+        args.parser.error(f"--seed applies to random_<N> scenarios only, got {args.scenario!r}")
+    kwargs = {} if args.seed is None else {"seed": args.seed}
+    adaptive = args.controller == "adaptive"
+    ctrl_kwargs = {"gamma": args.gamma, "theta0": args.theta0} if adaptive else {}
+    try:
+        scenario = make_scenario(args.scenario, damping=args.damping, **kwargs)
+    except ValueError as exc:
+        args.parser.error(str(exc))
+    t0 = time.perf_counter()
+    try:
+        traj = simulate(
+            scenario, args.controller, t_final=args.t_final, dt=args.dt, method=args.method,
+            record_dt=args.record_dt, u_sat=args.u_sat, progress=want_progress(args),
+            backend=args.backend, **ctrl_kwargs,
+        )
+    except SimulationDiverged as exc:
+        print(f"{PROG} simulate: diverged: {exc}", file=sys.stderr)
+        return 1
+    except ImportError as exc:  # backend=numba without numba
+        args.parser.error(str(exc))
+    wall = time.perf_counter() - t0
+
+    config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+              if k not in ("func", "parser")}
+    config["damping"] = scenario.agents.damping
+    arrays = {k: v for k, v in vars(traj).items() if v is not None}
+    out = args.out if args.out.suffix == ".npz" else args.out.with_name(args.out.name + ".npz")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(out, config=np.array(json.dumps(config)), **arrays)
+
+    print(f"{scenario.name} / {args.controller} / damping {scenario.agents.damping}: "
+          f"{args.t_final:g} s, dt {args.dt:g} s ({args.method}), {traj.t.size} samples")
+    print(f"  final max |distance error| : {np.abs(traj.dist_err[-1]).max():.3e} m")
+    print(f"  final ||p||                : {np.linalg.norm(traj.p[-1]):.3e} kg m/s")
+    if args.controller in ("ida-pbc", "adaptive"):
+        res = energy_residual(traj)
+        note = "  (saturation breaks the identity)" if args.u_sat is not None else ""
+        print(f"  energy identity residual   : {res:.3e}  max|V(t)-V(0)+dissipated|/V(0){note}")
+    if traj.theta is not None:
+        print("  final theta (x y z)        : "
+              + "; ".join(" ".join(f"{x:.4g}" for x in th) for th in traj.theta[-1]))
+    print(f"  wall time                  : {wall:.2f} s")
+    print(f"  wrote {out}")
+    return 0
+
+
+def energy_residual(traj) -> float:
+    """:math:`\\max_t |V(t) - V(0) + \\int_0^t v^\\top R_d v| / V(0)` (0 for a perfect integrator)."""
+    V0 = float(traj.V[0])
+    res = np.abs(traj.V - V0 + traj.dissipated).max()
+    return float(res / V0) if V0 > 0 else float(res)
+
+
+# --- reproduce -------------------------------------------------------------------------------------
+
+
+def _add_reproduce(sub) -> None:
+    p = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper's Section V figures (1-7) and a summary table",
+        description="Run paper_tetrahedron with IDA-PBC (known damping) and with the adaptive "
+                    "controller (Theta(0) = 0, Gamma = I); write fig1..fig7 as PNG and "
+                    "summary.md / summary.json to --out-dir. Needs matplotlib "
+                    "(pip install 'formation-env[plot]').",
+    )
+    p.add_argument("--out-dir", type=Path, required=True, help="directory for figures and summary")
+    p.add_argument("--damping", choices=DAMPING_MODELS, default="paper",
+                   help="plant damping model (default: %(default)s, Table I read literally)")
+    add_integrator_args(p)
+    add_progress_arg(p)
+    p.set_defaults(func=_cmd_reproduce, parser=p)
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from .reproduce import reproduce
+
+    check_dt(args)
+    try:
+        result = reproduce(args.out_dir, damping=args.damping, t_final=args.t_final, dt=args.dt,
+                           method=args.method, backend=args.backend,
+                           progress=want_progress(args))
+    except SimulationDiverged as exc:
+        print(f"{PROG} reproduce: diverged: {exc}", file=sys.stderr)
+        return 1
+    except ImportError as exc:
+        print(f"{PROG} reproduce: {exc}", file=sys.stderr)
+        return 1
+    print(result.markdown)
+    print(f"wrote {len(result.files)} files to {args.out_dir} in {result.wall_time:.1f} s")
+    return 0
+
+
+# --- entry point -----------------------------------------------------------------------------------
+
+SUBCOMMANDS: list[Callable] = [_add_simulate, _add_reproduce]
+"""Parser builders, one per subcommand, in the order ``--help`` lists them."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The top-level parser with every subcommand of :data:`SUBCOMMANDS`."""
+    from . import __version__
+
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Formation control of port-Hamiltonian point masses in mixed 2D/3D space.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(title="commands", dest="command", metavar="COMMAND")
+    sub.required = True
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``formation-env`` with ``argv`` (default ``sys.argv[1:]``); return the exit status."""
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
