@@ -155,11 +155,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         args.parser.error(str(exc))
     t0 = time.perf_counter()
     try:
-        traj = simulate(
-            scenario, args.controller, t_final=args.t_final, dt=args.dt, method=args.method,
-            record_dt=args.record_dt, u_sat=args.u_sat, progress=want_progress(args),
-            backend=args.backend, **ctrl_kwargs,
-        )
+        # an escaping run is reported once, as SimulationDiverged, not as numpy overflow warnings
+        with np.errstate(over="ignore", invalid="ignore"):
+            traj = simulate(
+                scenario, args.controller, t_final=args.t_final, dt=args.dt, method=args.method,
+                record_dt=args.record_dt, u_sat=args.u_sat, progress=want_progress(args),
+                backend=args.backend, **ctrl_kwargs,
+            )
     except SimulationDiverged as exc:
         print(f"{PROG} simulate: diverged: {exc}", file=sys.stderr)
         return 1

@@ -198,7 +198,7 @@ def plot_trajectories(scenario, traj: Trajectory, title: str, path):
     ax.set_box_aspect(tuple(hi - lo))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_zlabel("z (m)")
+    ax.set_zlabel("z (m)", labelpad=2)
     ax.view_init(elev=22, azim=-60)
     handles, _ = ax.get_legend_handles_labels()
     handles += [
@@ -211,7 +211,7 @@ def plot_trajectories(scenario, traj: Trajectory, title: str, path):
                bbox_to_anchor=(0.02, 0.93))
     ax.set_title(title, pad=12)
     fig.subplots_adjust(left=0.0, right=0.95, bottom=0.03, top=0.93)
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=130, bbox_inches="tight", pad_inches=0.2)
     plt.close(fig)
 
 

@@ -172,7 +172,7 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
 
     ``m`` (B, N) and ``c`` (B, N, 3) are per element, ``cy``/``sy`` (B, N). ``u_first``,
     ``uref_first`` (B, N, 3) and ``lam_first`` (B, N) receive the input, the controller's force
-    and the constraint force at the start of the first step.
+    and the constraint force at the start of the first step (``n_steps=0`` only evaluates them).
     """
     nb = q.shape[0]
     n = q.shape[1]
@@ -197,6 +197,13 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
     for b in range(nb):
         mb = m[b]
         cb = c[b]
+        if n_steps == 0:  # evaluate only
+            _deriv(q[b], p[b], th[b], uext[b], mb, planar, g, cb, R_d, damp, kind, cm, cg, cc,
+                   cRd, creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy[b],
+                   sy[b], k1q, k1p, k1t, k1a, uu, ur, ll, grad)
+            u_first[b] = uu
+            uref_first[b] = ur
+            lam_first[b] = ll
         for s in range(n_steps):
             _deriv(q[b], p[b], th[b], uext[b], mb, planar, g, cb, R_d, damp, kind, cm, cg, cc,
                    cRd, creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy[b],

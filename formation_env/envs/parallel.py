@@ -1,0 +1,337 @@
+"""PettingZoo ParallelEnv of the formation problem."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from pettingzoo import ParallelEnv
+
+from .task import REASONS, Batch, EnvConfig, FormationTask
+
+
+def check_actions(actions, task: FormationTask, warned: set | None = None) -> np.ndarray:
+    """Validate a dict of per-agent actions and pack it into a (1, N, 3) array (zero-padded).
+
+    Raises ``ValueError`` naming the agent, the expected shape/range and what was given, for:
+    a missing or unknown agent, a wrong shape, a non-numeric dtype, NaN or inf. Values outside
+    [-1, 1] are clipped with a one-time warning per agent (``on_invalid_action="clip"``, the
+    default) or rejected (``"raise"``). Nothing is changed before every action has passed.
+    """
+    names = task.names
+    if not isinstance(actions, dict):
+        raise ValueError(f"actions must be a dict {{agent: array}}, got {type(actions).__name__}")
+    unknown = [k for k in actions if k not in names]
+    if unknown:
+        raise ValueError(f"unknown agent(s) {unknown}; the agents are {list(names)}")
+    missing = [k for k in names if k not in actions]
+    if missing:
+        raise ValueError(f"missing action(s) for agent(s) {missing}; every agent must act")
+    out = np.zeros((1, task.n_agents, 3))
+    for i, name in enumerate(names):
+        nf = int(task.n_free[i])
+        raw = actions[name]
+        a = np.asarray(raw)
+        if a.dtype.kind not in "fiu":
+            raise ValueError(
+                f"agent {name!r}: action must be a real numeric array of shape ({nf},) in "
+                f"[-1, 1], got dtype {a.dtype}"
+            )
+        if a.shape != (nf,):
+            raise ValueError(
+                f"agent {name!r}: action must have shape ({nf},) ({'planar' if nf == 2 else 'free'}"
+                f" agent), got shape {a.shape}"
+            )
+        a = a.astype(np.float64)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"agent {name!r}: action must be finite, got {a.tolist()}")
+        if np.any(np.abs(a) > 1.0):
+            if task.config.on_invalid_action == "raise":
+                raise ValueError(
+                    f"agent {name!r}: action must lie in [-1, 1], got {a.tolist()}"
+                )
+            if warned is not None and name not in warned:
+                warned.add(name)
+                warnings.warn(
+                    f"agent {name!r}: action {a.tolist()} outside [-1, 1] was clipped "
+                    "(warned once per agent; on_invalid_action='raise' makes this an error)",
+                    stacklevel=3,
+                )
+            a = np.clip(a, -1.0, 1.0)
+        out[0, i, :nf] = a
+    return out
+
+
+class FormationParallelEnv(ParallelEnv):
+    """Distance-based formation control of port-Hamiltonian point masses (PettingZoo, parallel).
+
+    ## Description
+    N point masses, some confined to the plane z = 0 (``planar_k``) and some free in 3D under
+    gravity (``free_k``), must reach the inter-agent distances d_k of a rigid formation graph
+    (the paper's Section V: 3 planar agents and one free agent on a regular tetrahedron of side
+    5 m). The physics is the port-Hamiltonian model of the paper, integrated with RK4
+    (``substeps`` steps per control period), with each agent's own damping
+    R_i(v_i) = diag(c_i) xi(v_i) along its body axes and the planar constraint enforced exactly.
+    The paper's controllers are embedded: the reference force u_ref (``reference``: adaptive
+    IDA-PBC by default) is computed inside the integrator; in ``"residual"`` mode actions are
+    added to it.
+
+    ## Agents
+    ``planar_0 .. planar_{P-1}`` then ``free_0 ..`` in the scenario's agent order (for
+    ``paper_tetrahedron``: planar_0, planar_1, planar_2 = the paper's pH1-pH3, free_0 = pH4).
+
+    ## Action Space
+    ``Box(-1, 1, (n_i,), float32)``: n_i = 2 (x, y) for a planar agent, 3 for a free agent, in the
+    agent's frame.
+
+    - ``action_mode="force"``: u_i = u_max * a_i.
+    - ``action_mode="residual"``: u_i = u_ref,i + residual_scale * a_i, u_ref evaluated inside
+      every integrator stage (continuous-time control); with a = 0 the trajectory is the
+      reference controller's.
+
+    With ``u_sat`` the total actuated force of each agent is scaled to norm <= u_sat. Actions
+    outside [-1, 1] are clipped with a one-time warning (or rejected with
+    ``on_invalid_action="raise"``); NaN/inf, wrong shapes or dtypes, missing or unknown agents
+    raise ``ValueError`` and leave the env unchanged.
+
+    ## Observation Space
+    ``Box(-inf, inf, (obs_dim_i,), float32)`` per agent, in the agent's frame:
+
+    | block | size | meaning |
+    |---|---|---|
+    | v | n_i | own velocity (free coordinates), m/s |
+    | per neighbour j (ascending index) | 4 | r_ij = q_j - q_i (3, m), distance error \\|r_ij\\| - d_ij (m) |
+    | theta (``obs_theta``) | 3 | own adaptive estimate of the damping coefficients |
+    | u_ref (``obs_u_ref``) | n_i | the reference controller's force at this state, N |
+    | time_left (``obs_time``) | 1 | (max_steps - step) / max_steps |
+
+    ``obs_noise`` adds Gaussian noise of that std to v and r (the error is computed from the noisy
+    r). ``env.obs_layout(agent)`` names every entry.
+
+    ## Rewards
+    Per agent, with e_k = \\|z_k\\| - d_k:
+    ``r_i = (1 - local_ratio) * (-mean_k e_k^2) + local_ratio * (-mean_{k incident to i} e_k^2)
+    - effort_coef * mean_j \\|a_j\\|^2``, and ``- collision_penalty`` on a termination.
+
+    ## Starting State
+    ``init="fixed"``: the scenario's initial condition (Table I for ``paper_tetrahedron``).
+    ``init="random"`` (default of ``tetrahedron``): the target shape turned by a random yaw,
+    shifted by up to d/2 in x, y, perturbed uniformly by ``init_noise`` m per coordinate, with
+    velocities uniform in ``[-init_speed, init_speed]``; pairs closer than 2 * collision_dist
+    are resampled. ``damping_range``/``mass_range`` multiply each true damping coefficient and
+    mass by a uniform factor per episode (the controllers keep the nominal values). With
+    ``frame="local"`` each agent gets a random yaw per episode.
+
+    ## Episode End
+    Termination: two agents closer than ``collision_dist`` (all pairs up to 64 agents, the
+    formation's edges above), ``info["reason"] = "collision"``; or a non-finite state,
+    ``"non_finite"`` (the state is restored to the last finite one, observations stay finite).
+    Truncation: ``max_steps`` control periods, ``"time_limit"``. All agents end together.
+
+    ## Info
+    Per agent: ``edge_errors`` (its incident edges, m), ``lambda`` (constraint force, N), ``theta``,
+    ``u_ref`` and ``u`` (reference and applied force at the start of the step, world frame, N),
+    ``reason``; and the shared ``V``, ``H``, ``dissipated`` (integral of v'R_d v), ``damping_work``,
+    ``effort`` (integral of \\|u\\|^2).
+
+    ## State
+    ``state()`` is ``[q.ravel(), p.ravel(), theta.ravel()]`` (float64, 9N), ``state_space``.
+
+    ## Arguments
+    | argument | default | meaning |
+    |---|---|---|
+    | scenario | "paper_tetrahedron" | preset name, ``tetrahedron``, ``random_<N>`` or a Scenario |
+    | dt | 0.05 | control period (s); actions are held over it |
+    | substeps | 10 | integrator steps per period |
+    | method | "rk4" | or "euler" (semi-implicit) |
+    | damping | "quadratic" | plant damping model: paper, quadratic, linear, none |
+    | damping_range, mass_range | None | (lo, hi) random factors per episode |
+    | init | scenario's | "fixed" or "random"; init_noise=1.0 m, init_speed=0.5 m/s |
+    | frame | "world" | or "local" |
+    | action_mode | "force" | or "residual" |
+    | reference | "adaptive" | embedded controller: adaptive, ida-pbc, gradient; gamma=1.0 |
+    | u_max | 100.0 | force scale in "force" mode, N |
+    | residual_scale | 10.0 | residual scale in "residual" mode, N |
+    | u_sat | None | actuator limit on each agent's force norm, N |
+    | obs_noise | 0.0 | sensor noise std |
+    | obs_theta, obs_u_ref, obs_time | False | optional observation blocks |
+    | effort_coef, local_ratio | 0.0 | reward terms |
+    | collision_dist, collision_penalty | 0.2, 100.0 | termination threshold (m) and penalty |
+    | max_steps | 600 | truncation |
+    | on_invalid_action | "clip" | or "raise" for actions outside [-1, 1] |
+    | backend | "auto" | "numba" (compiled integrator) or "numpy"; same numbers |
+    | render_mode | None | "rgb_array" or "human" (matplotlib, optional extra ``plot``) |
+
+    ## Example
+    >>> import formation_env
+    >>> env = formation_env.parallel_env("paper_tetrahedron")
+    >>> obs, infos = env.reset(seed=0)
+    >>> obs["planar_0"].shape, obs["free_0"].shape
+    ((14,), (15,))
+
+    ## Version History
+    - v0: initial release.
+    """
+
+    metadata = {"render_modes": ["rgb_array", "human"], "name": "formation_v0",
+                "is_parallelizable": True, "render_fps": 20}
+
+    def __init__(self, scenario="paper_tetrahedron", **options):
+        self.task = FormationTask(EnvConfig.make(scenario, **options))
+        self.config = self.task.config
+        self.render_mode = self.config.render_mode
+        self.possible_agents = list(self.task.names)
+        self.agents = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self.state_space = spaces.Box(-np.inf, np.inf, (9 * self.task.n_agents,), np.float64)
+        self.observation_spaces = {
+            ag: spaces.Box(-np.inf, np.inf, (int(self.task.obs_dims[i]),), np.float32)
+            for i, ag in enumerate(self.possible_agents)
+        }
+        self.action_spaces = {
+            ag: spaces.Box(-1.0, 1.0, (int(self.task.n_free[i]),), np.float32)
+            for i, ag in enumerate(self.possible_agents)
+        }
+        self.np_random, _ = seeding.np_random(None)
+        self._batch: Batch | None = None
+        self._warned: set = set()
+        self._renderer = None
+        self._last_obs = None
+
+    # -- spaces (built once: the same object on every call) ---------------------------------
+    def observation_space(self, agent):
+        return self.observation_spaces[self.possible_agents[self._agent_index(agent)]]
+
+    def action_space(self, agent):
+        return self.action_spaces[self.possible_agents[self._agent_index(agent)]]
+
+    def _agent_index(self, agent) -> int:
+        try:
+            return self._index[agent]
+        except KeyError:
+            raise ValueError(f"unknown agent {agent!r}; the agents are "
+                             f"{self.possible_agents}") from None
+
+    def obs_layout(self, agent) -> list[str]:
+        """Names of the entries of ``agent``'s observation, in order."""
+        return [n for n, _ in self.task.obs_layout(self._agent_index(agent))]
+
+    # -- API ---------------------------------------------------------------------------------
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            self.np_random, _ = seeding.np_random(seed)
+            for i, agent in enumerate(self.possible_agents):
+                self.action_space(agent).seed(seed + 7919 * (i + 1))
+                self.observation_space(agent).seed(seed + 104729 * (i + 1))
+        self._batch = self.task.sample(self.np_random, 1)
+        self.agents = list(self.possible_agents)
+        self._warned = set()
+        u_ref = self.task.reference_force(self._batch)
+        zeros = np.zeros_like(u_ref)
+        obs = self._observations()
+        infos = self._infos(zeros, np.zeros((1, self.task.n_agents)), u_ref, "reset")
+        return obs, infos
+
+    def step(self, actions):
+        if self._batch is None or not self.agents:
+            raise RuntimeError("step() called before reset() or after the episode ended; "
+                               "call reset()")
+        a = check_actions(actions, self.task, self._warned)
+        tr = self.task.transition(self._batch, a)
+        terminated, truncated = bool(tr.terminated[0]), bool(tr.truncated[0])
+        reason = REASONS[int(tr.reason[0])]
+        rew = tr.rewards[0]
+        obs = self._observations()
+        infos = self._infos(tr.u, tr.lam, tr.u_ref, reason)
+        rewards = {ag: float(rew[i]) for i, ag in enumerate(self.possible_agents)}
+        terms = {ag: terminated for ag in self.possible_agents}
+        truncs = {ag: truncated for ag in self.possible_agents}
+        if terminated or truncated:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return obs, rewards, terms, truncs, infos
+
+    def _observations(self):
+        per_agent = self.task.observe(self._batch, self.np_random)
+        return {ag: per_agent[i][0] for i, ag in enumerate(self.possible_agents)}
+
+    def _infos(self, u, lam, u_ref, reason):
+        task, b = self.task, self._batch
+        err = task.edge_errors(b)[0]
+        shared = {k: float(v[0]) for k, v in task.energies(b).items()}
+        infos = {}
+        for i, ag in enumerate(self.possible_agents):
+            inc = np.flatnonzero((task.formation.edges == i).any(axis=1))
+            infos[ag] = {
+                "edge_errors": err[inc].copy(),
+                "lambda": float(lam[0, i]),
+                "theta": b.theta[0, i].copy(),
+                "u_ref": u_ref[0, i].copy(),
+                "u": u[0, i].copy(),
+                "reason": reason,
+                **shared,
+            }
+        return infos
+
+    def state(self) -> np.ndarray:
+        if self._batch is None:
+            raise RuntimeError("state() called before reset()")
+        return self.task.state_vector(self._batch)[0]
+
+    def reference_force(self) -> dict[str, np.ndarray]:
+        """The embedded reference controller's force at the current state, per agent (world, N)."""
+        if self._batch is None:
+            raise RuntimeError("reference_force() called before reset()")
+        u = self.task.reference_force(self._batch)[0]
+        return {ag: u[i].copy() for i, ag in enumerate(self.possible_agents)}
+
+    @property
+    def positions(self) -> np.ndarray:
+        """Current positions (N, 3), m (a copy)."""
+        return self._batch.q[0].copy()
+
+    @property
+    def momenta(self) -> np.ndarray:
+        return self._batch.p[0].copy()
+
+    @property
+    def yaw(self) -> np.ndarray:
+        """Each agent's frame yaw (N,), rad (0 in the world frame)."""
+        return self._batch.yaw[0].copy()
+
+    def render(self):
+        if self.render_mode is None:
+            warnings.warn("render() called with render_mode=None; pass render_mode='rgb_array' "
+                          "or 'human'", stacklevel=2)
+            return None
+        if self._renderer is None:
+            from ..rendering import FormationRenderer
+
+            self._renderer = FormationRenderer(self.task, self.render_mode)
+        return self._renderer.render(self._batch.q[0], self.task.edge_errors(self._batch)[0],
+                                     int(self._batch.steps[0]) * self.config.dt)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        d["_renderer"] = None
+        return d
+
+
+def parallel_env(scenario="paper_tetrahedron", **options) -> FormationParallelEnv:
+    """The PettingZoo ParallelEnv (see :class:`FormationParallelEnv` for the options)."""
+    return FormationParallelEnv(scenario, **options)
+
+
+def env(scenario="paper_tetrahedron", **options):
+    """The AEC form, through PettingZoo's ``parallel_to_aec`` conversion."""
+    from pettingzoo.utils.conversions import parallel_to_aec
+
+    return parallel_to_aec(parallel_env(scenario, **options))

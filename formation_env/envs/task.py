@@ -1,0 +1,466 @@
+"""Batch-first environment logic shared by the PettingZoo, Gymnasium and vectorised envs.
+
+:class:`FormationTask` holds an :class:`EnvConfig` and turns batches of episodes (B formations at
+once) into observations, rewards and terminations by calling the physics core. The envs only
+validate actions and convert between dicts and arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+from types import SimpleNamespace
+
+import numpy as np
+
+from ..core import kernels
+from ..core.controllers import CONTROLLERS, Adaptive, make_controller
+from ..core.dynamics import EdgeOps, hamiltonian, kinetic_energy, spring_energy, to_body
+from ..core.integrate import METHODS, State, rates, step
+from ..core.params import DAMPING_MODELS, Scenario
+from ..core.presets import make_scenario
+
+ACTION_MODES = ("force", "residual")
+FRAMES = ("world", "local")
+INITS = ("fixed", "random")
+ON_INVALID = ("clip", "raise")
+
+# Scenario names of the envs that are not plain presets: base preset and option defaults.
+ENV_SCENARIOS: dict[str, tuple[str, dict]] = {
+    "tetrahedron": (
+        "paper_tetrahedron",
+        dict(init="random", damping_range=(0.5, 2.0), mass_range=(0.9, 1.1)),
+    ),
+}
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Options of the formation environments (all documented in the env docstrings).
+
+    Times in s, forces in N, lengths in m.
+    """
+
+    scenario: str | Scenario = "paper_tetrahedron"
+    dt: float = 0.05
+    substeps: int = 10
+    method: str = "rk4"
+    damping: str | None = None
+    damping_range: tuple[float, float] | None = None
+    mass_range: tuple[float, float] | None = None
+    init: str | None = None
+    init_noise: float = 1.0
+    init_speed: float = 0.5
+    frame: str = "world"
+    action_mode: str = "force"
+    reference: str = "adaptive"
+    gamma: float = 1.0
+    u_max: float = 100.0
+    residual_scale: float = 10.0
+    u_sat: float | None = None
+    obs_noise: float = 0.0
+    obs_theta: bool = False
+    obs_u_ref: bool = False
+    obs_time: bool = False
+    effort_coef: float = 0.0
+    local_ratio: float = 0.0
+    collision_dist: float = 0.2
+    collision_penalty: float = 100.0
+    max_steps: int = 600
+    on_invalid_action: str = "clip"
+    backend: str = "auto"
+    render_mode: str | None = None
+    extra: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        def need(cond, name, expected):
+            if not cond:
+                raise ValueError(f"{name} must be {expected}, got {getattr(self, name)!r}")
+
+        need(self.dt > 0 and math.isfinite(self.dt), "dt", "a finite number > 0")
+        need(int(self.substeps) == self.substeps and self.substeps >= 1, "substeps",
+             "an integer >= 1")
+        need(self.method in METHODS, "method", f"one of {METHODS}")
+        need(self.damping is None or self.damping in DAMPING_MODELS, "damping",
+             f"None or one of {DAMPING_MODELS}")
+        for name in ("damping_range", "mass_range"):
+            r = getattr(self, name)
+            need(r is None or (len(r) == 2 and 0 < r[0] <= r[1] < math.inf), name,
+                 "None or (lo, hi) with 0 < lo <= hi")
+        need(self.init is None or self.init in INITS, "init", f"None or one of {INITS}")
+        need(self.init_noise >= 0, "init_noise", ">= 0")
+        need(self.init_speed >= 0, "init_speed", ">= 0")
+        need(self.frame in FRAMES, "frame", f"one of {FRAMES}")
+        need(self.action_mode in ACTION_MODES, "action_mode", f"one of {ACTION_MODES}")
+        need(self.reference in CONTROLLERS and self.reference != "zero", "reference",
+             "one of ('adaptive', 'ida-pbc', 'gradient')")
+        need(self.gamma > 0, "gamma", "> 0")
+        need(self.u_max > 0, "u_max", "> 0")
+        need(self.residual_scale > 0, "residual_scale", "> 0")
+        need(self.u_sat is None or self.u_sat > 0, "u_sat", "None or > 0")
+        need(self.obs_noise >= 0, "obs_noise", ">= 0")
+        need(self.effort_coef >= 0, "effort_coef", ">= 0")
+        need(0.0 <= self.local_ratio <= 1.0, "local_ratio", "in [0, 1]")
+        need(self.collision_dist >= 0, "collision_dist", ">= 0")
+        need(self.collision_penalty >= 0, "collision_penalty", ">= 0")
+        need(int(self.max_steps) == self.max_steps and self.max_steps >= 1, "max_steps",
+             "an integer >= 1")
+        need(self.on_invalid_action in ON_INVALID, "on_invalid_action", f"one of {ON_INVALID}")
+        need(self.backend in ("auto", "numba", "numpy"), "backend", "'auto', 'numba' or 'numpy'")
+        need(self.render_mode in (None, "rgb_array", "human"), "render_mode",
+             "None, 'rgb_array' or 'human'")
+
+    @classmethod
+    def make(cls, scenario="paper_tetrahedron", **options) -> EnvConfig:
+        """Config for a named scenario: the scenario's own defaults, then ``options``."""
+        known = {f for f in cls.__dataclass_fields__ if f != "extra"}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValueError(f"unknown option(s) {unknown}; valid options are {sorted(known)}")
+        if isinstance(scenario, str) and scenario in ENV_SCENARIOS:
+            base, defaults = ENV_SCENARIOS[scenario]
+            options = {**defaults, **options}
+        return cls(scenario=scenario, **options)
+
+
+STATE_LIMIT = 1e6
+"""Positions, momenta or estimates beyond this magnitude end an episode as ``non_finite``."""
+
+REASONS = (None, "collision", "non_finite", "time_limit")
+"""``info["reason"]`` by code: 0 running, 1 collision, 2 non-finite state, 3 time limit."""
+
+
+@dataclass
+class Transition:
+    """Result of one control period for B episodes."""
+
+    rewards: np.ndarray  # (B, N)
+    terminated: np.ndarray  # (B,) bool
+    truncated: np.ndarray  # (B,) bool
+    reason: np.ndarray  # (B,) int code into REASONS
+    u: np.ndarray  # (B, N, 3) applied force at the start of the period
+    lam: np.ndarray  # (B, N)
+    u_ref: np.ndarray  # (B, N, 3)
+
+
+@dataclass
+class Batch:
+    """State of B episodes. Arrays have a leading batch dimension.
+
+    ``q, p, theta`` (B, N, 3); ``acc`` (B, 3) running integrals (see
+    :mod:`formation_env.core.integrate`); ``m`` (B, N) and ``c`` (B, N, 3) the true plant
+    parameters of each episode; ``yaw`` (B, N) each agent's frame; ``steps`` (B,) int.
+    """
+
+    q: np.ndarray
+    p: np.ndarray
+    theta: np.ndarray
+    acc: np.ndarray
+    m: np.ndarray
+    c: np.ndarray
+    yaw: np.ndarray
+    steps: np.ndarray
+
+    def copy(self) -> Batch:
+        return Batch(**{k: np.array(v, copy=True) for k, v in asdict(self).items()})
+
+    def take(self, idx) -> Batch:
+        return Batch(**{k: np.array(v[idx], copy=True) for k, v in asdict(self).items()})
+
+    def put(self, idx, other: Batch) -> None:
+        for k, v in asdict(other).items():
+            getattr(self, k)[idx] = v
+
+
+class FormationTask:
+    """Observations, actions, rewards and terminations for batches of one formation problem."""
+
+    def __init__(self, config: EnvConfig):
+        self.config = cfg = config
+        if isinstance(cfg.scenario, Scenario):
+            scenario = cfg.scenario
+            if cfg.damping is not None:
+                scenario = scenario.with_damping(cfg.damping)
+        else:
+            base = ENV_SCENARIOS.get(cfg.scenario, (cfg.scenario, {}))[0]
+            scenario = make_scenario(base, damping=cfg.damping or "quadratic")
+        self.scenario = scenario
+        self.name = cfg.scenario if isinstance(cfg.scenario, str) else scenario.name
+        self.init = cfg.init or ("fixed" if self.name != "tetrahedron" else "random")
+        self.agents = a = scenario.agents
+        self.formation = f = scenario.formation
+        self.n_agents = n = a.n_agents
+        self.names = a.names
+        self.n_free = a.n_free
+        self.free_mask = a.free_mask
+        self.ops = EdgeOps(f.edges, n)
+        kw = {"gamma": cfg.gamma} if cfg.reference == "adaptive" else {}
+        self.reference = make_controller(cfg.reference, f, a, **kw)
+        self.h = cfg.dt / cfg.substeps
+        self.use_numba = cfg.backend == "numba" or (cfg.backend == "auto" and kernels.available())
+        if cfg.backend == "numba" and not kernels.available():
+            raise ImportError("backend='numba' needs numba: pip install 'formation-env[fast]'")
+        if self.use_numba:
+            self.loop = kernels.CompiledLoop(a, f, self.reference, cfg.u_sat)
+        self.rotate = cfg.frame == "local"
+        # neighbour pairs (i, j) in observation order, and edge index of each pair
+        nbrs = f.neighbours(n)
+        self.neighbours = nbrs
+        self.degree = np.array([len(x) for x in nbrs])
+        edge_of = {}
+        for k, (i, j) in enumerate(f.edges.tolist()):
+            edge_of[(i, j)] = edge_of[(j, i)] = k
+        self.pair_i = np.concatenate([np.full(len(x), i) for i, x in enumerate(nbrs)]).astype(int)
+        self.pair_j = np.concatenate(nbrs).astype(int)
+        self.pair_edge = np.array([edge_of[(i, j)] for i, j in zip(self.pair_i, self.pair_j,
+                                                                     strict=True)], dtype=int)
+        self.pair_start = np.concatenate([[0], np.cumsum(self.degree)])
+        self.pair_d = f.d[self.pair_edge]
+        # observation layout per agent
+        self.obs_dims = np.array([self._obs_dim(i) for i in range(n)])
+        self.obs_max = int(self.obs_dims.max())
+        # incident edges per agent, for the local reward
+        inc = np.zeros((n, f.n_edges))
+        inc[f.edges[:, 0], np.arange(f.n_edges)] = 1.0
+        inc[f.edges[:, 1], np.arange(f.n_edges)] = 1.0
+        self.incidence_abs = inc / np.maximum(inc.sum(axis=1, keepdims=True), 1.0)
+        self.all_pairs = n <= 64
+        self._iu = np.triu_indices(n, 1)
+
+    # ----------------------------------------------------------------------------------------
+    def _obs_dim(self, i: int) -> int:
+        cfg = self.config
+        dim = int(self.n_free[i]) + 4 * int(self.degree[i])
+        dim += 3 if cfg.obs_theta else 0
+        dim += int(self.n_free[i]) if cfg.obs_u_ref else 0
+        dim += 1 if cfg.obs_time else 0
+        return dim
+
+    def obs_layout(self, i: int) -> list[tuple[str, int]]:
+        """Named blocks of agent i's observation, in order, with their sizes."""
+        cfg = self.config
+        axes = "xy" if self.agents.planar[i] else "xyz"
+        out = [(f"v_{ax}", 1) for ax in axes]
+        for j in self.neighbours[i]:
+            nm = self.names[j]
+            out += [(f"r_{nm}_x", 1), (f"r_{nm}_y", 1), (f"r_{nm}_z", 1), (f"err_{nm}", 1)]
+        if cfg.obs_theta:
+            out += [("theta_x", 1), ("theta_y", 1), ("theta_z", 1)]
+        if cfg.obs_u_ref:
+            out += [(f"u_ref_{ax}", 1) for ax in axes]
+        if cfg.obs_time:
+            out += [("time_left", 1)]
+        return out
+
+    # ----------------------------------------------------------------------------------------
+    def sample(self, rng: np.random.Generator, batch: int) -> Batch:
+        """Initial state and episode parameters of ``batch`` episodes, from ``rng`` only."""
+        cfg, a, sc = self.config, self.agents, self.scenario
+        n = self.n_agents
+        m = np.broadcast_to(a.m, (batch, n)).copy()
+        c = np.broadcast_to(a.c, (batch, n, 3)).copy()
+        if cfg.mass_range is not None:
+            m *= rng.uniform(*cfg.mass_range, size=(batch, n))
+        if cfg.damping_range is not None:
+            c *= rng.uniform(*cfg.damping_range, size=(batch, n, 3))
+        yaw = (rng.uniform(-np.pi, np.pi, size=(batch, n)) if self.rotate
+               else np.zeros((batch, n)))
+        if self.init == "fixed":
+            q = np.broadcast_to(sc.q0, (batch, n, 3)).copy()
+            p = np.broadcast_to(sc.p0, (batch, n, 3)).copy()
+        else:
+            q = np.empty((batch, n, 3))
+            for b in range(batch):
+                q[b] = self._random_positions(rng)
+            v = rng.uniform(-cfg.init_speed, cfg.init_speed, size=(batch, n, 3))
+            v[:, a.planar, 2] = 0.0
+            p = v * m[..., None]
+        theta = np.broadcast_to(
+            self.reference.theta0 if isinstance(self.reference, Adaptive) else 0.0, (batch, n, 3)
+        ).copy()
+        return Batch(q, p, theta, np.zeros((batch, 3)), m, c, yaw, np.zeros(batch, dtype=int))
+
+    def _random_positions(self, rng: np.random.Generator) -> np.ndarray:
+        """Target shape turned by a random yaw, shifted, and perturbed; no pair too close."""
+        cfg, a, sc = self.config, self.agents, self.scenario
+        q_star = sc.q_star if sc.q_star is not None else sc.q0
+        centre = q_star.mean(axis=0)
+        centre[2] = 0.0
+        scale = float(np.median(self.formation.d))
+        for _ in range(1000):
+            phi = rng.uniform(-np.pi, np.pi)
+            cph, sph = np.cos(phi), np.sin(phi)
+            rot = np.array([[cph, -sph, 0.0], [sph, cph, 0.0], [0.0, 0.0, 1.0]])
+            shift = np.append(rng.uniform(-0.5 * scale, 0.5 * scale, size=2), 0.0)
+            q = (q_star - centre) @ rot.T + centre + shift
+            q = q + rng.uniform(-cfg.init_noise, cfg.init_noise, size=q.shape)
+            q[a.planar, 2] = 0.0
+            if self._min_pair_distance(q[None])[0] > 2.0 * cfg.collision_dist:
+                return q
+        raise RuntimeError(
+            f"could not sample an initial condition with all agents more than "
+            f"{2 * cfg.collision_dist} m apart; lower init_noise or collision_dist"
+        )
+
+    # ----------------------------------------------------------------------------------------
+    def _plant(self, b: Batch) -> SimpleNamespace:
+        a = self.agents
+        return SimpleNamespace(m=b.m, c=b.c, planar=a.planar, g=a.g, R_d=a.R_d,
+                               damping=a.damping, free_mask=a.free_mask)
+
+    def _yaw(self, b: Batch):
+        return b.yaw if self.rotate else None
+
+    def action_to_force(self, action: np.ndarray, b: Batch) -> np.ndarray:
+        """Scale (B, N, 3) actions in [-1, 1] (zero-padded) and turn them into the world frame."""
+        cfg = self.config
+        scale = cfg.u_max if cfg.action_mode == "force" else cfg.residual_scale
+        u = scale * np.where(self.free_mask, action, 0.0)
+        return to_body(u, self._yaw(b), inverse=True)
+
+    def advance(self, b: Batch, u_ext: np.ndarray):
+        """Integrate one control period in place; returns ``(u, lam, u_ref)`` at its start."""
+        cfg = self.config
+        apply = cfg.action_mode == "residual"
+        if self.use_numba:
+            return self.loop.advance(b.q, b.p, b.theta, b.acc, cfg.substeps, self.h, cfg.method,
+                                     np.ascontiguousarray(u_ext), m=b.m, c=b.c,
+                                     yaw=self._yaw(b), apply_controller=apply)
+        st = State(b.q, b.p, b.theta, b.acc)
+        info = None
+        plant = self._plant(b)
+        for _ in range(cfg.substeps):
+            st, inf = step(st, self.h, plant, self.reference, u_ext, cfg.u_sat, cfg.method,
+                           yaw=self._yaw(b), apply_controller=apply)
+            info = info or inf
+        b.q[...], b.p[...], b.theta[...], b.acc[...] = st
+        return info.u, info.lam, info.u_ref
+
+    def reference_force(self, b: Batch) -> np.ndarray:
+        """The reference controller's force (B, N, 3) at the current state (world frame)."""
+        if self.use_numba:
+            q, p, th, acc = (np.array(x, copy=True) for x in (b.q, b.p, b.theta, b.acc))
+            return self.loop.advance(q, p, th, acc, 0, self.h, self.config.method, None, m=b.m,
+                                     c=b.c, yaw=self._yaw(b))[2]
+        _, info = rates(State(b.q, b.p, b.theta, b.acc), self._plant(b), self.reference,
+                        yaw=self._yaw(b))
+        return info.u_ref
+
+    # ----------------------------------------------------------------------------------------
+    def observe(self, b: Batch, rng: np.random.Generator | None) -> list[np.ndarray]:
+        """Per-agent observations: a list of N float32 arrays of shape (B, obs_dim_i)."""
+        cfg = self.config
+        nb = b.q.shape[0]
+        v = b.p / b.m[..., None]
+        v[:, self.agents.planar, 2] = 0.0
+        r = b.q[:, self.pair_j] - b.q[:, self.pair_i]  # (B, P, 3)
+        if cfg.obs_noise > 0 and rng is not None:
+            v = v + cfg.obs_noise * rng.standard_normal(v.shape) * self.free_mask
+            r = r + cfg.obs_noise * rng.standard_normal(r.shape)
+        if self.rotate:
+            v = to_body(v, b.yaw)
+            r = to_body(r, b.yaw[:, self.pair_i])
+        err = np.sqrt(np.sum(r * r, axis=-1)) - self.pair_d  # (B, P)
+        rel = np.concatenate([r, err[..., None]], axis=-1)  # (B, P, 4)
+        extra = []
+        if cfg.obs_theta:
+            extra.append(("theta", b.theta))
+        if cfg.obs_u_ref:
+            extra.append(("u_ref", to_body(self.reference_force(b), self._yaw(b))))
+        t_left = (cfg.max_steps - b.steps) / cfg.max_steps
+        out = []
+        for i in range(self.n_agents):
+            nf = int(self.n_free[i])
+            parts = [v[:, i, :nf], rel[:, self.pair_start[i]:self.pair_start[i + 1]].reshape(nb, -1)]
+            for name, arr in extra:
+                parts.append(arr[:, i] if name == "theta" else arr[:, i, :nf])
+            if cfg.obs_time:
+                parts.append(t_left[:, None])
+            out.append(np.concatenate(parts, axis=-1).astype(np.float32))
+        return out
+
+    def edge_errors(self, b: Batch) -> np.ndarray:
+        """:math:`\\|z_k\\| - d_k`, (B, E), m."""
+        z = self.ops.gather(b.q)
+        return np.sqrt(np.sum(z * z, axis=-1)) - self.formation.d
+
+    def rewards(self, b: Batch, action: np.ndarray) -> np.ndarray:
+        """Per-agent rewards (B, N); see the env docstring for the formula."""
+        cfg = self.config
+        err2 = self.edge_errors(b) ** 2
+        team = -err2.mean(axis=-1)  # (B,)
+        r = np.broadcast_to(team[:, None], (team.shape[0], self.n_agents))
+        if cfg.local_ratio > 0:
+            local = -(err2 @ self.incidence_abs.T)  # (B, N)
+            r = (1.0 - cfg.local_ratio) * r + cfg.local_ratio * local
+        if cfg.effort_coef > 0:
+            eff = np.sum(np.where(self.free_mask, action, 0.0) ** 2, axis=(-2, -1)) / self.n_agents
+            r = r - cfg.effort_coef * eff[:, None]
+        return np.array(r, dtype=np.float64)
+
+    def _min_pair_distance(self, q: np.ndarray) -> np.ndarray:
+        if self.all_pairs:
+            i, j = self._iu
+        else:
+            i, j = self.formation.edges[:, 0], self.formation.edges[:, 1]
+        z = q[:, i] - q[:, j]
+        return np.sqrt(np.min(np.sum(z * z, axis=-1), axis=-1))
+
+    def status(self, b: Batch) -> tuple[np.ndarray, np.ndarray]:
+        """(finite, collided) flags, each (B,).
+
+        "finite" also requires every entry of q, p and theta to stay below
+        :data:`STATE_LIMIT` in magnitude, so that float32 observations never overflow.
+        """
+        with np.errstate(invalid="ignore"):
+            finite = ((np.abs(b.q) < STATE_LIMIT).all(axis=(1, 2))
+                      & (np.abs(b.p) < STATE_LIMIT).all(axis=(1, 2))
+                      & (np.abs(b.theta) < STATE_LIMIT).all(axis=(1, 2)))
+        with np.errstate(invalid="ignore"):
+            collided = finite & (self._min_pair_distance(np.where(np.isfinite(b.q), b.q, 0.0))
+                                 < self.config.collision_dist)
+        return finite, collided
+
+    def energies(self, b: Batch) -> dict[str, np.ndarray]:
+        """V (Lyapunov function of the reference closed loop), H (plant), integrals; each (B,)."""
+        V = kinetic_energy(b.p, b.m) + spring_energy(b.q, self.formation, self.ops)
+        if isinstance(self.reference, Adaptive):
+            dth = b.theta - b.c
+            V = V + np.sum(dth * dth / (2.0 * self.reference.gamma), axis=(-2, -1))
+        H = hamiltonian(b.q, b.p, self._plant(b))
+        return {"V": V, "H": H, "dissipated": b.acc[:, 0].copy(),
+                "damping_work": b.acc[:, 1].copy(), "effort": b.acc[:, 2].copy()}
+
+    def state_vector(self, b: Batch) -> np.ndarray:
+        """Global state ``[q.ravel(), p.ravel(), theta.ravel()]`` per episode, (B, 9N) float64."""
+        nb = b.q.shape[0]
+        return np.concatenate([b.q.reshape(nb, -1), b.p.reshape(nb, -1),
+                               b.theta.reshape(nb, -1)], axis=-1)
+
+    def transition(self, b: Batch, action: np.ndarray) -> Transition:
+        """Apply validated actions (B, N, 3) in [-1, 1] for one control period, in place.
+
+        An episode whose state stops being finite is put back to its state before the period
+        (so observations stay finite) and terminated with reason ``non_finite``.
+        """
+        cfg = self.config
+        before = (b.q.copy(), b.p.copy(), b.theta.copy(), b.acc.copy())
+        u_ext = self.action_to_force(action, b)
+        with np.errstate(all="ignore"):
+            u, lam, u_ref = self.advance(b, u_ext)
+        b.steps += 1
+        finite, collided = self.status(b)
+        bad = ~finite
+        if bad.any():
+            for dst, src in zip((b.q, b.p, b.theta, b.acc), before, strict=True):
+                dst[bad] = src[bad]
+        reason = np.where(bad, 2, np.where(collided, 1, 0))
+        terminated = reason > 0
+        truncated = ~terminated & (b.steps >= cfg.max_steps)
+        reason = np.where(truncated, 3, reason)
+        rewards = self.rewards(b, action)
+        rewards[terminated] -= cfg.collision_penalty
+        return Transition(rewards, terminated, truncated, reason, u, lam, u_ref)
+
+    def with_options(self, **changes) -> FormationTask:
+        return FormationTask(replace(self.config, **changes))
