@@ -339,3 +339,84 @@ class CompiledLoop:
                   self.planar, self.g, c, self.R_d, self.damp, *self.ctrl, *self.edges,
                   self.usat, self.has_sat, bool(apply_controller), rot, cy, sy, u0, ur0, lam0)
         return u0, lam0, ur0
+
+
+@_njit
+def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d, pair_start,
+                  n_free, obs_off, nv, nr, ei, ej, d, K, ell, gamma, adaptive, pi, pj,
+                  g, obs, err_out, stats):
+    """Observations and summaries of a batch after a step, in one pass.
+
+    Writes each agent's own velocity and, per neighbour pair, the relative position and its
+    distance error into ``obs`` (B, total) at ``obs_off[i]`` (noise ``nv`` (B, N, 3), ``nr``
+    (B, P, 3) is added in the world frame first, then vectors are turned into the agent's frame).
+    ``err_out`` (B, E) gets :math:`\\|z_k\\| - d_k`; ``stats`` (B, 5) gets [kinetic energy,
+    H_s, estimate term of V, gravity potential, min distance over the pairs (pi, pj)].
+    """
+    nb = q.shape[0]
+    n = q.shape[1]
+    ne = ei.shape[0]
+    for b in range(nb):
+        kin = 0.0
+        pot = 0.0
+        est = 0.0
+        for a in range(n):
+            base = obs_off[a]
+            vx = p[b, a, 0] / m[b, a] + nv[b, a, 0]
+            vy = p[b, a, 1] / m[b, a] + nv[b, a, 1]
+            vz = 0.0 if planar[a] else p[b, a, 2] / m[b, a] + nv[b, a, 2]
+            if rot:
+                ox = cy[b, a] * vx + sy[b, a] * vy
+                oy = -sy[b, a] * vx + cy[b, a] * vy
+            else:
+                ox = vx
+                oy = vy
+            obs[b, base] = ox
+            obs[b, base + 1] = oy
+            if n_free[a] == 3:
+                obs[b, base + 2] = vz
+            off = base + n_free[a]
+            for k in range(pair_start[a], pair_start[a + 1]):
+                i = pair_i[k]
+                j = pair_j[k]
+                rx = q[b, j, 0] - q[b, i, 0] + nr[b, k, 0]
+                ry = q[b, j, 1] - q[b, i, 1] + nr[b, k, 1]
+                rz = q[b, j, 2] - q[b, i, 2] + nr[b, k, 2]
+                if rot:
+                    tx = cy[b, i] * rx + sy[b, i] * ry
+                    ty = -sy[b, i] * rx + cy[b, i] * ry
+                    rx = tx
+                    ry = ty
+                obs[b, off] = rx
+                obs[b, off + 1] = ry
+                obs[b, off + 2] = rz
+                obs[b, off + 3] = np.sqrt(rx * rx + ry * ry + rz * rz) - pair_d[k]
+                off += 4
+            for x in range(3):
+                kin += 0.5 * p[b, a, x] * p[b, a, x] / m[b, a]
+                pot += m[b, a] * g[a, x] * q[b, a, x]
+                if adaptive:
+                    dth = theta[b, a, x] - c[b, a, x]
+                    est += dth * dth / (2.0 * gamma[a, x])
+        hs = 0.0
+        for k in range(ne):
+            z0 = q[b, ei[k], 0] - q[b, ej[k], 0]
+            z1 = q[b, ei[k], 1] - q[b, ej[k], 1]
+            z2 = q[b, ei[k], 2] - q[b, ej[k], 2]
+            r = np.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
+            err_out[b, k] = r - d[k]
+            e = r**ell - d[k] ** ell
+            hs += K[k] * e * e
+        dmin = np.inf
+        for k in range(pi.shape[0]):
+            z0 = q[b, pi[k], 0] - q[b, pj[k], 0]
+            z1 = q[b, pi[k], 1] - q[b, pj[k], 1]
+            z2 = q[b, pi[k], 2] - q[b, pj[k], 2]
+            r2 = z0 * z0 + z1 * z1 + z2 * z2
+            if r2 < dmin:
+                dmin = r2
+        stats[b, 0] = kin
+        stats[b, 1] = hs / (2.0 * ell)
+        stats[b, 2] = est
+        stats[b, 3] = pot
+        stats[b, 4] = np.sqrt(dmin)

@@ -198,7 +198,12 @@ class FormationParallelEnv(ParallelEnv):
         self._batch: Batch | None = None
         self._warned: set = set()
         self._renderer = None
-        self._last_obs = None
+        self._obs_start = [int(x) for x in self.task.obs_off]
+        self._obs_end = [int(x + d) for x, d in zip(self.task.obs_off, self.task.obs_dims,
+                                                   strict=True)]
+        edges = self.task.formation.edges
+        self._incident = [np.flatnonzero((edges == i).any(axis=1))
+                          for i in range(self.task.n_agents)]
 
     # -- spaces (built once: the same object on every call) ---------------------------------
     def observation_space(self, agent):
@@ -229,52 +234,48 @@ class FormationParallelEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self._warned = set()
         u_ref = self.task.reference_force(self._batch)
+        summary = self.task.summarize(self._batch, self.np_random)
         zeros = np.zeros_like(u_ref)
-        obs = self._observations()
-        infos = self._infos(zeros, np.zeros((1, self.task.n_agents)), u_ref, "reset")
-        return obs, infos
+        return self._obs_dict(summary), self._infos(summary, zeros, zeros[..., 0], u_ref, None)
 
     def step(self, actions):
         if self._batch is None or not self.agents:
             raise RuntimeError("step() called before reset() or after the episode ended; "
                                "call reset()")
         a = check_actions(actions, self.task, self._warned)
-        tr = self.task.transition(self._batch, a)
+        tr = self.task.transition(self._batch, a, self.np_random)
         terminated, truncated = bool(tr.terminated[0]), bool(tr.truncated[0])
         reason = REASONS[int(tr.reason[0])]
-        rew = tr.rewards[0]
-        obs = self._observations()
-        infos = self._infos(tr.u, tr.lam, tr.u_ref, reason)
-        rewards = {ag: float(rew[i]) for i, ag in enumerate(self.possible_agents)}
-        terms = {ag: terminated for ag in self.possible_agents}
-        truncs = {ag: truncated for ag in self.possible_agents}
+        names = self.possible_agents
+        rew = tr.rewards[0].tolist()
+        obs = self._obs_dict(tr.summary)
+        infos = self._infos(tr.summary, tr.u, tr.lam, tr.u_ref, reason)
+        rewards = dict(zip(names, rew, strict=True))
+        terms = dict.fromkeys(names, terminated)
+        truncs = dict.fromkeys(names, truncated)
         if terminated or truncated:
             self.agents = []
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terms, truncs, infos
 
-    def _observations(self):
-        per_agent = self.task.observe(self._batch, self.np_random)
-        return {ag: per_agent[i][0] for i, ag in enumerate(self.possible_agents)}
+    def _obs_dict(self, summary) -> dict:
+        o = summary.obs[0]
+        return {ag: o[s:e] for ag, s, e in zip(self.possible_agents, self._obs_start,
+                                                self._obs_end, strict=True)}
 
-    def _infos(self, u, lam, u_ref, reason):
-        task, b = self.task, self._batch
-        err = task.edge_errors(b)[0]
-        shared = {k: float(v[0]) for k, v in task.energies(b).items()}
-        infos = {}
-        for i, ag in enumerate(self.possible_agents):
-            inc = np.flatnonzero((task.formation.edges == i).any(axis=1))
-            infos[ag] = {
-                "edge_errors": err[inc].copy(),
-                "lambda": float(lam[0, i]),
-                "theta": b.theta[0, i].copy(),
-                "u_ref": u_ref[0, i].copy(),
-                "u": u[0, i].copy(),
-                "reason": reason,
-                **shared,
-            }
-        return infos
+    def _infos(self, summary, u, lam, u_ref, reason) -> dict:
+        b = self._batch
+        err = summary.err[0]
+        shared = {k: float(v[0]) for k, v in self.task.energies(summary.stats, b.acc).items()}
+        shared["reason"] = reason
+        theta = b.theta[0].copy()
+        lam = lam[0].tolist()
+        return {
+            ag: {"edge_errors": err[inc], "lambda": lam[i], "theta": theta[i], "u_ref": u_ref[0, i],
+                 "u": u[0, i], **shared}
+            for i, (ag, inc) in enumerate(zip(self.possible_agents, self._incident, strict=True))
+        }
 
     def state(self) -> np.ndarray:
         if self._batch is None:

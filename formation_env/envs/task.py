@@ -131,6 +131,18 @@ REASONS = (None, "collision", "non_finite", "time_limit")
 
 
 @dataclass
+@dataclass
+class Summary:
+    """Observations and summaries of a batch: ``obs`` (B, total) float32, ``err`` (B, E) edge
+    errors in m, ``stats`` (B, 5) [kinetic, H_s, estimate term of V, gravity potential,
+    minimum pair distance]."""
+
+    obs: np.ndarray
+    err: np.ndarray
+    stats: np.ndarray
+
+
+@dataclass
 class Transition:
     """Result of one control period for B episodes."""
 
@@ -141,6 +153,7 @@ class Transition:
     u: np.ndarray  # (B, N, 3) applied force at the start of the period
     lam: np.ndarray  # (B, N)
     u_ref: np.ndarray  # (B, N, 3)
+    summary: Summary  # of the new state
 
 
 @dataclass
@@ -166,6 +179,11 @@ class Batch:
 
     def take(self, idx) -> Batch:
         return Batch(**{k: np.array(v[idx], copy=True) for k, v in asdict(self).items()})
+
+    @staticmethod
+    def concat(parts: list[Batch]) -> Batch:
+        return Batch(**{k: np.concatenate([getattr(p, k) for p in parts])
+                        for k in Batch.__dataclass_fields__})
 
     def put(self, idx, other: Batch) -> None:
         for k, v in asdict(other).items():
@@ -224,8 +242,34 @@ class FormationTask:
         inc[f.edges[:, 0], np.arange(f.n_edges)] = 1.0
         inc[f.edges[:, 1], np.arange(f.n_edges)] = 1.0
         self.incidence_abs = inc / np.maximum(inc.sum(axis=1, keepdims=True), 1.0)
-        self.all_pairs = n <= 64
-        self._iu = np.triu_indices(n, 1)
+        self.obs_off = np.concatenate([[0], np.cumsum(self.obs_dims)[:-1]]).astype(np.int64)
+        self.obs_total = int(self.obs_dims.sum())
+        # pairs checked for collisions: all pairs up to 64 agents, the edges above
+        if n <= 64:
+            self._pi, self._pj = (x.astype(np.int64) for x in np.triu_indices(n, 1))
+        else:
+            self._pi, self._pj = self.ops.i, self.ops.j
+        self._adaptive = isinstance(self.reference, Adaptive)
+        self._gamma = (np.ascontiguousarray(self.reference.gamma) if self._adaptive
+                       else np.ones((n, 3)))
+        self.n_free = np.ascontiguousarray(self.n_free, dtype=np.int64)
+        self.pair_start = self.pair_start.astype(np.int64)
+        self._zeros = {}
+
+    def _zero(self, key, shape):
+        z = self._zeros.get((key, shape))
+        if z is None:
+            z = self._zeros[(key, shape)] = np.zeros(shape)
+        return z
+
+    def _zero_nv(self, nb):
+        return self._zero("nv", (nb, self.n_agents, 3))
+
+    def _zero_nr(self, nb):
+        return self._zero("nr", (nb, self.pair_i.size, 3))
+
+    def _zero_yaw(self, nb):
+        return self._zero("yaw", (nb, self.n_agents))
 
     # ----------------------------------------------------------------------------------------
     def _obs_dim(self, i: int) -> int:
@@ -295,7 +339,8 @@ class FormationTask:
             q = (q_star - centre) @ rot.T + centre + shift
             q = q + rng.uniform(-cfg.init_noise, cfg.init_noise, size=q.shape)
             q[a.planar, 2] = 0.0
-            if self._min_pair_distance(q[None])[0] > 2.0 * cfg.collision_dist:
+            zz = q[self._pi] - q[self._pj]
+            if np.sqrt(np.min(np.sum(zz * zz, axis=-1))) > 2.0 * cfg.collision_dist:
                 return q
         raise RuntimeError(
             f"could not sample an initial condition with all agents more than "
@@ -347,89 +392,133 @@ class FormationTask:
         return info.u_ref
 
     # ----------------------------------------------------------------------------------------
-    def observe(self, b: Batch, rng: np.random.Generator | None) -> list[np.ndarray]:
-        """Per-agent observations: a list of N float32 arrays of shape (B, obs_dim_i)."""
+    def _noise(self, nb: int, rng) -> tuple[np.ndarray, np.ndarray] | None:
+        """Sensor noise on velocities (B, N, 3) and relative positions (B, P, 3), world frame.
+
+        ``rng`` is one generator for the whole batch or a sequence of one per element (then
+        element b draws exactly what a single env with that generator draws).
+        """
+        sigma = self.config.obs_noise
+        if sigma <= 0 or rng is None:
+            return None
+        n, n_pairs = self.n_agents, self.pair_i.size
+        if isinstance(rng, np.random.Generator):
+            rngs, shape_v, shape_r = [rng], (nb, n, 3), (nb, n_pairs, 3)
+        else:
+            rngs, shape_v, shape_r = list(rng), (1, n, 3), (1, n_pairs, 3)
+        nv, nr = [], []
+        for g in rngs:
+            nv.append(sigma * g.standard_normal(shape_v) * self.free_mask)
+            nr.append(sigma * g.standard_normal(shape_r))
+        return np.concatenate(nv), np.concatenate(nr)
+
+    def summarize(self, b: Batch, rng=None) -> Summary:
+        """Observations (flat), edge errors and energies of a batch, in one pass.
+
+        Agent i's observation is ``obs[:, obs_off[i]:obs_off[i] + obs_dims[i]]``.
+        """
         cfg = self.config
+        nb = b.q.shape[0]
+        noise = self._noise(nb, rng)
+        obs = np.empty((nb, self.obs_total), dtype=np.float32)
+        err = np.empty((nb, self.formation.n_edges))
+        stats = np.empty((nb, 5))
+        if self.use_numba:
+            nv, nr = noise if noise is not None else (self._zero_nv(nb), self._zero_nr(nb))
+            yaw = b.yaw if self.rotate else self._zero_yaw(nb)
+            kernels.observe_batch(
+                b.q, b.p, b.theta, b.c, b.m, self.agents.planar, np.cos(yaw), np.sin(yaw),
+                self.rotate, self.pair_i, self.pair_j, self.pair_d, self.pair_start, self.n_free,
+                self.obs_off, nv, nr, self.ops.i, self.ops.j, self.formation.d, self.formation.K,
+                self.formation.ell, self._gamma, self._adaptive, self._pi, self._pj,
+                self.agents.g, obs, err, stats)
+        else:
+            self._summarize_numpy(b, noise, obs, err, stats)
+        if cfg.obs_theta or cfg.obs_u_ref or cfg.obs_time:
+            u_ref = to_body(self.reference_force(b), self._yaw(b)) if cfg.obs_u_ref else None
+            t_left = (cfg.max_steps - b.steps) / cfg.max_steps
+            for i in range(self.n_agents):
+                k = int(self.obs_off[i] + self.n_free[i] + 4 * self.degree[i])
+                nf = int(self.n_free[i])
+                if cfg.obs_theta:
+                    obs[:, k:k + 3] = b.theta[:, i]
+                    k += 3
+                if cfg.obs_u_ref:
+                    obs[:, k:k + nf] = u_ref[:, i, :nf]
+                    k += nf
+                if cfg.obs_time:
+                    obs[:, k] = t_left
+        return Summary(obs, err, stats)
+
+    def _summarize_numpy(self, b: Batch, noise, obs, err, stats) -> None:
+        """The numpy twin of :func:`formation_env.core.kernels.observe_batch`."""
         nb = b.q.shape[0]
         v = b.p / b.m[..., None]
         v[:, self.agents.planar, 2] = 0.0
         r = b.q[:, self.pair_j] - b.q[:, self.pair_i]  # (B, P, 3)
-        if cfg.obs_noise > 0 and rng is not None:
-            v = v + cfg.obs_noise * rng.standard_normal(v.shape) * self.free_mask
-            r = r + cfg.obs_noise * rng.standard_normal(r.shape)
+        if noise is not None:
+            v = v + noise[0]
+            r = r + noise[1]
         if self.rotate:
             v = to_body(v, b.yaw)
             r = to_body(r, b.yaw[:, self.pair_i])
-        err = np.sqrt(np.sum(r * r, axis=-1)) - self.pair_d  # (B, P)
-        rel = np.concatenate([r, err[..., None]], axis=-1)  # (B, P, 4)
-        extra = []
-        if cfg.obs_theta:
-            extra.append(("theta", b.theta))
-        if cfg.obs_u_ref:
-            extra.append(("u_ref", to_body(self.reference_force(b), self._yaw(b))))
-        t_left = (cfg.max_steps - b.steps) / cfg.max_steps
-        out = []
+        rel = np.concatenate([r, (np.sqrt(np.sum(r * r, axis=-1)) - self.pair_d)[..., None]],
+                             axis=-1)
         for i in range(self.n_agents):
-            nf = int(self.n_free[i])
-            parts = [v[:, i, :nf], rel[:, self.pair_start[i]:self.pair_start[i + 1]].reshape(nb, -1)]
-            for name, arr in extra:
-                parts.append(arr[:, i] if name == "theta" else arr[:, i, :nf])
-            if cfg.obs_time:
-                parts.append(t_left[:, None])
-            out.append(np.concatenate(parts, axis=-1).astype(np.float32))
-        return out
+            nf, off = int(self.n_free[i]), int(self.obs_off[i])
+            obs[:, off:off + nf] = v[:, i, :nf]
+            block = rel[:, self.pair_start[i]:self.pair_start[i + 1]].reshape(nb, -1)
+            obs[:, off + nf:off + nf + block.shape[1]] = block
+        z = self.ops.gather(b.q)
+        err[...] = np.sqrt(np.sum(z * z, axis=-1)) - self.formation.d
+        stats[:, 0] = kinetic_energy(b.p, b.m)
+        stats[:, 1] = spring_energy(b.q, self.formation, self.ops)
+        if self._adaptive:
+            dth = b.theta - b.c
+            stats[:, 2] = np.sum(dth * dth / (2.0 * self._gamma), axis=(-2, -1))
+        else:
+            stats[:, 2] = 0.0
+        stats[:, 3] = hamiltonian(b.q, b.p, self._plant(b)) - stats[:, 0]
+        zz = b.q[:, self._pi] - b.q[:, self._pj]
+        stats[:, 4] = np.sqrt(np.min(np.sum(zz * zz, axis=-1), axis=-1))
+
+    def observe(self, b: Batch, rng=None) -> list[np.ndarray]:
+        """Per-agent observations: a list of N float32 arrays of shape (B, obs_dim_i)."""
+        obs = self.summarize(b, rng).obs
+        return [obs[:, o:o + d] for o, d in zip(self.obs_off, self.obs_dims, strict=True)]
 
     def edge_errors(self, b: Batch) -> np.ndarray:
         """:math:`\\|z_k\\| - d_k`, (B, E), m."""
         z = self.ops.gather(b.q)
         return np.sqrt(np.sum(z * z, axis=-1)) - self.formation.d
 
-    def rewards(self, b: Batch, action: np.ndarray) -> np.ndarray:
-        """Per-agent rewards (B, N); see the env docstring for the formula."""
+    def rewards(self, err: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """Per-agent rewards (B, N) from the edge errors (B, E); see the env docstring."""
         cfg = self.config
-        err2 = self.edge_errors(b) ** 2
+        err2 = err * err
         team = -err2.mean(axis=-1)  # (B,)
-        r = np.broadcast_to(team[:, None], (team.shape[0], self.n_agents))
+        r = np.repeat(team[:, None], self.n_agents, axis=1)
         if cfg.local_ratio > 0:
             local = -(err2 @ self.incidence_abs.T)  # (B, N)
             r = (1.0 - cfg.local_ratio) * r + cfg.local_ratio * local
         if cfg.effort_coef > 0:
             eff = np.sum(np.where(self.free_mask, action, 0.0) ** 2, axis=(-2, -1)) / self.n_agents
             r = r - cfg.effort_coef * eff[:, None]
-        return np.array(r, dtype=np.float64)
+        return r
 
-    def _min_pair_distance(self, q: np.ndarray) -> np.ndarray:
-        if self.all_pairs:
-            i, j = self._iu
-        else:
-            i, j = self.formation.edges[:, 0], self.formation.edges[:, 1]
-        z = q[:, i] - q[:, j]
-        return np.sqrt(np.min(np.sum(z * z, axis=-1), axis=-1))
-
-    def status(self, b: Batch) -> tuple[np.ndarray, np.ndarray]:
-        """(finite, collided) flags, each (B,).
-
-        "finite" also requires every entry of q, p and theta to stay below
-        :data:`STATE_LIMIT` in magnitude, so that float32 observations never overflow.
-        """
+    def finite(self, b: Batch) -> np.ndarray:
+        """(B,) True where every entry of q, p, theta is finite and below :data:`STATE_LIMIT`."""
         with np.errstate(invalid="ignore"):
-            finite = ((np.abs(b.q) < STATE_LIMIT).all(axis=(1, 2))
-                      & (np.abs(b.p) < STATE_LIMIT).all(axis=(1, 2))
-                      & (np.abs(b.theta) < STATE_LIMIT).all(axis=(1, 2)))
-        with np.errstate(invalid="ignore"):
-            collided = finite & (self._min_pair_distance(np.where(np.isfinite(b.q), b.q, 0.0))
-                                 < self.config.collision_dist)
-        return finite, collided
+            return ((np.abs(b.q).max(axis=(1, 2)) < STATE_LIMIT)
+                    & (np.abs(b.p).max(axis=(1, 2)) < STATE_LIMIT)
+                    & (np.abs(b.theta).max(axis=(1, 2)) < STATE_LIMIT))
 
-    def energies(self, b: Batch) -> dict[str, np.ndarray]:
+    @staticmethod
+    def energies(stats: np.ndarray, acc: np.ndarray) -> dict[str, np.ndarray]:
         """V (Lyapunov function of the reference closed loop), H (plant), integrals; each (B,)."""
-        V = kinetic_energy(b.p, b.m) + spring_energy(b.q, self.formation, self.ops)
-        if isinstance(self.reference, Adaptive):
-            dth = b.theta - b.c
-            V = V + np.sum(dth * dth / (2.0 * self.reference.gamma), axis=(-2, -1))
-        H = hamiltonian(b.q, b.p, self._plant(b))
-        return {"V": V, "H": H, "dissipated": b.acc[:, 0].copy(),
-                "damping_work": b.acc[:, 1].copy(), "effort": b.acc[:, 2].copy()}
+        return {"V": stats[:, 0] + stats[:, 1] + stats[:, 2], "H": stats[:, 0] + stats[:, 3],
+                "dissipated": acc[:, 0].copy(), "damping_work": acc[:, 1].copy(),
+                "effort": acc[:, 2].copy()}
 
     def state_vector(self, b: Batch) -> np.ndarray:
         """Global state ``[q.ravel(), p.ravel(), theta.ravel()]`` per episode, (B, 9N) float64."""
@@ -437,11 +526,12 @@ class FormationTask:
         return np.concatenate([b.q.reshape(nb, -1), b.p.reshape(nb, -1),
                                b.theta.reshape(nb, -1)], axis=-1)
 
-    def transition(self, b: Batch, action: np.ndarray) -> Transition:
+    def transition(self, b: Batch, action: np.ndarray, rng=None) -> Transition:
         """Apply validated actions (B, N, 3) in [-1, 1] for one control period, in place.
 
         An episode whose state stops being finite is put back to its state before the period
-        (so observations stay finite) and terminated with reason ``non_finite``.
+        (so observations stay finite) and terminated with reason ``non_finite``. ``rng`` draws the
+        sensor noise of the new observations (see :meth:`summarize`).
         """
         cfg = self.config
         before = (b.q.copy(), b.p.copy(), b.theta.copy(), b.acc.copy())
@@ -449,18 +539,19 @@ class FormationTask:
         with np.errstate(all="ignore"):
             u, lam, u_ref = self.advance(b, u_ext)
         b.steps += 1
-        finite, collided = self.status(b)
-        bad = ~finite
+        bad = ~self.finite(b)
         if bad.any():
             for dst, src in zip((b.q, b.p, b.theta, b.acc), before, strict=True):
                 dst[bad] = src[bad]
+        summary = self.summarize(b, rng)
+        collided = summary.stats[:, 4] < cfg.collision_dist
         reason = np.where(bad, 2, np.where(collided, 1, 0))
         terminated = reason > 0
         truncated = ~terminated & (b.steps >= cfg.max_steps)
         reason = np.where(truncated, 3, reason)
-        rewards = self.rewards(b, action)
+        rewards = self.rewards(summary.err, action)
         rewards[terminated] -= cfg.collision_penalty
-        return Transition(rewards, terminated, truncated, reason, u, lam, u_ref)
+        return Transition(rewards, terminated, truncated, reason, u, lam, u_ref, summary)
 
     def with_options(self, **changes) -> FormationTask:
         return FormationTask(replace(self.config, **changes))

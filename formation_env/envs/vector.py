@@ -1,0 +1,184 @@
+"""Batched simulation: B formations stepped at once on the batch-first core.
+
+:class:`FormationVecEnv` is a Stable-Baselines3 ``VecEnv`` (needs the ``train`` extra) with
+auto-reset, ``terminal_observation`` in infos and ``seed()``/``reset()`` seeding. Two views:
+
+- ``view="centralized"``: one row per formation, observations and actions concatenated over
+  agents exactly as :class:`~formation_env.envs.gym_env.FormationGymEnv` (row b equals a
+  ``FormationGymEnv`` reset with seed ``seed + b``), reward = mean over agents;
+- ``view="shared"``: one row per (formation, agent) for parameter sharing: observations padded
+  with zeros to the longest agent observation, then (``agent_id=True``) a one-hot agent index;
+  actions padded to 3 (a planar agent's third entry is ignored); per-agent rewards.
+
+No second physics: every step is one :meth:`FormationTask.transition` on the whole batch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from .task import REASONS, Batch, EnvConfig, FormationTask
+
+VIEWS = ("centralized", "shared")
+
+
+class FormationVecEnv(VecEnv):
+    """B formations in one SB3 VecEnv (see the module docstring for the two views)."""
+
+    def __init__(self, num_envs: int, scenario="paper_tetrahedron", view: str = "centralized",
+                 agent_id: bool = True, seed: int | None = None, **options):
+        if int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if view not in VIEWS:
+            raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+        options.pop("render_mode", None)
+        self.task = task = FormationTask(EnvConfig.make(scenario, **options))
+        self.n_formations = int(num_envs)
+        self.view = view
+        self.agent_id = agent_id
+        n = task.n_agents
+        # flat action index -> (agent, axis)
+        self._act_agent = np.concatenate([np.full(int(k), i) for i, k in enumerate(task.n_free)])
+        self._act_axis = np.concatenate([np.arange(int(k)) for k in task.n_free])
+        if view == "centralized":
+            obs_space = spaces.Box(-np.inf, np.inf, (task.obs_total,), np.float32)
+            act_space = spaces.Box(-1.0, 1.0, (int(task.n_free.sum()),), np.float32)
+            rows = self.n_formations
+        else:
+            self._pad = task.obs_max + (n if agent_id else 0)
+            obs_space = spaces.Box(-np.inf, np.inf, (self._pad,), np.float32)
+            act_space = spaces.Box(-1.0, 1.0, (3,), np.float32)
+            rows = self.n_formations * n
+            # scatter map from the flat observation to the padded rows
+            cols = [np.arange(int(d)) for d in task.obs_dims]
+            self._obs_row = np.concatenate([np.full(int(d), i) for i, d in enumerate(task.obs_dims)])
+            self._obs_col = np.concatenate(cols)
+        self.render_mode = None
+        super().__init__(rows, obs_space, act_space)
+        self._rngs = [seeding.np_random(None)[0] for _ in range(self.n_formations)]
+        self._batch = None
+        self._actions = None
+        if seed is not None:
+            self.seed(seed)
+
+    # -- helpers -----------------------------------------------------------------------------
+    def _to_rows(self, obs_flat: np.ndarray) -> np.ndarray:
+        if self.view == "centralized":
+            return obs_flat
+        n = self.task.n_agents
+        out = np.zeros((obs_flat.shape[0], n, self._pad), dtype=np.float32)
+        out[:, self._obs_row, self._obs_col] = obs_flat
+        if self.agent_id:
+            out[:, np.arange(n), self.task.obs_max + np.arange(n)] = 1.0
+        return out.reshape(-1, self._pad)
+
+    def _unpack_actions(self, actions) -> np.ndarray:
+        a = np.asarray(actions, dtype=np.float64)
+        nb, n = self.n_formations, self.task.n_agents
+        if self.view == "centralized":
+            if a.shape != (nb, self._act_agent.size):
+                raise ValueError(f"actions must have shape {(nb, self._act_agent.size)}, "
+                                 f"got {a.shape}")
+            out = np.zeros((nb, n, 3))
+            out[:, self._act_agent, self._act_axis] = a
+        else:
+            if a.shape != (nb * n, 3):
+                raise ValueError(f"actions must have shape {(nb * n, 3)}, got {a.shape}")
+            out = np.where(self.task.free_mask, a.reshape(nb, n, 3), 0.0)
+        if not np.all(np.isfinite(out)):
+            b, i, _ = np.argwhere(~np.isfinite(out))[0]
+            raise ValueError(f"env {b}, agent {self.task.names[i]!r}: action must be finite, "
+                             f"got {out[b, i].tolist()}")
+        return np.clip(out, -1.0, 1.0)
+
+    def _sample(self, idx) -> None:
+        for b in idx:
+            self._batch.put([b], self.task.sample(self._rngs[b], 1))
+
+    # -- VecEnv API --------------------------------------------------------------------------
+    def seed(self, seed: int | None = None):
+        if seed is None:
+            seed = int(np.random.SeedSequence().generate_state(1)[0])
+        self._seeds = [seed + b for b in range(self.n_formations)]
+        return self._seeds
+
+    def reset(self):
+        for b, s in enumerate(self._seeds[: self.n_formations]):
+            if s is not None:
+                self._rngs[b] = seeding.np_random(s)[0]
+        self._batch = Batch.concat([self.task.sample(self._rngs[b], 1)
+                                    for b in range(self.n_formations)])
+        self._reset_seeds()
+        self._reset_options()
+        summary = self.task.summarize(self._batch, self._noise_rngs())
+        return self._to_rows(summary.obs)
+
+    def _noise_rngs(self):
+        return self._rngs if self.task.config.obs_noise > 0 else None
+
+    def step_async(self, actions) -> None:
+        self._actions = self._unpack_actions(actions)
+
+    def step_wait(self):
+        if self._batch is None:
+            raise RuntimeError("step() called before reset()")
+        task = self.task
+        tr = task.transition(self._batch, self._actions, self._noise_rngs())
+        done = tr.terminated | tr.truncated
+        obs = tr.summary.obs
+        if self.view == "centralized":
+            rew = tr.rewards.mean(axis=1).astype(np.float32)
+            dones = done
+        else:
+            rew = tr.rewards.reshape(-1).astype(np.float32)
+            dones = np.repeat(done, task.n_agents)
+        rows_per = 1 if self.view == "centralized" else task.n_agents
+        infos = [{} for _ in range(self.num_envs)]
+        idx = np.flatnonzero(done)
+        if idx.size:
+            terminal = self._to_rows(obs[idx])
+            self._sample(idx)
+            fresh = task.summarize(self._batch.take(idx),
+                                   [self._rngs[b] for b in idx] if self._noise_rngs() else None)
+            obs = obs.copy()
+            obs[idx] = fresh.obs
+            for n_, b in enumerate(idx):
+                for r in range(rows_per):
+                    info = infos[b * rows_per + r]
+                    info["terminal_observation"] = terminal[n_ * rows_per + r]
+                    info["TimeLimit.truncated"] = bool(tr.truncated[b])
+                    info["reason"] = REASONS[int(tr.reason[b])]
+        return self._to_rows(obs), rew, dones, infos
+
+    def close(self) -> None:
+        self._batch = None
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self, attr_name)] * len(list(self._get_indices(indices)))
+
+    def set_attr(self, attr_name, value, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        return [getattr(self, method_name)(*method_args, **method_kwargs)
+                for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * len(list(self._get_indices(indices)))
+
+    def get_images(self):
+        return [None] * self.num_envs
+
+    # -- extras ------------------------------------------------------------------------------
+    def state(self) -> np.ndarray:
+        """Global state of every formation, (B, 9N) float64."""
+        return self.task.state_vector(self._batch)
+
+
+def make_vec_env(num_envs: int, scenario="paper_tetrahedron", view="centralized", seed=None,
+                 **options) -> FormationVecEnv:
+    """A seeded :class:`FormationVecEnv` (``seed`` + b seeds formation b at the first reset)."""
+    return FormationVecEnv(num_envs, scenario, view=view, seed=seed, **options)
