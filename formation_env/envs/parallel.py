@@ -23,43 +23,63 @@ def check_actions(actions, task: FormationTask, warned: set | None = None) -> np
     names = task.names
     if not isinstance(actions, dict):
         raise ValueError(f"actions must be a dict {{agent: array}}, got {type(actions).__name__}")
+    if len(actions) != len(names) or any(k not in actions for k in names):
+        _missing_or_unknown(actions, names)
+    out = np.zeros((1, task.n_agents, 3))
+    # fast path: one stacked array per kind of agent; any trouble -> the per-agent loop below
+    try:
+        for idx, nf in ((task.planar_idx, 2), (task.free_idx, 3)):
+            if idx.size:
+                a = np.asarray([actions[names[i]] for i in idx])
+                if a.dtype.kind not in "fiu" or a.shape != (idx.size, nf):
+                    raise TypeError
+                out[0, idx, :nf] = a
+    except (TypeError, ValueError):
+        out = _check_each(actions, task)
+    if not np.isfinite(out).all():
+        i = int(np.argwhere(~np.isfinite(out[0]))[0][0])
+        raise ValueError(f"agent {names[i]!r}: action must be finite, got "
+                         f"{out[0, i, :int(task.n_free[i])].tolist()}")
+    if np.abs(out).max() > 1.0:
+        for i in np.flatnonzero(np.abs(out[0]).max(axis=1) > 1.0):
+            name, a = names[i], out[0, i, :int(task.n_free[i])].tolist()
+            if task.config.on_invalid_action == "raise":
+                raise ValueError(f"agent {name!r}: action must lie in [-1, 1], got {a}")
+            if warned is not None and name not in warned:
+                warned.add(name)
+                warnings.warn(
+                    f"agent {name!r}: action {a} outside [-1, 1] was clipped "
+                    "(warned once per agent; on_invalid_action='raise' makes this an error)",
+                    stacklevel=3,
+                )
+        out = np.clip(out, -1.0, 1.0)
+    return out
+
+
+def _missing_or_unknown(actions: dict, names) -> None:
     unknown = [k for k in actions if k not in names]
     if unknown:
         raise ValueError(f"unknown agent(s) {unknown}; the agents are {list(names)}")
     missing = [k for k in names if k not in actions]
-    if missing:
-        raise ValueError(f"missing action(s) for agent(s) {missing}; every agent must act")
+    raise ValueError(f"missing action(s) for agent(s) {missing}; every agent must act")
+
+
+def _check_each(actions: dict, task: FormationTask) -> np.ndarray:
+    """Per-agent shape/dtype checks, to name the agent whose action is wrong."""
     out = np.zeros((1, task.n_agents, 3))
-    for i, name in enumerate(names):
+    for i, name in enumerate(task.names):
         nf = int(task.n_free[i])
-        raw = actions[name]
-        a = np.asarray(raw)
+        a = np.asarray(actions[name])
         if a.dtype.kind not in "fiu":
             raise ValueError(
                 f"agent {name!r}: action must be a real numeric array of shape ({nf},) in "
                 f"[-1, 1], got dtype {a.dtype}"
             )
         if a.shape != (nf,):
+            kind = "planar" if nf == 2 else "free"
             raise ValueError(
-                f"agent {name!r}: action must have shape ({nf},) ({'planar' if nf == 2 else 'free'}"
-                f" agent), got shape {a.shape}"
+                f"agent {name!r}: action must have shape ({nf},) ({kind} agent), got shape {a.shape}"
             )
-        a = a.astype(np.float64)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"agent {name!r}: action must be finite, got {a.tolist()}")
-        if np.any(np.abs(a) > 1.0):
-            if task.config.on_invalid_action == "raise":
-                raise ValueError(
-                    f"agent {name!r}: action must lie in [-1, 1], got {a.tolist()}"
-                )
-            if warned is not None and name not in warned:
-                warned.add(name)
-                warnings.warn(
-                    f"agent {name!r}: action {a.tolist()} outside [-1, 1] was clipped "
-                    "(warned once per agent; on_invalid_action='raise' makes this an error)",
-                    stacklevel=3,
-                )
-            a = np.clip(a, -1.0, 1.0)
         out[0, i, :nf] = a
     return out
 

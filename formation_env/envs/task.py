@@ -253,6 +253,8 @@ class FormationTask:
         self._gamma = (np.ascontiguousarray(self.reference.gamma) if self._adaptive
                        else np.ones((n, 3)))
         self.n_free = np.ascontiguousarray(self.n_free, dtype=np.int64)
+        self.planar_idx = np.flatnonzero(a.planar)
+        self.free_idx = np.flatnonzero(~a.planar)
         self.pair_start = self.pair_start.astype(np.int64)
         self._zeros = {}
 
