@@ -1,0 +1,160 @@
+"""Batched simulation: the VecEnv equals B single envs, SB3 accepts it, large formations step."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import formation_env
+from formation_env.core import graph, kernels
+from formation_env.envs.gym_env import FormationGymEnv
+from formation_env.envs.vector import FormationVecEnv
+
+CASES = [
+    dict(scenario="tetrahedron", max_steps=25),
+    dict(scenario="tetrahedron", max_steps=25, obs_noise=0.05, frame="local",
+         action_mode="residual", obs_theta=True, obs_u_ref=True, obs_time=True),
+    dict(scenario="paper_tetrahedron", max_steps=25, action_mode="residual", u_sat=30.0),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=["force", "residual-local-noise", "saturated"])
+def test_vec_env_equals_single_envs(case):
+    """Row b of the batch is a single env reset with seed + b, through auto-resets, bit for bit."""
+    kw = dict(case)
+    sc = kw.pop("scenario")
+    B, seed = 5, 11
+    venv = FormationVecEnv(B, sc, seed=seed, **kw)
+    singles = [FormationGymEnv(sc, **kw) for _ in range(B)]
+    ov = venv.reset()
+    os_ = [e.reset(seed=seed + b)[0] for b, e in enumerate(singles)]
+    np.testing.assert_array_equal(ov, np.stack(os_))
+    rng = np.random.default_rng(0)
+    n_done = 0
+    for _ in range(60):
+        a = rng.uniform(-1, 1, (B, venv.action_space.shape[0])).astype(np.float32)
+        ov, rv, dv, iv = venv.step(a)
+        for b, e in enumerate(singles):
+            o, r, te, tr, info = e.step(a[b])
+            assert dv[b] == (te or tr)
+            if te or tr:
+                n_done += 1
+                np.testing.assert_array_equal(iv[b]["terminal_observation"], o)
+                assert iv[b]["TimeLimit.truncated"] == (tr and not te)
+                o, _ = e.reset()
+            np.testing.assert_array_equal(ov[b], o)
+            assert rv[b] == np.float32(r)
+    assert n_done >= B  # auto-reset was exercised
+
+
+def test_shared_view_rows_are_padded_agent_observations():
+    venv = FormationVecEnv(3, "tetrahedron", view="shared", seed=0)
+    single = formation_env.parallel_env("tetrahedron")
+    obs = venv.reset()
+    n = single.task.n_agents
+    assert obs.shape == (3 * n, single.task.obs_max + n)
+    for b in range(3):
+        o, _ = single.reset(seed=b)
+        for i, ag in enumerate(single.possible_agents):
+            row = obs[b * n + i]
+            d = o[ag].size
+            np.testing.assert_array_equal(row[:d], o[ag])
+            assert not row[d:single.task.obs_max].any()
+            assert row[single.task.obs_max + i] == 1.0
+    o, r, d, info = venv.step(np.zeros((3 * n, 3), np.float32))
+    assert r.shape == d.shape == (3 * n,)
+
+
+def test_vec_env_bad_actions():
+    venv = FormationVecEnv(2, "paper_tetrahedron", seed=0)
+    venv.reset()
+    with pytest.raises(ValueError, match=r"shape \(2, 9\)"):
+        venv.step(np.zeros((2, 8)))
+    a = np.zeros((2, 9))
+    a[1, 8] = np.nan
+    with pytest.raises(ValueError, match="env 1, agent 'free_0': action must be finite"):
+        venv.step(a)
+
+
+def test_sb3_ppo_runs_on_vec_env():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_checker import check_env  # noqa: F401 - import works
+
+    venv = FormationVecEnv(4, "tetrahedron", seed=0, max_steps=50)
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=1, seed=0, verbose=0)
+    model.learn(256)
+    assert model.num_timesteps >= 256
+
+
+def test_sb3_seed_gives_identical_rollouts():
+    venv_a = FormationVecEnv(3, "tetrahedron")
+    venv_b = FormationVecEnv(3, "tetrahedron")
+    venv_a.seed(5)
+    venv_b.seed(5)
+    np.testing.assert_array_equal(venv_a.reset(), venv_b.reset())
+    venv_b.seed(6)
+    assert not np.array_equal(venv_a.reset(), venv_b.reset())
+
+
+@pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+@pytest.mark.parametrize("case", CASES[:2], ids=["force", "residual-local-noise"])
+def test_numba_and_numpy_backends_agree(case):
+    kw = dict(case)
+    sc = kw.pop("scenario")
+    envs = [formation_env.parallel_env(sc, backend=bk, **kw) for bk in ("numba", "numpy")]
+    rng = np.random.default_rng(1)
+    acts = [{a: rng.uniform(-1, 1, envs[0].action_space(a).shape) for a in envs[0].possible_agents}
+            for _ in range(25)]
+    traces = []
+    for env in envs:
+        env.reset(seed=3)
+        tr = []
+        for a in acts:
+            if not env.agents:
+                break
+            o, r, te, tu, info = env.step(a)
+            tr.append((np.concatenate(list(o.values())), env.state(), info["free_0"]["V"]))
+        traces.append(tr)
+    assert len(traces[0]) == len(traces[1])
+    for (o1, s1, v1), (o2, s2, v2) in zip(*traces, strict=True):
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(s1, s2)
+        assert v1 == pytest.approx(v2, rel=1e-12)
+
+
+def _full_row_rank_sparse(R: np.ndarray) -> bool:
+    """Rank test for a large, sparse rigidity matrix: R R^T (E x E) is positive definite.
+
+    A sparse LU of R R^T has no (relatively) zero pivot iff R has full row rank; this costs a
+    fraction of a second where a dense SVD of a 2330 x 2333 matrix costs a minute.
+    """
+    import scipy.sparse as sps
+    from scipy.sparse.linalg import splu
+
+    Rs = sps.csr_matrix(R)
+    lu = splu((Rs @ Rs.T).tocsc())
+    piv = np.abs(lu.U.diagonal())
+    return bool(piv.min() > 1e-12 * piv.max())
+
+
+def test_thousand_agent_formation_steps():
+    """A 1000-agent random rigid formation: minimally rigid, and it steps with finite numbers."""
+    env = formation_env.parallel_env("random_1000", action_mode="residual")
+    sc = env.task.scenario
+    a = sc.agents
+    n_trivial = graph.n_trivial_motions(sc.q_star, a.planar)
+    assert sc.formation.n_edges == int(a.n_free.sum()) - n_trivial  # minimal edge count
+    R = graph.rigidity_matrix(sc.q_star, sc.formation.edges, a.planar)
+    assert _full_row_rank_sparse(R)  # rank = |E| = sum n_i - T: infinitesimally rigid
+    obs, _ = env.reset(seed=0)
+    zero = {a: np.zeros(env.action_space(a).shape, np.float32) for a in env.possible_agents}
+    err0 = None
+    for _ in range(5):
+        obs, rew, term, trunc, info = env.step(zero)
+        assert all(np.isfinite(o).all() for o in obs.values())
+        err = np.abs(env.task.edge_errors(env._batch)).max()
+        err0 = err if err0 is None else err0
+    assert not any(term.values())
+    assert np.all(env.positions[sc.agents.planar, 2] == 0.0)
+    assert err <= err0  # the reference controller reduces the largest error
