@@ -158,3 +158,45 @@ def test_thousand_agent_formation_steps():
     assert not any(term.values())
     assert np.all(env.positions[sc.agents.planar, 2] == 0.0)
     assert err <= err0  # the reference controller reduces the largest error
+
+
+@pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+@pytest.mark.parametrize("name", ["adaptive", "ida-pbc", "gradient"])
+@pytest.mark.parametrize("apply", [True, False])
+def test_kernel_matches_numpy_with_yaw_batch_parameters_and_saturation(name, apply):
+    """The compiled integrator equals the numpy one with every option of the envs switched on."""
+    from types import SimpleNamespace
+
+    from formation_env.core import make_controller, paper_tetrahedron
+    from formation_env.core.integrate import State, step
+
+    sc = paper_tetrahedron("quadratic")
+    a = sc.agents
+    rng = np.random.default_rng(0)
+    B = 3
+    m = a.m * rng.uniform(0.8, 1.2, (B, 4))
+    c = a.c * rng.uniform(0.5, 2.0, (B, 4, 3))
+    yaw = rng.uniform(-3, 3, (B, 4))
+    plant = SimpleNamespace(m=m, c=c, planar=a.planar, g=a.g, R_d=a.R_d, damping=a.damping,
+                            free_mask=a.free_mask)
+    ctrl = make_controller(name, sc.formation, a)
+    q = np.broadcast_to(sc.q0, (B, 4, 3)).copy()
+    p = np.broadcast_to(sc.p0, (B, 4, 3)).copy()
+    uext = rng.normal(size=(B, 4, 3)) * 5.0
+    uext[:, a.planar, 2] = 0.0
+    st = State(q.copy(), p.copy(), np.zeros((B, 4, 3)), np.zeros((B, 3)))
+    info0 = None
+    for _ in range(20):
+        st, info = step(st, 1e-2, plant, ctrl, uext, 30.0, "rk4", yaw=yaw, apply_controller=apply)
+        info0 = info0 or info
+    loop = kernels.CompiledLoop(a, sc.formation, ctrl, u_sat=30.0)
+    q2, p2, th2, acc2 = q.copy(), p.copy(), np.zeros((B, 4, 3)), np.zeros((B, 3))
+    u, lam, ur = loop.advance(q2, p2, th2, acc2, 20, 1e-2, "rk4", uext, m=m, c=c, yaw=yaw,
+                              apply_controller=apply)
+    np.testing.assert_array_equal(st.q, q2)
+    np.testing.assert_array_equal(st.p, p2)
+    np.testing.assert_array_equal(st.theta, th2)
+    np.testing.assert_allclose(st.acc, acc2, rtol=1e-13, atol=1e-12)
+    np.testing.assert_array_equal(info0.u, u)
+    np.testing.assert_array_equal(info0.u_ref, ur)
+    np.testing.assert_array_equal(info0.lam, lam)

@@ -50,121 +50,6 @@ def _xi(v, model):
 
 
 @_njit
-def _deriv(q, p, th, uext, m, planar, g, c, R_d, damp, kind, cm, cg, cc, cRd, creg, gamma,
-           k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy, sy, dq, dp, dth, dacc, u_out,
-           uref_out, lam_out, grad):
-    """Derivatives of one batch element (see :func:`formation_env.core.integrate.rates`).
-
-    ``m`` (N,), ``c`` (N, 3) are this element's plant parameters; ``cy``, ``sy`` (N,) the cosine
-    and sine of each agent's yaw (used when ``rot``).
-    """
-    n = q.shape[0]
-    ne = ei.shape[0]
-    for a in range(n):
-        for x in range(3):
-            grad[a, x] = 0.0
-    if kind != 0:
-        for k in range(ne):
-            i = ei[k]
-            j = ej[k]
-            z0 = q[i, 0] - q[j, 0]
-            z1 = q[i, 1] - q[j, 1]
-            z2 = q[i, 2] - q[j, 2]
-            r2 = z0 * z0 + z1 * z1 + z2 * z2
-            if ell == 2:
-                coef = K[k] * (r2 - d[k] * d[k])
-            else:
-                r = np.sqrt(r2)
-                coef = K[k] * (r**ell - d[k] ** ell) * r ** (ell - 2)
-            grad[i, 0] += coef * z0
-            grad[i, 1] += coef * z1
-            grad[i, 2] += coef * z2
-            grad[j, 0] -= coef * z0
-            grad[j, 1] -= coef * z1
-            grad[j, 2] -= coef * z2
-    a_rd = 0.0
-    a_r = 0.0
-    a_u = 0.0
-    v = np.empty(3)
-    vb = np.empty(3)
-    ub = np.empty(3)
-    rb = np.empty(3)
-    for a in range(n):
-        nfree = 2 if planar[a] else 3
-        for x in range(3):
-            v[x] = p[a, x] / m[a]
-        if planar[a]:
-            v[2] = 0.0
-        if rot:
-            vb[0] = cy[a] * v[0] + sy[a] * v[1]
-            vb[1] = -sy[a] * v[0] + cy[a] * v[1]
-            vb[2] = v[2]
-        else:
-            for x in range(3):
-                vb[x] = v[x]
-        # controller: body-axis terms ub, then gravity compensation and springs
-        for x in range(3):
-            if kind == 1:
-                ub[x] = (cc[a, x] * _xi(vb[x], creg) - cRd[a, x]) * vb[x]
-                dth[a, x] = 0.0
-            elif kind == 2:
-                xv = _xi(vb[x], creg)
-                ub[x] = (th[a, x] * xv - cRd[a, x]) * vb[x]
-                dth[a, x] = -gamma[a, x] * xv * vb[x] * vb[x]
-            elif kind == 3:
-                ub[x] = -k_v[a, x] * vb[x]
-                dth[a, x] = 0.0
-            else:
-                ub[x] = 0.0
-                dth[a, x] = 0.0
-            rb[x] = c[a, x] * _xi(vb[x], damp) * vb[x]
-        if rot:
-            u0 = cy[a] * ub[0] - sy[a] * ub[1]
-            u1 = sy[a] * ub[0] + cy[a] * ub[1]
-            ub[0] = u0
-            ub[1] = u1
-            r0 = cy[a] * rb[0] - sy[a] * rb[1]
-            r1 = sy[a] * rb[0] + cy[a] * rb[1]
-            rb[0] = r0
-            rb[1] = r1
-        for x in range(3):
-            if kind != 0:
-                uref_out[a, x] = cm[a] * cg[a, x] + ub[x] - grad[a, x]
-            else:
-                uref_out[a, x] = 0.0
-            if apply:
-                u_out[a, x] = uref_out[a, x] + uext[a, x]
-            else:
-                u_out[a, x] = uext[a, x]
-        if has_sat:
-            nrm2 = 0.0
-            for x in range(nfree):
-                nrm2 += u_out[a, x] * u_out[a, x]
-            nrm = np.sqrt(nrm2)
-            if nrm > usat[a]:
-                s = usat[a] / nrm
-                for x in range(nfree):
-                    u_out[a, x] *= s
-        # plant
-        for x in range(3):
-            f = u_out[a, x] - m[a] * g[a, x] - rb[x]
-            if planar[a] and x == 2:
-                lam_out[a] = -f
-                f = 0.0
-            dq[a, x] = v[x]
-            dp[a, x] = f
-            a_rd += v[x] * R_d[a, x] * v[x]
-            a_r += v[x] * rb[x]
-            if x < nfree:
-                a_u += u_out[a, x] * u_out[a, x]
-        if not planar[a]:
-            lam_out[a] = 0.0
-    dacc[0] = a_rd
-    dacc[1] = a_r
-    dacc[2] = a_u
-
-
-@_njit
 def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, damp, kind, cm, cg,
               cc, cRd, creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy, sy,
               u_first, uref_first, lam_first):
@@ -173,95 +58,199 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
     ``m`` (B, N) and ``c`` (B, N, 3) are per element, ``cy``/``sy`` (B, N). ``u_first``,
     ``uref_first`` (B, N, 3) and ``lam_first`` (B, N) receive the input, the controller's force
     and the constraint force at the start of the first step (``n_steps=0`` only evaluates them).
+
+    The right-hand side is written out once inside the stage loop rather than called: a call
+    with this many array arguments costs more than one evaluation's arithmetic.
     """
     nb = q.shape[0]
     n = q.shape[1]
+    ne = ei.shape[0]
     grad = np.empty((n, 3))
-    k1q = np.empty((n, 3))
-    k1p = np.empty((n, 3))
-    k1t = np.empty((n, 3))
-    k1a = np.empty(3)
+    scr = np.empty((4, 3))
+    qs = np.empty((n, 3))
+    ps = np.empty((n, 3))
+    ts = np.empty((n, 3))
     kq = np.empty((n, 3))
     kp = np.empty((n, 3))
     kt = np.empty((n, 3))
     ka = np.empty(3)
-    qs = np.empty((n, 3))
-    ps = np.empty((n, 3))
-    ts = np.empty((n, 3))
     sq = np.empty((n, 3))
     sp = np.empty((n, 3))
     st = np.empty((n, 3))
+    sa = np.empty(3)
     uu = np.empty((n, 3))
     ur = np.empty((n, 3))
     ll = np.empty(n)
+    rk4 = method == 0
+    n_stages = 4 if rk4 else 1
+    total = n_steps if n_steps > 0 else 1
     for b in range(nb):
-        mb = m[b]
-        cb = c[b]
-        if n_steps == 0:  # evaluate only
-            _deriv(q[b], p[b], th[b], uext[b], mb, planar, g, cb, R_d, damp, kind, cm, cg, cc,
-                   cRd, creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy[b],
-                   sy[b], k1q, k1p, k1t, k1a, uu, ur, ll, grad)
-            u_first[b] = uu
-            uref_first[b] = ur
-            lam_first[b] = ll
-        for s in range(n_steps):
-            _deriv(q[b], p[b], th[b], uext[b], mb, planar, g, cb, R_d, damp, kind, cm, cg, cc,
-                   cRd, creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy[b],
-                   sy[b], k1q, k1p, k1t, k1a, uu, ur, ll, grad)
-            if s == 0:
-                u_first[b] = uu
-                uref_first[b] = ur
-                lam_first[b] = ll
-            if method == 1:  # semi-implicit Euler
+        for s in range(total):
+            for stage in range(n_stages):
+                # stage input: q + w k_prev (RK4), or the state itself
+                w = 0.0 if stage == 0 else (0.5 * h if stage < 3 else h)
                 for a in range(n):
                     for x in range(3):
-                        p[b, a, x] += h * k1p[a, x]
-                        v = p[b, a, x] / mb[a]
+                        if stage == 0:
+                            qs[a, x] = q[b, a, x]
+                            ps[a, x] = p[b, a, x]
+                            ts[a, x] = th[b, a, x]
+                        else:
+                            qs[a, x] = q[b, a, x] + w * kq[a, x]
+                            ps[a, x] = p[b, a, x] + w * kp[a, x]
+                            ts[a, x] = th[b, a, x] + w * kt[a, x]
+                for a in range(n):
+                    for x in range(3):
+                        grad[a, x] = 0.0
+                if kind != 0:
+                    for k in range(ne):
+                        i = ei[k]
+                        j = ej[k]
+                        z0 = qs[i, 0] - qs[j, 0]
+                        z1 = qs[i, 1] - qs[j, 1]
+                        z2 = qs[i, 2] - qs[j, 2]
+                        r2 = z0 * z0 + z1 * z1 + z2 * z2
+                        if ell == 2:
+                            coef = K[k] * (r2 - d[k] * d[k])
+                        else:
+                            # float exponents: an integer power here costs ~10x the whole loop
+                            fe = float(ell)
+                            r = np.sqrt(r2)
+                            coef = K[k] * (r**fe - d[k] ** fe) * r ** (fe - 2.0)
+                        grad[i, 0] += coef * z0
+                        grad[i, 1] += coef * z1
+                        grad[i, 2] += coef * z2
+                        grad[j, 0] -= coef * z0
+                        grad[j, 1] -= coef * z1
+                        grad[j, 2] -= coef * z2
+                a_rd = 0.0
+                a_r = 0.0
+                a_u = 0.0
+                v = scr[0]
+                vb = scr[1]
+                ub = scr[2]
+                rb = scr[3]
+                for a in range(n):
+                    nfree = 2 if planar[a] else 3
+                    for x in range(3):
+                        v[x] = ps[a, x] / m[b, a]
+                    if planar[a]:
+                        v[2] = 0.0
+                    if rot:
+                        vb[0] = cy[b, a] * v[0] + sy[b, a] * v[1]
+                        vb[1] = -sy[b, a] * v[0] + cy[b, a] * v[1]
+                        vb[2] = v[2]
+                    else:
+                        for x in range(3):
+                            vb[x] = v[x]
+                    # controller: body-axis terms ub, then gravity compensation and springs
+                    for x in range(3):
+                        if kind == 1:
+                            ub[x] = (cc[a, x] * _xi(vb[x], creg) - cRd[a, x]) * vb[x]
+                            kt[a, x] = 0.0
+                        elif kind == 2:
+                            xv = _xi(vb[x], creg)
+                            ub[x] = (ts[a, x] * xv - cRd[a, x]) * vb[x]
+                            kt[a, x] = -gamma[a, x] * xv * vb[x] * vb[x]
+                        elif kind == 3:
+                            ub[x] = -k_v[a, x] * vb[x]
+                            kt[a, x] = 0.0
+                        else:
+                            ub[x] = 0.0
+                            kt[a, x] = 0.0
+                        rb[x] = c[b, a, x] * _xi(vb[x], damp) * vb[x]
+                    if rot:
+                        u0 = cy[b, a] * ub[0] - sy[b, a] * ub[1]
+                        u1 = sy[b, a] * ub[0] + cy[b, a] * ub[1]
+                        ub[0] = u0
+                        ub[1] = u1
+                        r0 = cy[b, a] * rb[0] - sy[b, a] * rb[1]
+                        r1 = sy[b, a] * rb[0] + cy[b, a] * rb[1]
+                        rb[0] = r0
+                        rb[1] = r1
+                    for x in range(3):
+                        if kind != 0:
+                            ur[a, x] = cm[a] * cg[a, x] + ub[x] - grad[a, x]
+                        else:
+                            ur[a, x] = 0.0
+                        if apply:
+                            uu[a, x] = ur[a, x] + uext[b, a, x]
+                        else:
+                            uu[a, x] = uext[b, a, x]
+                    if has_sat:
+                        nrm2 = 0.0
+                        for x in range(nfree):
+                            nrm2 += uu[a, x] * uu[a, x]
+                        nrm = np.sqrt(nrm2)
+                        if nrm > usat[a]:
+                            scale = usat[a] / nrm
+                            for x in range(nfree):
+                                uu[a, x] *= scale
+                    # plant
+                    for x in range(3):
+                        f = uu[a, x] - m[b, a] * g[a, x] - rb[x]
                         if planar[a] and x == 2:
-                            v = 0.0
-                        q[b, a, x] += h * v
-                        th[b, a, x] += h * k1t[a, x]
-                for x in range(3):
-                    acc[b, x] += h * k1a[x]
-                continue
-            for a in range(n):
-                for x in range(3):
-                    sq[a, x] = k1q[a, x]
-                    sp[a, x] = k1p[a, x]
-                    st[a, x] = k1t[a, x]
-            sa0 = k1a[0]
-            sa1 = k1a[1]
-            sa2 = k1a[2]
-            for stage in range(3):
-                w = 0.5 * h if stage < 2 else h
-                src_q = k1q if stage == 0 else kq
-                src_p = k1p if stage == 0 else kp
-                src_t = k1t if stage == 0 else kt
+                            ll[a] = -f
+                            f = 0.0
+                        kq[a, x] = v[x]
+                        kp[a, x] = f
+                        a_rd += v[x] * R_d[a, x] * v[x]
+                        a_r += v[x] * rb[x]
+                        if x < nfree:
+                            a_u += uu[a, x] * uu[a, x]
+                    if not planar[a]:
+                        ll[a] = 0.0
+                ka[0] = a_rd
+                ka[1] = a_r
+                ka[2] = a_u
+
+                if s == 0 and stage == 0:
+                    for a in range(n):
+                        lam_first[b, a] = ll[a]
+                        for x in range(3):
+                            u_first[b, a, x] = uu[a, x]
+                            uref_first[b, a, x] = ur[a, x]
+                    if n_steps == 0:
+                        break
+                if not rk4:
+                    break
+                wt = 1.0 if (stage == 0 or stage == 3) else 2.0
                 for a in range(n):
                     for x in range(3):
-                        qs[a, x] = q[b, a, x] + w * src_q[a, x]
-                        ps[a, x] = p[b, a, x] + w * src_p[a, x]
-                        ts[a, x] = th[b, a, x] + w * src_t[a, x]
-                _deriv(qs, ps, ts, uext[b], mb, planar, g, cb, R_d, damp, kind, cm, cg, cc, cRd,
-                       creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy[b],
-                       sy[b], kq, kp, kt, ka, uu, ur, ll, grad)
-                wt = 2.0 if stage < 2 else 1.0
+                        if stage == 0:
+                            sq[a, x] = kq[a, x]
+                            sp[a, x] = kp[a, x]
+                            st[a, x] = kt[a, x]
+                        else:
+                            sq[a, x] += wt * kq[a, x]
+                            sp[a, x] += wt * kp[a, x]
+                            st[a, x] += wt * kt[a, x]
+                for x in range(3):
+                    if stage == 0:
+                        sa[x] = ka[x]
+                    else:
+                        sa[x] += wt * ka[x]
+            if n_steps == 0:
+                break
+            if rk4:
                 for a in range(n):
                     for x in range(3):
-                        sq[a, x] += wt * kq[a, x]
-                        sp[a, x] += wt * kp[a, x]
-                        st[a, x] += wt * kt[a, x]
-                sa0 += wt * ka[0]
-                sa1 += wt * ka[1]
-                sa2 += wt * ka[2]
-            for a in range(n):
+                        q[b, a, x] += (h / 6.0) * sq[a, x]
+                        p[b, a, x] += (h / 6.0) * sp[a, x]
+                        th[b, a, x] += (h / 6.0) * st[a, x]
                 for x in range(3):
-                    q[b, a, x] += (h / 6.0) * sq[a, x]
-                    p[b, a, x] += (h / 6.0) * sp[a, x]
-                    th[b, a, x] += (h / 6.0) * st[a, x]
-            acc[b, 0] += (h / 6.0) * sa0
-            acc[b, 1] += (h / 6.0) * sa1
-            acc[b, 2] += (h / 6.0) * sa2
+                    acc[b, x] += (h / 6.0) * sa[x]
+            else:  # semi-implicit Euler: momentum first, position with the new momentum
+                for a in range(n):
+                    for x in range(3):
+                        p[b, a, x] += h * kp[a, x]
+                        v_new = p[b, a, x] / m[b, a]
+                        if planar[a] and x == 2:
+                            v_new = 0.0
+                        q[b, a, x] += h * v_new
+                        th[b, a, x] += h * kt[a, x]
+                for x in range(3):
+                    acc[b, x] += h * ka[x]
 
 
 class CompiledLoop:
@@ -307,9 +296,16 @@ class CompiledLoop:
         self.edges = (np.ascontiguousarray(e[:, 0]), np.ascontiguousarray(e[:, 1]),
                       np.ascontiguousarray(formation.d, f64),
                       np.ascontiguousarray(formation.K, f64), int(formation.ell))
+        self._zero_cache: dict[int, np.ndarray] = {}
         self.has_sat = u_sat is not None
         self.usat = (np.ascontiguousarray(np.broadcast_to(np.asarray(u_sat, f64), (n,)))
                      if u_sat is not None else np.zeros(n))
+
+    def _zeros(self, nb: int) -> np.ndarray:
+        z = self._zero_cache.get(nb)
+        if z is None:
+            z = self._zero_cache[nb] = np.zeros((nb, self.n_agents))
+        return z
 
     def advance(self, q, p, theta, acc, n_steps: int, h: float, method: str = "rk4", u_ext=None,
                 *, m=None, c=None, yaw=None, apply_controller: bool = True):
@@ -322,16 +318,18 @@ class CompiledLoop:
         n = self.n_agents
         if u_ext is None:
             u_ext = np.zeros_like(q)
-        m = np.broadcast_to(self.m if m is None else m, (nb, n))
-        c = np.broadcast_to(self.c if c is None else c, (nb, n, 3))
+        m = self.m if m is None else m
+        if m.shape != (nb, n):
+            m = np.broadcast_to(m, (nb, n))
+        c = self.c if c is None else c
+        if c.shape != (nb, n, 3):
+            c = np.broadcast_to(c, (nb, n, 3))
         rot = yaw is not None
         if rot:
             yaw = np.broadcast_to(yaw, (nb, n))
             cy, sy = np.cos(yaw), np.sin(yaw)
         else:
-            cy = sy = np.zeros((1, 1))
-            cy = np.broadcast_to(cy, (nb, n))
-            sy = cy
+            cy = sy = self._zeros(nb)
         u0 = np.empty_like(q)
         ur0 = np.empty_like(q)
         lam0 = np.empty(q.shape[:2])
@@ -350,8 +348,9 @@ def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d
     Writes each agent's own velocity and, per neighbour pair, the relative position and its
     distance error into ``obs`` (B, total) at ``obs_off[i]`` (noise ``nv`` (B, N, 3), ``nr``
     (B, P, 3) is added in the world frame first, then vectors are turned into the agent's frame).
-    ``err_out`` (B, E) gets :math:`\\|z_k\\| - d_k`; ``stats`` (B, 5) gets [kinetic energy,
-    H_s, estimate term of V, gravity potential, min distance over the pairs (pi, pj)].
+    ``err_out`` (B, E) gets :math:`\\|z_k\\| - d_k`; ``stats`` (B, 7) gets [kinetic energy,
+    H_s, estimate term of V, gravity potential, min distance over the pairs (pi, pj),
+    max |entry| of q, p, theta (NaN if any is NaN), -mean_k (\\|z_k\\| - d_k)^2].
     """
     nb = q.shape[0]
     n = q.shape[1]
@@ -398,14 +397,29 @@ def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d
                 if adaptive:
                     dth = theta[b, a, x] - c[b, a, x]
                     est += dth * dth / (2.0 * gamma[a, x])
+        big = 0.0
+        for a in range(n):
+            for x in range(3):
+                av = max(abs(q[b, a, x]), abs(p[b, a, x]), abs(theta[b, a, x]))
+                if not av <= big:
+                    big = av
+                if q[b, a, x] != q[b, a, x] or p[b, a, x] != p[b, a, x] or \
+                        theta[b, a, x] != theta[b, a, x]:
+                    big = np.nan  # NaN anywhere makes the state non-finite
         hs = 0.0
+        sq_err = 0.0
         for k in range(ne):
             z0 = q[b, ei[k], 0] - q[b, ej[k], 0]
             z1 = q[b, ei[k], 1] - q[b, ej[k], 1]
             z2 = q[b, ei[k], 2] - q[b, ej[k], 2]
             r = np.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
             err_out[b, k] = r - d[k]
-            e = r**ell - d[k] ** ell
+            sq_err += (r - d[k]) * (r - d[k])
+            if ell == 2:
+                e = z0 * z0 + z1 * z1 + z2 * z2 - d[k] * d[k]
+            else:
+                fe = float(ell)
+                e = r**fe - d[k] ** fe
             hs += K[k] * e * e
         dmin = np.inf
         for k in range(pi.shape[0]):
@@ -420,3 +434,5 @@ def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d
         stats[b, 2] = est
         stats[b, 3] = pot
         stats[b, 4] = np.sqrt(dmin)
+        stats[b, 5] = big
+        stats[b, 6] = -sq_err / ne

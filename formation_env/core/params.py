@@ -44,6 +44,16 @@ def _per_agent_vec3(name: str, value, n: int) -> np.ndarray:
     )
 
 
+def _per_edge(name: str, value, n_e: int) -> np.ndarray:
+    """Broadcast a scalar or an (E,) vector to (E,)."""
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim != 0 and a.shape != (n_e,):
+        raise ValueError(
+            f"{name} must be a scalar or an ({n_e},) array (one per edge), got shape {a.shape}"
+        )
+    return np.broadcast_to(a, (n_e,)).copy()
+
+
 def _check_finite(name: str, a: np.ndarray) -> None:
     if not np.all(np.isfinite(a)):
         bad = np.argwhere(~np.isfinite(a))[0]
@@ -194,9 +204,9 @@ class Formation:
         keys = {tuple(sorted(e)) for e in edges.tolist()}
         if len(keys) != n_e:
             raise ValueError("Formation.edges contains a duplicate edge")
-        d = np.broadcast_to(np.asarray(self.d, dtype=np.float64), (n_e,)).copy()
+        d = _per_edge("Formation.d", self.d, n_e)
         _check_positive("Formation.d", d)
-        K = np.broadcast_to(np.asarray(self.K, dtype=np.float64), (n_e,)).copy()
+        K = _per_edge("Formation.K", self.K, n_e)
         _check_positive("Formation.K", K)
         if int(self.ell) != self.ell or self.ell < 1:
             raise ValueError(f"Formation.ell must be an integer >= 1, got {self.ell!r}")
@@ -297,10 +307,12 @@ def check_initial_state(agents: AgentParams, q0, p0) -> tuple[np.ndarray, np.nda
     for name, a in (("q0", q0), ("p0", p0)):
         z = a[..., agents.planar, 2]
         if np.any(z != 0):
-            idx = np.flatnonzero(agents.planar)[np.argwhere(z != 0)[0][-1]]
+            bad = np.argwhere(z != 0)[0]
+            idx = np.flatnonzero(agents.planar)[bad[-1]]
             what = "position z" if name == "q0" else "momentum z"
+            where = f" (batch element {tuple(int(b) for b in bad[:-1])})" if bad.size > 1 else ""
             raise ValueError(
                 f"{name}: planar agent {agents.names[idx]!r} (index {idx}) must start with "
-                f"{what} = 0, got {a[..., idx, 2].ravel()[0]}"
+                f"{what} = 0, got {z[tuple(bad)]}{where}"
             )
     return q0, p0

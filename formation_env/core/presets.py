@@ -132,8 +132,63 @@ def random_formation(n_agents: int = 10, n_planar: int | None = None, seed: int 
     if check is None:
         check = n_agents <= 300
     q_star, edges = graph.henneberg(n_agents, planar, seed=seed, check=False)
-    return _from_shape(f"random_{n_agents}", q_star, edges, planar, damping, perturb=0.3,
+    return _from_shape(f"random_{n_agents}", q_star, edges, planar, damping, perturb=0.1,
                        seed=seed, check=check)
+
+
+def scenario_from_distances(agents: AgentParams, edges, d, K=1.0, q0=None, p0=None,
+                            seed: int = 0, *, ell: int = 2, name: str = "from_distances",
+                            tol: float = 1e-6) -> Scenario:
+    """A scenario from desired distances alone, checked for realisability and rigidity.
+
+    :func:`graph.realize` (seeded by ``seed``) looks for a target shape :math:`q^*` with
+    :math:`\\|q^*_i - q^*_j\\| = d_k` that keeps the planar agents on :math:`z = 0`; the formation
+    must then be infinitesimally rigid at :math:`q^*` (:func:`graph.rigidity_report`).
+
+    Parameters
+    ----------
+    agents : AgentParams
+    edges : (E, 2) int array
+    d, K : scalar or (E,)
+        Desired distances :math:`d_k` (m) and gains :math:`K_k`.
+    q0, p0 : (N, 3), optional
+        Initial condition; default: at rest on the realised shape.
+    seed : int
+        Seed of the realisation's random starts.
+    ell : int
+        Exponent of the distance error.
+    tol : float
+        Relative realisation tolerance: the residual :math:`\\max_k |\\|z_k\\| - d_k|` must be
+        at most ``tol * max(d)``.
+
+    Raises
+    ------
+    ValueError
+        If the distances have no realisation (``... not realizable: best residual ... m``) or the
+        formation is not infinitesimally rigid there (``... not infinitesimally rigid: ...``).
+    """
+    formation = Formation(edges=edges, d=d, K=K, ell=ell)
+    n = agents.n_agents
+    if formation.n_agents_min > n:
+        k = int(np.argmax(formation.edges.max(axis=1) >= n))
+        i, j = formation.edges[k]
+        raise ValueError(f"Formation.edges[{k}] = ({i}, {j}) names agent {max(i, j)} "
+                         f"but there are only {n} agents")
+    q_star, residual = graph.realize(formation.edges, formation.d, agents.planar, n, seed=seed,
+                                     tol=tol)
+    if residual > tol * float(formation.d.max()):
+        raise ValueError(
+            f"scenario {name!r}: distances d = {formation.d.tolist()} with planar = "
+            f"{agents.planar.tolist()} are not realizable: best residual {residual:.3g} m"
+        )
+    rep = graph.rigidity_report(q_star, formation.edges, agents.planar)
+    if not rep.rigid:
+        raise ValueError(
+            f"scenario {name!r}: formation is not infinitesimally rigid: {rep.message}"
+        )
+    q0 = q_star if q0 is None else q0
+    p0 = np.zeros((n, 3)) if p0 is None else p0
+    return Scenario(name, agents, formation, q0, p0, q_star=q_star)
 
 
 PRESETS: dict[str, Callable[..., Scenario]] = {

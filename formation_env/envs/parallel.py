@@ -26,16 +26,15 @@ def check_actions(actions, task: FormationTask, warned: set | None = None) -> np
     if len(actions) != len(names) or any(k not in actions for k in names):
         _missing_or_unknown(actions, names)
     out = np.zeros((1, task.n_agents, 3))
-    # fast path: one stacked array per kind of agent; any trouble -> the per-agent loop below
-    try:
-        for idx, nf in ((task.planar_idx, 2), (task.free_idx, 3)):
-            if idx.size:
-                a = np.asarray([actions[names[i]] for i in idx])
-                if a.dtype.kind not in "fiu" or a.shape != (idx.size, nf):
-                    raise TypeError
-                out[0, idx, :nf] = a
-    except (TypeError, ValueError):
-        out = _check_each(actions, task)
+    row = out[0]
+    # fast path: plain numeric arrays of the right shape; anything else -> the checks below
+    for i, name in enumerate(names):
+        a = actions[name]
+        if type(a) is not np.ndarray or a.shape != task.action_shapes[i] or \
+                a.dtype.kind not in "fiu":
+            out = _check_each(actions, task)
+            break
+        row[i, : task.action_shapes[i][0]] = a
     if not np.isfinite(out).all():
         i = int(np.argwhere(~np.isfinite(out[0]))[0][0])
         raise ValueError(f"agent {names[i]!r}: action must be finite, got "

@@ -43,7 +43,7 @@ class EnvConfig:
 
     scenario: str | Scenario = "paper_tetrahedron"
     dt: float = 0.05
-    substeps: int = 10
+    substeps: int = 5
     method: str = "rk4"
     damping: str | None = None
     damping_range: tuple[float, float] | None = None
@@ -134,8 +134,8 @@ REASONS = (None, "collision", "non_finite", "time_limit")
 @dataclass
 class Summary:
     """Observations and summaries of a batch: ``obs`` (B, total) float32, ``err`` (B, E) edge
-    errors in m, ``stats`` (B, 5) [kinetic, H_s, estimate term of V, gravity potential,
-    minimum pair distance]."""
+    errors in m, ``stats`` (B, 7) [kinetic, H_s, estimate term of V, gravity potential,
+    minimum pair distance, max |entry| of q, p, theta, team distance reward]."""
 
     obs: np.ndarray
     err: np.ndarray
@@ -253,8 +253,7 @@ class FormationTask:
         self._gamma = (np.ascontiguousarray(self.reference.gamma) if self._adaptive
                        else np.ones((n, 3)))
         self.n_free = np.ascontiguousarray(self.n_free, dtype=np.int64)
-        self.planar_idx = np.flatnonzero(a.planar)
-        self.free_idx = np.flatnonzero(~a.planar)
+        self.action_shapes = [(int(k),) for k in self.n_free]
         self.pair_start = self.pair_start.astype(np.int64)
         self._zeros = {}
 
@@ -362,8 +361,8 @@ class FormationTask:
         """Scale (B, N, 3) actions in [-1, 1] (zero-padded) and turn them into the world frame."""
         cfg = self.config
         scale = cfg.u_max if cfg.action_mode == "force" else cfg.residual_scale
-        u = scale * np.where(self.free_mask, action, 0.0)
-        return to_body(u, self._yaw(b), inverse=True)
+        u = scale * (action * self.free_mask)
+        return to_body(u, b.yaw, inverse=True) if self.rotate else u
 
     def advance(self, b: Batch, u_ext: np.ndarray):
         """Integrate one control period in place; returns ``(u, lam, u_ref)`` at its start."""
@@ -424,12 +423,15 @@ class FormationTask:
         noise = self._noise(nb, rng)
         obs = np.empty((nb, self.obs_total), dtype=np.float32)
         err = np.empty((nb, self.formation.n_edges))
-        stats = np.empty((nb, 5))
+        stats = np.empty((nb, 7))
         if self.use_numba:
             nv, nr = noise if noise is not None else (self._zero_nv(nb), self._zero_nr(nb))
-            yaw = b.yaw if self.rotate else self._zero_yaw(nb)
+            if self.rotate:
+                cy, sy = np.cos(b.yaw), np.sin(b.yaw)
+            else:
+                cy = sy = self._zero_yaw(nb)
             kernels.observe_batch(
-                b.q, b.p, b.theta, b.c, b.m, self.agents.planar, np.cos(yaw), np.sin(yaw),
+                b.q, b.p, b.theta, b.c, b.m, self.agents.planar, cy, sy,
                 self.rotate, self.pair_i, self.pair_j, self.pair_d, self.pair_start, self.n_free,
                 self.obs_off, nv, nr, self.ops.i, self.ops.j, self.formation.d, self.formation.K,
                 self.formation.ell, self._gamma, self._adaptive, self._pi, self._pj,
@@ -483,6 +485,11 @@ class FormationTask:
         stats[:, 3] = hamiltonian(b.q, b.p, self._plant(b)) - stats[:, 0]
         zz = b.q[:, self._pi] - b.q[:, self._pj]
         stats[:, 4] = np.sqrt(np.min(np.sum(zz * zz, axis=-1), axis=-1))
+        x = np.concatenate([b.q.reshape(nb, -1), b.p.reshape(nb, -1), b.theta.reshape(nb, -1)],
+                           axis=1)
+        with np.errstate(invalid="ignore"):
+            stats[:, 5] = np.where(np.isnan(x).any(axis=1), np.nan, np.abs(x).max(axis=1))
+            stats[:, 6] = -np.mean(err * err, axis=-1)
 
     def observe(self, b: Batch, rng=None) -> list[np.ndarray]:
         """Per-agent observations: a list of N float32 arrays of shape (B, obs_dim_i)."""
@@ -494,26 +501,19 @@ class FormationTask:
         z = self.ops.gather(b.q)
         return np.sqrt(np.sum(z * z, axis=-1)) - self.formation.d
 
-    def rewards(self, err: np.ndarray, action: np.ndarray) -> np.ndarray:
-        """Per-agent rewards (B, N) from the edge errors (B, E); see the env docstring."""
+    def rewards(self, summary: Summary, action: np.ndarray) -> np.ndarray:
+        """Per-agent rewards (B, N) of a summarised state; see the env docstring."""
         cfg = self.config
-        err2 = err * err
-        team = -err2.mean(axis=-1)  # (B,)
-        r = np.repeat(team[:, None], self.n_agents, axis=1)
+        team = summary.stats[:, 6]  # -mean_k e_k^2
+        r = np.empty((team.shape[0], self.n_agents))
+        r[...] = team[:, None]
         if cfg.local_ratio > 0:
-            local = -(err2 @ self.incidence_abs.T)  # (B, N)
+            local = -((summary.err * summary.err) @ self.incidence_abs.T)  # (B, N)
             r = (1.0 - cfg.local_ratio) * r + cfg.local_ratio * local
         if cfg.effort_coef > 0:
             eff = np.sum(np.where(self.free_mask, action, 0.0) ** 2, axis=(-2, -1)) / self.n_agents
             r = r - cfg.effort_coef * eff[:, None]
         return r
-
-    def finite(self, b: Batch) -> np.ndarray:
-        """(B,) True where every entry of q, p, theta is finite and below :data:`STATE_LIMIT`."""
-        with np.errstate(invalid="ignore"):
-            return ((np.abs(b.q).max(axis=(1, 2)) < STATE_LIMIT)
-                    & (np.abs(b.p).max(axis=(1, 2)) < STATE_LIMIT)
-                    & (np.abs(b.theta).max(axis=(1, 2)) < STATE_LIMIT))
 
     @staticmethod
     def energies(stats: np.ndarray, acc: np.ndarray) -> dict[str, np.ndarray]:
@@ -538,21 +538,31 @@ class FormationTask:
         cfg = self.config
         before = (b.q.copy(), b.p.copy(), b.theta.copy(), b.acc.copy())
         u_ext = self.action_to_force(action, b)
-        with np.errstate(all="ignore"):
+        if self.use_numba:
             u, lam, u_ref = self.advance(b, u_ext)
+        else:
+            with np.errstate(all="ignore"):
+                u, lam, u_ref = self.advance(b, u_ext)
         b.steps += 1
-        bad = ~self.finite(b)
+        summary = self.summarize(b, rng)
+        bad = ~(summary.stats[:, 5] < STATE_LIMIT)
         if bad.any():
             for dst, src in zip((b.q, b.p, b.theta, b.acc), before, strict=True):
                 dst[bad] = src[bad]
-        summary = self.summarize(b, rng)
+            idx = np.flatnonzero(bad)
+            sub_rng = (rng if rng is None or isinstance(rng, np.random.Generator)
+                       else [rng[i] for i in idx])
+            fix = self.summarize(b.take(idx), sub_rng)
+            summary.obs[idx], summary.err[idx], summary.stats[idx] = fix.obs, fix.err, fix.stats
         collided = summary.stats[:, 4] < cfg.collision_dist
         reason = np.where(bad, 2, np.where(collided, 1, 0))
         terminated = reason > 0
         truncated = ~terminated & (b.steps >= cfg.max_steps)
-        reason = np.where(truncated, 3, reason)
-        rewards = self.rewards(summary.err, action)
-        rewards[terminated] -= cfg.collision_penalty
+        rewards = self.rewards(summary, action)
+        if terminated.any():
+            rewards[terminated] -= cfg.collision_penalty
+        if truncated.any():
+            reason[truncated] = 3
         return Transition(rewards, terminated, truncated, reason, u, lam, u_ref, summary)
 
     def with_options(self, **changes) -> FormationTask:
