@@ -56,7 +56,8 @@ class FormationRenderer:
         X, Y = np.meshgrid(xs, ys)
         ax.plot_surface(X, Y, np.zeros_like(X), alpha=0.15, color="tab:gray")
         for k, (i, j) in enumerate(self.task.formation.edges):
-            c = self.cmap(0.5 + 0.5 * np.tanh(edge_err[k] / self.err_scale))
+            x = float(np.tanh(edge_err[k] / self.err_scale))  # -1 short, 0 exact, +1 long
+            c = self.cmap(0.5 + 0.5 * x) if abs(x) > 0.05 else "0.2"
             ax.plot(*np.stack([q[i], q[j]], axis=1), color=c, lw=2)
         planar = self.task.agents.planar
         ax.scatter(*q[planar].T, s=60, c="tab:blue", depthshade=False, label="planar")

@@ -51,16 +51,19 @@ def test_shared_view_rows_are_padded_agent_observations():
     venv = FormationVecEnv(3, "tetrahedron", view="shared", seed=0)
     single = formation_env.parallel_env("tetrahedron")
     obs = venv.reset()
-    n = single.task.n_agents
-    assert obs.shape == (3 * n, single.task.obs_max + n)
+    task = single.task
+    n = task.n_agents
+    width = 3 + int(max(task.obs_dims - task.n_free))
+    assert obs.shape == (3 * n, width + n)
     for b in range(3):
         o, _ = single.reset(seed=b)
         for i, ag in enumerate(single.possible_agents):
-            row = obs[b * n + i]
-            d = o[ag].size
-            np.testing.assert_array_equal(row[:d], o[ag])
-            assert not row[d:single.task.obs_max].any()
-            assert row[single.task.obs_max + i] == 1.0
+            row, nf, d = obs[b * n + i], int(task.n_free[i]), o[ag].size
+            np.testing.assert_array_equal(row[:nf], o[ag][:nf])  # velocity
+            assert not row[nf:3].any()  # a planar agent's v_z slot
+            np.testing.assert_array_equal(row[3:3 + d - nf], o[ag][nf:])  # aligned blocks
+            assert not row[3 + d - nf:width].any()
+            assert row[width + i] == 1.0 and row[width:].sum() == 1.0
     o, r, d, info = venv.step(np.zeros((3 * n, 3), np.float32))
     assert r.shape == d.shape == (3 * n,)
 

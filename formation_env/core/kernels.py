@@ -253,6 +253,12 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
                     acc[b, x] += h * ka[x]
 
 
+def _own(a, dtype=None) -> np.ndarray:
+    """A writable C-contiguous copy: the compiled signature then survives pickling (a read-only
+    view would come back writable after a copy and trigger a second compilation)."""
+    return np.array(a, dtype=dtype, order="C", copy=True)
+
+
 class CompiledLoop:
     """Packs a plant and a controller into the arrays :func:`integrate` takes.
 
@@ -264,41 +270,41 @@ class CompiledLoop:
         n = agents.n_agents
         self.n_agents = n
         f64 = np.float64
-        self.m = np.ascontiguousarray(agents.m, f64)
-        self.c = np.ascontiguousarray(agents.c, f64)
-        self.planar = np.ascontiguousarray(agents.planar)
-        self.g = np.ascontiguousarray(agents.g, f64)
-        self.R_d = np.ascontiguousarray(agents.R_d, f64)
+        self.m = _own(agents.m, f64)
+        self.c = _own(agents.c, f64)
+        self.planar = _own(agents.planar)
+        self.g = _own(agents.g, f64)
+        self.R_d = _own(agents.R_d, f64)
         self.damp = DAMPING_CODE[agents.damping]
         model = agents if controller is None else controller.model
         gamma = np.ones((n, 3))
-        k_v = np.ascontiguousarray(model.R_d, f64)
+        k_v = _own(model.R_d, f64)
         creg = DAMPING_CODE[model.damping]
         if controller is None or isinstance(controller, ZeroController):
             kind = 0
         elif isinstance(controller, Adaptive):
             kind = 2
-            gamma = np.ascontiguousarray(controller.gamma, f64)
+            gamma = _own(controller.gamma, f64)
             creg = DAMPING_CODE[controller.regressor]
         elif isinstance(controller, IdaPbc):
             kind = 1
         elif isinstance(controller, Gradient):
             kind = 3
-            k_v = np.ascontiguousarray(np.broadcast_to(controller.k_v, (n, 3)), f64)
+            k_v = _own(np.broadcast_to(controller.k_v, (n, 3)), f64)
         else:
             raise TypeError(f"no compiled form for controller {type(controller).__name__}")
         if controller is not None:
             formation = controller.formation
-        self.ctrl = (kind, np.ascontiguousarray(model.m, f64), np.ascontiguousarray(model.g, f64),
-                     np.ascontiguousarray(model.c, f64), np.ascontiguousarray(model.R_d, f64),
+        self.ctrl = (kind, _own(model.m, f64), _own(model.g, f64),
+                     _own(model.c, f64), _own(model.R_d, f64),
                      creg, gamma, k_v)
         e = formation.edges
-        self.edges = (np.ascontiguousarray(e[:, 0]), np.ascontiguousarray(e[:, 1]),
-                      np.ascontiguousarray(formation.d, f64),
-                      np.ascontiguousarray(formation.K, f64), int(formation.ell))
+        self.edges = (_own(e[:, 0]), _own(e[:, 1]),
+                      _own(formation.d, f64),
+                      _own(formation.K, f64), int(formation.ell))
         self._zero_cache: dict[int, np.ndarray] = {}
         self.has_sat = u_sat is not None
-        self.usat = (np.ascontiguousarray(np.broadcast_to(np.asarray(u_sat, f64), (n,)))
+        self.usat = (_own(np.broadcast_to(np.asarray(u_sat, f64), (n,)))
                      if u_sat is not None else np.zeros(n))
 
     def _zeros(self, nb: int) -> np.ndarray:
@@ -320,10 +326,10 @@ class CompiledLoop:
             u_ext = np.zeros_like(q)
         m = self.m if m is None else m
         if m.shape != (nb, n):
-            m = np.broadcast_to(m, (nb, n))
+            m = np.broadcast_to(m, (nb, n)).copy()  # writable C arrays: one compiled signature
         c = self.c if c is None else c
         if c.shape != (nb, n, 3):
-            c = np.broadcast_to(c, (nb, n, 3))
+            c = np.broadcast_to(c, (nb, n, 3)).copy()
         rot = yaw is not None
         if rot:
             yaw = np.broadcast_to(yaw, (nb, n))

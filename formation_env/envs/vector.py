@@ -6,9 +6,10 @@ auto-reset, ``terminal_observation`` in infos and ``seed()``/``reset()`` seeding
 - ``view="centralized"``: one row per formation, observations and actions concatenated over
   agents exactly as :class:`~formation_env.envs.gym_env.FormationGymEnv` (row b equals a
   ``FormationGymEnv`` reset with seed ``seed + b``), reward = mean over agents;
-- ``view="shared"``: one row per (formation, agent) for parameter sharing: observations padded
-  with zeros to the longest agent observation, then (``agent_id=True``) a one-hot agent index;
-  actions padded to 3 (a planar agent's third entry is ignored); per-agent rewards.
+- ``view="shared"``: one row per (formation, agent) for parameter sharing: a planar agent's
+  velocity gets a zero z entry so that every agent's neighbour blocks start at column 3, rows are
+  zero-padded to the longest observation, then (``agent_id=True``) a one-hot agent index
+  follows; actions are padded to 3 (a planar agent's third entry is ignored); per-agent rewards.
 
 No second physics: every step is one :meth:`FormationTask.transition` on the whole batch.
 """
@@ -48,12 +49,15 @@ class FormationVecEnv(VecEnv):
             act_space = spaces.Box(-1.0, 1.0, (int(task.n_free.sum()),), np.float32)
             rows = self.n_formations
         else:
-            self._pad = task.obs_max + (n if agent_id else 0)
+            # scatter map from the flat observation to the padded rows; a planar agent's
+            # entries after its 2 velocity entries move one column right (v_z = 0)
+            cols = [np.arange(int(d)) + (np.arange(int(d)) >= 2) * (3 - int(nf))
+                    for d, nf in zip(task.obs_dims, task.n_free, strict=True)]
+            self._width = int(max(c.max() for c in cols)) + 1
+            self._pad = self._width + (n if agent_id else 0)
             obs_space = spaces.Box(-np.inf, np.inf, (self._pad,), np.float32)
             act_space = spaces.Box(-1.0, 1.0, (3,), np.float32)
             rows = self.n_formations * n
-            # scatter map from the flat observation to the padded rows
-            cols = [np.arange(int(d)) for d in task.obs_dims]
             self._obs_row = np.concatenate([np.full(int(d), i) for i, d in enumerate(task.obs_dims)])
             self._obs_col = np.concatenate(cols)
         self.render_mode = None
@@ -72,7 +76,7 @@ class FormationVecEnv(VecEnv):
         out = np.zeros((obs_flat.shape[0], n, self._pad), dtype=np.float32)
         out[:, self._obs_row, self._obs_col] = obs_flat
         if self.agent_id:
-            out[:, np.arange(n), self.task.obs_max + np.arange(n)] = 1.0
+            out[:, np.arange(n), self._width + np.arange(n)] = 1.0
         return out.reshape(-1, self._pad)
 
     def _unpack_actions(self, actions) -> np.ndarray:
