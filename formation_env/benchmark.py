@@ -19,14 +19,23 @@ BATCH_SIZES = (1, 32, 1024, 8192)
 SCALING_N = (10, 100, 1000)
 
 
-def _median_time(fn, repeats: int) -> float:
+def _median_time(fn, repeats: int) -> tuple[float, float]:
+    """Median wall and CPU (this process) seconds of ``fn()`` over ``repeats``, after a warm-up."""
     fn()  # warm-up (compilation, caches)
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu)
+
+
+def _result(name, settings, t, calls, batch, repeats):
+    wall, cpu = t
+    return {"name": name, "settings": settings, "median_s_per_call": wall / calls,
+            "steps_per_s": batch * calls / wall, "median_cpu_s_per_call": cpu / calls,
+            "cpu_steps_per_s": batch * calls / cpu, "repeats": repeats}
 
 
 def parallel_env_step(scenario="paper_tetrahedron", n_steps=2000, repeats=3, seed=0, **options):
@@ -47,8 +56,7 @@ def parallel_env_step(scenario="paper_tetrahedron", n_steps=2000, repeats=3, see
             env.step(acts[k % 64])
 
     t = _median_time(run, repeats)
-    return {"name": f"formation_env ParallelEnv {scenario}", "settings": options,
-            "median_s_per_call": t / n_steps, "steps_per_s": n_steps / t, "repeats": repeats}
+    return _result(f"formation_env ParallelEnv {scenario}", options, t, n_steps, 1, repeats)
 
 
 def vec_env_step(num_envs: int, scenario="paper_tetrahedron", n_steps=None, repeats=3, seed=0,
@@ -69,10 +77,8 @@ def vec_env_step(num_envs: int, scenario="paper_tetrahedron", n_steps=None, repe
             venv.step(acts[k % 8])
 
     t = _median_time(run, repeats)
-    return {"name": f"formation_env VecEnv {scenario}", "settings": {"num_envs": num_envs,
-                                                                    **options},
-            "median_s_per_call": t / n_steps, "steps_per_s": num_envs * n_steps / t,
-            "repeats": repeats}
+    return _result(f"formation_env VecEnv {scenario}", {"num_envs": num_envs, **options}, t,
+                   n_steps, num_envs, repeats)
 
 
 def scaling(ns=SCALING_N, repeats=3, seed=0):
@@ -91,45 +97,62 @@ def _peer(fn, *args, **kwargs):
         return None, str(exc)
 
 
+def load_peers():
+    """The peer benchmarks (``benchmarks/peers.py`` of a source checkout), or None."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "peers.py"
+    if not path.exists():
+        return None
+    spec = importlib.util.spec_from_file_location("formation_env_peers", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=False,
             peers=True) -> dict:
-    """Measure everything; returns a dict of results (also printed as tables by :func:`main`)."""
-    try:
-        import peers as peer_mod  # benchmarks/peers.py when run from benchmarks/
-    except ImportError:
-        peer_mod = None
-        if peers:
-            try:
-                from benchmarks import peers as peer_mod  # run from the repository root
-            except ImportError:
-                peer_mod = None
-    n_single = 500 if quick else 3000
-    res: dict = {"machine": {"python": platform.python_version(), "cpu": platform.processor()
-                             or platform.machine(), "cores": _cores()}, "notes": []}
-    ours = parallel_env_step(n_steps=n_single, repeats=repeats)
-    res["single"] = {"ours": ours}
-    if peers and peer_mod is not None:
+    """Measure everything, ours and the peers side by side (peers missing: noted and skipped)."""
+    peer_mod = load_peers() if peers else None
+    n_single = 300 if quick else 3000
+    res: dict = {"machine": {"python": platform.python_version(),
+                             "cpu": platform.processor() or platform.machine(),
+                             "cores": _cores(), "load_start": _load()}, "notes": []}
+    res["single"] = {"ours": parallel_env_step(n_steps=n_single, repeats=repeats)}
+    if peer_mod is not None:
         mpe, why = _peer(peer_mod.mpe2_simple_spread_parallel, n_steps=n_single, repeats=repeats)
         res["single"]["mpe2"] = mpe
         if why:
             res["notes"].append(f"MPE2 skipped: {why}")
     res["batched"] = []
     for b in batch_sizes:
-        row = {"num_envs": b, "ours": vec_env_step(b, repeats=repeats,
-                                                   n_steps=(20 if quick else None))}
-        if peers and peer_mod is not None:
-            for key, fn in (("vmas", peer_mod.vmas_navigation),
-                            ("jaxmarl", peer_mod.jaxmarl_simple_spread)):
-                r, why = _peer(fn, num_envs=b, repeats=repeats)
+        n_steps = 5 if quick else max(10, min(1000, 100_000 // b))
+        row = {"num_envs": b, "ours": vec_env_step(b, repeats=repeats, n_steps=n_steps)}
+        if peer_mod is not None:
+            for key, fn, kw in (("vmas", peer_mod.vmas_navigation, {}),
+                                ("jaxmarl", peer_mod.jaxmarl_simple_spread, {"mode": "step"}),
+                                ("jaxmarl_scan", peer_mod.jaxmarl_simple_spread,
+                                 {"mode": "scan"})):
+                r, why = _peer(fn, num_envs=b, n_steps=n_steps, repeats=repeats, **kw)
                 row[key] = r
-                if why and why not in res["notes"]:
+                if why and not any(why in note for note in res["notes"]):
                     res["notes"].append(f"{key} skipped: {why}")
         res["batched"].append(row)
     res["scaling"] = scaling(scaling_ns, repeats=repeats)
     if peers and peer_mod is None:
-        res["notes"].append("peers not importable: run from the repository root with the "
-                            "'peers' extra installed")
+        res["notes"].append("peers not found: run from a source checkout (benchmarks/peers.py)")
+    res["machine"]["load_end"] = _load()
     return res
+
+
+def _load() -> str:
+    import os
+
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:  # pragma: no cover
+        return "n/a"
 
 
 def _cores():
@@ -142,33 +165,39 @@ def _fmt(x):
     return "—" if x is None else f"{x:,.0f}"
 
 
+
 def format_tables(res: dict) -> str:
+    """Markdown tables of :func:`run_all`'s results, with the ratios against the peers."""
     lines = [f"machine: {res['machine']}", ""]
     s = res["single"]
-    ours = s["ours"]
-    lines += ["| single env | steps/s | us/step |", "|---|---:|---:|",
-              f"| formation_env ParallelEnv (paper_tetrahedron, residual, RK4 x10) | "
-              f"{_fmt(ours['steps_per_s'])} | {ours['median_s_per_call'] * 1e6:.1f} |"]
-    mpe = s.get("mpe2")
+    ours, mpe = s["ours"], s.get("mpe2")
+    lines += ["| single env, one `step` | steps/s (wall) | steps/s (CPU) |", "|---|---:|---:|",
+              f"| formation_env ParallelEnv, paper_tetrahedron (RK4, 5 substeps, controller "
+              f"inside) | {_fmt(ours['steps_per_s'])} | {_fmt(ours['cpu_steps_per_s'])} |"]
     if mpe:
-        lines.append(f"| MPE2 simple_spread N=4, parallel, continuous | {_fmt(mpe['steps_per_s'])} "
-                     f"| {mpe['median_s_per_call'] * 1e6:.1f} |")
-        lines.append(f"\nratio ours/MPE2 = {ours['steps_per_s'] / mpe['steps_per_s']:.1f}x")
-    lines += ["", "| num_envs | formation_env env-steps/s | VMAS navigation | JaxMARL simple_spread |"
-              " ours/best peer |", "|---:|---:|---:|---:|---:|"]
+        lines.append(f"| MPE2 simple_spread N=4, parallel, continuous | "
+                     f"{_fmt(mpe['steps_per_s'])} | {_fmt(mpe.get('cpu_steps_per_s'))} |")
+        r_wall = ours["steps_per_s"] / mpe["steps_per_s"]
+        r_cpu = ours["cpu_steps_per_s"] / mpe["cpu_steps_per_s"] if mpe.get("cpu_steps_per_s") \
+            else float("nan")
+        lines.append(f"\nformation_env / MPE2: {r_wall:.1f}x (wall), {r_cpu:.1f}x (CPU)")
+    lines += ["", "| num_envs | formation_env | VMAS navigation | JaxMARL jit(vmap(step)) | "
+              "JaxMARL lax.scan | ours / best peer |", "|---:|---:|---:|---:|---:|---:|"]
     for row in res["batched"]:
-        peers = [row.get(k) for k in ("vmas", "jaxmarl")]
+        peers = [row.get(k) for k in ("vmas", "jaxmarl", "jaxmarl_scan")]
         best = max((p["steps_per_s"] for p in peers if p), default=None)
         ratio = f"{row['ours']['steps_per_s'] / best:.2f}x" if best else "—"
-        lines.append(f"| {row['num_envs']} | {_fmt(row['ours']['steps_per_s'])} | "
-                     f"{_fmt(peers[0]['steps_per_s'] if peers[0] else None)} | "
-                     f"{_fmt(peers[1]['steps_per_s'] if peers[1] else None)} | {ratio} |")
-    lines += ["", "| N agents | us/step (ParallelEnv) |", "|---:|---:|"]
+        cells = " | ".join(_fmt(p["steps_per_s"]) if p else "—" for p in peers)
+        lines.append(f"| {row['num_envs']} | {_fmt(row['ours']['steps_per_s'])} | {cells} | "
+                     f"{ratio} |")
+    lines += ["", "(env-steps/s, wall clock)", "", "| N agents | us per ParallelEnv.step |",
+              "|---:|---:|"]
     sc = res["scaling"]
     for r, n in zip(sc, SCALING_N, strict=False):
-        lines.append(f"| {n} | {r['median_s_per_call'] * 1e6:.1f} |")
+        lines.append(f"| {n} | {r['median_s_per_call'] * 1e6:,.0f} |")
     if len(sc) >= 3:
-        lines.append(f"\nt(1000)/t(100) = {sc[2]['median_s_per_call'] / sc[1]['median_s_per_call']:.2f}")
+        ratio = sc[2]["median_s_per_call"] / sc[1]["median_s_per_call"]
+        lines.append(f"\nt(1000)/t(100) = {ratio:.2f}")
     for note in res["notes"]:
         lines.append(f"\nnote: {note}")
     return "\n".join(lines)
