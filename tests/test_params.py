@@ -269,3 +269,11 @@ def test_scenario_from_distances_rejects_unknown_agent():
     with pytest.raises(ValueError, match=r"Formation\.edges\[1\] = \(2, 7\) names agent 7 but "
                                          r"there are only 4 agents"):
         scenario_from_distances(agents(), [[0, 1], [2, 7]], 5.0)
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.01, float("nan"), float("inf")])
+def test_simulate_rejects_bad_record_dt(bad):
+    from formation_env.core import paper_tetrahedron, simulate
+
+    with pytest.raises(ValueError, match=r"record_dt must be None or a finite number > 0, got"):
+        simulate(paper_tetrahedron(), "zero", t_final=0.01, dt=1e-3, record_dt=bad)

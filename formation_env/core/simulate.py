@@ -132,6 +132,8 @@ def simulate(
         raise ValueError(f"t_final must be > 0, got {t_final}")
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be > 0, got {dt}")
+    if record_dt is not None and not (np.isfinite(record_dt) and record_dt > 0):
+        raise ValueError(f"record_dt must be None or a finite number > 0, got {record_dt}")
     agents = scenario.agents
     if isinstance(controller, str):
         controller = make_controller(controller, scenario.formation, agents, **controller_kwargs)
