@@ -203,3 +203,21 @@ def test_kernel_matches_numpy_with_yaw_batch_parameters_and_saturation(name, app
     np.testing.assert_array_equal(info0.u, u)
     np.testing.assert_array_equal(info0.u_ref, ur)
     np.testing.assert_array_equal(info0.lam, lam)
+
+
+@pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+def test_threaded_large_batch_equals_one_thread(monkeypatch):
+    """Batches >= PARALLEL_MIN_BATCH are split over threads; the numbers do not change."""
+    B = kernels.PARALLEL_MIN_BATCH + 17
+    out = []
+    for threads in ("1", "2"):
+        monkeypatch.setenv("FORMATION_ENV_THREADS", threads)
+        venv = FormationVecEnv(B, "tetrahedron", seed=3, action_mode="residual", max_steps=8)
+        obs = [venv.reset()]
+        rng = np.random.default_rng(0)
+        for _ in range(10):
+            o, r, d, _ = venv.step(rng.uniform(-1, 1, (B, 9)).astype(np.float32))
+            obs += [o, r, d]
+        out.append(obs)
+    for a, b in zip(*out, strict=True):
+        np.testing.assert_array_equal(a, b)

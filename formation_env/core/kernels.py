@@ -253,6 +253,40 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
                     acc[b, x] += h * ka[x]
 
 
+PARALLEL_MIN_BATCH = 256
+"""Batches at least this large are split over threads (the kernels release the GIL)."""
+
+_POOL = None
+
+
+def n_threads() -> int:
+    """Threads for large batches: ``FORMATION_ENV_THREADS`` or the number of CPUs."""
+    import os
+
+    try:
+        return max(1, int(os.environ.get("FORMATION_ENV_THREADS", os.cpu_count() or 1)))
+    except ValueError:
+        return 1
+
+
+def run_batched(fn, nb: int) -> None:
+    """Call ``fn(slice)`` over the batch: in one go, or in contiguous chunks on a thread pool."""
+    global _POOL
+    k = n_threads()
+    if nb < PARALLEL_MIN_BATCH or k == 1:
+        fn(slice(0, nb))
+        return
+    if _POOL is None or _POOL._max_workers != k:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=k, thread_name_prefix="formation_env")
+    bounds = np.linspace(0, nb, k + 1).astype(int)
+    futures = [_POOL.submit(fn, slice(int(a), int(b))) for a, b in zip(bounds[:-1], bounds[1:],
+                                                                      strict=True)]
+    for f in futures:
+        f.result()
+
+
 def _own(a, dtype=None) -> np.ndarray:
     """A writable C-contiguous copy: the compiled signature then survives pickling (a read-only
     view would come back writable after a copy and trigger a second compilation)."""
@@ -339,9 +373,16 @@ class CompiledLoop:
         u0 = np.empty_like(q)
         ur0 = np.empty_like(q)
         lam0 = np.empty(q.shape[:2])
-        integrate(q, p, theta, acc, int(n_steps), float(h), METHOD_CODE[method], u_ext, m,
-                  self.planar, self.g, c, self.R_d, self.damp, *self.ctrl, *self.edges,
-                  self.usat, self.has_sat, bool(apply_controller), rot, cy, sy, u0, ur0, lam0)
+        per_b = (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0)
+
+        def run(sl):
+            q_, p_, th_, acc_, ue_, m_, c_, cy_, sy_, u0_, ur0_, lam0_ = (a[sl] for a in per_b)
+            integrate(q_, p_, th_, acc_, int(n_steps), float(h), METHOD_CODE[method], ue_, m_,
+                      self.planar, self.g, c_, self.R_d, self.damp, *self.ctrl, *self.edges,
+                      self.usat, self.has_sat, bool(apply_controller), rot, cy_, sy_, u0_, ur0_,
+                      lam0_)
+
+        run_batched(run, nb)
         return u0, lam0, ur0
 
 

@@ -430,12 +430,17 @@ class FormationTask:
                 cy, sy = np.cos(b.yaw), np.sin(b.yaw)
             else:
                 cy = sy = self._zero_yaw(nb)
-            kernels.observe_batch(
-                b.q, b.p, b.theta, b.c, b.m, self.agents.planar, cy, sy,
-                self.rotate, self.pair_i, self.pair_j, self.pair_d, self.pair_start, self.n_free,
-                self.obs_off, nv, nr, self.ops.i, self.ops.j, self.formation.d, self.formation.K,
-                self.formation.ell, self._gamma, self._adaptive, self._pi, self._pj,
-                self.agents.g, obs, err, stats)
+
+            def run(sl):
+                kernels.observe_batch(
+                    b.q[sl], b.p[sl], b.theta[sl], b.c[sl], b.m[sl], self.agents.planar,
+                    cy[sl], sy[sl], self.rotate, self.pair_i, self.pair_j, self.pair_d,
+                    self.pair_start, self.n_free, self.obs_off, nv[sl], nr[sl], self.ops.i,
+                    self.ops.j, self.formation.d, self.formation.K, self.formation.ell,
+                    self._gamma, self._adaptive, self._pi, self._pj, self.agents.g, obs[sl],
+                    err[sl], stats[sl])
+
+            kernels.run_batched(run, nb)
         else:
             self._summarize_numpy(b, noise, obs, err, stats)
         if cfg.obs_theta or cfg.obs_u_ref or cfg.obs_time:
