@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --upgrade pip
 	# CPU-only torch first, so stable-baselines3 does not pull a multi-GB CUDA build.
 	$(PY) -m pip install "torch==2.13.0" || $(PY) -m pip install torch --index-url https://download.pytorch.org/whl/cpu
-	$(PY) -m pip install -e ".[all]"
+	$(PY) -m pip install -e ".[all,rllib,torchrl]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -12,11 +12,14 @@ The ParallelEnv is wrapped by RLlib's ``ParallelPettingZooEnv`` and registered w
 ``ray.tune.registry.register_env``. The planar agents (observation Box(14,), action Box(2,)) and
 the free agent (Box(15,), Box(3,)) have different spaces, so they cannot share one network:
 ``policy_mapping_fn`` maps ``planar_*`` to the module ``"planar"`` and ``free_*`` to ``"free"``
-(RLlib infers each module's spaces from the first agent mapped to it). The planar agents share
-parameters among themselves. Uses RLlib's new API stack (RLModule/Learner/EnvRunner), torch.
+(RLlib infers each module's spaces from the first agent mapped to it); the planar agents share
+parameters among themselves. On formations whose agents of one kind have different numbers of
+neighbours (``square``, ``hexagon``, ``random_<N>``) :func:`module_map` splits a kind by
+observation size. Uses RLlib's new API stack (RLModule/Learner/EnvRunner), torch.
 
-``ray[rllib]`` pins an older ``gymnasium`` (2.61: ``gymnasium==1.2.2``); install it in its own
-virtual environment if that matters to you (see docs/trainers.md).
+Install with ``pip install -e '.[rllib]'``: ``ray[rllib]`` itself pins an older ``gymnasium``
+(Ray 2.61: ``gymnasium==1.2.2``) and would downgrade it; the extra lists RLlib's other
+requirements instead (see docs/trainers.md).
 """
 
 from __future__ import annotations
@@ -27,8 +30,22 @@ ENV_NAME = "formation_v0"
 
 
 def policy_mapping_fn(agent_id, episode=None, **kwargs):
-    """``planar_k`` -> ``"planar"``, ``free_k`` -> ``"free"``."""
-    return "planar" if agent_id.startswith("planar") else "free"
+    """``planar_k`` -> ``"planar"``, ``free_k`` -> ``"free"`` (agents of one kind share spaces on
+    ``tetrahedron``/``paper_tetrahedron``; see :func:`module_map` for the other formations)."""
+    return agent_id.rsplit("_", 1)[0]
+
+
+def module_map(env) -> dict[str, str]:
+    """``{agent: module id}``: one module per agent kind, split by observation size where agents
+    of one kind have different numbers of neighbours (``square``, ``hexagon``, ``random_<N>``:
+    ``planar_obs10``, ``planar_obs14``, ...), since one RLModule has one observation space."""
+    kind = {a: policy_mapping_fn(a) for a in env.possible_agents}
+    dims = {a: env.observation_space(a).shape[0] for a in env.possible_agents}
+    out = {}
+    for a in env.possible_agents:
+        same = {dims[b] for b in env.possible_agents if kind[b] == kind[a]}
+        out[a] = kind[a] if len(same) == 1 else f"{kind[a]}_obs{dims[a]}"
+    return out
 
 
 def env_creator(env_config: dict):
@@ -50,7 +67,10 @@ def make_config(scenario: str = "tetrahedron", action_mode: str = "residual",
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.tune.registry import register_env
 
+    import formation_env
+
     register_env(ENV_NAME, env_creator)
+    modules = module_map(formation_env.parallel_env(scenario, action_mode=action_mode))
     return (
         PPOConfig()
         .environment(ENV_NAME, env_config={"scenario": scenario, "action_mode": action_mode,
@@ -59,7 +79,8 @@ def make_config(scenario: str = "tetrahedron", action_mode: str = "residual",
         .env_runners(num_env_runners=num_env_runners, num_envs_per_env_runner=1,
                      rollout_fragment_length="auto")
         .learners(num_learners=0)
-        .multi_agent(policies={"planar", "free"}, policy_mapping_fn=policy_mapping_fn)
+        .multi_agent(policies=set(modules.values()),
+                     policy_mapping_fn=lambda agent_id, episode=None, **kw: modules[agent_id])
         .training(train_batch_size_per_learner=train_batch_size, minibatch_size=minibatch_size,
                   num_epochs=num_epochs, lr=lr, gamma=0.99)
         .debugging(seed=seed)

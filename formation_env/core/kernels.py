@@ -12,6 +12,8 @@ Damping models and controllers are passed as integer codes (:data:`DAMPING_CODE`
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from .controllers import Adaptive, Controller, Gradient, IdaPbc, ZeroController
@@ -261,20 +263,23 @@ _POOL = None
 
 def n_threads() -> int:
     """Threads for large batches: ``FORMATION_ENV_THREADS`` or the number of CPUs."""
-    import os
-
     try:
         return max(1, int(os.environ.get("FORMATION_ENV_THREADS", os.cpu_count() or 1)))
     except ValueError:
         return 1
 
 
+_THREADS = n_threads()
+
+
 def run_batched(fn, nb: int) -> None:
-    """Call ``fn(slice)`` over the batch: in one go, or in contiguous chunks on a thread pool."""
+    """Call ``fn(sl)`` over the batch: once with ``sl=None`` (the whole batch), or with
+    contiguous slices on a thread pool for large batches."""
     global _POOL
-    k = n_threads()
-    if nb < PARALLEL_MIN_BATCH or k == 1:
-        fn(slice(0, nb))
+    k = int(os.environ["FORMATION_ENV_THREADS"]) if "FORMATION_ENV_THREADS" in os.environ \
+        else _THREADS
+    if nb < PARALLEL_MIN_BATCH or k <= 1:
+        fn(None)
         return
     if _POOL is None or _POOL._max_workers != k:
         from concurrent.futures import ThreadPoolExecutor
@@ -376,7 +381,8 @@ class CompiledLoop:
         per_b = (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0)
 
         def run(sl):
-            q_, p_, th_, acc_, ue_, m_, c_, cy_, sy_, u0_, ur0_, lam0_ = (a[sl] for a in per_b)
+            q_, p_, th_, acc_, ue_, m_, c_, cy_, sy_, u0_, ur0_, lam0_ = (
+                per_b if sl is None else [a[sl] for a in per_b])
             integrate(q_, p_, th_, acc_, int(n_steps), float(h), METHOD_CODE[method], ue_, m_,
                       self.planar, self.g, c_, self.R_d, self.damp, *self.ctrl, *self.edges,
                       self.usat, self.has_sat, bool(apply_controller), rot, cy_, sy_, u0_, ur0_,

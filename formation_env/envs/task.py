@@ -432,6 +432,7 @@ class FormationTask:
                 cy = sy = self._zero_yaw(nb)
 
             def run(sl):
+                sl = slice(None) if sl is None else sl
                 kernels.observe_batch(
                     b.q[sl], b.p[sl], b.theta[sl], b.c[sl], b.m[sl], self.agents.planar,
                     cy[sl], sy[sl], self.rotate, self.pair_i, self.pair_j, self.pair_d,
