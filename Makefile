@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 OUT ?= results
 
-.PHONY: demo test lint format bench clean
+.PHONY: demo test lint format bench baselines clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +30,19 @@ format: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/throughput.py
+
+# Regenerates baselines/RESULTS.md from scratch: residual SAC (~33 min) and residual PPO (~20 min)
+# on hard_tetrahedron, then the 100-seed evaluation against the analytic controllers.
+baselines: $(STAMP)
+	$(PY) baselines/sac.py --residual --scenario hard_tetrahedron --total-timesteps 150000 \
+	    --time-limit-min 33 --seed 0 --no-progress --runs runs/baseline_rsac
+	$(PY) baselines/ppo.py --residual --scenario hard_tetrahedron --reward log \
+	    --total-timesteps 800000 --time-limit-min 20 --n-envs 8 --n-steps 256 \
+	    --warmup-steps 20000 --seed 1 --no-progress --runs runs/baseline_rppo
+	$(VENV)/bin/formation-env evaluate --scenario hard_tetrahedron --seeds 100 \
+	    --policies zero adaptive ida-pbc gradient $$(ls -d runs/baseline_rsac/*/ | tail -1)model.zip \
+	    $$(ls -d runs/baseline_rppo/*/ | tail -1)model.zip --labels zero adaptive ida-pbc gradient "residual SAC" \
+	    "residual PPO" --out-dir results/hard_tetrahedron --markdown baselines/RESULTS.md
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache

@@ -239,9 +239,124 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- evaluate --------------------------------------------------------------------------------------
+
+
+def _add_evaluate(sub) -> None:
+    from .evaluation import EVAL_SEED_START, SCENARIOS
+
+    p = sub.add_parser(
+        "evaluate",
+        help="evaluate policies (analytic controllers, saved SB3 models) on held-out seeds",
+        description="Run each policy on the same held-out seeds of a scenario and write a "
+                    "markdown and CSV table (final RMS/max distance error, 2%% settling time, "
+                    "control energy, peak constraint force, success rate; means with 95%% "
+                    "intervals) and plots. Policies: zero, adaptive, ida-pbc, gradient "
+                    "(continuous-time, inside the integrator), policy:<name>[@<dt>] (distributed "
+                    "force-mode policies), or a saved model's .zip (with its .json).",
+    )
+    p.add_argument("--scenario", default="paper_tetrahedron",
+                   help=f"an evaluation scenario ({', '.join(SCENARIOS)}) or any env scenario "
+                        "(default: %(default)s)")
+    p.add_argument("--policies", nargs="+", default=["zero", "adaptive", "ida-pbc", "gradient"],
+                   metavar="SPEC", help="policy specs (default: %(default)s)")
+    p.add_argument("--labels", nargs="+", default=None, metavar="NAME",
+                   help="table labels of the policies, in order (default: derived from the spec)")
+    p.add_argument("--seeds", type=int, default=100, metavar="M",
+                   help="number of held-out seeds (default: %(default)s)")
+    p.add_argument("--seed-start", type=int, default=EVAL_SEED_START, metavar="S",
+                   help="first seed (default: %(default)s; training uses seeds below it)")
+    p.add_argument("--tol", type=positive_float, default=0.05, metavar="M",
+                   help="success tolerance on the final max distance error, m "
+                        "(default: %(default)s)")
+    p.add_argument("--t-final", type=positive_float, default=None, metavar="S",
+                   help="episode length, s (default: the scenario's max_steps * dt = 30 s)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override an env option of the scenario (VALUE parsed as JSON, e.g. "
+                        "u_sat=60 or mass_range=[0.8,1.2]); repeatable")
+    p.add_argument("--out-dir", type=Path, default=Path("results/eval"),
+                   help="directory for results.md/.csv, episodes.csv and plots "
+                        "(default: %(default)s)")
+    p.add_argument("--markdown", type=Path, default=None, metavar="PATH",
+                   help="also write the markdown table to this file")
+    p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
+                   help="write error_vs_time.png and trajectories.png (needs matplotlib)")
+    add_progress_arg(p)
+    p.set_defaults(func=_cmd_evaluate, parser=p)
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    import shlex
+
+    from .evaluation import evaluate
+
+    if args.seeds < 1:
+        args.parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.labels is not None and len(args.labels) != len(args.policies):
+        args.parser.error(f"--labels needs one name per policy ({len(args.policies)}), "
+                          f"got {len(args.labels)}")
+    options = {}
+    for item in args.overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            args.parser.error(f"--set expects KEY=VALUE, got {item!r}")
+        try:
+            val = json.loads(value)
+        except json.JSONDecodeError:
+            val = value
+        options[key] = tuple(val) if isinstance(val, list) else val
+    t0 = time.perf_counter()
+    try:
+        result = evaluate(args.policies, args.scenario, n_seeds=args.seeds,
+                          seed_start=args.seed_start, tol=args.tol, options=options,
+                          t_final=args.t_final, progress=want_progress(args),
+                          labels=args.labels)
+    except (ValueError, ImportError) as exc:
+        args.parser.error(str(exc))
+    cmd = ["evaluate", "--scenario", args.scenario, "--seeds", str(args.seeds), "--seed-start",
+           str(args.seed_start), "--tol", f"{args.tol:g}", "--policies", *args.policies]
+    cmd += ["--labels", *args.labels] if args.labels else []
+    cmd += [f"--set={item}" for item in args.overrides]
+    cmd += ["--t-final", f"{args.t_final:g}"] if args.t_final is not None else []
+    result.command = f"{PROG} " + shlex.join(cmd)
+    files = result.write(args.out_dir, plots=args.plots)
+    text = result.markdown()
+    if args.markdown is not None:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(text)
+        files.append(args.markdown)
+    print(text)
+    print(f"wrote {len(files)} files ({', '.join(str(f) for f in files)}) in "
+          f"{time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 # --- entry point -----------------------------------------------------------------------------------
 
-SUBCOMMANDS: list[Callable] = [_add_simulate, _add_reproduce]
+def _add_benchmark(sub) -> None:
+    p = sub.add_parser(
+        "benchmark",
+        help="throughput side by side with MPE2, VMAS and JaxMARL (peers optional)",
+        description="Median env-steps/s of the ParallelEnv, the batched VecEnv and large "
+                    "formations, with the peers measured in the same run when installed. "
+                    "Same as python benchmarks/throughput.py.",
+    )
+    p.add_argument("--quick", action="store_true", help="few steps: a smoke run")
+    p.add_argument("--repeats", type=int, default=3, help="timed repeats (median reported)")
+    p.add_argument("--no-peers", action="store_true", help="measure formation_env only")
+    p.add_argument("--json", help="also write the raw results to this file")
+    p.set_defaults(func=_cmd_benchmark)
+
+
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    from . import benchmark
+
+    argv = ["--repeats", str(args.repeats)] + (["--quick"] if args.quick else []) + (
+        ["--no-peers"] if args.no_peers else []) + (["--json", args.json] if args.json else [])
+    return benchmark.main(argv)
+
+
+SUBCOMMANDS: list[Callable] = [_add_simulate, _add_reproduce, _add_evaluate, _add_benchmark]
 """Parser builders, one per subcommand, in the order ``--help`` lists them."""
 
 

@@ -1,0 +1,597 @@
+"""Evaluation harness: run a set of policies on held-out seeds and tabulate how well they form.
+
+A *policy spec* names what drives the env:
+
+- ``zero``: ``action_mode="force"`` with action 0 (no actuation at all);
+- ``adaptive``, ``ida-pbc``, ``gradient``: ``action_mode="residual"``, ``reference=<spec>``, action
+  0, i.e. the continuous-time controller, evaluated inside every integrator stage;
+- ``policy:<name>[@<dt>]``: a distributed policy of :mod:`formation_env.policies` in
+  ``action_mode="force"`` (zero-order hold over the control period; with ``@<dt>``: ``dt=<dt>``,
+  ``substeps=1``), ``u_max`` = :data:`DISTRIBUTED_U_MAX`;
+- ``path/to/model.zip`` (or its run directory): a saved SB3 model's deterministic action, in the
+  env it was trained with: the interface options of ``model.json`` (:data:`INTERFACE_OPTIONS`)
+  on the evaluation scenario's physics.
+
+Every policy runs on the same scenario options and the same seeds; seed s gives exactly the
+episode of ``env.reset(seed=s)`` (the M episodes are integrated as one batch of the batch-first
+:class:`~formation_env.envs.task.FormationTask`). Held-out seeds start at
+:data:`EVAL_SEED_START`; training scripts use seeds below it.
+
+Metrics per episode (e_k = ||z_k|| - d_k, T = max_steps * dt):
+
+- ``final_rms``: sqrt(mean_k e_k^2) at the end (m); ``final_max``: max_k |e_k| at the end (m);
+- ``settling``: 2% settling time of max_k |e_k|(t), the first time after which it stays below
+  2% of its largest value (s); an episode that never settles counts as T (censored);
+- ``energy``: integral of ||u||^2 over the episode, all agents, actuated force (N^2 s);
+- ``peak_lambda``: max over time and agents of the constraint force |lambda_i| (N);
+- ``success``: final_max < tol and no collision / non-finite state.
+
+Each is reported as the mean over seeds with a 95% interval (Student t for means, Wilson for the
+success rate). Heavy dependencies (torch/SB3, matplotlib) are imported only when needed.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+EVAL_SEED_START = 10_000
+"""First held-out evaluation seed; training uses seeds below it."""
+
+# name -> (env scenario argument, env options). Every option is a field of EnvConfig.
+SCENARIOS: dict[str, tuple[str, dict]] = {
+    "paper_tetrahedron": ("paper_tetrahedron", {}),
+    "tetrahedron": ("tetrahedron", {}),
+    # where the analytic guarantees break: actuator saturation (|u_i| <= 50 N, the free agent
+    # needs m g ~ 39 N just to hover), masses off by up to 20% (the controllers compensate gravity
+    # with the nominal mass), damping coefficients off by a factor 0.5..2, sensor noise.
+    "hard_tetrahedron": ("tetrahedron", dict(u_sat=50.0, mass_range=(0.8, 1.2),
+                                             damping_range=(0.5, 2.0), obs_noise=0.01)),
+}
+
+METRICS = ("success", "final_rms", "final_max", "settling", "energy", "peak_lambda")
+METRIC_LABELS = {
+    "success": "success",
+    "final_rms": "final RMS err (m)",
+    "final_max": "final max err (m)",
+    "settling": "2% settling (s)",
+    "energy": "∫‖u‖² dt (N² s)",
+    "peak_lambda": "peak |λ| (N)",
+}
+ANALYTIC = ("adaptive", "ida-pbc", "gradient")
+
+
+def scenario_options(name: str) -> tuple[str, dict]:
+    """(env scenario, options) of a named evaluation scenario, or of any env scenario name."""
+    if name in SCENARIOS:
+        base, opts = SCENARIOS[name]
+        return base, dict(opts)
+    return name, {}
+
+
+def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
+    """The held-out seeds ``start, ..., start + n - 1``."""
+    if n < 1:
+        raise ValueError(f"the number of seeds must be >= 1, got {n}")
+    return list(range(start, start + n))
+
+
+# --- policies ----------------------------------------------------------------------------------
+
+# env options that belong to how a learned policy acts and observes (taken from its model.json);
+# everything else (physics, initial states, horizon) comes from the evaluation scenario.
+INTERFACE_OPTIONS = ("dt", "substeps", "method", "action_mode", "reference", "gamma", "u_max",
+                     "residual_scale", "frame", "obs_theta", "obs_u_ref", "obs_time")
+
+DISTRIBUTED_U_MAX = 2000.0
+"""Action scale (N) of ``policy:<name>@<dt>`` runs: large, so that only ``u_sat`` limits them."""
+
+
+class Runner:
+    """What drives one evaluation: env options and a batched ``act``.
+
+    ``options`` are the full env options (scenario options + the policy's own); ``act(task,
+    observations)`` maps the per-agent observations (a list of N arrays (B, obs_dim_i)) to actions
+    (B, N, 3) in [-1, 1], zero-padded.
+    """
+
+    kind = "constant"
+
+    def __init__(self, label: str, spec: str, options: dict, note: str = ""):
+        self.label, self.spec, self.options, self.note = label, spec, options, note
+
+    def reset(self, task, n: int) -> None:
+        """Start n episodes."""
+
+    def act(self, task, observations: list[np.ndarray]) -> np.ndarray:
+        n = observations[0].shape[0]
+        return np.zeros((n, task.n_agents, 3))
+
+
+class DistributedRunner(Runner):
+    """One :mod:`formation_env.policies` instance per episode (each agent acts on its own obs)."""
+
+    kind = "distributed"
+
+    def __init__(self, label, spec, options, name):
+        super().__init__(label, spec, options)
+        self.name = name
+
+    def reset(self, task, n):
+        from types import SimpleNamespace
+
+        from .policies import make_policy
+
+        env = SimpleNamespace(task=task)
+        self.policies = [make_policy(self.name, env) for _ in range(n)]
+
+    def act(self, task, observations):
+        n = observations[0].shape[0]
+        out = np.zeros((n, task.n_agents, 3))
+        for b, pol in enumerate(self.policies):
+            acts = pol.act({nm: observations[i][b] for i, nm in enumerate(task.names)})
+            for i, nm in enumerate(task.names):
+                out[b, i, : int(task.n_free[i])] = acts[nm]
+        return out
+
+
+class SB3Runner(Runner):
+    """A saved SB3 model (``model.zip`` + ``model.json`` [+ ``vecnormalize.pkl``])."""
+
+    kind = "sb3"
+
+    def __init__(self, label, spec, options, meta, path: Path):
+        super().__init__(label, spec, options)
+        self.meta, self.path = meta, path
+        self.model = None
+        self.vecnorm = None
+
+    def _load(self):
+        import pickle
+
+        import stable_baselines3
+
+        cls = getattr(stable_baselines3, self.meta.get("sb3_class") or _guess_class(self.meta))
+        self.model = cls.load(str(self.path), device="cpu")
+        vn = self.path.with_name("vecnormalize.pkl")
+        if self.meta.get("normalize") and vn.exists():
+            with open(vn, "rb") as fh:
+                self.vecnorm = pickle.load(fh)
+            self.vecnorm.training = False
+
+    def act(self, task, observations):
+        if self.model is None:
+            self._load()
+        n = observations[0].shape[0]
+        out = np.zeros((n, task.n_agents, 3))
+        if self.meta.get("interface", "centralized") == "shared":
+            width = int(self.model.observation_space.shape[0])
+            obs = np.zeros((n, task.n_agents, width), dtype=np.float32)
+            for i, o in enumerate(observations):
+                obs[:, i, : o.shape[1]] = o
+            a = self._predict(obs.reshape(n * task.n_agents, width)).reshape(n, task.n_agents, -1)
+            for i in range(task.n_agents):
+                nf = int(task.n_free[i])
+                out[:, i, :nf] = a[:, i, :nf]
+            return out
+        a = self._predict(np.concatenate(observations, axis=-1).astype(np.float32))
+        k = 0
+        for i in range(task.n_agents):
+            nf = int(task.n_free[i])
+            out[:, i, :nf] = a[:, k:k + nf]
+            k += nf
+        return out
+
+    def _predict(self, obs: np.ndarray) -> np.ndarray:
+        if self.vecnorm is not None:
+            obs = self.vecnorm.normalize_obs(obs).astype(np.float32)
+        a, _ = self.model.predict(obs, deterministic=True)
+        # exactly what FormationGymEnv.step does with a float32 action: float64, clip to [-1, 1]
+        return np.clip(np.asarray(a, dtype=np.float32).astype(np.float64), -1.0, 1.0)
+
+
+def _guess_class(meta: dict) -> str:
+    algo = meta.get("algo", "")
+    for key, name in (("sac", "SAC"), ("td3", "TD3"), ("ppo", "PPO")):
+        if key in algo:
+            return name
+    raise ValueError(f"cannot tell the SB3 class of algo {algo!r}; add 'sb3_class' to model.json")
+
+
+def make_runner(spec: str, scenario_opts: dict, label: str | None = None) -> Runner:
+    """The :class:`Runner` of a policy spec (see the module docstring) on a scenario's options."""
+    base = {k: v for k, v in scenario_opts.items()}
+    if spec == "zero":
+        return Runner(label or "zero", spec, {**base, "action_mode": "force"})
+    if spec in ANALYTIC:
+        return Runner(label or spec, spec,
+                      {**base, "action_mode": "residual", "reference": spec})
+    if spec.startswith("policy:"):
+        name, _, dt = spec[len("policy:"):].partition("@")
+        from .policies import POLICIES
+
+        if name not in POLICIES:
+            raise ValueError(f"policy spec {spec!r}: name must be one of {sorted(POLICIES)}")
+        opts = {**base, "action_mode": "force", "u_max": DISTRIBUTED_U_MAX}
+        if dt:
+            try:
+                opts.update(dt=float(dt), substeps=1)
+            except ValueError:
+                raise ValueError(f"policy spec {spec!r}: dt must be a number, got {dt!r}") from None
+        return DistributedRunner(label or spec[len("policy:"):], spec, opts, name)
+    path = Path(spec)
+    if path.suffix == ".zip" or path.is_dir():
+        if path.is_dir():
+            path = path / "model.zip"
+        meta_path = path.with_suffix(".json")
+        if not meta_path.exists():
+            raise ValueError(f"model {path}: no {meta_path.name} next to it (the env options it "
+                             "was trained with); save models with baselines/common.save_run")
+        with open(meta_path) as fh:
+            meta = json.load(fh)
+        trained = meta.get("env_options", {})
+        opts = {**base, **{k: trained[k] for k in INTERFACE_OPTIONS if k in trained}}
+        physics = {k: v for k, v in trained.items()
+                   if k not in INTERFACE_OPTIONS and k != "max_steps"}
+        differs = sorted(k for k in set(physics) | set(base)
+                         if k != "max_steps" and _norm(physics.get(k)) != _norm(base.get(k)))
+        note = f"trained with different {', '.join(differs)}" if differs else ""
+        r = SB3Runner(label or meta.get("algo", path.stem), spec, opts, meta, path)
+        r.note = note
+        return r
+    raise ValueError(
+        f"unknown policy spec {spec!r}: use zero, {', '.join(ANALYTIC)}, policy:<name>[@<dt>] "
+        "or the path of a saved model (.zip with a .json next to it)"
+    )
+
+
+def _norm(x):
+    return list(x) if isinstance(x, tuple) else x
+
+
+# --- rollouts ----------------------------------------------------------------------------------
+
+
+@dataclass
+class Episodes:
+    """Per-episode results of one policy on M seeds (arrays over seeds unless noted)."""
+
+    label: str
+    seeds: np.ndarray
+    t: np.ndarray  # (S+1,) s
+    max_err: np.ndarray  # (S+1, M) max_k |e_k|, m (held after a termination)
+    rms_err: np.ndarray  # (S+1, M) sqrt(mean_k e_k^2), m
+    q_first: np.ndarray  # (S+1, N, 3) positions of the first seed
+    reason: list  # termination reason per seed (None, "collision", "non_finite", "time_limit")
+    metrics: dict = field(default_factory=dict)  # name -> (M,) array
+
+
+def _join(batches):
+    from dataclasses import fields
+
+    from .envs.task import Batch
+
+    return Batch(**{f.name: np.concatenate([getattr(b, f.name) for b in batches])
+                    for f in fields(Batch)})
+
+
+def _view(b, i):
+    from dataclasses import fields
+
+    from .envs.task import Batch
+
+    return Batch(**{f.name: getattr(b, f.name)[i:i + 1] for f in fields(Batch)})
+
+
+def _observe(task, b, rngs):
+    if task.config.obs_noise == 0:
+        return task.observe(b, None)
+    per = [task.observe(_view(b, i), rng) for i, rng in enumerate(rngs)]
+    return [np.concatenate([p[a] for p in per]) for a in range(task.n_agents)]
+
+
+def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0.05,
+            progress: bool = False) -> Episodes:
+    """Run ``runner`` on every seed (one batch) for ``t_final`` s and compute the metrics.
+
+    Seed s reproduces ``env.reset(seed=s)`` of the env with ``runner.options`` exactly: its
+    initial state and parameters come from ``np_random(s)``, and so does its sensor noise.
+    """
+    from gymnasium.utils import seeding
+
+    from .core.simulate import settling_time
+    from .envs.task import EnvConfig, FormationTask
+
+    seeds = np.asarray(list(seeds), dtype=int)
+    opts = dict(runner.options)
+    dt = float(EnvConfig.make(scenario, **opts).dt)
+    n_steps = int(round(t_final / dt))
+    opts["max_steps"] = n_steps
+    task = FormationTask(EnvConfig.make(scenario, **opts))
+    rngs = [seeding.np_random(int(s))[0] for s in seeds]
+    b = _join([task.sample(rng, 1) for rng in rngs])
+    m = len(seeds)
+    runner.reset(task, m)
+
+    max_err = np.empty((n_steps + 1, m))
+    rms_err = np.empty((n_steps + 1, m))
+    q_first = np.empty((n_steps + 1, task.n_agents, 3))
+    e = task.edge_errors(b)
+    max_err[0], rms_err[0], q_first[0] = np.abs(e).max(-1), np.sqrt((e * e).mean(-1)), b.q[0]
+    alive = np.ones(m, dtype=bool)
+    reason = np.zeros(m, dtype=int)
+    peak_lam = np.zeros(m)
+    effort = np.zeros(m)
+    obs = _observe(task, b, rngs)
+    steps = range(n_steps)
+    if progress:
+        from tqdm.auto import tqdm
+
+        steps = tqdm(steps, desc=runner.label, unit="step", leave=False)
+    for k in steps:
+        action = runner.act(task, obs)
+        tr = task.transition(b, action)
+        e = task.edge_errors(b)
+        now_max, now_rms = np.abs(e).max(-1), np.sqrt((e * e).mean(-1))
+        max_err[k + 1] = np.where(alive, now_max, max_err[k])
+        rms_err[k + 1] = np.where(alive, now_rms, rms_err[k])
+        q_first[k + 1] = b.q[0] if alive[0] else q_first[k]
+        peak_lam = np.where(alive, np.maximum(peak_lam, np.abs(tr.lam).max(-1)), peak_lam)
+        effort = np.where(alive, b.acc[:, 2], effort)
+        reason = np.where(alive, tr.reason, reason)
+        alive &= ~(tr.terminated | tr.truncated)
+        if not alive.any():  # every episode has ended: hold the last values
+            max_err[k + 2:], rms_err[k + 2:], q_first[k + 2:] = max_err[k + 1], rms_err[k + 1], \
+                q_first[k + 1]
+            break
+        obs = _observe(task, b, rngs)
+    t = dt * np.arange(n_steps + 1)
+    from .envs.task import REASONS
+
+    reasons = [REASONS[int(r)] for r in reason]
+    failed = np.array([r in ("collision", "non_finite") for r in reasons])
+    settle = np.array([settling_time(t, max_err[:, i], 0.02) for i in range(m)])
+    settle = np.where(failed | ~np.isfinite(settle), t[-1], settle)
+    metrics = {
+        "success": ((max_err[-1] < tol) & ~failed).astype(float),
+        "final_rms": rms_err[-1],
+        "final_max": max_err[-1],
+        "settling": settle,
+        "energy": effort,
+        "peak_lambda": peak_lam,
+    }
+    return Episodes(runner.label, seeds, t, max_err, rms_err, q_first, reasons, metrics)
+
+
+# --- statistics, tables ------------------------------------------------------------------------
+
+
+def mean_ci(x: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
+    """Mean and a ``level`` Student-t interval ``(mean, lo, hi)``."""
+    from scipy import stats
+
+    x = np.asarray(x, dtype=float)
+    mu = float(x.mean())
+    if x.size < 2 or np.ptp(x) <= 1e-12 * abs(mu):
+        return mu, mu, mu
+    half = float(stats.t.ppf(0.5 + level / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
+    return mu, mu - half, mu + half
+
+
+def wilson(k: float, n: int, level: float = 0.95) -> tuple[float, float, float]:
+    """Success rate k/n and its Wilson score interval ``(rate, lo, hi)``."""
+    from scipy import stats
+
+    z = float(stats.norm.ppf(0.5 + level / 2))
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return p, max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarize(ep: Episodes) -> dict:
+    """``{metric: (mean, lo, hi)}`` plus ``n``, ``settled`` and ``collisions`` counts."""
+    out = {}
+    for name in METRICS:
+        x = ep.metrics[name]
+        out[name] = wilson(float(x.sum()), x.size) if name == "success" else mean_ci(x)
+    out["n"] = len(ep.seeds)
+    out["settled"] = int(np.sum(ep.metrics["settling"] < ep.t[-1]))
+    out["collisions"] = sum(r in ("collision", "non_finite") for r in ep.reason)
+    return out
+
+
+def _fmt(v: float) -> str:
+    if v == 0 or not math.isfinite(v):
+        return f"{v:g}"
+    a = abs(v)
+    if a >= 100:
+        return f"{v:.0f}"
+    if a >= 1:
+        return f"{v:.2f}"
+    return f"{v:.3g}" if a >= 1e-3 else f"{v:.2e}"
+
+
+def _cell(name: str, stat) -> str:
+    mu, lo, hi = stat
+    if name == "success":
+        return f"{100 * mu:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+    if lo == hi:
+        return _fmt(mu)
+    return f"{_fmt(mu)} ± {_fmt((hi - lo) / 2)}"
+
+
+@dataclass
+class EvalResult:
+    """Everything an evaluation produced."""
+
+    scenario: str
+    env_scenario: str
+    options: dict
+    seeds: list
+    tol: float
+    t_final: float
+    episodes: list  # of Episodes, one per policy
+    runners: list  # of Runner
+    summaries: list = field(default_factory=list)
+    files: list = field(default_factory=list)
+    command: str | None = None
+
+    def markdown(self) -> str:
+        """The results as a markdown table with a header that says how they were made."""
+        head = [METRIC_LABELS[n] for n in METRICS]
+        lines = [
+            f"### Evaluation on `{self.scenario}`: {len(self.seeds)} held-out seeds "
+            f"({self.seeds[0]}..{self.seeds[-1]}), T = {self.t_final:g} s",
+            "",
+        ]
+        if self.command:
+            lines += [f"Command: `{self.command}`", ""]
+        opts = ", ".join(f"{k}={v}" for k, v in sorted(self.options.items())) or "defaults"
+        lines += [f"Scenario: env `{self.env_scenario}` with {opts}.", ""]
+        lines += ["| policy | " + " | ".join(head) + " | settled | collisions |",
+                  "|---" * (len(head) + 3) + "|"]
+        for r, s in zip(self.runners, self.summaries, strict=True):
+            cells = [_cell(n, s[n]) for n in METRICS]
+            lines.append(f"| {r.label} | " + " | ".join(cells)
+                         + f" | {s['settled']}/{s['n']} | {s['collisions']} |")
+        lines += [
+            "",
+            f"Mean ± half-width of the 95% Student-t interval over seeds (success: rate and 95% "
+            f"Wilson interval). Success: final max |e_k| < {self.tol:g} m and no collision. "
+            f"Settling: 2% settling time of max_k |e_k|(t) (relative to its peak); an episode that "
+            f"never settles, or fails, counts as T = {self.t_final:g} s. ∫‖u‖² dt: actuated force "
+            "of all agents. Analytic controllers run in continuous time (inside the integrator, "
+            "residual mode with zero residual); `zero` applies no force.",
+        ]
+        if self.options.get("obs_noise", 0):
+            lines.append(
+                "\nSensor noise (`obs_noise`) enters the observations only: the embedded reference "
+                "controllers act on the true state, so it affects learned policies (and "
+                "`policy:` runs), not `adaptive`/`ida-pbc`/`gradient`."
+            )
+        notes = [f"- `{r.label}` = `{r.spec}`" + (f" ({r.note})" if r.note else "")
+                 for r in self.runners]
+        lines += ["", *notes, ""]
+        return "\n".join(lines)
+
+    def rows(self) -> list[dict]:
+        """One flat dict per policy: ``<metric>_mean/_lo/_hi``, counts."""
+        out = []
+        for r, s in zip(self.runners, self.summaries, strict=True):
+            row = {"policy": r.label, "spec": r.spec, "n": s["n"], "settled": s["settled"],
+                   "collisions": s["collisions"]}
+            for n in METRICS:
+                row[f"{n}_mean"], row[f"{n}_lo"], row[f"{n}_hi"] = s[n]
+            out.append(row)
+        return out
+
+    def write(self, out_dir: str | Path, plots: bool = True) -> list[Path]:
+        """Write ``results.md``, ``results.csv``, ``episodes.csv`` and (optionally) the plots."""
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        files = [out_dir / "results.md", out_dir / "results.csv", out_dir / "episodes.csv"]
+        files[0].write_text(self.markdown())
+        rows = self.rows()
+        with open(files[1], "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        with open(files[2], "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["policy", "seed", *METRICS, "reason"])
+            for ep in self.episodes:
+                for i, s in enumerate(ep.seeds):
+                    w.writerow([ep.label, int(s), *(repr(float(ep.metrics[n][i])) for n in METRICS),
+                                ep.reason[i]])
+        if plots:
+            files += plot(self, out_dir)
+        self.files = files
+        return files
+
+
+def evaluate(policies, scenario: str = "paper_tetrahedron", n_seeds: int = 100,
+             seed_start: int = EVAL_SEED_START, tol: float = 0.05, options: dict | None = None,
+             t_final: float | None = None, progress: bool = False,
+             labels: list[str] | None = None) -> EvalResult:
+    """Evaluate policy specs on ``n_seeds`` held-out seeds of a named scenario.
+
+    ``options`` override the scenario's env options; ``t_final`` (s) defaults to the scenario's
+    ``max_steps * dt`` (30 s). See the module docstring for the specs and metrics.
+    """
+    from .envs.task import EnvConfig
+
+    env_scenario, opts = scenario_options(scenario)
+    opts.update(options or {})
+    cfg = EnvConfig.make(env_scenario, **opts)
+    t_final = float(cfg.max_steps * cfg.dt) if t_final is None else float(t_final)
+    seeds = eval_seeds(n_seeds, seed_start)
+    labels = list(labels or [])
+    runners = [make_runner(spec, opts, labels[i] if i < len(labels) else None)
+               for i, spec in enumerate(policies)]
+    seen: dict[str, int] = {}
+    for r in runners:
+        seen[r.label] = seen.get(r.label, 0) + 1
+        if seen[r.label] > 1:
+            r.label = f"{r.label}#{seen[r.label]}"
+    episodes = [rollout(r, env_scenario, seeds, t_final, tol, progress) for r in runners]
+    res = EvalResult(scenario, env_scenario, opts, seeds, tol, t_final, episodes, runners)
+    res.summaries = [summarize(ep) for ep in episodes]
+    return res
+
+
+# --- plots -------------------------------------------------------------------------------------
+
+
+def plot(res: EvalResult, out_dir: Path) -> list[Path]:
+    """``error_vs_time.png`` (mean and 10-90% band of max_k |e_k| per policy) and
+    ``trajectories.png`` (the first seed's paths, one panel per policy)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:  # pragma: no cover - optional extra
+        raise ImportError("plots need matplotlib: pip install 'formation-env[plot]'") from exc
+
+    files = []
+    fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
+    for ep in res.episodes:
+        x = np.maximum(ep.max_err, 1e-6)
+        mean = x.mean(axis=1)
+        lo, hi = np.quantile(x, [0.1, 0.9], axis=1)
+        (line,) = ax.plot(ep.t, mean, label=ep.label, lw=1.5)
+        ax.fill_between(ep.t, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
+    ax.axhline(res.tol, color="k", ls=":", lw=1, label=f"tol {res.tol:g} m")
+    ax.set_yscale("log")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel(r"max$_k$ |$\|z_k\| - d_k$| (m)")
+    ax.set_title(f"{res.scenario}: mean and 10-90% band over {len(res.seeds)} seeds")
+    ax.legend(fontsize=8)
+    files.append(out_dir / "error_vs_time.png")
+    fig.savefig(files[-1], dpi=120)
+    plt.close(fig)
+
+    n = len(res.episodes)
+    fig = plt.figure(figsize=(3.6 * n, 3.6), constrained_layout=True)
+    for k, ep in enumerate(res.episodes):
+        ax = fig.add_subplot(1, n, k + 1, projection="3d")
+        q = ep.q_first
+        for i in range(q.shape[1]):
+            (line,) = ax.plot(q[:, i, 0], q[:, i, 1], q[:, i, 2], lw=1)
+            ax.scatter(*q[0, i], color=line.get_color(), marker="o", s=12)
+            ax.scatter(*q[-1, i], color=line.get_color(), marker="*", s=40)
+        ax.set_title(f"{ep.label} (seed {int(ep.seeds[0])})", fontsize=9)
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        ax.set_zlabel("z")
+    files.append(out_dir / "trajectories.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+    return files
