@@ -8,21 +8,13 @@ from __future__ import annotations
 import numpy as np
 
 
-def _require_matplotlib():
-    try:
-        import matplotlib
-    except ImportError as exc:  # pragma: no cover - depends on the install
-        raise ImportError(
-            "rendering needs matplotlib: pip install 'formation-env[plot]'"
-        ) from exc
-    return matplotlib
-
-
 class FormationRenderer:
     """Draws one formation per call; ``"rgb_array"`` returns an (H, W, 3) uint8 array."""
 
     def __init__(self, task, mode: str = "rgb_array", size=(480, 480), err_scale: float = 1.0):
-        mpl = _require_matplotlib()
+        from ._extras import require
+
+        mpl = require("matplotlib", "plot", "rendering")
         import matplotlib.pyplot as plt
         from matplotlib.backends.backend_agg import FigureCanvasAgg
 

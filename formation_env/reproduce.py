@@ -54,13 +54,9 @@ THETA_UNITS = {"paper": "kg/m", "quadratic": "kg/m", "linear": "kg/s", "none": "
 
 def _pyplot():
     """Import matplotlib's pyplot on the Agg backend, or say which extra to install."""
-    try:
-        import matplotlib
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError(
-            "plotting needs matplotlib: pip install 'formation-env[plot]'"
-        ) from exc
-    matplotlib.use("Agg")
+    from ._extras import require
+
+    require("matplotlib", "plot", "plotting").use("Agg")
     import matplotlib.pyplot as plt
 
     return plt

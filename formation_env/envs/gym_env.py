@@ -65,7 +65,7 @@ class FormationGymEnv(gym.Env):
         first = infos[self.agent_names[0]]
         out = {k: v for k, v in first.items()
                if k in ("V", "H", "dissipated", "damping_work", "effort", "reason")}
-        out["edge_errors"] = self.task.edge_errors(self.par._batch)[0]
+        out["edge_errors"] = self.par._summary.err[0].copy()
         for key in ("lambda", "theta", "u_ref", "u"):
             out[key] = np.array([infos[ag][key] for ag in self.agent_names])
         return out

@@ -215,6 +215,7 @@ class FormationParallelEnv(ParallelEnv):
         }
         self.np_random, _ = seeding.np_random(None)
         self._batch: Batch | None = None
+        self._summary = None  # of the current state: observations, edge errors, energies
         self._warned: set = set()
         self._renderer = None
         self._obs_start = [int(x) for x in self.task.obs_off]
@@ -253,7 +254,7 @@ class FormationParallelEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self._warned = set()
         u_ref = self.task.reference_force(self._batch)
-        summary = self.task.summarize(self._batch, self.np_random)
+        summary = self._summary = self.task.summarize(self._batch, self.np_random)
         zeros = np.zeros_like(u_ref)
         return self._obs_dict(summary), self._infos(summary, zeros, zeros[..., 0], u_ref, None)
 
@@ -263,6 +264,7 @@ class FormationParallelEnv(ParallelEnv):
                                "call reset()")
         a = check_actions(actions, self.task, self._warned)
         tr = self.task.transition(self._batch, a, self.np_random)
+        self._summary = tr.summary
         terminated, truncated = bool(tr.terminated[0]), bool(tr.truncated[0])
         reason = REASONS[int(tr.reason[0])]
         names = self.possible_agents
@@ -331,7 +333,7 @@ class FormationParallelEnv(ParallelEnv):
             from ..rendering import FormationRenderer
 
             self._renderer = FormationRenderer(self.task, self.render_mode)
-        return self._renderer.render(self._batch.q[0], self.task.edge_errors(self._batch)[0],
+        return self._renderer.render(self._batch.q[0], self._summary.err[0],
                                      int(self._batch.steps[0]) * self.config.dt)
 
     def close(self):
