@@ -8,7 +8,7 @@ validate actions and convert between dicts and arrays.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from types import SimpleNamespace
 
 import numpy as np
@@ -174,9 +174,6 @@ class Batch:
     yaw: np.ndarray
     steps: np.ndarray
 
-    def copy(self) -> Batch:
-        return Batch(**{k: np.array(v, copy=True) for k, v in asdict(self).items()})
-
     def take(self, idx) -> Batch:
         return Batch(**{k: np.array(v[idx], copy=True) for k, v in asdict(self).items()})
 
@@ -204,7 +201,7 @@ class FormationTask:
             scenario = make_scenario(base, damping=cfg.damping or "quadratic")
         self.scenario = scenario
         self.name = cfg.scenario if isinstance(cfg.scenario, str) else scenario.name
-        self.init = cfg.init or ("fixed" if self.name != "tetrahedron" else "random")
+        self.init = cfg.init or ENV_SCENARIOS.get(self.name, ("", {}))[1].get("init", "fixed")
         self.agents = a = scenario.agents
         self.formation = f = scenario.formation
         self.n_agents = n = a.n_agents
@@ -570,6 +567,3 @@ class FormationTask:
         if truncated.any():
             reason[truncated] = 3
         return Transition(rewards, terminated, truncated, reason, u, lam, u_ref, summary)
-
-    def with_options(self, **changes) -> FormationTask:
-        return FormationTask(replace(self.config, **changes))
