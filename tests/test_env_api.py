@@ -421,7 +421,9 @@ def test_bad_action_raises_and_leaves_env_unchanged(mode, case):
 
 
 @MODES
-def test_out_of_range_is_clipped_with_one_warning_per_agent(mode):
+def test_out_of_range_is_clipped_with_one_warning_per_env(mode):
+    """Clipped actions warn once per env, with a constant message (no warning-registry growth
+    over a long run), and info['n_clipped'] counts the clipped agent actions of the episode."""
     env = formation_env.parallel_env("paper_tetrahedron", action_mode=mode)
     twin = formation_env.parallel_env("paper_tetrahedron", action_mode=mode)
     env.reset(seed=0)
@@ -431,14 +433,15 @@ def test_out_of_range_is_clipped_with_one_warning_per_agent(mode):
     clipped = {a: np.clip(v, -1, 1) for a, v in big.items()}
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
-        for _ in range(3):
+        for step in range(3):
             out = env.step(big)
             ref = twin.step(clipped)
-            assert canon(out) == canon(ref)
+            assert canon(out[:4]) == canon(ref[:4])
+            assert out[4]["planar_2"]["n_clipped"] == 3 * (step + 1)  # planar_0, planar_1, free_0
+        env.reset(seed=1)
+        env.step(big)
     msgs = [str(x.message) for x in w if issubclass(x.category, UserWarning)]
-    assert len(msgs) == 3, msgs  # planar_0, planar_1, free_0; once each, not once per step
-    for agent in ("planar_0", "planar_1", "free_0"):
-        assert sum(agent in m and "clipped" in m for m in msgs) == 1
+    assert len(msgs) == 1 and "clipped" in msgs[0], msgs
 
 
 def test_rejected_step_does_not_use_up_the_clip_warning():
@@ -455,7 +458,7 @@ def test_rejected_step_does_not_use_up_the_clip_warning():
         warnings.simplefilter("always")
         env.step(out_of_range)  # the first accepted out-of-range action warns, once
     assert rejected == []
-    assert len(accepted) == 1 and "agent 'planar_0'" in str(accepted[0].message)
+    assert len(accepted) == 1 and "clipped" in str(accepted[0].message)
 
 
 @MODES
@@ -504,19 +507,19 @@ def test_gym_env_bad_action():
 
 BAD_OPTIONS = {
     "unknown": (dict(not_an_option=1), r"unknown option\(s\) \['not_an_option'\]; valid options"),
-    "dt_negative": (dict(dt=-0.1), r"dt must be a finite number > 0, got -0\.1"),
-    "dt_nan": (dict(dt=float("nan")), r"dt must be a finite number > 0, got nan"),
+    "dt_negative": (dict(dt=-0.1), r"dt must be a finite number in \(0, 10\], got -0\.1"),
+    "dt_nan": (dict(dt=float("nan")), r"dt must be a finite number in \(0, 10\], got nan"),
     "frame": (dict(frame="body"), r"frame must be one of \('world', 'local'\), got 'body'"),
     "action_mode": (dict(action_mode="torque"), r"action_mode must be one of .*got 'torque'"),
-    "substeps": (dict(substeps=0), r"substeps must be an integer >= 1, got 0"),
+    "substeps": (dict(substeps=0), r"substeps must be an integer in \[1, 1000\], got 0"),
     "reference": (dict(reference="zero"), r"reference must be .*got 'zero'"),
     "damping": (dict(damping="cubic"), r"damping must be None or one of .*got 'cubic'"),
     "on_invalid": (dict(on_invalid_action="ignore"), r"on_invalid_action must be .*got 'ignore'"),
-    "u_sat": (dict(u_sat=0.0), r"u_sat must be None or > 0, got 0\.0"),
+    "u_sat": (dict(u_sat=0.0), r"u_sat must be a finite number in \(0, 1e\+06\], got 0\.0"),
     "mass_range": (dict(mass_range=(1.0, 0.5)),
-                   r"mass_range must be None or \(lo, hi\).*got \(1\.0, 0\.5\)"),
+                   r"mass_range must be None or a pair \(lo, hi\).*got \(1\.0, 0\.5\)"),
     "render_mode": (dict(render_mode="ascii"),
-                    r"render_mode must be None, 'rgb_array' or 'human', got 'ascii'"),
+                    r"render_mode must be None or one of \('rgb_array', 'human'\), got 'ascii'"),
 }
 
 

@@ -46,9 +46,16 @@ CASES.update({
 })
 
 
+PINNED_INFO_KEYS = frozenset({"edge_errors", "lambda", "theta", "u_ref", "u", "V", "H",
+                              "dissipated", "damping_work", "effort", "reason"})
+"""Info entries covered by the pins; entries added later are new behaviour, not a change."""
+
+
 def _feed(h, x) -> None:
     """Feed a value into the hash, type-tagged and in a fixed order."""
     if isinstance(x, dict):
+        if "edge_errors" in x:  # one agent's info
+            x = {k: v for k, v in x.items() if k in PINNED_INFO_KEYS}
         for k in sorted(x):
             h.update(f"<{k}>".encode())
             _feed(h, x[k])

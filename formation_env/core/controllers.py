@@ -183,7 +183,9 @@ def spring_force_local(r: np.ndarray, d: np.ndarray, K: np.ndarray, ell: int) ->
         coef = K * (n2 - d * d)
     else:
         nr = np.sqrt(n2)
-        coef = K * (nr**ell - d**ell) * nr ** (ell - 2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            coef = K * (nr**ell - d**ell) * nr ** (ell - 2)
+        coef = np.where(n2 > 0, coef, 0.0)  # ell = 1 at a coincident neighbour: no direction
     return np.sum(coef[..., None] * r, axis=-2)
 
 

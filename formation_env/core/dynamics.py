@@ -4,7 +4,7 @@ All functions are pure and batch-first: positions ``q`` and momenta ``p`` have s
 ``(..., N, 3)``; per-agent parameters come from :class:`~formation_env.core.params.AgentParams`
 (shape ``(N,)`` or ``(N, 3)``) and broadcast over the leading dimensions.
 
-Agent i obeys (MODEL.md; paper eqs. (1), (11))
+Agent i obeys (``docs/model.md``; paper eqs. (1), (11))
 
 .. math::
 
@@ -127,7 +127,10 @@ def grad_spring_energy(q: np.ndarray, formation: Formation, ops: EdgeOps) -> np.
         coef = formation.K * (r2 - formation.d**2)
     else:
         r = np.sqrt(r2)
-        coef = formation.K * (r**ell - formation.d**ell) * r ** (ell - 2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            coef = formation.K * (r**ell - formation.d**ell) * r ** (ell - 2)
+        # ell = 1 at coincident agents: the direction z / |z| is undefined; take 0 (a subgradient)
+        coef = np.where(r2 > 0, coef, 0.0)
     return ops.scatter(coef[..., None] * z)
 
 

@@ -114,11 +114,13 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
                         r2 = z0 * z0 + z1 * z1 + z2 * z2
                         if ell == 2:
                             coef = K[k] * (r2 - d[k] * d[k])
-                        else:
+                        elif r2 > 0.0:
                             # float exponents: an integer power here costs ~10x the whole loop
                             fe = float(ell)
                             r = np.sqrt(r2)
                             coef = K[k] * (r**fe - d[k] ** fe) * r ** (fe - 2.0)
+                        else:
+                            coef = 0.0  # ell = 1 at coincident agents: no direction
                         grad[i, 0] += coef * z0
                         grad[i, 1] += coef * z1
                         grad[i, 2] += coef * z2
@@ -261,23 +263,42 @@ PARALLEL_MIN_BATCH = 256
 _POOL = None
 
 
+THREADS_VAR = "FORMATION_ENV_THREADS"
+_parsed: dict[str | None, int] = {}
+
+
 def n_threads() -> int:
-    """Threads for large batches: ``FORMATION_ENV_THREADS`` or the number of CPUs."""
-    try:
-        return max(1, int(os.environ.get("FORMATION_ENV_THREADS", os.cpu_count() or 1)))
-    except ValueError:
-        return 1
+    """Threads for large batches: ``FORMATION_ENV_THREADS`` (an integer >= 1) or the CPU count.
 
+    Read at every call (a change takes effect at the next step). A value that is not an integer
+    >= 1 is ignored with one warning naming the variable, and the CPU count is used.
+    """
+    raw = os.environ.get(THREADS_VAR)
+    k = _parsed.get(raw)
+    if k is None:
+        default = os.cpu_count() or 1
+        if raw is None:
+            k = default
+        else:
+            try:
+                k = int(raw.strip())
+            except ValueError:
+                k = 0
+            if k < 1:
+                import warnings
 
-_THREADS = n_threads()
+                warnings.warn(f"{THREADS_VAR} must be an integer >= 1, got {raw!r}; using "
+                              f"{default} (the CPU count)", RuntimeWarning, stacklevel=2)
+                k = default
+        _parsed[raw] = k
+    return k
 
 
 def run_batched(fn, nb: int) -> None:
     """Call ``fn(sl)`` over the batch: once with ``sl=None`` (the whole batch), or with
     contiguous slices on a thread pool for large batches."""
     global _POOL
-    k = int(os.environ["FORMATION_ENV_THREADS"]) if "FORMATION_ENV_THREADS" in os.environ \
-        else _THREADS
+    k = n_threads()
     if nb < PARALLEL_MIN_BATCH or k <= 1:
         fn(None)
         return
@@ -451,14 +472,19 @@ def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d
                     dth = theta[b, a, x] - c[b, a, x]
                     est += dth * dth / (2.0 * gamma[a, x])
         big = 0.0
+        nan_seen = False
         for a in range(n):
             for x in range(3):
-                av = max(abs(q[b, a, x]), abs(p[b, a, x]), abs(theta[b, a, x]))
-                if not av <= big:
+                qx = q[b, a, x]
+                px = p[b, a, x]
+                tx = theta[b, a, x]
+                if qx != qx or px != px or tx != tx:
+                    nan_seen = True  # kept apart: a later finite entry must not hide it
+                av = max(abs(qx), abs(px), abs(tx))
+                if av > big:
                     big = av
-                if q[b, a, x] != q[b, a, x] or p[b, a, x] != p[b, a, x] or \
-                        theta[b, a, x] != theta[b, a, x]:
-                    big = np.nan  # NaN anywhere makes the state non-finite
+        if nan_seen:
+            big = np.nan  # NaN anywhere makes the state non-finite
         hs = 0.0
         sq_err = 0.0
         for k in range(ne):

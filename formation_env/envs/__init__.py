@@ -1,7 +1,7 @@
 """Environments: PettingZoo ParallelEnv / AEC, centralized Gymnasium env, batched envs."""
 
 from .gym_env import FormationGymEnv
-from .parallel import FormationParallelEnv, check_actions, env, parallel_env
+from .parallel import FormationParallelEnv, env, pack_actions, parallel_env
 from .task import ENV_SCENARIOS, REASONS, EnvConfig, FormationTask
 
 __all__ = [
@@ -11,7 +11,7 @@ __all__ = [
     "FormationGymEnv",
     "FormationParallelEnv",
     "FormationTask",
-    "check_actions",
+    "pack_actions",
     "env",
     "parallel_env",
 ]

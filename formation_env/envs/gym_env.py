@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .actions import to_real_array
 from .parallel import FormationParallelEnv
 
 
@@ -46,7 +47,7 @@ class FormationGymEnv(gym.Env):
         return self._flat_obs(obs), self._info(infos)
 
     def step(self, action):
-        a = np.asarray(action)
+        a = to_real_array(action, "action")
         if a.shape != self.action_space.shape:
             raise ValueError(
                 f"action must have shape {self.action_space.shape} (concatenated per-agent "

@@ -9,16 +9,17 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
+from .actions import ActionCheck, to_real_array
 from .task import REASONS, Batch, EnvConfig, FormationTask
 
 
-def check_actions(actions, task: FormationTask, warned: set | None = None) -> np.ndarray:
-    """Validate a dict of per-agent actions and pack it into a (1, N, 3) array (zero-padded).
+def pack_actions(actions, task: FormationTask) -> np.ndarray:
+    """Pack a dict of per-agent actions into a (1, N, 3) float64 array (zero-padded).
 
-    Raises ``ValueError`` naming the agent, the expected shape/range and what was given, for:
-    a missing or unknown agent, a wrong shape, a non-numeric dtype, NaN or inf. Values outside
-    [-1, 1] are clipped with a one-time warning per agent (``on_invalid_action="clip"``, the
-    default) or rejected (``"raise"``). Nothing is changed before every action has passed.
+    Raises ``ValueError`` naming the agent, the expected shape and what was given, for a
+    non-dict, a missing or unknown agent, a wrong shape or a container/dtype that is not a real
+    numeric array (:func:`~formation_env.envs.actions.to_real_array`). Finiteness and range are
+    checked by :class:`~formation_env.envs.actions.ActionCheck`.
     """
     names = task.names
     if not isinstance(actions, dict):
@@ -27,31 +28,17 @@ def check_actions(actions, task: FormationTask, warned: set | None = None) -> np
         _missing_or_unknown(actions, names)
     out = np.zeros((1, task.n_agents, 3))
     row = out[0]
-    # fast path: plain numeric arrays of the right shape; anything else -> the checks below
     for i, name in enumerate(names):
         a = actions[name]
-        if type(a) is not np.ndarray or a.shape != task.action_shapes[i] or \
-                a.dtype.kind not in "fiu":
-            out = _check_each(actions, task)
-            break
-        row[i, : task.action_shapes[i][0]] = a
-    if not np.isfinite(out).all():
-        i = int(np.argwhere(~np.isfinite(out[0]))[0][0])
-        raise ValueError(f"agent {names[i]!r}: action must be finite, got "
-                         f"{out[0, i, :int(task.n_free[i])].tolist()}")
-    if np.abs(out).max() > 1.0:
-        for i in np.flatnonzero(np.abs(out[0]).max(axis=1) > 1.0):
-            name, a = names[i], out[0, i, :int(task.n_free[i])].tolist()
-            if task.config.on_invalid_action == "raise":
-                raise ValueError(f"agent {name!r}: action must lie in [-1, 1], got {a}")
-            if warned is not None and name not in warned:
-                warned.add(name)
-                warnings.warn(
-                    f"agent {name!r}: action {a} outside [-1, 1] was clipped "
-                    "(warned once per agent; on_invalid_action='raise' makes this an error)",
-                    stacklevel=3,
-                )
-        out = np.clip(out, -1.0, 1.0)
+        shape = task.action_shapes[i]
+        # fast path: a plain numeric array of the right shape
+        if type(a) is not np.ndarray or a.shape != shape or a.dtype.kind not in "fiu":
+            a = to_real_array(a, f"agent {name!r}", shape)
+            if a.shape != shape:
+                kind = "planar" if shape[0] == 2 else "free"
+                raise ValueError(f"agent {name!r}: action must have shape {shape} ({kind} agent), "
+                                 f"got shape {a.shape}")
+        row[i, : shape[0]] = a
     return out
 
 
@@ -61,26 +48,6 @@ def _missing_or_unknown(actions: dict, names) -> None:
         raise ValueError(f"unknown agent(s) {unknown}; the agents are {list(names)}")
     missing = [k for k in names if k not in actions]
     raise ValueError(f"missing action(s) for agent(s) {missing}; every agent must act")
-
-
-def _check_each(actions: dict, task: FormationTask) -> np.ndarray:
-    """Per-agent shape/dtype checks, to name the agent whose action is wrong."""
-    out = np.zeros((1, task.n_agents, 3))
-    for i, name in enumerate(task.names):
-        nf = int(task.n_free[i])
-        a = np.asarray(actions[name])
-        if a.dtype.kind not in "fiu":
-            raise ValueError(
-                f"agent {name!r}: action must be a real numeric array of shape ({nf},) in "
-                f"[-1, 1], got dtype {a.dtype}"
-            )
-        if a.shape != (nf,):
-            kind = "planar" if nf == 2 else "free"
-            raise ValueError(
-                f"agent {name!r}: action must have shape ({nf},) ({kind} agent), got shape {a.shape}"
-            )
-        out[0, i, :nf] = a
-    return out
 
 
 class FormationParallelEnv(ParallelEnv):
@@ -216,14 +183,20 @@ class FormationParallelEnv(ParallelEnv):
         self.np_random, _ = seeding.np_random(None)
         self._batch: Batch | None = None
         self._summary = None  # of the current state: observations, edge errors, energies
-        self._warned: set = set()
+        self._check = ActionCheck(self.task.names, self.task.n_free,
+                                  self.config.on_invalid_action)
+        self._n_clipped = 0
         self._renderer = None
         self._obs_start = [int(x) for x in self.task.obs_off]
         self._obs_end = [int(x + d) for x, d in zip(self.task.obs_off, self.task.obs_dims,
                                                    strict=True)]
+        # incident edges of each agent, ascending (grouped by a sort: O(E log E), not O(N E))
         edges = self.task.formation.edges
-        self._incident = [np.flatnonzero((edges == i).any(axis=1))
-                          for i in range(self.task.n_agents)]
+        node = edges.T.ravel()
+        eidx = np.tile(np.arange(edges.shape[0]), 2)
+        order = np.lexsort((eidx, node))
+        counts = np.bincount(node, minlength=self.task.n_agents)
+        self._incident = np.split(eidx[order], np.cumsum(counts)[:-1])
 
     # -- spaces (built once: the same object on every call) ---------------------------------
     def observation_space(self, agent):
@@ -252,25 +225,26 @@ class FormationParallelEnv(ParallelEnv):
                 self.observation_space(agent).seed(seed + 104729 * (i + 1))
         self._batch = self.task.sample(self.np_random, 1)
         self.agents = list(self.possible_agents)
-        self._warned = set()
+        self._n_clipped = 0
         u_ref = self.task.reference_force(self._batch)
         summary = self._summary = self.task.summarize(self._batch, self.np_random)
         zeros = np.zeros_like(u_ref)
-        return self._obs_dict(summary), self._infos(summary, zeros, zeros[..., 0], u_ref, None)
+        return self._obs_dict(summary), self._infos(summary, zeros, zeros[..., 0], u_ref, 0)
 
     def step(self, actions):
         if self._batch is None or not self.agents:
             raise RuntimeError("step() called before reset() or after the episode ended; "
                                "call reset()")
-        a = check_actions(actions, self.task, self._warned)
+        a, clipped = self._check(pack_actions(actions, self.task))
+        self._n_clipped += int(clipped[0])
         tr = self.task.transition(self._batch, a, self.np_random)
         self._summary = tr.summary
         terminated, truncated = bool(tr.terminated[0]), bool(tr.truncated[0])
-        reason = REASONS[int(tr.reason[0])]
+        code = int(tr.reason[0])
         names = self.possible_agents
         rew = tr.rewards[0].tolist()
         obs = self._obs_dict(tr.summary)
-        infos = self._infos(tr.summary, tr.u, tr.lam, tr.u_ref, reason)
+        infos = self._infos(tr.summary, tr.u, tr.lam, tr.u_ref, code)
         rewards = dict(zip(names, rew, strict=True))
         terms = dict.fromkeys(names, terminated)
         truncs = dict.fromkeys(names, truncated)
@@ -285,11 +259,13 @@ class FormationParallelEnv(ParallelEnv):
         return {ag: o[s:e] for ag, s, e in zip(self.possible_agents, self._obs_start,
                                                 self._obs_end, strict=True)}
 
-    def _infos(self, summary, u, lam, u_ref, reason) -> dict:
+    def _infos(self, summary, u, lam, u_ref, code: int) -> dict:
         b = self._batch
         err = summary.err[0]
         shared = {k: float(v[0]) for k, v in self.task.energies(summary.stats, b.acc).items()}
-        shared["reason"] = reason
+        shared["reason"] = REASONS[code]
+        shared["reason_code"] = code
+        shared["n_clipped"] = self._n_clipped
         theta = b.theta[0].copy()
         lam = lam[0].tolist()
         return {
@@ -329,6 +305,8 @@ class FormationParallelEnv(ParallelEnv):
             warnings.warn("render() called with render_mode=None; pass render_mode='rgb_array' "
                           "or 'human'", stacklevel=2)
             return None
+        if self._batch is None:
+            raise RuntimeError("render() called before reset(); call reset() first")
         if self._renderer is None:
             from ..rendering import FormationRenderer
 

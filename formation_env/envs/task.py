@@ -7,13 +7,13 @@ validate actions and convert between dicts and arrays.
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from types import SimpleNamespace
 
 import numpy as np
+import scipy.sparse as sp
 
-from ..core import kernels
+from ..core import checks, kernels
 from ..core.controllers import CONTROLLERS, Adaptive, make_controller
 from ..core.dynamics import EdgeOps, hamiltonian, kinetic_energy, spring_energy, to_body
 from ..core.integrate import METHODS, State, rates, step
@@ -32,6 +32,31 @@ ENV_SCENARIOS: dict[str, tuple[str, dict]] = {
         dict(init="random", damping_range=(0.5, 2.0), mass_range=(0.9, 1.1)),
     ),
 }
+
+
+FORCE_LIMIT = 1e6
+"""Largest force scale accepted for ``u_max``, ``residual_scale`` and ``u_sat``, N."""
+FACTOR_LIMITS = (1e-3, 1e3)
+"""Range of the random factors of ``mass_range`` and ``damping_range``."""
+
+# option -> (lo, hi, lo excluded); every number must be finite and inside its interval, which
+# keeps every state reachable in one control period finite.
+_REAL_LIMITS = {
+    "dt": (0.0, 10.0, True),
+    "init_noise": (0.0, 1e3, False),
+    "init_speed": (0.0, 1e3, False),
+    "gamma": (0.0, 1e6, True),
+    "u_max": (0.0, FORCE_LIMIT, True),
+    "residual_scale": (0.0, FORCE_LIMIT, True),
+    "obs_noise": (0.0, 100.0, False),
+    "effort_coef": (0.0, 1e6, False),
+    "local_ratio": (0.0, 1.0, False),
+    "collision_dist": (0.0, 100.0, False),
+    "collision_penalty": (0.0, 1e9, False),
+}
+# option -> (lo, hi): substeps beyond 1000 per period would make one step take seconds
+_INT_LIMITS = {"substeps": (1, 1000), "max_steps": (1, 10**8)}
+_FLAGS = ("obs_theta", "obs_u_ref", "obs_time")
 
 
 @dataclass(frozen=True)
@@ -70,50 +95,38 @@ class EnvConfig:
     on_invalid_action: str = "clip"
     backend: str = "auto"
     render_mode: str | None = None
-    extra: dict = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
-        def need(cond, name, expected):
-            if not cond:
-                raise ValueError(f"{name} must be {expected}, got {getattr(self, name)!r}")
+        def put(name, value):
+            object.__setattr__(self, name, value)
 
-        need(self.dt > 0 and math.isfinite(self.dt), "dt", "a finite number > 0")
-        need(int(self.substeps) == self.substeps and self.substeps >= 1, "substeps",
-             "an integer >= 1")
-        need(self.method in METHODS, "method", f"one of {METHODS}")
-        need(self.damping is None or self.damping in DAMPING_MODELS, "damping",
-             f"None or one of {DAMPING_MODELS}")
+        if not isinstance(self.scenario, (str, Scenario)):
+            raise TypeError(f"scenario must be a task name (str) or a Scenario, got "
+                            f"{type(self.scenario).__name__}")
+        for name, (lo, hi, lo_open) in _REAL_LIMITS.items():
+            put(name, checks.real(name, getattr(self, name), lo, hi, lo_open=lo_open))
+        for name, (lo, hi) in _INT_LIMITS.items():
+            put(name, checks.integer(name, getattr(self, name), lo, hi))
+        for name in _FLAGS:
+            put(name, checks.flag(name, getattr(self, name)))
         for name in ("damping_range", "mass_range"):
-            r = getattr(self, name)
-            need(r is None or (len(r) == 2 and 0 < r[0] <= r[1] < math.inf), name,
-                 "None or (lo, hi) with 0 < lo <= hi")
-        need(self.init is None or self.init in INITS, "init", f"None or one of {INITS}")
-        need(self.init_noise >= 0, "init_noise", ">= 0")
-        need(self.init_speed >= 0, "init_speed", ">= 0")
-        need(self.frame in FRAMES, "frame", f"one of {FRAMES}")
-        need(self.action_mode in ACTION_MODES, "action_mode", f"one of {ACTION_MODES}")
-        need(self.reference in CONTROLLERS and self.reference != "zero", "reference",
-             "one of ('adaptive', 'ida-pbc', 'gradient')")
-        need(self.gamma > 0, "gamma", "> 0")
-        need(self.u_max > 0, "u_max", "> 0")
-        need(self.residual_scale > 0, "residual_scale", "> 0")
-        need(self.u_sat is None or self.u_sat > 0, "u_sat", "None or > 0")
-        need(self.obs_noise >= 0, "obs_noise", ">= 0")
-        need(self.effort_coef >= 0, "effort_coef", ">= 0")
-        need(0.0 <= self.local_ratio <= 1.0, "local_ratio", "in [0, 1]")
-        need(self.collision_dist >= 0, "collision_dist", ">= 0")
-        need(self.collision_penalty >= 0, "collision_penalty", ">= 0")
-        need(int(self.max_steps) == self.max_steps and self.max_steps >= 1, "max_steps",
-             "an integer >= 1")
-        need(self.on_invalid_action in ON_INVALID, "on_invalid_action", f"one of {ON_INVALID}")
-        need(self.backend in ("auto", "numba", "numpy"), "backend", "'auto', 'numba' or 'numpy'")
-        need(self.render_mode in (None, "rgb_array", "human"), "render_mode",
-             "None, 'rgb_array' or 'human'")
+            put(name, checks.real_range(name, getattr(self, name), *FACTOR_LIMITS))
+        if self.u_sat is not None:
+            put("u_sat", checks.real("u_sat", self.u_sat, 0.0, FORCE_LIMIT, lo_open=True))
+        checks.choice("method", self.method, METHODS)
+        checks.choice("damping", self.damping, DAMPING_MODELS, allow_none=True)
+        checks.choice("init", self.init, INITS, allow_none=True)
+        checks.choice("frame", self.frame, FRAMES)
+        checks.choice("action_mode", self.action_mode, ACTION_MODES)
+        checks.choice("reference", self.reference, tuple(c for c in CONTROLLERS if c != "zero"))
+        checks.choice("on_invalid_action", self.on_invalid_action, ON_INVALID)
+        checks.choice("backend", self.backend, ("auto", "numba", "numpy"))
+        checks.choice("render_mode", self.render_mode, ("rgb_array", "human"), allow_none=True)
 
     @classmethod
     def make(cls, scenario="paper_tetrahedron", **options) -> EnvConfig:
         """Config for a named scenario: the scenario's own defaults, then ``options``."""
-        known = {f for f in cls.__dataclass_fields__ if f != "extra"}
+        known = set(cls.__dataclass_fields__)
         unknown = sorted(set(options) - known)
         if unknown:
             raise ValueError(f"unknown option(s) {unknown}; valid options are {sorted(known)}")
@@ -130,7 +143,6 @@ REASONS = (None, "collision", "non_finite", "time_limit")
 """``info["reason"]`` by code: 0 running, 1 collision, 2 non-finite state, 3 time limit."""
 
 
-@dataclass
 @dataclass
 class Summary:
     """Observations and summaries of a batch: ``obs`` (B, total) float32, ``err`` (B, E) edge
@@ -235,10 +247,13 @@ class FormationTask:
         self.obs_dims = np.array([self._obs_dim(i) for i in range(n)])
         self.obs_max = int(self.obs_dims.max())
         # incident edges per agent, for the local reward
-        inc = np.zeros((n, f.n_edges))
-        inc[f.edges[:, 0], np.arange(f.n_edges)] = 1.0
-        inc[f.edges[:, 1], np.arange(f.n_edges)] = 1.0
-        self.incidence_abs = inc / np.maximum(inc.sum(axis=1, keepdims=True), 1.0)
+        # (N, E) |B| normalised per row; sparse above the size where EdgeOps goes sparse too
+        # (random_10000 would need 1.8 GB dense)
+        cols = np.concatenate([np.arange(f.n_edges)] * 2)
+        inc = sp.csr_matrix((np.ones(2 * f.n_edges), (f.edges.T.ravel(), cols)),
+                            shape=(n, f.n_edges))
+        inc = sp.diags(1.0 / np.maximum(np.asarray(inc.sum(axis=1)).ravel(), 1.0)) @ inc
+        self.incidence_abs = inc.toarray() if self.ops.dense else inc.tocsr()
         self.obs_off = np.concatenate([[0], np.cumsum(self.obs_dims)[:-1]]).astype(np.int64)
         self.obs_total = int(self.obs_dims.sum())
         # pairs checked for collisions: all pairs up to 64 agents, the edges above
@@ -443,6 +458,13 @@ class FormationTask:
             self._summarize_numpy(b, noise, obs, err, stats)
         if cfg.obs_theta or cfg.obs_u_ref or cfg.obs_time:
             u_ref = to_body(self.reference_force(b), self._yaw(b)) if cfg.obs_u_ref else None
+            self._fill_optional_blocks(obs, b, u_ref)
+        return Summary(obs, err, stats)
+
+    def _fill_optional_blocks(self, obs, b: Batch, u_ref) -> None:
+        cfg = self.config
+        # a state that is about to be rolled back (non_finite) may not fit in float32
+        with np.errstate(over="ignore", invalid="ignore"):
             t_left = (cfg.max_steps - b.steps) / cfg.max_steps
             for i in range(self.n_agents):
                 k = int(self.obs_off[i] + self.n_free[i] + 4 * self.degree[i])
@@ -455,7 +477,6 @@ class FormationTask:
                     k += nf
                 if cfg.obs_time:
                     obs[:, k] = t_left
-        return Summary(obs, err, stats)
 
     def _summarize_numpy(self, b: Batch, noise, obs, err, stats) -> None:
         """The numpy twin of :func:`formation_env.core.kernels.observe_batch`."""
@@ -511,7 +532,7 @@ class FormationTask:
         r = np.empty((team.shape[0], self.n_agents))
         r[...] = team[:, None]
         if cfg.local_ratio > 0:
-            local = -((summary.err * summary.err) @ self.incidence_abs.T)  # (B, N)
+            local = -(self.incidence_abs @ (summary.err * summary.err).T).T  # (B, N)
             r = (1.0 - cfg.local_ratio) * r + cfg.local_ratio * local
         if cfg.effort_coef > 0:
             eff = np.sum(np.where(self.free_mask, action, 0.0) ** 2, axis=(-2, -1)) / self.n_agents

@@ -21,6 +21,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from .actions import ActionCheck, to_real_array
 from .task import REASONS, Batch, EnvConfig, FormationTask
 
 VIEWS = ("centralized", "shared")
@@ -65,6 +66,8 @@ class FormationVecEnv(VecEnv):
         self._rngs = [seeding.np_random(None)[0] for _ in range(self.n_formations)]
         self._batch = None
         self._actions = None
+        self._check = ActionCheck(task.names, task.n_free, task.config.on_invalid_action)
+        self._n_clipped = np.zeros(self.n_formations, dtype=np.int64)
         if seed is not None:
             self.seed(seed)
 
@@ -80,7 +83,7 @@ class FormationVecEnv(VecEnv):
         return out.reshape(-1, self._pad)
 
     def _unpack_actions(self, actions) -> np.ndarray:
-        a = np.asarray(actions, dtype=np.float64)
+        a = to_real_array(actions, "actions").astype(np.float64, copy=False)
         nb, n = self.n_formations, self.task.n_agents
         if self.view == "centralized":
             if a.shape != (nb, self._act_agent.size):
@@ -92,11 +95,9 @@ class FormationVecEnv(VecEnv):
             if a.shape != (nb * n, 3):
                 raise ValueError(f"actions must have shape {(nb * n, 3)}, got {a.shape}")
             out = np.where(self.task.free_mask, a.reshape(nb, n, 3), 0.0)
-        if not np.all(np.isfinite(out)):
-            b, i, _ = np.argwhere(~np.isfinite(out))[0]
-            raise ValueError(f"env {b}, agent {self.task.names[i]!r}: action must be finite, "
-                             f"got {out[b, i].tolist()}")
-        return np.clip(out, -1.0, 1.0)
+        out, clipped = self._check(out, batched=True)
+        self._n_clipped += clipped
+        return out
 
     def _sample(self, idx) -> None:
         for b in idx:
@@ -117,6 +118,7 @@ class FormationVecEnv(VecEnv):
                                     for b in range(self.n_formations)])
         self._reset_seeds()
         self._reset_options()
+        self._n_clipped[:] = 0
         summary = self.task.summarize(self._batch, self._noise_rngs())
         return self._to_rows(summary.obs)
 
@@ -155,6 +157,9 @@ class FormationVecEnv(VecEnv):
                     info["terminal_observation"] = terminal[n_ * rows_per + r]
                     info["TimeLimit.truncated"] = bool(tr.truncated[b])
                     info["reason"] = REASONS[int(tr.reason[b])]
+                    info["reason_code"] = int(tr.reason[b])
+                    info["n_clipped"] = int(self._n_clipped[b])
+            self._n_clipped[idx] = 0
         return self._to_rows(obs), rew, dones, infos
 
     def close(self) -> None:
@@ -179,6 +184,8 @@ class FormationVecEnv(VecEnv):
     # -- extras ------------------------------------------------------------------------------
     def state(self) -> np.ndarray:
         """Global state of every formation, (B, 9N) float64."""
+        if self._batch is None:
+            raise RuntimeError("state() called before reset(); call reset() first")
         return self.task.state_vector(self._batch)
 
 

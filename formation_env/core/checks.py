@@ -1,0 +1,74 @@
+"""Checks of user-given scalars: each names the option, what it must be and what was given.
+
+Bools are not numbers here (``dt=True`` is an error, not 1 s), strings are not numbers
+(``dt="0.05"`` is an error), and flags must be real bools (``obs_theta="False"`` is an error).
+A failed check raises ``TypeError`` for a value of the wrong kind and ``ValueError`` for a value
+out of range.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+import numpy as np
+
+
+def _given(value) -> str:
+    return f"{value!r} ({type(value).__name__})"
+
+
+def real(name: str, value, lo: float, hi: float, *, lo_open: bool = False,
+         hi_open: bool = False) -> float:
+    """``value`` as a float in the interval from ``lo`` to ``hi`` (closed unless ``*_open``)."""
+    lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
+    expected = f"a finite number in {lb}{lo:g}, {hi:g}{rb}"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be {expected}, got {_given(value)}")
+    x = float(value)
+    ok = math.isfinite(x) and (x > lo if lo_open else x >= lo) and (x < hi if hi_open else x <= hi)
+    if not ok:
+        raise ValueError(f"{name} must be {expected}, got {value!r}")
+    return x
+
+
+def integer(name: str, value, lo: int, hi: int) -> int:
+    """``value`` as an int in ``[lo, hi]``; an integral float (``5.0``) is not an integer."""
+    expected = f"an integer in [{lo}, {hi}]"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be {expected}, got {_given(value)}")
+    k = int(value)
+    if not lo <= k <= hi:
+        raise ValueError(f"{name} must be {expected}, got {k}")
+    return k
+
+
+def flag(name: str, value) -> bool:
+    """``value`` as a bool; only ``True``/``False`` (or numpy bools) are flags."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {_given(value)}")
+    return bool(value)
+
+
+def choice(name: str, value, options, *, allow_none: bool = False):
+    """``value`` if it is one of ``options`` (or ``None`` when ``allow_none``)."""
+    if value is None and allow_none:
+        return None
+    if not isinstance(value, str) or value not in options:
+        none = "None or " if allow_none else ""
+        raise ValueError(f"{name} must be {none}one of {tuple(options)}, got {value!r}")
+    return value
+
+
+def real_range(name: str, value, lo: float, hi: float) -> tuple[float, float] | None:
+    """``None`` or a pair ``(a, b)`` with ``lo <= a <= b <= hi``."""
+    if value is None:
+        return None
+    expected = f"None or a pair (lo, hi) with {lo:g} <= lo <= hi <= {hi:g}"
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+        raise TypeError(f"{name} must be {expected}, got {_given(value)}")
+    a = real(f"{name}[0]", value[0], lo, hi)
+    b = real(f"{name}[1]", value[1], lo, hi)
+    if a > b:
+        raise ValueError(f"{name} must be {expected}, got {tuple(value)!r} (lo > hi)")
+    return (a, b)

@@ -1,0 +1,75 @@
+"""Action validation shared by every env (ParallelEnv, Gymnasium env, batched envs): same rules.
+
+An action is accepted when it is a real numeric array (numpy array, list, scalar types, a torch
+tensor, also one that requires grad, or any object numpy can convert) of the agent's shape, with
+finite entries. Rejected, with a ``ValueError`` that names the agent (and the env index in a
+batch), what was expected and what was given: masked arrays with masked entries, complex, bool,
+object or string dtypes, ragged sequences, wrong shapes, NaN or inf. Entries outside [-1, 1] are
+clipped to it (``on_invalid_action="clip"``, with one warning per env and a count in the infos)
+or rejected (``"raise"``). A rejected step changes nothing.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+CLIP_WARNING = ("actions outside [-1, 1] were clipped (warned once per env; info['n_clipped'] "
+                "counts the clipped agent actions of the episode; on_invalid_action='raise' makes "
+                "this an error)")
+
+
+def to_real_array(x, who: str, shape: tuple | None = None) -> np.ndarray:
+    """``x`` as a real numeric numpy array (not copied when it already is one); ``shape`` is
+    the expected shape, for the messages."""
+    what = "a real numeric array" + (f" of shape {shape}" if shape is not None else "")
+    if type(x) is not np.ndarray:
+        if hasattr(x, "detach") and hasattr(x, "cpu"):  # a torch tensor, maybe with grad
+            x = x.detach().cpu().numpy()
+        if isinstance(x, np.ma.MaskedArray):
+            if np.ma.getmaskarray(x).any():
+                raise ValueError(f"{who}: action has masked entries; fill them (np.ma.filled) or "
+                                 "pass a plain array")
+            x = np.ma.getdata(x)
+        try:
+            x = np.asarray(x)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"{who}: action must be {what}, got "
+                             f"{type(x).__name__} that numpy cannot convert ({exc})") from None
+    if x.dtype.kind not in "fiu":
+        raise ValueError(f"{who}: action must be {what} in [-1, 1], got dtype {x.dtype}")
+    return x
+
+
+class ActionCheck:
+    """Finiteness and range checks of packed (B, N, 3) actions for one env; warns once."""
+
+    def __init__(self, names, n_free, on_invalid: str):
+        self.names = list(names)
+        self.n_free = [int(k) for k in n_free]
+        self.on_invalid = on_invalid
+        self.warned = False
+
+    def _who(self, b: int, i: int, batched: bool) -> str:
+        return f"env {b}, agent {self.names[i]!r}" if batched else f"agent {self.names[i]!r}"
+
+    def __call__(self, out: np.ndarray, batched: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Check ``out`` (B, N, 3, zero-padded); return it clipped and the clipped-agent counts
+        per env (B,)."""
+        if not np.isfinite(out).all():
+            b, i = (int(x) for x in np.argwhere(~np.isfinite(out))[0][:2])
+            raise ValueError(f"{self._who(b, i, batched)}: action must be finite, got "
+                             f"{out[b, i, :self.n_free[i]].tolist()}")
+        mag = np.abs(out).max(axis=-1)
+        over = mag > 1.0
+        if not over.any():
+            return out, np.zeros(out.shape[0], dtype=np.int64)
+        if self.on_invalid == "raise":
+            b, i = (int(x) for x in np.argwhere(over)[0])
+            raise ValueError(f"{self._who(b, i, batched)}: action must lie in [-1, 1], got "
+                             f"{out[b, i, :self.n_free[i]].tolist()}")
+        if not self.warned:
+            self.warned = True
+            warnings.warn(CLIP_WARNING, stacklevel=4)
+        return np.clip(out, -1.0, 1.0), over.sum(axis=1)
