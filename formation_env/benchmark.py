@@ -21,6 +21,8 @@ SCALING_N = (10, 100, 1000)
 
 def _median_time(fn, repeats: int) -> tuple[float, float]:
     """Median wall and CPU (this process) seconds of ``fn()`` over ``repeats``, after a warm-up."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
     fn()  # warm-up (compilation, caches)
     wall, cpu = [], []
     for _ in range(repeats):
@@ -204,14 +206,20 @@ def format_tables(res: dict) -> str:
 
 
 def main(argv=None) -> int:
+    """``python benchmarks/throughput.py``: every argument is checked before the first timing."""
     import argparse
+
+    from .cli import path_arg, positive_int, unwritable
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="few steps, for a smoke run")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=positive_int, default=3,
+                   help="timed repeats, >= 1 (median reported; default: %(default)s)")
     p.add_argument("--no-peers", action="store_true", help="measure formation_env only")
-    p.add_argument("--json", help="also write the raw results to this file")
+    p.add_argument("--json", type=path_arg, help="also write the raw results to this file")
     args = p.parse_args(argv)
+    if args.json is not None and (why := unwritable(args.json)):
+        p.error(f"argument --json: {why}")
     res = run_all(repeats=args.repeats, quick=args.quick, peers=not args.no_peers)
     print(format_tables(res))
     if args.json:

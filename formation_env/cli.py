@@ -9,14 +9,23 @@ Usage::
 Adding a subcommand: write ``_add_<name>(sub)`` (builds its parser with ``sub.add_parser`` and
 ``set_defaults(func=_cmd_<name>)``) and ``_cmd_<name>(args) -> int`` (the exit code), then list
 ``_add_<name>`` in :data:`SUBCOMMANDS`. Shared options (integrator, backend, progress) come from
-:func:`add_integrator_args` and :func:`add_progress_arg`; errors the parser cannot see (a bad
-combination of options) go through ``args.parser.error(msg)``, which exits with status 2.
+:func:`add_integrator_args` and :func:`add_progress_arg`.
+
+Bad input never gives a traceback: every argument is checked before any work starts, by its
+argparse type or by the subcommand's ``_check_<name>(args)`` (``set_defaults(check=...)``), and a
+bad one ends the run with exit status 2 and one line on stderr that names the argument, says what
+it must be and what was given (``args.parser.error(msg)``; :class:`Parser` prints no usage
+block). A ValueError, TypeError or OSError raised while checking is reported the same way. Once
+the work has started, errors are not user input: a diverging simulation exits with status 1 and
+its message, anything else is a bug and raises.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import re
 import sys
 import time
@@ -33,7 +42,106 @@ from .core.simulate import BACKENDS, DEFAULT_DT, SimulationDiverged
 
 PROG = "formation-env"
 
+MAX_STEPS = 10**8
+"""Most integrator steps (``t_final / dt``) a command accepts."""
+
+MAX_SAMPLES = 10**7
+"""Most recorded samples (``t_final / record_dt``) a command accepts."""
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line on stderr (no usage block), exit status 2."""
+
+    def error(self, message: str):
+        one_line = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {one_line} (see {self.prog} --help)\n")
+
+
 # --- argument types ------------------------------------------------------------------------------
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite float."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}") from None
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return x
+
+
+def _int_at_least(lo: int):
+    def conv(text: str) -> int:
+        try:
+            x = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {lo}, got {text!r}") from None
+        if x < lo:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {lo}, got {text}")
+        return x
+
+    conv.__name__ = f"integer >= {lo}"
+    return conv
+
+
+positive_int = _int_at_least(1)
+"""argparse type: an integer >= 1."""
+
+nonnegative_int = _int_at_least(0)
+"""argparse type: an integer >= 0."""
+
+
+def path_arg(text: str) -> Path:
+    """argparse type: a non-empty path."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"must be a non-empty path, got {text!r}")
+    return Path(text)
+
+
+def unwritable(path: Path, directory: bool = False) -> str | None:
+    """Why ``path`` cannot be written (a file, or a directory to create), or None if it can.
+
+    Nothing is created: an existing path must be a writable file (directory), a missing one needs
+    its nearest existing ancestor to be a writable directory.
+    """
+    try:
+        if path.exists():
+            if directory and not path.is_dir():
+                return f"{path} exists and is not a directory"
+            if not directory and path.is_dir():
+                return f"{path} is a directory, not a file"
+            if not os.access(path, os.W_OK | (os.X_OK if directory else 0)):
+                return f"{path} is not writable"
+            return None
+        parent = path.absolute().parent
+        while not parent.exists():
+            parent = parent.parent
+        if not parent.is_dir():
+            return f"cannot create {path}: {parent} is not a directory"
+        if not os.access(parent, os.W_OK | os.X_OK):
+            return f"cannot create {path}: directory {parent} is not writable"
+    except OSError as exc:
+        return f"cannot write {path}: {exc.strerror or exc}"
+    return None
+
+
+def check_writable(args: argparse.Namespace, flag: str, path: Path | None,
+                   directory: bool = False) -> None:
+    """``args.parser.error`` naming ``flag`` unless ``path`` (if given) can be written."""
+    if path is not None and (why := unwritable(path, directory)):
+        args.parser.error(f"argument {flag}: {why}")
+
+
+def check_steps(args: argparse.Namespace, record_dt: float | None = None) -> None:
+    """Bound ``--t-final / --dt`` by :data:`MAX_STEPS` (and the samples by :data:`MAX_SAMPLES`)."""
+    steps = args.t_final / args.dt
+    if steps > MAX_STEPS:
+        args.parser.error(f"argument --dt: --t-final / --dt must be at most {MAX_STEPS:.0e} "
+                          f"integrator steps, got {args.t_final:g} / {args.dt:g} = {steps:.3g}")
+    if record_dt is not None and args.t_final / max(record_dt, args.dt) > MAX_SAMPLES:
+        args.parser.error(f"argument --record-dt: --t-final / --record-dt must be at most "
+                          f"{MAX_SAMPLES:.0e} samples, got {args.t_final:g} / {record_dt:g}")
 
 
 def positive_float(text: str) -> float:
@@ -115,7 +223,7 @@ def _add_simulate(sub) -> None:
     p.add_argument("--scenario", type=scenario_name, default="paper_tetrahedron",
                    help=f"a preset ({', '.join(sorted(PRESETS))}) or random_<N> "
                         "(default: %(default)s)")
-    p.add_argument("--seed", type=int, default=None,
+    p.add_argument("--seed", type=nonnegative_int, default=None,
                    help="seed of a random_<N> scenario (default 0); only for random_<N>")
     p.add_argument("--controller", choices=CONTROLLERS, default="ida-pbc",
                    help="default: %(default)s")
@@ -128,38 +236,48 @@ def _add_simulate(sub) -> None:
                         "(default: %(default)s)")
     p.add_argument("--gamma", type=positive_float, default=1.0,
                    help="adaptation gain Gamma_R = gamma I (adaptive only; default: %(default)s)")
-    p.add_argument("--theta0", type=float, default=0.0,
+    p.add_argument("--theta0", type=finite_float, default=0.0,
                    help="initial estimate Theta_R(0) = theta0 I (adaptive only; default: "
                         "%(default)s)")
     p.add_argument("--u-sat", type=positive_float, default=None, metavar="N",
                    help="saturate each agent's actuated force to this norm, N (default: none)")
-    p.add_argument("--out", type=Path, default=Path("run.npz"),
+    p.add_argument("--out", type=path_arg, default=Path("run.npz"),
                    help="output .npz file (default: %(default)s)")
     add_progress_arg(p)
-    p.set_defaults(func=_cmd_simulate, parser=p)
+    p.set_defaults(func=_cmd_simulate, check=_check_simulate, parser=p)
+
+
+def _check_simulate(args: argparse.Namespace) -> None:
+    from .core.presets import make_scenario
+
+    check_dt(args)
+    check_steps(args, args.record_dt)
+    if args.seed is not None and not args.scenario.startswith("random_"):
+        args.parser.error(f"--seed applies to random_<N> scenarios only, got {args.scenario!r}")
+    out = args.out if args.out.suffix == ".npz" else args.out.with_name(args.out.name + ".npz")
+    check_writable(args, "--out", out)
+    args.out_file = out
+    kwargs = {} if args.seed is None else {"seed": args.seed}
+    try:
+        args.scenario_obj = make_scenario(args.scenario, damping=args.damping, **kwargs)
+    except ValueError as exc:
+        args.parser.error(f"argument --scenario: {exc}")
+    args.show_progress = want_progress(args)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from .core.presets import make_scenario
     from .core.simulate import simulate
 
-    check_dt(args)
-    if args.seed is not None and not args.scenario.startswith("random_"):
-        args.parser.error(f"--seed applies to random_<N> scenarios only, got {args.scenario!r}")
-    kwargs = {} if args.seed is None else {"seed": args.seed}
+    scenario = args.scenario_obj
     adaptive = args.controller == "adaptive"
     ctrl_kwargs = {"gamma": args.gamma, "theta0": args.theta0} if adaptive else {}
-    try:
-        scenario = make_scenario(args.scenario, damping=args.damping, **kwargs)
-    except ValueError as exc:
-        args.parser.error(str(exc))
     t0 = time.perf_counter()
     try:
         # an escaping run is reported once, as SimulationDiverged, not as numpy overflow warnings
         with np.errstate(over="ignore", invalid="ignore"):
             traj = simulate(
                 scenario, args.controller, t_final=args.t_final, dt=args.dt, method=args.method,
-                record_dt=args.record_dt, u_sat=args.u_sat, progress=want_progress(args),
+                record_dt=args.record_dt, u_sat=args.u_sat, progress=args.show_progress,
                 backend=args.backend, **ctrl_kwargs,
             )
     except SimulationDiverged as exc:
@@ -170,12 +288,15 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
 
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
-              if k not in ("func", "parser")}
+              if k not in ("func", "check", "parser", "scenario_obj", "out_file", "show_progress")}
     config["damping"] = scenario.agents.damping
     arrays = {k: v for k, v in vars(traj).items() if v is not None}
-    out = args.out if args.out.suffix == ".npz" else args.out.with_name(args.out.name + ".npz")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out, config=np.array(json.dumps(config)), **arrays)
+    out = args.out_file
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(out, config=np.array(json.dumps(config)), **arrays)
+    except OSError as exc:
+        args.parser.error(f"argument --out: cannot write {out}: {exc.strerror or exc}")
 
     print(f"{scenario.name} / {args.controller} / damping {scenario.agents.damping}: "
           f"{args.t_final:g} s, dt {args.dt:g} s ({args.method}), {traj.t.size} samples")
@@ -212,22 +333,29 @@ def _add_reproduce(sub) -> None:
                     "summary.md / summary.json to --out-dir. Needs matplotlib "
                     "(pip install 'formation-env[plot]').",
     )
-    p.add_argument("--out-dir", type=Path, required=True, help="directory for figures and summary")
+    p.add_argument("--out-dir", type=path_arg, required=True,
+                   help="directory for figures and summary")
     p.add_argument("--damping", choices=DAMPING_MODELS, default="paper",
                    help="plant damping model (default: %(default)s, Table I read literally)")
     add_integrator_args(p)
     add_progress_arg(p)
-    p.set_defaults(func=_cmd_reproduce, parser=p)
+    p.set_defaults(func=_cmd_reproduce, check=_check_reproduce, parser=p)
+
+
+def _check_reproduce(args: argparse.Namespace) -> None:
+    check_dt(args)
+    check_steps(args, 0.01)  # reproduce records every 0.01 s
+    check_writable(args, "--out-dir", args.out_dir, directory=True)
+    args.show_progress = want_progress(args)
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from .reproduce import reproduce
 
-    check_dt(args)
     try:
         result = reproduce(args.out_dir, damping=args.damping, t_final=args.t_final, dt=args.dt,
                            method=args.method, backend=args.backend,
-                           progress=want_progress(args))
+                           progress=args.show_progress)
     except SimulationDiverged as exc:
         print(f"{PROG} reproduce: diverged: {exc}", file=sys.stderr)
         return 1
@@ -262,9 +390,9 @@ def _add_evaluate(sub) -> None:
                    metavar="SPEC", help="policy specs (default: %(default)s)")
     p.add_argument("--labels", nargs="+", default=None, metavar="NAME",
                    help="table labels of the policies, in order (default: derived from the spec)")
-    p.add_argument("--seeds", type=int, default=100, metavar="M",
+    p.add_argument("--seeds", type=positive_int, default=100, metavar="M",
                    help="number of held-out seeds (default: %(default)s)")
-    p.add_argument("--seed-start", type=int, default=EVAL_SEED_START, metavar="S",
+    p.add_argument("--seed-start", type=nonnegative_int, default=EVAL_SEED_START, metavar="S",
                    help="first seed (default: %(default)s; training uses seeds below it)")
     p.add_argument("--tol", type=positive_float, default=0.05, metavar="M",
                    help="success tolerance on the final max distance error, m "
@@ -274,56 +402,93 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override an env option of the scenario (VALUE parsed as JSON, e.g. "
                         "u_sat=60 or mass_range=[0.8,1.2]); repeatable")
-    p.add_argument("--out-dir", type=Path, default=Path("results/eval"),
+    p.add_argument("--out-dir", type=path_arg, default=Path("results/eval"),
                    help="directory for results.md/.csv, episodes.csv and plots "
                         "(default: %(default)s)")
-    p.add_argument("--markdown", type=Path, default=None, metavar="PATH",
+    p.add_argument("--markdown", type=path_arg, default=None, metavar="PATH",
                    help="also write the markdown table to this file")
     p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
                    help="write error_vs_time.png and trajectories.png (needs matplotlib)")
     add_progress_arg(p)
-    p.set_defaults(func=_cmd_evaluate, parser=p)
+    p.set_defaults(func=_cmd_evaluate, check=_check_evaluate, parser=p)
 
 
-def _cmd_evaluate(args: argparse.Namespace) -> int:
-    import shlex
+EVAL_FLAGS = {"policies": "--policies", "scenario": "--scenario", "options": "--set",
+              "n_seeds": "--seeds", "seed_start": "--seed-start", "tol": "--tol",
+              "t_final": "--t-final", "labels": "--labels"}
+"""Parameter of :func:`~formation_env.evaluation.plan_evaluation` -> its command-line flag."""
 
-    from .evaluation import evaluate
 
-    if args.seeds < 1:
-        args.parser.error(f"--seeds must be >= 1, got {args.seeds}")
-    if args.labels is not None and len(args.labels) != len(args.policies):
-        args.parser.error(f"--labels needs one name per policy ({len(args.policies)}), "
-                          f"got {len(args.labels)}")
+def parse_overrides(args: argparse.Namespace) -> dict:
+    """The ``--set KEY=VALUE`` items as env options (VALUE as JSON, else as a string).
+
+    The values are checked by :func:`~formation_env.evaluation.plan_evaluation`, one by one (so
+    that an error names the option; JSON ``Infinity``/``NaN`` are rejected there).
+    """
     options = {}
     for item in args.overrides:
         key, sep, value = item.partition("=")
+        key = key.strip()
         if not sep or not key:
-            args.parser.error(f"--set expects KEY=VALUE, got {item!r}")
+            args.parser.error(f"argument --set: expected KEY=VALUE, got {item!r}")
         try:
             val = json.loads(value)
         except json.JSONDecodeError:
             val = value
         options[key] = tuple(val) if isinstance(val, list) else val
-    t0 = time.perf_counter()
+    return options
+
+
+def _check_evaluate(args: argparse.Namespace) -> None:
+    from .evaluation import EvalInputError, plan_evaluation
+
+    if args.labels is not None and len(args.labels) != len(args.policies):
+        args.parser.error(f"argument --labels: needs one name per policy ({len(args.policies)}), "
+                          f"got {len(args.labels)}")
+    options = parse_overrides(args)
+    check_writable(args, "--out-dir", args.out_dir, directory=True)
+    check_writable(args, "--markdown", args.markdown)
+    if args.plots:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            args.parser.error("argument --plots: needs matplotlib (pip install "
+                              "'formation-env[plot]'); or pass --no-plots")
+    args.show_progress = want_progress(args)
     try:
-        result = evaluate(args.policies, args.scenario, n_seeds=args.seeds,
-                          seed_start=args.seed_start, tol=args.tol, options=options,
-                          t_final=args.t_final, progress=want_progress(args),
-                          labels=args.labels)
-    except (ValueError, ImportError) as exc:
-        args.parser.error(str(exc))
+        args.plan = plan_evaluation(args.policies, args.scenario, n_seeds=args.seeds,
+                                    seed_start=args.seed_start, tol=args.tol, options=options,
+                                    t_final=args.t_final, labels=args.labels)
+    except EvalInputError as exc:
+        args.parser.error(f"argument {EVAL_FLAGS.get(exc.argument, exc.argument)}: {exc}")
+    except ImportError as exc:  # a saved model without stable-baselines3
+        args.parser.error(f"argument --policies: {exc}")
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    import shlex
+
+    from .evaluation import run_plan
+
+    t0 = time.perf_counter()
+    result = run_plan(args.plan, progress=args.show_progress)
     cmd = ["evaluate", "--scenario", args.scenario, "--seeds", str(args.seeds), "--seed-start",
            str(args.seed_start), "--tol", f"{args.tol:g}", "--policies", *args.policies]
     cmd += ["--labels", *args.labels] if args.labels else []
     cmd += [f"--set={item}" for item in args.overrides]
     cmd += ["--t-final", f"{args.t_final:g}"] if args.t_final is not None else []
     result.command = f"{PROG} " + shlex.join(cmd)
-    files = result.write(args.out_dir, plots=args.plots)
+    try:
+        files = result.write(args.out_dir, plots=args.plots)
+    except OSError as exc:
+        args.parser.error(f"argument --out-dir: cannot write to {args.out_dir}: {exc}")
     text = result.markdown()
     if args.markdown is not None:
-        args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text(text)
+        try:
+            args.markdown.parent.mkdir(parents=True, exist_ok=True)
+            args.markdown.write_text(text)
+        except OSError as exc:
+            args.parser.error(f"argument --markdown: cannot write {args.markdown}: {exc}")
         files.append(args.markdown)
     print(text)
     print(f"wrote {len(files)} files ({', '.join(str(f) for f in files)}) in "
@@ -342,17 +507,23 @@ def _add_benchmark(sub) -> None:
                     "Same as python benchmarks/throughput.py.",
     )
     p.add_argument("--quick", action="store_true", help="few steps: a smoke run")
-    p.add_argument("--repeats", type=int, default=3, help="timed repeats (median reported)")
+    p.add_argument("--repeats", type=positive_int, default=3,
+                   help="timed repeats, >= 1 (median reported; default: %(default)s)")
     p.add_argument("--no-peers", action="store_true", help="measure formation_env only")
-    p.add_argument("--json", help="also write the raw results to this file")
-    p.set_defaults(func=_cmd_benchmark)
+    p.add_argument("--json", type=path_arg, help="also write the raw results to this file")
+    p.set_defaults(func=_cmd_benchmark, check=_check_benchmark, parser=p)
+
+
+def _check_benchmark(args: argparse.Namespace) -> None:
+    check_writable(args, "--json", args.json)
 
 
 def _cmd_benchmark(args: argparse.Namespace) -> int:
     from . import benchmark
 
     argv = ["--repeats", str(args.repeats)] + (["--quick"] if args.quick else []) + (
-        ["--no-peers"] if args.no_peers else []) + (["--json", args.json] if args.json else [])
+        ["--no-peers"] if args.no_peers else []) + (["--json", str(args.json)] if args.json
+                                                    else [])
     return benchmark.main(argv)
 
 
@@ -364,7 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every subcommand of :data:`SUBCOMMANDS`."""
     from . import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog=PROG,
         description="Formation control of port-Hamiltonian point masses in mixed 2D/3D space.",
     )
@@ -376,9 +547,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+USER_ERRORS = (ValueError, TypeError, OSError)
+"""What checking the arguments may raise on bad input (then: one line, exit status 2)."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run ``formation-env`` with ``argv`` (default ``sys.argv[1:]``); return the exit status."""
+    """Run ``formation-env`` with ``argv`` (default ``sys.argv[1:]``); return the exit status.
+
+    Bad arguments exit with status 2 (SystemExit) and one line on stderr, before any work.
+    """
     args = build_parser().parse_args(argv)
+    check = getattr(args, "check", None)
+    if check is not None:
+        try:
+            check(args)
+        except USER_ERRORS as exc:  # a check that raised instead of calling parser.error
+            args.parser.error(str(exc) or type(exc).__name__)
     return int(args.func(args) or 0)
 
 

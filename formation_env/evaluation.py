@@ -78,6 +78,8 @@ def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
     """The held-out seeds ``start, ..., start + n - 1``."""
     if n < 1:
         raise ValueError(f"the number of seeds must be >= 1, got {n}")
+    if start < 0:
+        raise ValueError(f"seeds must be >= 0, got a first seed of {start}")
     return list(range(start, start + n))
 
 
@@ -107,6 +109,9 @@ class Runner:
 
     def reset(self, task, n: int) -> None:
         """Start n episodes."""
+
+    def check(self, task) -> None:
+        """Raise ValueError if this runner cannot drive ``task`` (checked before any rollout)."""
 
     def act(self, task, observations: list[np.ndarray]) -> np.ndarray:
         n = observations[0].shape[0]
@@ -152,17 +157,54 @@ class SB3Runner(Runner):
         self.vecnorm = None
 
     def _load(self):
+        """Load the model (and its observation statistics); ValueError names a bad file."""
         import pickle
 
         import stable_baselines3
 
-        cls = getattr(stable_baselines3, self.meta.get("sb3_class") or _guess_class(self.meta))
-        self.model = cls.load(str(self.path), device="cpu")
+        name = self.meta.get("sb3_class") or _guess_class(self.meta)
+        cls = getattr(stable_baselines3, name, None)
+        if not (isinstance(cls, type) and hasattr(cls, "load")):
+            raise ValueError(f"{self.path.with_suffix('.json')}: key 'sb3_class' must name a "
+                             f"stable_baselines3 algorithm (PPO, SAC, TD3, ...), got {name!r}")
+        try:
+            model = cls.load(str(self.path), device="cpu")
+        except Exception as exc:  # a corrupt or foreign file can fail in any way: say which
+            raise ValueError(f"model {self.path}: cannot load it as an SB3 {name} model "
+                             f"({type(exc).__name__}: {exc})") from exc
         vn = self.path.with_name("vecnormalize.pkl")
-        if self.meta.get("normalize") and vn.exists():
-            with open(vn, "rb") as fh:
-                self.vecnorm = pickle.load(fh)
-            self.vecnorm.training = False
+        if self.meta.get("normalize"):
+            if not vn.is_file():
+                raise ValueError(f"model {self.path}: {self.path.with_suffix('.json').name} says "
+                                 f"normalize=true but {vn} does not exist")
+            try:
+                with open(vn, "rb") as fh:
+                    vecnorm = pickle.load(fh)
+                vecnorm.training = False
+                vecnorm.normalize_obs  # noqa: B018 - must be a VecNormalize
+            except Exception as exc:
+                raise ValueError(f"model {self.path}: cannot load {vn} "
+                                 f"({type(exc).__name__}: {exc})") from exc
+            self.vecnorm = vecnorm
+        self.model = model
+
+    def check(self, task) -> None:
+        if self.model is None:
+            self._load()
+        obs = tuple(getattr(self.model.observation_space, "shape", None) or ())
+        act = tuple(getattr(self.model.action_space, "shape", None) or ())
+        nf = [int(x) for x in task.n_free]
+        if self.meta["interface"] == "shared":  # padded per-agent observations and actions
+            ok = len(obs) == len(act) == 1 and obs[0] >= task.obs_max and act[0] >= max(nf)
+            want = f"({task.obs_max},) and ({max(nf)},) at least"
+        else:
+            ok = obs == (task.obs_total,) and act == (sum(nf),)
+            want = f"({task.obs_total},) and ({sum(nf)},)"
+        if not ok:
+            raise ValueError(
+                f"model {self.path}: its observation and action shapes {obs} and {act} do not fit "
+                f"the {self.meta['interface']} env of this scenario, which needs {want} (trained "
+                f"on {self.meta.get('env_scenario', self.meta.get('scenario', '?'))!r})")
 
     def act(self, task, observations):
         if self.model is None:
@@ -232,9 +274,10 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None) -> Run
         if not meta_path.exists():
             raise ValueError(f"model {path}: no {meta_path.name} next to it (the env options it "
                              "was trained with); save models with baselines/common.save_run")
-        with open(meta_path) as fh:
-            meta = json.load(fh)
-        trained = meta.get("env_options", {})
+        if not path.is_file():
+            raise ValueError(f"model {path}: no such file (next to {meta_path.name})")
+        meta = read_model_meta(meta_path)
+        trained = meta["env_options"]
         opts = {**base, **{k: trained[k] for k in INTERFACE_OPTIONS if k in trained}}
         physics = {k: v for k, v in trained.items()
                    if k not in INTERFACE_OPTIONS and k != "max_steps"}
@@ -243,6 +286,7 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None) -> Run
         note = f"trained with different {', '.join(differs)}" if differs else ""
         r = SB3Runner(label or meta.get("algo", path.stem), spec, opts, meta, path)
         r.note = note
+        r._load()  # a missing or corrupt file fails here, before any rollout
         return r
     raise ValueError(
         f"unknown policy spec {spec!r}: use zero, {', '.join(ANALYTIC)}, policy:<name>[@<dt>] "
@@ -252,6 +296,81 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None) -> Run
 
 def _norm(x):
     return list(x) if isinstance(x, tuple) else x
+
+
+MODEL_INTERFACES = ("centralized", "shared")
+
+
+def _json_type(v) -> str:
+    for types, name in ((bool, "a boolean"), ((int, float), "a number"), (str, "a string"),
+                        (list, "an array"), (dict, "an object"), (type(None), "null")):
+        if isinstance(v, types):
+            return name
+    return type(v).__name__
+
+
+def read_model_meta(meta_path: Path) -> dict:
+    """Read and check a saved model's ``model.json`` (see ``baselines/common.save_run``).
+
+    Raises ValueError naming the file and the offending key: not a JSON object, a missing
+    ``interface`` or ``env_options``, a wrong type, or an interface option (``dt``, ``u_max``,
+    ...) that the env would reject.
+    """
+    where = str(meta_path)
+    try:
+        meta = json.loads(Path(meta_path).read_text())
+    except OSError as exc:
+        raise ValueError(f"{where}: cannot read it ({exc.strerror or exc})") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise ValueError(f"{where}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{where}: must hold a JSON object, got {_json_type(meta)}")
+
+    def need(key, ok, expected, required=True):
+        if key not in meta:
+            if required:
+                raise ValueError(f"{where}: missing key {key!r} ({expected}); save models "
+                                 "with baselines/common.save_run")
+            return
+        if not ok(meta[key]):
+            raise ValueError(f"{where}: key {key!r} must be {expected}, got {meta[key]!r}")
+
+    need("interface", lambda v: v in MODEL_INTERFACES, " or ".join(map(repr, MODEL_INTERFACES)))
+    need("env_options", lambda v: isinstance(v, dict), "an object of env options")
+    need("algo", lambda v: isinstance(v, str), "a string", required=False)
+    need("sb3_class", lambda v: v is None or (isinstance(v, str) and v.isidentifier()),
+         "the name of a stable_baselines3 class (e.g. 'PPO')", required=False)
+    need("normalize", lambda v: isinstance(v, bool), "true or false", required=False)
+    if not meta.get("sb3_class"):
+        try:
+            _guess_class(meta)
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+    for key in INTERFACE_OPTIONS:
+        if key in meta["env_options"]:
+            try:
+                check_option("paper_tetrahedron", {}, key, meta["env_options"][key])
+            except (ValueError, TypeError) as exc:
+                raise ValueError(f"{where}: key 'env_options.{key}' = "
+                                 f"{meta['env_options'][key]!r}: {exc}") from None
+    return meta
+
+
+def _finite(v) -> bool:
+    if isinstance(v, float | np.floating):
+        return math.isfinite(v)
+    if isinstance(v, list | tuple):
+        return all(_finite(x) for x in v)
+    return True
+
+
+def check_option(env_scenario: str, base: dict, key: str, value) -> None:
+    """Raise ValueError/TypeError unless env option ``key=value`` is valid on top of ``base``."""
+    from .envs.task import EnvConfig
+
+    if not _finite(value):
+        raise ValueError(f"{key} must be finite, got {value!r}")
+    EnvConfig.make(env_scenario, **{**base, key: value})
 
 
 # --- rollouts ----------------------------------------------------------------------------------
@@ -516,6 +635,140 @@ class EvalResult:
         return files
 
 
+MAX_EVAL_SAMPLES = 10**8
+"""Bound on (control steps + 1) x seeds of one policy's rollout (its recorded errors)."""
+
+
+class EvalInputError(ValueError):
+    """A bad argument of :func:`evaluate`; ``argument`` is the name of the parameter."""
+
+    def __init__(self, argument: str, message: str):
+        super().__init__(message)
+        self.argument = argument
+
+
+@dataclass
+class EvalPlan:
+    """A checked evaluation: scenario, options, seeds, horizon and loaded runners."""
+
+    scenario: str
+    env_scenario: str
+    options: dict
+    seeds: list
+    tol: float
+    t_final: float
+    runners: list
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int | np.integer) and not isinstance(x, bool)
+
+
+def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int = 100,
+                    seed_start: int = EVAL_SEED_START, tol: float = 0.05,
+                    options: dict | None = None, t_final: float | None = None,
+                    labels: list[str] | None = None) -> EvalPlan:
+    """Check the arguments of :func:`evaluate` and load its policies, before any rollout.
+
+    Raises :class:`EvalInputError` (a ValueError) naming the bad argument in ``argument``:
+    every env option is validated on its own (so the message names it) and together, every
+    policy's env is built once, saved models are loaded and must fit the scenario's spaces.
+    """
+    from .envs.task import EnvConfig, FormationTask
+
+    if isinstance(policies, str) or not policies:
+        raise EvalInputError("policies", f"expected a non-empty list of policy specs, got "
+                                         f"{policies!r}")
+    for spec in policies:
+        if not isinstance(spec, str) or not spec:
+            raise EvalInputError("policies", f"policy specs must be non-empty strings, got "
+                                             f"{spec!r}")
+    if not _is_int(n_seeds) or n_seeds < 1:
+        raise EvalInputError("n_seeds", f"the number of seeds must be an integer >= 1, got "
+                                        f"{n_seeds!r}")
+    if not _is_int(seed_start) or seed_start < 0:
+        raise EvalInputError("seed_start", f"seeds must be integers >= 0, got a first seed of "
+                                           f"{seed_start!r}")
+    if not (isinstance(tol, int | float) and math.isfinite(tol) and tol > 0):
+        raise EvalInputError("tol", f"tol must be a finite number > 0, got {tol!r}")
+    if t_final is not None and not (isinstance(t_final, int | float) and math.isfinite(t_final)
+                                    and t_final > 0):
+        raise EvalInputError("t_final", f"t_final must be a finite number > 0 (s), got "
+                                        f"{t_final!r}")
+    labels = list(labels or [])
+    if len(labels) > len(policies) or not all(isinstance(x, str) and x for x in labels):
+        raise EvalInputError("labels", f"expected at most one non-empty name per policy "
+                                       f"({len(policies)}), got {labels!r}")
+    if not isinstance(scenario, str):
+        raise EvalInputError("scenario", f"scenario must be a name, got {scenario!r}")
+    env_scenario, opts = scenario_options(scenario)
+    try:
+        FormationTask(EnvConfig.make(env_scenario, **opts))
+    except (ValueError, TypeError) as exc:
+        raise EvalInputError("scenario", f"scenario {scenario!r}: {exc}") from None
+    options = dict(options or {})
+    for key, value in options.items():
+        try:
+            check_option(env_scenario, opts, key, value)
+        except (ValueError, TypeError) as exc:
+            raise EvalInputError("options", f"env option {key}={value!r}: {exc}") from None
+    opts.update(options)
+    try:
+        cfg = EnvConfig.make(env_scenario, **opts)
+        FormationTask(cfg)
+    except (ValueError, TypeError) as exc:
+        raise EvalInputError("options", f"env options {options} on {scenario!r}: {exc}") from None
+    t_final = float(cfg.max_steps * cfg.dt) if t_final is None else float(t_final)
+    seeds = eval_seeds(n_seeds, seed_start)
+
+    runners = []
+    for i, spec in enumerate(policies):
+        try:
+            r = make_runner(spec, opts, labels[i] if i < len(labels) else None)
+        except (ValueError, TypeError) as exc:
+            raise EvalInputError("policies", str(exc)) from None
+        ropts = dict(r.options)
+        try:
+            dt = float(EnvConfig.make(env_scenario, **ropts).dt)
+        except (ValueError, TypeError) as exc:
+            raise EvalInputError("policies", f"policy {spec!r} on {scenario!r}: {exc}") from None
+        n_steps = int(round(t_final / dt))
+        if n_steps < 1:
+            raise EvalInputError("t_final", f"t_final = {t_final:g} s is less than half the "
+                                            f"control period dt = {dt:g} s of policy {spec!r}")
+        if (n_steps + 1) * n_seeds > MAX_EVAL_SAMPLES:
+            raise EvalInputError(
+                "t_final", f"t_final = {t_final:g} s at dt = {dt:g} s (policy {spec!r}) is "
+                           f"{n_steps} steps x {n_seeds} seeds; at most {MAX_EVAL_SAMPLES:.0e} "
+                           "recorded samples: shorten the horizon or use fewer seeds")
+        ropts["max_steps"] = n_steps
+        try:
+            task = FormationTask(EnvConfig.make(env_scenario, **ropts))
+        except (ValueError, TypeError) as exc:
+            raise EvalInputError("policies", f"policy {spec!r} on {scenario!r}: {exc}") from None
+        try:
+            r.check(task)
+        except ValueError as exc:
+            raise EvalInputError("policies", str(exc)) from None
+        runners.append(r)
+    seen: dict[str, int] = {}
+    for r in runners:
+        seen[r.label] = seen.get(r.label, 0) + 1
+        if seen[r.label] > 1:
+            r.label = f"{r.label}#{seen[r.label]}"
+    return EvalPlan(scenario, env_scenario, opts, seeds, float(tol), t_final, runners)
+
+
+def run_plan(plan: EvalPlan, progress: bool = False) -> EvalResult:
+    """Roll out every runner of a checked :class:`EvalPlan` and summarize."""
+    episodes = [rollout(r, plan.env_scenario, plan.seeds, plan.t_final, plan.tol, progress)
+                for r in plan.runners]
+    res = EvalResult(plan.scenario, plan.env_scenario, plan.options, plan.seeds, plan.tol,
+                     plan.t_final, episodes, plan.runners)
+    res.summaries = [summarize(ep) for ep in episodes]
+    return res
+
+
 def evaluate(policies, scenario: str = "paper_tetrahedron", n_seeds: int = 100,
              seed_start: int = EVAL_SEED_START, tol: float = 0.05, options: dict | None = None,
              t_final: float | None = None, progress: bool = False,
@@ -523,27 +776,11 @@ def evaluate(policies, scenario: str = "paper_tetrahedron", n_seeds: int = 100,
     """Evaluate policy specs on ``n_seeds`` held-out seeds of a named scenario.
 
     ``options`` override the scenario's env options; ``t_final`` (s) defaults to the scenario's
-    ``max_steps * dt`` (30 s). See the module docstring for the specs and metrics.
+    ``max_steps * dt`` (30 s). See the module docstring for the specs and metrics. Every argument
+    is checked (:func:`plan_evaluation`) before the first rollout.
     """
-    from .envs.task import EnvConfig
-
-    env_scenario, opts = scenario_options(scenario)
-    opts.update(options or {})
-    cfg = EnvConfig.make(env_scenario, **opts)
-    t_final = float(cfg.max_steps * cfg.dt) if t_final is None else float(t_final)
-    seeds = eval_seeds(n_seeds, seed_start)
-    labels = list(labels or [])
-    runners = [make_runner(spec, opts, labels[i] if i < len(labels) else None)
-               for i, spec in enumerate(policies)]
-    seen: dict[str, int] = {}
-    for r in runners:
-        seen[r.label] = seen.get(r.label, 0) + 1
-        if seen[r.label] > 1:
-            r.label = f"{r.label}#{seen[r.label]}"
-    episodes = [rollout(r, env_scenario, seeds, t_final, tol, progress) for r in runners]
-    res = EvalResult(scenario, env_scenario, opts, seeds, tol, t_final, episodes, runners)
-    res.summaries = [summarize(ep) for ep in episodes]
-    return res
+    plan = plan_evaluation(policies, scenario, n_seeds, seed_start, tol, options, t_final, labels)
+    return run_plan(plan, progress)
 
 
 # --- plots -------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Tests of the ``formation-env`` command line: ``simulate`` and ``reproduce``.
+"""Tests of the ``formation-env`` command line: ``simulate``, ``reproduce`` and bad input.
 
 Plumbing tests use short horizons and coarse steps; one test checks that the default settings
 reproduce the independent DOP853 solution of ``tests/reference.py``.
@@ -7,6 +7,7 @@ reproduce the independent DOP853 solution of ``tests/reference.py``.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -121,8 +122,7 @@ def test_simulate_diverging_run_exits_1(tmp_path, capsys):
 )
 def test_simulate_bad_arguments(args, message, tmp_path, capsys):
     code, _, stderr = run(["simulate", "--out", str(tmp_path / "x.npz"), *args], capsys)
-    assert code == 2
-    assert message in stderr
+    usage_error(code, stderr, message)
     assert not (tmp_path / "x.npz").exists()
 
 
@@ -166,3 +166,247 @@ def test_reproduce_short(tmp_path, capsys):
     theta = np.array(summary["runs"]["adaptive"]["final_theta"])
     assert theta.shape == (4, 3)
     assert np.all(theta[:3, 2] == 0.0)  # a planar agent's z estimate never moves
+
+
+# --- bad input: one line on stderr naming the argument, exit status 2, before any work ---------
+
+
+def usage_error(code, err, *names):
+    """The one stderr line of a usage error (exit 2, no traceback) that mentions every name."""
+    assert code == 2, err
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    for name in names:
+        assert name in lines[0], (name, lines[0])
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def saved_model(tmp_path_factory):
+    """A tiny untrained PPO model saved as baselines/common.save_run does: model.zip + .json."""
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+
+    from formation_env import FormationGymEnv
+
+    opts = {"action_mode": "residual"}
+    model = PPO("MlpPolicy", FormationGymEnv("paper_tetrahedron", **opts), n_steps=16,
+                batch_size=16, policy_kwargs={"net_arch": [8]}, device="cpu")
+    run_dir = tmp_path_factory.mktemp("model")
+    model.save(run_dir / "model.zip")
+    meta = {"algo": "ppo", "sb3_class": "PPO", "interface": "centralized",
+            "scenario": "paper_tetrahedron", "env_scenario": "paper_tetrahedron",
+            "env_options": opts, "normalize": False}
+    (run_dir / "model.json").write_text(json.dumps(meta))
+    return run_dir
+
+
+def _model_copy(saved_model, dest, zip_bytes=None, meta=None):
+    dest.mkdir()
+    (dest / "model.zip").write_bytes(zip_bytes if zip_bytes is not None
+                                     else (saved_model / "model.zip").read_bytes())
+    (dest / "model.json").write_text(
+        meta if isinstance(meta, str) else json.dumps(
+            meta if meta is not None else json.loads((saved_model / "model.json").read_text())))
+    return dest / "model.zip"
+
+
+EVAL = ["evaluate", "--seeds", "1", "--t-final", "0.2", "--no-plots", "--no-progress"]
+
+
+def evaluate_args(tmp_path, *args):
+    return [*EVAL, "--out-dir", str(tmp_path / "ev"), *args]
+
+
+def test_evaluate_saved_model_fixture_runs(saved_model, tmp_path, capsys):
+    code, out, err = run(evaluate_args(tmp_path, "--policies", str(saved_model / "model.zip")),
+                         capsys)
+    assert code == 0, err
+    assert "| ppo |" in out
+
+
+def _empty_zip() -> bytes:
+    import io
+    import zipfile
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        z.writestr("other", "x")
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("kind", ["random_bytes", "truncated", "no_data"])
+def test_evaluate_corrupt_model_zip(kind, saved_model, tmp_path, capsys):
+    good = (saved_model / "model.zip").read_bytes()
+    data = {"random_bytes": np.random.default_rng(0).bytes(10), "truncated": good[:len(good) // 2],
+            "no_data": _empty_zip()}[kind]
+    path = _model_copy(saved_model, tmp_path / "run", zip_bytes=data)
+    code, _, err = run(evaluate_args(tmp_path, "--policies", str(path)), capsys)
+    usage_error(code, err, "--policies", str(path))
+    assert not (tmp_path / "ev").exists()
+
+
+def _meta(saved_model, **changes):
+    meta = json.loads((saved_model / "model.json").read_text())
+    for key, value in changes.items():
+        if value is KeyError:
+            del meta[key]
+        else:
+            meta[key] = value
+    return meta
+
+
+@pytest.mark.parametrize("meta, names", [
+    ({"env_options": {"action_mode": "residual", "dt": "fast"}}, ["env_options.dt", "'fast'"]),
+    ({"env_options": {"action_mode": "residual", "u_max": -1.0}}, ["env_options.u_max"]),
+    ({"env_options": [1, 2]}, ["'env_options'", "[1, 2]"]),
+    ({"interface": KeyError}, ["'interface'", "missing"]),
+    ({"interface": "decentralized"}, ["'interface'", "'decentralized'"]),
+    ({"normalize": "yes"}, ["'normalize'", "'yes'"]),
+    ({"normalize": True}, ["vecnormalize.pkl"]),
+    ({"sb3_class": "NoSuchAlgo"}, ["'sb3_class'", "'NoSuchAlgo'"]),
+    ({"sb3_class": KeyError, "algo": "mystery"}, ["'mystery'"]),
+    ("[1, 2, 3]", ["JSON object", "array"]),
+    ("{not json", ["not valid JSON"]),
+])
+def test_evaluate_bad_model_json(meta, names, saved_model, tmp_path, capsys):
+    meta = meta if isinstance(meta, str) else _meta(saved_model, **meta)
+    path = _model_copy(saved_model, tmp_path / "run", meta=meta)
+    code, _, err = run(evaluate_args(tmp_path, "--policies", str(path)), capsys)
+    line = usage_error(code, err, "--policies", *names)
+    assert "model.json" in line or "model.zip" in line
+    assert not (tmp_path / "ev").exists()
+
+
+def test_evaluate_model_of_another_formation(saved_model, tmp_path, capsys):
+    code, _, err = run(evaluate_args(tmp_path, "--scenario", "random_5", "--policies",
+                                     str(saved_model / "model.zip")), capsys)
+    usage_error(code, err, "--policies", "shapes")
+
+
+@pytest.mark.parametrize("item, key", [
+    ("dt=abc", "dt"),
+    ("max_steps=null", "max_steps"),
+    ("u_max=Infinity", "u_max"),
+    ("u_sat=-Infinity", "u_sat"),
+    ("obs_noise=NaN", "obs_noise"),
+    ("mass_range=[1,NaN]", "mass_range"),
+    ("scenario=tetrahedron", "scenario"),
+    ("no_such_option=1", "no_such_option"),
+    ("=1", "KEY=VALUE"),
+])
+def test_evaluate_bad_env_option(item, key, tmp_path, capsys):
+    code, _, err = run(evaluate_args(tmp_path, "--policies", "zero", "--set", item), capsys)
+    usage_error(code, err, "--set", key)
+    assert not (tmp_path / "ev").exists()
+
+
+@pytest.mark.parametrize("args, names", [
+    (["--seed-start", "-5"], ["--seed-start", ">= 0", "-5"]),
+    (["--seeds", "0"], ["--seeds", ">= 1"]),
+    (["--scenario", "nope"], ["--scenario", "'nope'"]),
+    (["--t-final", "0.01"], ["--t-final", "dt"]),
+    (["--set", "dt=1e-6", "--t-final", "1e4"], ["--t-final", "1e+08"]),
+    (["--policies", "policy:adaptive@fast"], ["--policies", "'fast'"]),
+    (["--policies", "zero", "adaptive", "--labels", "a"], ["--labels"]),
+])
+def test_evaluate_bad_arguments(args, names, tmp_path, capsys):
+    argv = evaluate_args(tmp_path, *args)
+    if "--policies" not in args:
+        argv += ["--policies", "zero"]
+    code, _, err = run(argv, capsys)
+    usage_error(code, err, *names)
+    assert not (tmp_path / "ev").exists()
+
+
+def test_simulate_empty_out(capsys):
+    code, _, err = run(["simulate", "--out", "", "--t-final", "0.1"], capsys)
+    usage_error(code, err, "--out", "''")
+
+
+def test_simulate_too_many_steps(tmp_path, capsys):
+    code, _, err = run(["simulate", "--dt", "1e-300", "--t-final", "0.1",
+                        "--out", str(tmp_path / "x.npz")], capsys)
+    usage_error(code, err, "--dt", "1e+08", "1e-300")
+    code, _, err = run(["simulate", "--dt", "1e-3", "--t-final", "1e5", "--record-dt", "1e-3",
+                        "--out", str(tmp_path / "x.npz")], capsys)
+    usage_error(code, err, "--record-dt")
+    assert not (tmp_path / "x.npz").exists()
+
+
+@pytest.mark.parametrize("args, flag", [
+    (["--seed", "-1", "--scenario", "random_5"], "--seed"),
+    (["--theta0", "nan", "--controller", "adaptive"], "--theta0"),
+])
+def test_simulate_bad_numbers(args, flag, tmp_path, capsys):
+    code, _, err = run(["simulate", "--t-final", "0.1", "--out", str(tmp_path / "x.npz"), *args],
+                       capsys)
+    usage_error(code, err, flag)
+
+
+def test_benchmark_repeats_must_be_positive(capsys):
+    code, _, err = run(["benchmark", "--repeats", "0", "--quick", "--no-peers"], capsys)
+    usage_error(code, err, "--repeats", ">= 1", "0")
+
+
+@pytest.fixture
+def not_a_dir(tmp_path):
+    """A regular file: nothing can be created under it."""
+    f = tmp_path / "file"
+    f.write_text("")
+    return f
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["simulate", "--t-final", "0.1", "--out", "{bad}/run.npz"], "--out"),
+    (["reproduce", "--t-final", "0.1", "--out-dir", "{bad}/figs"], "--out-dir"),
+    ([*EVAL, "--policies", "zero", "--out-dir", "{bad}/ev"], "--out-dir"),
+    ([*EVAL, "--policies", "zero", "--out-dir", "{tmp}/ev", "--markdown", "{bad}/r.md"],
+     "--markdown"),
+    ([*EVAL, "--policies", "zero", "--out-dir", "{file}"], "--out-dir"),
+    ([*EVAL, "--policies", "zero", "--out-dir", "{tmp}/ev", "--markdown", "{tmp}"],
+     "--markdown"),
+    (["benchmark", "--quick", "--no-peers", "--json", "{bad}/b.json"], "--json"),
+])
+def test_unwritable_output_is_rejected_up_front(argv, flag, not_a_dir, tmp_path, capsys):
+    argv = [a.format(bad=not_a_dir / "sub", file=not_a_dir, tmp=tmp_path) for a in argv]
+    code, _, err = run(argv, capsys)
+    names = [flag] + ([str(not_a_dir)] if any(str(not_a_dir) in a for a in argv) else [])
+    usage_error(code, err, *names)
+    assert not (tmp_path / "ev").exists()
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0,
+                    reason="root writes into read-only directories")
+def test_read_only_out_dir(tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        code, _, err = run([*EVAL, "--policies", "zero", "--out-dir", str(ro / "ev")], capsys)
+        usage_error(code, err, "--out-dir", "not writable")
+    finally:
+        ro.chmod(0o700)
+
+
+def test_user_errors_raised_while_checking_are_one_line(monkeypatch, tmp_path, capsys):
+    import formation_env.cli as cli
+
+    def check(args):
+        raise PermissionError(13, "Permission denied", "/some/input")
+
+    monkeypatch.setattr(cli, "_check_simulate", check)
+    code, _, err = run(["simulate", "--out", str(tmp_path / "x.npz")], capsys)
+    usage_error(code, err, "Permission denied", "/some/input")
+
+
+def test_bugs_are_not_swallowed(monkeypatch, tmp_path):
+    import formation_env.cli as cli
+
+    def check(args):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(cli, "_check_simulate", check)
+    with pytest.raises(RuntimeError, match="a bug"):
+        main(["simulate", "--out", str(tmp_path / "x.npz")])
