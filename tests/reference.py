@@ -1,6 +1,6 @@
 """An independent, deliberately plain implementation of the closed loop for scipy's solve_ivp.
 
-Written from MODEL.md with explicit loops over agents and edges; it shares no code with the
+Written from docs/model.md with explicit loops over agents and edges; it shares no code with the
 package, so agreement with it checks the package's vectorised core.
 """
 

@@ -1,6 +1,6 @@
 """Tests that state the physics of the core (issue "Paper-exact physics core", parts 4-5).
 
-Each test states one property of the closed loop of MODEL.md and checks it numerically against
+Each test states one property of the closed loop of docs/model.md and checks it numerically against
 something independent of the package: the paper's claims (Section V), exact constraint
 satisfaction, the energy identity :math:`V(t) - V(0) + \\int_0^t v^\\top R_d v\\,ds = 0`, an
 independent DOP853 solution (``tests/reference.py``), convergence orders, symmetries, batching and
@@ -42,7 +42,7 @@ NON_PASSIVE = {("zero", "paper"), ("gradient", "paper")}
 
 
 # ------------------------------------------------------------------------------------------
-# independent helpers (written from MODEL.md, no package code)
+# independent helpers (written from docs/model.md, no package code)
 # ------------------------------------------------------------------------------------------
 def xi_ref(v: np.ndarray, model: str) -> np.ndarray:
     """Diagonal of the damping regressor :math:`\\xi(v)` (R = diag(c) diag(xi))."""
@@ -527,8 +527,8 @@ def test_generic_angle_breaks_world_axis_damping(controller, damping, gap):
     """Not a bug: the ``paper`` and ``quadratic`` damping models are axis-wise,
     :math:`R = \\mathrm{diag}(c)\\,\\mathrm{diag}(\\xi(v))` in *world* axes, so a plant rotated by a
     generic angle sees a different drag (zero and gradient controllers, which do not cancel it).
-    The adaptive law of MODEL.md keeps a diagonal estimate per world axis, so the adaptive closed
-    loop is axis-wise for every damping model, linear included. Equivariance is restored by
+    The adaptive law of docs/model.md keeps a diagonal estimate per world axis, so the adaptive
+    closed loop is axis-wise for every damping model, linear included. Equivariance is restored by
     turning the body axes along (next test).
     """
     _, _, err = rotated_runs(controller, damping, rot_z(0.7))

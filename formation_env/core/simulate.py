@@ -15,7 +15,7 @@ from .params import Scenario, check_initial_state
 DEFAULT_DT = 5e-5
 """Default integrator step (s) of :func:`simulate`. RK4 at this step agrees with DOP853
 (rtol 1e-11) to < 1e-6 in position over 30 s on the paper's scenario for every controller and
-damping model whose solution exists (see ``tests/test_reference.py``); the adaptive run with
+damping model whose solution exists (see ``tests/test_physics.py``); the adaptive run with
 ``paper`` damping is the one that needs it, as it amplifies perturbations ~1e5-fold in its
 first seconds. With the compiled integrator 30 s take about a second."""
 
