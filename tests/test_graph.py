@@ -12,7 +12,10 @@ from hypothesis import strategies as st
 
 from formation_env.core import graph
 from formation_env.core.graph import (
+    RANK_TOL,
+    REALIZE_TOL,
     RigidityReport,
+    connected_components,
     edge_vectors,
     free_mask,
     henneberg,
@@ -251,6 +254,51 @@ def test_realize_recovers_random_framework_and_is_seeded():
     assert res1 < 1e-6 * d.max()
     np.testing.assert_array_equal(q1, q2)
     assert res1 == res2
+
+
+# ------------------------------------------------------------------------------------------
+# tolerances: rank test vs realisation, scale invariance
+# ------------------------------------------------------------------------------------------
+TRI_EDGES = np.array([[0, 1], [0, 2], [1, 2]])
+
+
+def test_rank_tolerance_is_at_least_the_realisation_tolerance():
+    assert RANK_TOL >= REALIZE_TOL
+
+
+def test_collinear_triangle_realisation_is_not_rigid():
+    """d = [1, 1, 2] is realisable only collinear: the realised shape must not count as rigid."""
+    q, res = realize(TRI_EDGES, [1.0, 1.0, 2.0], [True] * 3, 3, seed=0)
+    assert res <= REALIZE_TOL * 2.0
+    rep = rigidity_report(q, TRI_EDGES, [True] * 3)
+    assert not rep.rigid and not rep.minimally_rigid
+    assert rep.rank == 2 and rep.n_flexes == 1
+    assert rep.s_rel < RANK_TOL
+    assert "not infinitesimally rigid" in rep.message
+    assert "rank tolerance" in rep.message
+    assert not is_infinitesimally_rigid(q, TRI_EDGES, [True] * 3)
+
+
+@pytest.mark.parametrize("side", [1e-5, 1e-6, 1.0, 1e5, 1e200])
+def test_realize_is_scale_invariant(side):
+    """The solver works on d / max(d): tiny and huge (even 1e200) equilateral triangles."""
+    q, res = realize(TRI_EDGES, side, [True] * 3, 3, seed=0)
+    assert np.isfinite(q).all()
+    assert res <= REALIZE_TOL * side
+    np.testing.assert_allclose(np.linalg.norm(edge_vectors(q / side, TRI_EDGES), axis=1), 1.0,
+                               rtol=REALIZE_TOL)
+    np.testing.assert_array_equal(q[:, 2], 0.0)
+    assert is_realizable(TRI_EDGES, side, [True] * 3, 3)
+    assert rigidity_report(q, TRI_EDGES, [True] * 3).minimally_rigid
+
+
+def test_connected_components():
+    two = [[0, 1], [1, 2], [0, 2], [3, 4], [4, 5], [3, 5]]
+    comps = connected_components(two, 6)
+    assert [c.tolist() for c in comps] == [[0, 1, 2], [3, 4, 5]]
+    comps = connected_components([[4, 2], [0, 3]], 5)
+    assert [c.tolist() for c in comps] == [[0, 3], [1], [2, 4]]
+    assert [c.tolist() for c in connected_components(K4, 4)] == [[0, 1, 2, 3]]
 
 
 # ------------------------------------------------------------------------------------------

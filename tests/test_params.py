@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from formation_env.core import (
     AgentParams,
     Formation,
     Scenario,
+    graph,
     make_controller,
     make_scenario,
     paper_tetrahedron,
@@ -17,7 +22,12 @@ from formation_env.core import (
 from formation_env.core.controllers import Adaptive, Gradient
 from formation_env.core.graph import rigidity_report
 from formation_env.core.integrate import State, step
-from formation_env.core.presets import scenario_from_distances
+from formation_env.core.presets import (
+    D_RANGE,
+    check_rigid,
+    scenario_from_distances,
+    validate_scenario,
+)
 
 K4 = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 PLANAR = np.array([True, True, True, False])
@@ -269,6 +279,165 @@ def test_scenario_from_distances_rejects_unknown_agent():
     with pytest.raises(ValueError, match=r"Formation\.edges\[1\] = \(2, 7\) names agent 7 but "
                                          r"there are only 4 agents"):
         scenario_from_distances(agents(), [[0, 1], [2, 7]], 5.0)
+
+
+# ------------------------------------------------------------------------------------------
+# validate_scenario: connectivity, distance range, realisability, rigidity
+# ------------------------------------------------------------------------------------------
+TRI = [[0, 1], [0, 2], [1, 2]]
+RING4 = [[0, 1], [1, 2], [2, 3], [3, 0]]
+SQUARE5 = 5.0 * np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+
+
+def planar_agents(n: int) -> AgentParams:
+    return AgentParams(m=np.ones(n), planar=[True] * n, g=0.0, c=1.0, R_d=1.0)
+
+
+def bare_scenario(n: int, edges, d, q_star=None, name: str = "user") -> Scenario:
+    """A user-built Scenario of planar agents (not checked by any preset)."""
+    return Scenario(name, planar_agents(n), Formation(edges=edges, d=d, K=1.0),
+                    np.zeros((n, 3)), np.zeros((n, 3)), q_star=q_star)
+
+
+def test_collinear_triangle_is_rejected_as_not_rigid():
+    """d = [1, 1, 2] is realisable only collinear (area 0): not infinitesimally rigid."""
+    with pytest.raises(ValueError, match=r"not infinitesimally rigid: rank 2 < 3 .*rank "
+                                         r"tolerance"):
+        scenario_from_distances(planar_agents(3), TRI, [1.0, 1.0, 2.0])
+    with pytest.raises(ValueError, match=r"rigid"):
+        validate_scenario(bare_scenario(3, TRI, [1.0, 1.0, 2.0]))
+
+
+@pytest.mark.parametrize("side", [1e-5, 1e-6, 1e5])
+def test_tiny_and_huge_equilateral_triangles_are_accepted(side):
+    sc = scenario_from_distances(planar_agents(3), TRI, side)
+    lengths = np.linalg.norm(sc.q_star[[0, 0, 1]] - sc.q_star[[1, 2, 2]], axis=1)
+    np.testing.assert_allclose(lengths, side, rtol=1e-6)
+    assert validate_scenario(sc) is sc
+
+
+@pytest.mark.parametrize(
+    ("d", "match"),
+    [
+        (1e200, r"d\[0\] \(edge \(0, 1\)\) must be in \[1e-06, 100000\] m, got 1e\+200"),
+        ([1.0, 1.0, 1e6], r"d\[2\] \(edge \(1, 2\)\) must be in \[1e-06, 100000\] m, got "
+                          r"1000000\.0"),
+        (1e-7, r"d\[0\] \(edge \(0, 1\)\) must be in \[1e-06, 100000\] m, got 1e-07"),
+    ],
+)
+def test_out_of_range_distances_are_rejected(d, match):
+    assert D_RANGE == (1e-6, 1e5)
+    with pytest.raises(ValueError, match=match):
+        scenario_from_distances(planar_agents(3), TRI, d)
+    with pytest.raises(ValueError, match=match):
+        validate_scenario(bare_scenario(3, TRI, d))
+
+
+def test_validate_rejects_flexible_ring():
+    """A 4-ring of planar agents flexes (rank 4 < 5), with or without a target shape."""
+    match = r"scenario 'user': formation is not infinitesimally rigid: rank 4 < 5 = 8 free"
+    with pytest.raises(ValueError, match=match):
+        validate_scenario(bare_scenario(4, RING4, 5.0))
+    with pytest.raises(ValueError, match=match):
+        validate_scenario(bare_scenario(4, RING4, 5.0, q_star=SQUARE5))
+
+
+def test_validate_rejects_disconnected_graph():
+    two = [[0, 1], [0, 2], [1, 2], [3, 4], [3, 5], [4, 5]]
+    q = np.vstack([SQUARE5[:3], SQUARE5[:3] + [20.0, 0, 0]])
+    d = np.linalg.norm(q[np.array(two)[:, 0]] - q[np.array(two)[:, 1]], axis=1)
+    for q_star in (None, q):
+        with pytest.raises(ValueError, match=r"graph is not connected: 2 components "
+                                             r"\[0, 1, 2\] and \[3, 4, 5\]"):
+            validate_scenario(bare_scenario(6, two, d, q_star=q_star))
+    with pytest.raises(ValueError, match=r"graph is not connected: 2 components \[0, 1, 2\] and "
+                                         r"\[3\]"):
+        validate_scenario(bare_scenario(4, TRI, 5.0))
+
+
+def test_validate_rejects_unrealisable_triangle():
+    match = (r"not realizable: triangle inequality fails on agents \(0, 1, 2\): d\[2\] = 5 > "
+             r"d\[0\] \+ d\[1\] = 2 m")
+    with pytest.raises(ValueError, match=match):
+        validate_scenario(bare_scenario(3, TRI, [1.0, 1.0, 5.0]))
+    with pytest.raises(ValueError, match=match):
+        scenario_from_distances(planar_agents(3), TRI, [1.0, 1.0, 5.0])
+
+
+def test_validate_rejects_wrong_target_shape():
+    bad = SQUARE5.copy()
+    bad[2] += [0.5, 0, 0]
+    edges = RING4 + [[0, 2]]
+    d = [5.0, 5.0, 5.0, 5.0, 5.0 * np.sqrt(2.0)]
+    with pytest.raises(ValueError, match=r"q_star does not realise the distances: "
+                                         r"\|q\*_2 - q\*_3\| = 5\.5 m but d\[2\] = 5 m"):
+        validate_scenario(bare_scenario(4, edges, d, q_star=bad))
+    lifted = SQUARE5 + [0.0, 0.0, 1.0]
+    with pytest.raises(ValueError, match=r"q_star\[0, 2\] = 1\.0 but agent 0 is planar"):
+        validate_scenario(bare_scenario(4, edges, d, q_star=lifted))
+    sc = bare_scenario(4, edges, d, q_star=SQUARE5)
+    assert validate_scenario(sc) is sc
+    with pytest.raises(TypeError, match=r"scenario must be a Scenario, got str"):
+        validate_scenario("square")
+
+
+PRESET_NAMES = ["paper_tetrahedron", "triangle", "square", "hexagon", "octahedron",
+                "random_10", "random_40"]
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_presets_pass_validate_scenario(name):
+    sc = make_scenario(name)
+    assert validate_scenario(sc) is sc
+    assert validate_scenario(validate_scenario(sc)) is sc  # idempotent
+    assert check_rigid(sc) is sc
+    assert validate_scenario(sc.replace(q_star=None)) is not None  # realisable from d alone
+    if name in ("paper_tetrahedron", "triangle", "square", "hexagon", "octahedron"):
+        best = min(_elapsed(validate_scenario, sc) for _ in range(10))
+        assert best < 5e-3, f"validate_scenario({name}) took {best * 1e3:.2f} ms"
+
+
+def _elapsed(f, *args) -> float:
+    t0 = time.perf_counter()
+    f(*args)
+    return time.perf_counter() - t0
+
+
+def test_large_random_formation_skips_the_svd():
+    """Above 300 agents only the cheap checks run (connectivity, range, q_star distances)."""
+    sc = make_scenario("random_400")
+    assert min(_elapsed(validate_scenario, sc) for _ in range(3)) < 0.1
+    keep = (sc.formation.edges != 399).all(axis=1)
+    cut = sc.replace(formation=Formation(edges=sc.formation.edges[keep],
+                                         d=sc.formation.d[keep], K=1.0))
+    with pytest.raises(ValueError, match=r"graph is not connected: 2 components \[0, 1, 2, .*"
+                                         r"\(399 agents\)\] and \[399\]"):
+        validate_scenario(cut)
+
+
+@settings(max_examples=25, deadline=None)
+@given(log_s=st.floats(-4.0, 4.0), which=st.sampled_from(["triangle", "paper_tetrahedron"]))
+@example(log_s=-4.0, which="paper_tetrahedron")
+@example(log_s=-4.0, which="triangle")
+@example(log_s=4.0, which="paper_tetrahedron")
+def test_scaled_preset_shape_keeps_verdict_and_is_realisable(log_s, which):
+    """Scaling a preset's target shape by s in [1e-4, 1e4] changes neither the rigidity verdict
+    nor realisability."""
+    s = 10.0**log_s
+    base = make_scenario(which)
+    q = s * base.q_star
+    edges, planar = base.formation.edges, base.agents.planar
+    r0, r1 = rigidity_report(base.q_star, edges, planar), rigidity_report(q, edges, planar)
+    assert (r0.rigid, r0.rank, r0.minimally_rigid) == (r1.rigid, r1.rank, r1.minimally_rigid)
+    assert r1.s_rel == pytest.approx(r0.s_rel, rel=1e-9)
+    formation = Formation.from_shape(q, edges, K=base.formation.K)
+    scaled = base.replace(formation=formation, q0=s * base.q0, q_star=q)
+    assert validate_scenario(scaled) is scaled
+    assert validate_scenario(scaled.replace(q_star=None)) is not None
+    q_r, res = graph.realize(edges, formation.d, planar, base.n_agents, seed=0)
+    assert res <= graph.REALIZE_TOL * formation.d.max()
+    sc = scenario_from_distances(base.agents, edges, formation.d, K=base.formation.K)
+    assert rigidity_report(sc.q_star, edges, planar).rigid == r0.rigid
 
 
 @pytest.mark.parametrize("bad", [0.0, -0.01, float("nan"), float("inf")])

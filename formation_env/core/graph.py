@@ -1,6 +1,6 @@
 """Graph and rigidity maths for formations of planar and free point-mass agents.
 
-Notation follows the paper (Rosa & Jayawardhana, L-CSS 2023) and ``MODEL.md``:
+Notation follows the paper (Rosa & Jayawardhana, L-CSS 2023) and ``docs/model.md``:
 
 * ``N`` agents with positions :math:`q_i \\in \\mathbb{R}^3`, stacked as ``q`` of shape
   ``(N, 3)``. A *planar* agent lives in the plane :math:`z = 0` and has :math:`n_i = 2` free
@@ -15,6 +15,13 @@ Notation follows the paper (Rosa & Jayawardhana, L-CSS 2023) and ``MODEL.md``:
 
 Everything here is a pure numpy function; invalid input raises ``ValueError`` naming the argument
 and the offending value.
+
+Tolerances are relative and scale-invariant: :func:`realize` solves the problem for the
+normalised distances :math:`d / \\max d` and :func:`rigidity_report` works on centred positions
+divided by their RMS spread. The rank test counts singular values above
+``RANK_TOL * s_max``; ``RANK_TOL`` equals the default realisation tolerance ``REALIZE_TOL``, so a
+shape that is only degenerate-to-within-tolerance (e.g. a "triangle" with d = [1, 1, 2]) is not
+reported as rigid.
 """
 
 from __future__ import annotations
@@ -26,7 +33,10 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 __all__ = [
+    "RANK_TOL",
+    "REALIZE_TOL",
     "RigidityReport",
+    "connected_components",
     "edge_vectors",
     "free_mask",
     "henneberg",
@@ -45,6 +55,14 @@ _PLANAR_Z_TOL = 1e-9
 _CHECK_MAX_AGENTS = 300
 """:func:`henneberg` verifies its result with a full SVD only up to this many agents."""
 _MOTION_TOL = 1e-9
+REALIZE_TOL = 1e-6
+"""Default relative realisation tolerance: ``max_k abs(|z_k| - d_k) <= REALIZE_TOL * max(d)``."""
+RANK_TOL = REALIZE_TOL
+"""Default relative rank tolerance of :func:`rigidity_report`: singular values of the rigidity
+matrix (of the scale-normalised positions) above ``RANK_TOL * s_max`` count. It is as loose as
+:data:`REALIZE_TOL` so that a realisation that is degenerate to within the realisation tolerance
+(collinear, coplanar) is rejected rather than reported rigid; random Henneberg frameworks of up
+to 300 agents have ``s_min / s_max`` above 1e-4."""
 _PICK_MARGIN = 0.4
 """Least sine between a new edge row and the span of the rows chosen before it."""
 _N_NEAR = 24
@@ -161,6 +179,17 @@ def _as_distances(d: ArrayLike, n_edges: int) -> NDArray[np.float64]:
             f"d[{k}] = {float(da[k])!r}: desired distances must be finite and > 0"
         )
     return da
+
+
+def _normalise(q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Centre ``q`` and divide by its RMS spread (a no-op on the spread if all points coincide)."""
+    qn = q - q.mean(axis=0)
+    big = float(np.abs(qn).max(initial=0.0))
+    if not big > 0:
+        return qn
+    if not 1e-150 < big < 1e150:
+        qn = qn / big  # to O(1) first, so that the squares below neither overflow nor underflow
+    return qn / float(np.sqrt((qn**2).sum(axis=1).mean()))
 
 
 def _rank(a: NDArray[np.float64], tol: float | None = None) -> int:
@@ -312,10 +341,7 @@ def _motion_counts(q: NDArray, planar: NDArray, tol: float) -> tuple[int, int]:
     """``(T, rank C)`` for validated ``q``, ``planar`` (see :func:`n_trivial_motions`)."""
     # The space of velocity fields is invariant under translation and scaling of the points
     # ((v, w) is just reparametrised), so normalise for a scale-free tolerance.
-    qn = q - q.mean(axis=0)
-    scale = float(np.sqrt((qn**2).sum(axis=1).mean()))
-    if scale > 0:
-        qn = qn / scale
+    qn = _normalise(q)
     Z, rank_c = _null_space(_constraint_rows(qn, planar), tol)
     vel = _point_velocities(Z, qn).reshape(-1, Z.shape[1])
     s = np.linalg.svd(vel, compute_uv=False)
@@ -374,6 +400,12 @@ class RigidityReport:
         Rigid and every edge is needed: ``rigid and n_edges == rank``.
     message : str
         Human-readable summary of the test.
+    s_rel : float
+        Margin of the test: the ``n_required``-th singular value of :math:`R` over the largest
+        (``1.0`` if nothing is required, ``0.0`` if :math:`R` has fewer singular values). The
+        framework is rigid iff ``s_rel > tol``.
+    tol : float
+        The relative rank tolerance used.
     """
 
     n_coords: int
@@ -383,6 +415,8 @@ class RigidityReport:
     rigid: bool
     minimally_rigid: bool
     message: str
+    s_rel: float = float("nan")
+    tol: float = RANK_TOL
 
     @property
     def n_required(self) -> int:
@@ -400,9 +434,21 @@ class RigidityReport:
         return self.n_edges - self.rank
 
 
+def _as_tol(tol: float | None) -> float:
+    if tol is None:
+        return RANK_TOL
+    if isinstance(tol, bool) or not (np.isfinite(tol) and 0 < tol < 1):
+        raise ValueError(f"tol must be a finite number in (0, 1), got {tol!r}")
+    return float(tol)
+
+
 def rigidity_report(q: ArrayLike, edges: ArrayLike, planar: ArrayLike,
                     tol: float | None = None) -> RigidityReport:
     """Run the mixed-dimension infinitesimal rigidity test and explain the result.
+
+    The positions are centred and divided by their RMS spread first, so the verdict is
+    invariant under translation and scaling. :math:`\\operatorname{rank} R` counts the singular
+    values above ``tol * s_max``.
 
     Parameters
     ----------
@@ -410,7 +456,11 @@ def rigidity_report(q: ArrayLike, edges: ArrayLike, planar: ArrayLike,
     edges : array_like of int, shape (E, 2)
     planar : array_like of bool, shape (N,)
     tol : float, optional
-        Relative SVD tolerance for the rank of :math:`R`; default ``max(R.shape) * eps``.
+        Relative SVD tolerance for the rank of :math:`R`; default :data:`RANK_TOL` (``1e-6``,
+        the default realisation tolerance :data:`REALIZE_TOL`). It should be at least as loose as
+        the tolerance to which ``q`` realises the desired distances: a shape that is degenerate
+        to within that tolerance (a collinear triangle, a flattened tetrahedron) has a singular
+        value of about that size and is reported as not rigid.
 
     Returns
     -------
@@ -418,11 +468,22 @@ def rigidity_report(q: ArrayLike, edges: ArrayLike, planar: ArrayLike,
     """
     qa, p = _as_q_planar(q, planar)
     e = _as_edges(edges, qa.shape[0])
+    rtol = _as_tol(tol)
+    qn = _normalise(qa)
     n_coords = int(2 * p.sum() + 3 * (~p).sum())
     T = _motion_counts(qa, p, _MOTION_TOL)[0]
-    R = _rigidity_matrix(qa, e, p)
-    rank = _rank(R, tol)
+    R = _rigidity_matrix(qn, e, p)
     required = n_coords - T
+    if R.size:
+        sv = np.linalg.svd(R, compute_uv=False)
+        sv = sv / sv[0] if sv[0] > 0 else sv
+    else:
+        sv = np.zeros(0)
+    rank = int(np.count_nonzero(sv > rtol))
+    if required <= 0:
+        s_rel = 1.0
+    else:
+        s_rel = float(sv[required - 1]) if required <= sv.size else 0.0
     n_edges = int(e.shape[0])
     rigid = rank == required
     minimal = rigid and n_edges == rank
@@ -435,12 +496,20 @@ def rigidity_report(q: ArrayLike, edges: ArrayLike, planar: ArrayLike,
         if rank < required:
             tail += f" ({required - rank} non-trivial infinitesimal motion"
             tail += "s)" if required - rank > 1 else ")"
+            if required <= sv.size and s_rel > 0:
+                tail += (
+                    f"; singular value {required} of R is {s_rel:.3g} x the largest, not above "
+                    f"the rank tolerance {rtol:.3g} (the shape is degenerate to within "
+                    f"tolerance, e.g. collinear or coplanar)"
+                )
+            elif required > sv.size:
+                tail += f"; only {n_edges} edge{'s' if n_edges != 1 else ''} for rank {required}"
     elif minimal:
         tail = f"infinitesimally rigid, minimally ({n_edges} edges)"
     else:
         extra = n_edges - rank
         tail = f"infinitesimally rigid, {extra} redundant edge{'s' if extra > 1 else ''}"
-    return RigidityReport(n_coords, T, rank, n_edges, rigid, minimal, head + tail)
+    return RigidityReport(n_coords, T, rank, n_edges, rigid, minimal, head + tail, s_rel, rtol)
 
 
 def is_infinitesimally_rigid(q: ArrayLike, edges: ArrayLike, planar: ArrayLike,
@@ -453,8 +522,9 @@ def is_infinitesimally_rigid(q: ArrayLike, edges: ArrayLike, planar: ArrayLike,
     edges : array_like of int, shape (E, 2)
     planar : array_like of bool, shape (N,)
     tol : float, optional
-        Relative SVD tolerance: singular values above ``tol * s_max`` count;
-        default ``max(R.shape) * eps`` (numpy's ``matrix_rank`` convention).
+        Relative SVD tolerance: singular values of the rigidity matrix of the scale-normalised
+        positions above ``tol * s_max`` count; default :data:`RANK_TOL`
+        (see :func:`rigidity_report`).
 
     Returns
     -------
@@ -463,36 +533,79 @@ def is_infinitesimally_rigid(q: ArrayLike, edges: ArrayLike, planar: ArrayLike,
     return rigidity_report(q, edges, planar, tol=tol).rigid
 
 
+def connected_components(edges: ArrayLike, n_agents: int) -> list[NDArray[np.intp]]:
+    """Connected components of the undirected graph on agents ``0 .. n_agents - 1``.
+
+    Parameters
+    ----------
+    edges : array_like of int, shape (E, 2)
+    n_agents : int
+
+    Returns
+    -------
+    components : list of ndarray of intp
+        Each component's agents in ascending order; components ordered by their smallest agent.
+        An agent without edges is a component of its own.
+    """
+    n = _as_n_agents(n_agents)
+    e = _as_edges(edges, n)
+    parent = np.arange(n)
+
+    def find(a: int) -> int:
+        root = a
+        while parent[root] != root:
+            root = parent[root]
+        while parent[a] != root:  # path compression
+            parent[a], a = root, parent[a]
+        return root
+
+    for i, j in e.tolist():
+        ri, rj = find(i), find(j)
+        if ri != rj:
+            parent[max(ri, rj)] = min(ri, rj)
+    roots = np.array([find(a) for a in range(n)], dtype=np.intp)
+    order = np.argsort(roots, kind="stable")
+    splits = np.flatnonzero(np.diff(roots[order])) + 1
+    return [c.astype(np.intp) for c in np.split(order, splits)]
+
+
 # --------------------------------------------------------------------------------------------
 # realisation of desired distances
 # --------------------------------------------------------------------------------------------
 def realize(edges: ArrayLike, d: ArrayLike, planar: ArrayLike, n_agents: int, seed: int = 0,
-            n_starts: int = 8, tol: float = 1e-6) -> tuple[NDArray[np.float64], float]:
+            n_starts: int = 8, tol: float = REALIZE_TOL, q_init: ArrayLike | None = None,
+            ) -> tuple[NDArray[np.float64], float]:
     """Find positions whose edge lengths match the desired distances :math:`d`.
 
-    Minimises the stress :math:`\\sum_k (\\|z_k\\|^2 - d_k^2)^2` over the free coordinates only
-    (planar agents keep :math:`z = 0`) with :func:`scipy.optimize.least_squares` (analytic
-    Jacobian :math:`2R(z)`) from ``n_starts`` random starts drawn from
-    ``np.random.default_rng(seed)``; x, y and the z of free agents are uniform in
-    :math:`[-s, s]`, :math:`s = \\bar d \\max(1, (N/4)^{1/3})`, so non-planar realisations are
-    reachable. Stops early once a start reaches ``tol * max(d)``.
+    Minimises the stress :math:`\\sum_k (\\|z_k\\|^2 - \\hat d_k^2)^2` of the normalised
+    distances :math:`\\hat d = d / \\max d` over the free coordinates only (planar agents keep
+    :math:`z = 0`) with :func:`scipy.optimize.least_squares` (analytic Jacobian :math:`2R(z)`)
+    from ``n_starts`` random starts drawn from ``np.random.default_rng(seed)``, then scales the
+    result back by :math:`\\max d`; so the solver's absolute tolerances do not depend on the
+    units and any finite :math:`d > 0` works. x, y and the z of free agents start uniform in
+    :math:`[-s, s]`, :math:`s = \\bar{\\hat d} \\max(1, (N/4)^{1/3})`, so non-planar
+    realisations are reachable. A given ``q_init`` is tried first, before the random starts.
+    Stops early once a start reaches ``tol * max(d)``.
 
     Parameters
     ----------
     edges : array_like of int, shape (E, 2)
     d : array_like, shape (E,) or scalar
-        Desired distances, > 0.
+        Desired distances, finite and > 0.
     planar : array_like of bool, shape (N,)
     n_agents : int
     seed : int
     n_starts : int, >= 1
     tol : float
         Relative success tolerance (on ``max |\\|z_k\\| - d_k| / max(d)``).
+    q_init : array_like, shape (N, 3), optional
+        An extra first start (e.g. an initial condition near the intended shape); the z of
+        planar agents is ignored. It does not change the random starts.
 
     Returns
     -------
     q : ndarray, shape (N, 3)
-        Best positions found (smallest residual).
+        Best positions found (smallest residual), in the units of ``d``.
     residual : float
         :math:`\\max_k |\\|z_k\\| - d_k|` at ``q``.
     """
@@ -506,9 +619,18 @@ def realize(edges: ArrayLike, d: ArrayLike, planar: ArrayLike, n_agents: int, se
         raise ValueError(f"tol must be finite and > 0, got {tol}")
     rng = np.random.default_rng(seed)
     fm = free_mask(p)
-    d2 = dk**2
-    s = (float(dk.mean()) if dk.size else 1.0) * max(1.0, (n / 4.0) ** (1.0 / 3.0))
-    target = tol * (float(dk.max()) if dk.size else 1.0)
+    scale = float(dk.max()) if dk.size else 1.0
+    starts: list[NDArray | None] = [None] * int(n_starts)
+    if q_init is not None:
+        qi = np.asarray(q_init, dtype=float)
+        if qi.shape != (n, 3) or not np.isfinite(qi).all():
+            raise ValueError(f"q_init must be a finite ({n}, 3) array, got shape {qi.shape}")
+        qi = qi.copy()
+        qi[:, :2] -= qi[:, :2].mean(axis=0)  # shifting x, y keeps the planar agents planar
+        starts.insert(0, qi[fm] / scale)
+    dn = dk / scale
+    d2 = dn**2
+    s = (float(dn.mean()) if dn.size else 1.0) * max(1.0, (n / 4.0) ** (1.0 / 3.0))
 
     def unpack(x: NDArray) -> NDArray:
         q = np.zeros((n, 3))
@@ -523,8 +645,8 @@ def realize(edges: ArrayLike, d: ArrayLike, planar: ArrayLike, n_agents: int, se
         return 2.0 * _rigidity_matrix(unpack(x), e, p)
 
     best_q, best_res = None, np.inf
-    for _ in range(int(n_starts)):
-        x0 = rng.uniform(-s, s, size=int(fm.sum()))
+    for x_given in starts:
+        x0 = rng.uniform(-s, s, size=int(fm.sum())) if x_given is None else x_given
         if e.shape[0]:
             sol = least_squares(fun, x0, jac=jac, method="trf", ftol=1e-15, xtol=1e-15,
                                 gtol=1e-15, max_nfev=200 * max(x0.size, 10))
@@ -532,17 +654,18 @@ def realize(edges: ArrayLike, d: ArrayLike, planar: ArrayLike, n_agents: int, se
         else:
             x = x0
         q = unpack(x)
-        res = float(np.abs(np.linalg.norm(edge_vectors(q, e), axis=1) - dk).max(initial=0.0))
+        res = float(np.abs(np.linalg.norm(edge_vectors(q, e), axis=1) - dn).max(initial=0.0))
         if res < best_res:
             best_q, best_res = q, res
-        if best_res <= target:
+        if best_res <= tol:
             break
     assert best_q is not None
-    return best_q, best_res
+    # the residual in the units of d, computed on the normalised problem (no overflow of z^2)
+    return best_q * scale, best_res * scale
 
 
 def is_realizable(edges: ArrayLike, d: ArrayLike, planar: ArrayLike, n_agents: int,
-                  seed: int = 0, n_starts: int = 8, tol: float = 1e-6) -> bool:
+                  seed: int = 0, n_starts: int = 8, tol: float = REALIZE_TOL) -> bool:
     """Whether :func:`realize` finds positions with ``residual <= tol * max(d)``.
 
     A numerical test: ``False`` means no start of :func:`realize` converged (e.g. K4 with all
