@@ -25,11 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from formation_env.evaluation import EVAL_SEED_START, SCENARIOS, scenario_options
+from formation_env.evaluation import EVAL_SEED_START, scenario_options
 
 __all__ = [
     "EVAL_SEED_START",
-    "SCENARIOS",
     "ActorWarmup",
     "Checkpoints",
     "EpisodeStats",

@@ -48,7 +48,7 @@ class Args:
     """PPO / residual PPO / parameter-sharing PPO on the formation env."""
 
     scenario: str = "tetrahedron"
-    """evaluation scenario (formation_env.evaluation.SCENARIOS) or any env scenario name"""
+    """task name (formation_env.task_registry: `formation-env tasks` lists them)"""
     residual: bool = False
     """learn a residual on the reference controller (action_mode='residual') instead of the force"""
     reference: str = "adaptive"

@@ -49,7 +49,7 @@ class Args:
     """SAC / TD3 / residual SAC on the formation env."""
 
     scenario: str = "hard_tetrahedron"
-    """evaluation scenario (formation_env.evaluation.SCENARIOS) or any env scenario name"""
+    """task name (formation_env.task_registry: `formation-env tasks` lists them)"""
     algo: str = "sac"
     """off-policy algorithm: sac or td3"""
     residual: bool = False

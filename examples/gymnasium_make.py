@@ -4,7 +4,7 @@
 
 Two spellings of every id work:
 
-- ``gymnasium.make("formation_env:PaperTetrahedron-v0")`` imports ``formation_env`` itself
+- ``gymnasium.make("formation_env:formation_env/PaperTetrahedron-v0")`` imports ``formation_env`` itself
   (the part before the colon is a module to import), so it works in a fresh interpreter;
 - ``gymnasium.make("formation_env/PaperTetrahedron-v0")`` (namespaced) once ``formation_env``
   has been imported.
@@ -26,7 +26,7 @@ import numpy as np
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--id", default="formation_env:PaperTetrahedronResidual-v0")
+    ap.add_argument("--id", default="formation_env:formation_env/PaperTetrahedronResidual-v0")
     ap.add_argument("--max-steps", type=int, default=600)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)

@@ -26,7 +26,6 @@ import argparse
 import json
 import math
 import os
-import re
 import sys
 import time
 from collections.abc import Callable
@@ -37,7 +36,6 @@ import numpy as np
 from .core.controllers import CONTROLLERS
 from .core.integrate import METHODS
 from .core.params import DAMPING_MODELS
-from .core.presets import PRESETS
 from .core.simulate import BACKENDS, DEFAULT_DT, SimulationDiverged
 
 PROG = "formation-env"
@@ -156,16 +154,13 @@ def positive_float(text: str) -> float:
 
 
 def scenario_name(text: str) -> str:
-    """argparse type: a preset name or ``random_<N>`` with N >= 2."""
-    if text in PRESETS:
-        return text
-    m = re.fullmatch(r"random_(\d+)", text)
-    if m and int(m.group(1)) >= 2:
-        return text
-    raise argparse.ArgumentTypeError(
-        f"unknown scenario {text!r}: choose one of {', '.join(sorted(PRESETS))} "
-        "or random_<N> with an integer N >= 2"
-    )
+    """argparse type: a task of :mod:`formation_env.task_registry` (or ``random_<N>``)."""
+    from .task_registry import get_task
+
+    try:
+        return get_task(text).name
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 # --- shared option groups --------------------------------------------------------------------------
@@ -220,8 +215,9 @@ def _add_simulate(sub) -> None:
                     "Trajectory (t, q, p, e, dist_err, lam, u, V, H, dissipated, effort and, for "
                     "the adaptive controller, theta) to an .npz file, and print a summary.",
     )
-    p.add_argument("--scenario", type=scenario_name, default="paper_tetrahedron",
-                   help=f"a preset ({', '.join(sorted(PRESETS))}) or random_<N> "
+    p.add_argument("--scenario", "--task", type=scenario_name, default="paper_tetrahedron",
+                   help="a task (`formation-env tasks` lists them): its geometry, agents and "
+                        "initial condition; env options such as randomisation do not apply "
                         "(default: %(default)s)")
     p.add_argument("--seed", type=nonnegative_int, default=None,
                    help="seed of a random_<N> scenario (default 0); only for random_<N>")
@@ -248,7 +244,7 @@ def _add_simulate(sub) -> None:
 
 
 def _check_simulate(args: argparse.Namespace) -> None:
-    from .core.presets import make_scenario
+    from .task_registry import get_task
 
     check_dt(args)
     check_steps(args, args.record_dt)
@@ -259,7 +255,8 @@ def _check_simulate(args: argparse.Namespace) -> None:
     args.out_file = out
     kwargs = {} if args.seed is None else {"seed": args.seed}
     try:
-        args.scenario_obj = make_scenario(args.scenario, damping=args.damping, **kwargs)
+        args.scenario_obj = get_task(args.scenario).make_scenario(damping=args.damping,
+                                                                  **kwargs)
     except ValueError as exc:
         args.parser.error(f"argument --scenario: {exc}")
     args.show_progress = want_progress(args)
@@ -371,7 +368,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _add_evaluate(sub) -> None:
-    from .evaluation import EVAL_SEED_START, SCENARIOS
+    from .evaluation import EVAL_SEED_START
+    from .task_registry import task_names
 
     p = sub.add_parser(
         "evaluate",
@@ -383,8 +381,8 @@ def _add_evaluate(sub) -> None:
                     "(continuous-time, inside the integrator), policy:<name>[@<dt>] (distributed "
                     "force-mode policies), or a saved model's .zip (with its .json).",
     )
-    p.add_argument("--scenario", default="paper_tetrahedron",
-                   help=f"an evaluation scenario ({', '.join(SCENARIOS)}) or any env scenario "
+    p.add_argument("--scenario", "--task", type=scenario_name, default="paper_tetrahedron",
+                   help=f"a task ({', '.join(task_names())}) "
                         "(default: %(default)s)")
     p.add_argument("--policies", nargs="+", default=["zero", "adaptive", "ida-pbc", "gradient"],
                    metavar="SPEC", help="policy specs (default: %(default)s)")
@@ -527,7 +525,43 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     return benchmark.main(argv)
 
 
-SUBCOMMANDS: list[Callable] = [_add_simulate, _add_reproduce, _add_evaluate, _add_benchmark]
+def _add_tasks(sub) -> None:
+    p = sub.add_parser(
+        "tasks",
+        help="list the registered tasks (name, agents, dimensions, edges, options, Gymnasium ids)",
+        description="Every task of the task registry (formation_env.task_registry), as a table.",
+    )
+    p.add_argument("--markdown", action="store_true", help="a markdown table with descriptions")
+    p.set_defaults(func=_cmd_tasks, parser=p)
+
+
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    from .task_registry import describe, task_names
+
+    rows = [describe(n) for n in task_names() if n != "random_<N>"]
+
+    def opts(r):
+        return ", ".join(f"{k}={v}" for k, v in r["options"].items()) or "-"
+
+    if args.markdown:
+        print("| task | agents (planar+free) | action dims | edges | default options | "
+              "Gymnasium ids | description |")
+        print("|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| `{r['name']}` | {r['agents']} ({r['planar']}+{r['free']}) | {r['dims']} | "
+                  f"{r['edges']} | {opts(r)} | {', '.join(f'`{i}`' for i in r['gym_ids'])} | "
+                  f"{r['doc']} |")
+    else:
+        print(f"{'task':<18} {'agents':>9} {'dims':>4} {'edges':>5}  options")
+        for r in rows:
+            agents = f"{r['planar']}+{r['free']}"
+            print(f"{r['name']:<18} {agents:>9} {r['dims']:>4} {r['edges']:>5}  {opts(r)}")
+    print("random_<N>: a seeded random minimally rigid framework of N agents (N >= 2)")
+    return 0
+
+
+SUBCOMMANDS: list[Callable] = [_add_tasks, _add_simulate, _add_reproduce, _add_evaluate,
+                               _add_benchmark]
 """Parser builders, one per subcommand, in the order ``--help`` lists them."""
 
 

@@ -40,19 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .task_registry import get_task
+
 EVAL_SEED_START = 10_000
 """First held-out evaluation seed; training uses seeds below it."""
-
-# name -> (env scenario argument, env options). Every option is a field of EnvConfig.
-SCENARIOS: dict[str, tuple[str, dict]] = {
-    "paper_tetrahedron": ("paper_tetrahedron", {}),
-    "tetrahedron": ("tetrahedron", {}),
-    # where the analytic guarantees break: actuator saturation (|u_i| <= 50 N, the free agent
-    # needs m g ~ 39 N just to hover), masses off by up to 20% (the controllers compensate gravity
-    # with the nominal mass), damping coefficients off by a factor 0.5..2, sensor noise.
-    "hard_tetrahedron": ("tetrahedron", dict(u_sat=50.0, mass_range=(0.8, 1.2),
-                                             damping_range=(0.5, 2.0), obs_noise=0.01)),
-}
 
 METRICS = ("success", "final_rms", "final_max", "settling", "energy", "peak_lambda")
 METRIC_LABELS = {
@@ -67,11 +58,9 @@ ANALYTIC = ("adaptive", "ida-pbc", "gradient")
 
 
 def scenario_options(name: str) -> tuple[str, dict]:
-    """(env scenario, options) of a named evaluation scenario, or of any env scenario name."""
-    if name in SCENARIOS:
-        base, opts = SCENARIOS[name]
-        return base, dict(opts)
-    return name, {}
+    """(env scenario, extra options) of a task of :mod:`formation_env.task_registry`: the task
+    name and no options (the env applies the task's own defaults); ``ValueError`` for an unknown task."""
+    return get_task(name).name, {}
 
 
 def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:

@@ -1,39 +1,44 @@
-"""Gymnasium registry ids.
+"""Gymnasium ids, generated from the task registry (:mod:`formation_env.task_registry`).
 
-Each id exists twice: ``formation_env/<Name>-v0`` (namespaced, after ``import formation_env``)
-and ``<Name>-v0`` (so that ``gymnasium.make("formation_env:<Name>-v0")`` imports and finds it).
+Every task with a ``gym_name`` gets ``formation_env/<Name>-v0`` (force mode) and
+``formation_env/<Name>Residual-v0`` (residual mode), in the ``formation_env`` namespace only.
+Without importing the package first: ``gymnasium.make("formation_env:formation_env/<Name>-v0")``
+(Gymnasium imports the module named before the colon).
 """
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium
+
+from .task_registry import TASKS
 
 ENTRY_POINT = "formation_env.envs.gym_env:FormationGymEnv"
 MAX_EPISODE_STEPS = 600
 
-# name -> (scenario, options)
 ENV_IDS: dict[str, tuple[str, dict]] = {}
-for _name, _scenario in [
-    ("PaperTetrahedron", "paper_tetrahedron"),
-    ("Tetrahedron", "tetrahedron"),
-    ("Triangle", "triangle"),
-    ("Square", "square"),
-    ("Hexagon", "hexagon"),
-    ("Octahedron", "octahedron"),
-]:
-    ENV_IDS[f"{_name}-v0"] = (_scenario, {})
-    ENV_IDS[f"{_name}Residual-v0"] = (_scenario, {"action_mode": "residual"})
+"""Every registered id -> (task name, options the id adds to the task's own)."""
+for _task in TASKS.values():
+    if _task.gym_name is not None:
+        _force, _residual = _task.gym_ids
+        ENV_IDS[_force] = (_task.name, {})
+        ENV_IDS[_residual] = (_task.name, {"action_mode": "residual"})
 
 
 def register_envs() -> None:
-    """Register every id (idempotent)."""
-    for env_id, (scenario, options) in ENV_IDS.items():
-        for full in (f"formation_env/{env_id}", env_id):
-            if full in gymnasium.registry:
-                continue
-            gymnasium.register(
-                id=full,
-                entry_point=ENTRY_POINT,
-                max_episode_steps=MAX_EPISODE_STEPS,
-                kwargs={"scenario": scenario, "max_steps": MAX_EPISODE_STEPS, **options},
-            )
+    """Register every id of :data:`ENV_IDS` (idempotent). An id already taken by another entry
+    point is left alone, with a warning that names it."""
+    for env_id, (task, options) in ENV_IDS.items():
+        if env_id in gymnasium.registry:
+            if gymnasium.registry[env_id].entry_point != ENTRY_POINT:
+                warnings.warn(f"gymnasium id {env_id!r} is already registered by "
+                              f"{gymnasium.registry[env_id].entry_point!r}; formation_env did "
+                              "not register it", stacklevel=2)
+            continue
+        gymnasium.register(
+            id=env_id,
+            entry_point=ENTRY_POINT,
+            max_episode_steps=MAX_EPISODE_STEPS,
+            kwargs={"scenario": task, "max_steps": MAX_EPISODE_STEPS, **options},
+        )

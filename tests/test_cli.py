@@ -109,8 +109,8 @@ def test_simulate_diverging_run_exits_1(tmp_path, capsys):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--scenario", "pentagram"], "unknown scenario 'pentagram'"),
-        (["--scenario", "random_x"], "unknown scenario 'random_x'"),
+        (["--scenario", "pentagram"], "unknown task 'pentagram'"),
+        (["--scenario", "random_x"], "unknown task 'random_x'"),
         (["--dt=-1e-3"], "--dt: must be a finite number > 0, got -1e-3"),
         (["--dt", "-0.001"], "--dt: must be a finite number > 0, got -0.001"),
         (["--dt", "abc"], "--dt: expected a number > 0"),
@@ -131,7 +131,7 @@ def test_module_entry_point_reports_errors():
     res = subprocess.run([sys.executable, "-m", "formation_env", "simulate", "--scenario", "nope"],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2
-    assert "unknown scenario 'nope'" in res.stderr
+    assert "unknown task 'nope'" in res.stderr
     res = subprocess.run([sys.executable, "-m", "formation_env", "--help"],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0

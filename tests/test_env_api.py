@@ -209,7 +209,7 @@ FRESH_INTERPRETER = """
 import json, sys
 import gymnasium
 assert "formation_env" not in sys.modules
-env = gymnasium.make("formation_env:PaperTetrahedron-v0")
+env = gymnasium.make("formation_env:formation_env/PaperTetrahedron-v0")
 obs, info = env.reset(seed=0)
 obs2, r, term, trunc, info = env.step(env.action_space.sample())
 print(json.dumps({"id": env.spec.id, "max_episode_steps": env.spec.max_episode_steps,
@@ -224,13 +224,14 @@ def test_make_with_module_prefix_in_fresh_interpreter():
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["imported"] and res["max_episode_steps"] == MAX_EPISODE_STEPS
-    assert res["id"] == "PaperTetrahedron-v0" and res["obs"] == [57]
+    assert res["id"] == "formation_env/PaperTetrahedron-v0" and res["obs"] == [57]
     assert res["entry"] == "formation_env.envs.gym_env:FormationGymEnv"
 
 
 @pytest.mark.parametrize("env_id", sorted(ENV_IDS))
 def test_every_registered_id(env_id):
-    for full in (f"formation_env/{env_id}", f"formation_env:{env_id}"):
+    assert env_id.startswith("formation_env/")
+    for full in (env_id, f"formation_env:{env_id}"):
         env = gymnasium.make(full)
         assert env.spec.max_episode_steps == MAX_EPISODE_STEPS == 600
         assert env.unwrapped.task.config.max_steps == 600

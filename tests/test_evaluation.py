@@ -17,7 +17,6 @@ from formation_env.cli import main
 from formation_env.evaluation import (
     EVAL_SEED_START,
     METRICS,
-    SCENARIOS,
     eval_seeds,
     evaluate,
     make_runner,
@@ -99,7 +98,7 @@ def test_bad_specs_and_seeds():
         make_runner("/nonexistent/model.zip", {})
     with pytest.raises(ValueError, match=">= 1"):
         eval_seeds(0)
-    assert "hard_tetrahedron" in SCENARIOS
+    assert scenario_options("hard_tetrahedron") == ("hard_tetrahedron", {})
 
 
 def test_cli_evaluate_writes_tables_and_plots(tmp_path, capsys):

@@ -2,10 +2,9 @@
 
 from .gym_env import FormationGymEnv
 from .parallel import FormationParallelEnv, env, pack_actions, parallel_env
-from .task import ENV_SCENARIOS, REASONS, EnvConfig, FormationTask
+from .task import REASONS, EnvConfig, FormationTask
 
 __all__ = [
-    "ENV_SCENARIOS",
     "REASONS",
     "EnvConfig",
     "FormationGymEnv",

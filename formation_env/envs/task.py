@@ -18,21 +18,13 @@ from ..core.controllers import CONTROLLERS, Adaptive, make_controller
 from ..core.dynamics import EdgeOps, hamiltonian, kinetic_energy, spring_energy, to_body
 from ..core.integrate import METHODS, State, rates, step
 from ..core.params import DAMPING_MODELS, Scenario
-from ..core.presets import make_scenario
+from ..core.presets import validate_scenario
+from ..task_registry import get_task
 
 ACTION_MODES = ("force", "residual")
 FRAMES = ("world", "local")
 INITS = ("fixed", "random")
 ON_INVALID = ("clip", "raise")
-
-# Scenario names of the envs that are not plain presets: base preset and option defaults.
-ENV_SCENARIOS: dict[str, tuple[str, dict]] = {
-    "tetrahedron": (
-        "paper_tetrahedron",
-        dict(init="random", damping_range=(0.5, 2.0), mass_range=(0.9, 1.1)),
-    ),
-}
-
 
 FORCE_LIMIT = 1e6
 """Largest force scale accepted for ``u_max``, ``residual_scale`` and ``u_sat``, N."""
@@ -125,14 +117,14 @@ class EnvConfig:
 
     @classmethod
     def make(cls, scenario="paper_tetrahedron", **options) -> EnvConfig:
-        """Config for a named scenario: the scenario's own defaults, then ``options``."""
+        """Config for a task of :mod:`formation_env.task_registry` (its default options, then
+        ``options``) or for a :class:`~formation_env.core.params.Scenario`."""
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(options) - known)
         if unknown:
             raise ValueError(f"unknown option(s) {unknown}; valid options are {sorted(known)}")
-        if isinstance(scenario, str) and scenario in ENV_SCENARIOS:
-            base, defaults = ENV_SCENARIOS[scenario]
-            options = {**defaults, **options}
+        if isinstance(scenario, str):
+            options = {**get_task(scenario).options, **options}
         return cls(scenario=scenario, **options)
 
 
@@ -205,15 +197,18 @@ class FormationTask:
     def __init__(self, config: EnvConfig):
         self.config = cfg = config
         if isinstance(cfg.scenario, Scenario):
-            scenario = cfg.scenario
+            # a user's scenario gets the checks every preset passes: connected, realisable,
+            # infinitesimally rigid, distances in range
+            scenario = validate_scenario(cfg.scenario)
             if cfg.damping is not None:
                 scenario = scenario.with_damping(cfg.damping)
         else:
-            base = ENV_SCENARIOS.get(cfg.scenario, (cfg.scenario, {}))[0]
-            scenario = make_scenario(base, damping=cfg.damping or "quadratic")
+            spec = get_task(cfg.scenario)
+            scenario = spec.make_scenario(damping=cfg.damping or "quadratic")
         self.scenario = scenario
         self.name = cfg.scenario if isinstance(cfg.scenario, str) else scenario.name
-        self.init = cfg.init or ENV_SCENARIOS.get(self.name, ("", {}))[1].get("init", "fixed")
+        self.init = cfg.init or (spec.options.get("init", "fixed")
+                                 if isinstance(cfg.scenario, str) else "fixed")
         self.agents = a = scenario.agents
         self.formation = f = scenario.formation
         self.n_agents = n = a.n_agents
@@ -568,7 +563,10 @@ class FormationTask:
             with np.errstate(all="ignore"):
                 u, lam, u_ref = self.advance(b, u_ext)
         b.steps += 1
-        summary = self.summarize(b, rng)
+        # a state that blew up in this period may overflow float32 or a product while it is
+        # summarised; it is detected just below and rolled back, so those warnings are noise
+        with np.errstate(over="ignore", invalid="ignore"):
+            summary = self.summarize(b, rng)
         bad = ~(summary.stats[:, 5] < STATE_LIMIT)
         if bad.any():
             for dst, src in zip((b.q, b.p, b.theta, b.acc), before, strict=True):

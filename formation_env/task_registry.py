@@ -1,0 +1,136 @@
+"""The task registry: the one place that defines every named task.
+
+A task is a geometry with its agents (a scenario preset of :mod:`formation_env.core.presets`),
+the env options it runs with by default (randomisation, stress: actuator limits, parameter
+uncertainty, sensor noise) and its Gymnasium name. Every entry point resolves names here:
+:func:`formation_env.parallel_env` / :func:`formation_env.env`, the Gymnasium ids (generated from
+this registry under the ``formation_env/`` namespace), the vector envs, ``formation-env
+simulate | evaluate | reproduce | benchmark`` and the trainers.
+
+``random_<N>`` (N >= 2) is a family: a seeded random minimally rigid framework of N agents.
+
+Adding a task: one :class:`TaskSpec` entry in :data:`TASKS` (plus its test); a new geometry also
+needs its preset function in :mod:`formation_env.core.presets`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+from .core.params import Scenario
+from .core.presets import PRESETS, make_scenario
+
+_RANDOM = re.compile(r"random_(\d+)")
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One named task.
+
+    Attributes
+    ----------
+    name : str
+        The task's name (``parallel_env(name)``).
+    scenario : str
+        Scenario preset: geometry, agents, desired distances, initial condition.
+    options : mapping
+        Default env options of the task (any :class:`~formation_env.envs.task.EnvConfig` field);
+        options given by the caller override them.
+    doc : str
+        One paragraph: what the task is and why it exists.
+    gym_name : str or None
+        CamelCase name of the Gymnasium ids ``formation_env/<gym_name>-v0`` and
+        ``formation_env/<gym_name>Residual-v0``; ``None``: not registered with Gymnasium.
+    """
+
+    name: str
+    scenario: str
+    options: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
+    doc: str = ""
+    gym_name: str | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
+
+    def make_scenario(self, damping: str | None = None, **kwargs) -> Scenario:
+        """The task's scenario (geometry and agents) with an optional damping model."""
+        return make_scenario(self.scenario, damping=damping, **kwargs)
+
+    @property
+    def gym_ids(self) -> tuple[str, ...]:
+        """The Gymnasium ids of this task (force and residual action modes)."""
+        if self.gym_name is None:
+            return ()
+        return (f"formation_env/{self.gym_name}-v0", f"formation_env/{self.gym_name}Residual-v0")
+
+
+_HARD = dict(u_sat=50.0, mass_range=(0.8, 1.2), damping_range=(0.5, 2.0), obs_noise=0.01)
+
+TASKS: dict[str, TaskSpec] = {t.name: t for t in [
+    TaskSpec("paper_tetrahedron", "paper_tetrahedron", {},
+             "Section V of the paper: three planar agents and one free agent under gravity on a "
+             "regular tetrahedron of side 5 m, Table I's initial condition, nominal parameters "
+             "(quadratic damping unless ``damping`` says otherwise).", "PaperTetrahedron"),
+    TaskSpec("tetrahedron", "paper_tetrahedron",
+             dict(init="random", damping_range=(0.5, 2.0), mass_range=(0.9, 1.1)),
+             "The paper's tetrahedron from random starts (random yaw, shift and perturbation, "
+             "random velocities), damping coefficients x U(0.5, 2) and masses x U(0.9, 1.1) per "
+             "episode: the controllers keep the nominal values.", "Tetrahedron"),
+    TaskSpec("hard_tetrahedron", "paper_tetrahedron",
+             dict(init="random", **_HARD),
+             "Where the analytic guarantees break: ``tetrahedron`` with actuator saturation "
+             "(|u_i| <= 50 N; the free agent needs m g ~ 39 N to hover), masses x U(0.8, 1.2) "
+             "(gravity is compensated with the nominal mass), damping x U(0.5, 2) and 1 cm "
+             "sensor noise.", "HardTetrahedron"),
+    TaskSpec("triangle", "triangle", {},
+             "Three planar agents on an equilateral triangle of side 5 m.", "Triangle"),
+    TaskSpec("square", "square", {},
+             "Four planar agents on a square of side 5 m with one diagonal (minimally rigid).",
+             "Square"),
+    TaskSpec("hexagon", "hexagon", {},
+             "Six planar agents on a regular hexagon of radius 5 m, ring plus three chords.",
+             "Hexagon"),
+    TaskSpec("octahedron", "octahedron", {},
+             "Six free agents under gravity on a regular octahedron (12 edges), 5 m up.",
+             "Octahedron"),
+]}
+"""Every named task; ``random_<N>`` tasks are made on demand by :func:`get_task`."""
+
+assert all(t.scenario in PRESETS for t in TASKS.values())
+
+
+def task_names() -> list[str]:
+    """Every task name, in registry order, with the ``random_<N>`` family last."""
+    return [*TASKS, "random_<N>"]
+
+
+def get_task(name) -> TaskSpec:
+    """The task called ``name`` (or ``random_<N>``); a ``ValueError`` lists every valid name."""
+    if isinstance(name, str):
+        if name in TASKS:
+            return TASKS[name]
+        m = _RANDOM.fullmatch(name)
+        if m and int(m.group(1)) >= 2:
+            return TaskSpec(name, name, {}, f"A seeded random minimally rigid framework of "
+                                            f"{m.group(1)} agents (Henneberg 0-extensions).")
+    raise ValueError(f"unknown task {name!r}; the tasks are {', '.join(task_names())} "
+                     "(random_<N> with an integer N >= 2)")
+
+
+def tasks() -> dict[str, TaskSpec]:
+    """The registered tasks by name (the ``random_<N>`` family is not listed: see
+    :func:`get_task`)."""
+    return dict(TASKS)
+
+
+def describe(name: str) -> dict:
+    """One row of ``formation-env tasks``: agents, dimensions, edges and options of a task."""
+    spec = get_task(name)
+    sc = spec.make_scenario()
+    planar = int(sc.agents.planar.sum())
+    return {"name": spec.name, "agents": sc.agents.n_agents, "planar": planar,
+            "free": sc.agents.n_agents - planar, "dims": int(sc.agents.n_free.sum()),
+            "edges": sc.formation.n_edges, "options": dict(spec.options),
+            "gym_ids": spec.gym_ids, "doc": spec.doc}

@@ -1,0 +1,82 @@
+"""The task registry is the one list of tasks: every entry point resolves names through it."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+import formation_env
+from formation_env import cli
+from formation_env.envs.task import EnvConfig
+from formation_env.evaluation import scenario_options
+from formation_env.registration import ENTRY_POINT, ENV_IDS, register_envs
+from formation_env.task_registry import TASKS, describe, get_task, task_names
+
+
+@pytest.mark.parametrize("name", [*TASKS, "random_5"])
+def test_every_task_builds_resets_and_steps(name):
+    env = formation_env.parallel_env(name)
+    obs, _ = env.reset(seed=0)
+    obs, rew, *_ = env.step({a: np.zeros(env.action_space(a).shape) for a in env.agents})
+    assert all(np.isfinite(o).all() for o in obs.values())
+    spec = get_task(name)
+    for key, value in spec.options.items():  # the task's defaults reach the env
+        assert getattr(env.config, key) == value, key
+
+
+def test_tasks_api_lists_the_registry():
+    assert formation_env.tasks() == TASKS
+    assert "hard_tetrahedron" in formation_env.tasks()
+    assert task_names()[-1] == "random_<N>"
+    row = describe("paper_tetrahedron")
+    assert (row["agents"], row["planar"], row["free"], row["dims"], row["edges"]) == (4, 3, 1, 9, 6)
+
+
+@pytest.mark.parametrize("bad", ["tetra", "random_1", "random_x", "", "Tetrahedron-v0"])
+def test_unknown_task_lists_every_valid_name(bad):
+    with pytest.raises(ValueError) as exc:
+        formation_env.parallel_env(bad)
+    for name in task_names():
+        assert name in str(exc.value)
+
+
+def test_options_override_task_defaults():
+    cfg = EnvConfig.make("hard_tetrahedron", u_sat=80.0)
+    assert cfg.u_sat == 80.0 and cfg.obs_noise == 0.01 and cfg.init == "random"
+
+
+def test_gym_ids_are_generated_from_the_registry_and_namespaced():
+    expected = {i for t in TASKS.values() for i in t.gym_ids}
+    assert set(ENV_IDS) == expected
+    ours = {k for k, s in gymnasium.registry.items() if s.entry_point == ENTRY_POINT}
+    assert ours == expected and all(k.startswith("formation_env/") for k in ours)
+    env = gymnasium.make("formation_env/HardTetrahedron-v0")
+    assert env.unwrapped.task.config.u_sat == 50.0
+
+
+def test_register_warns_on_a_foreign_id(monkeypatch):
+    env_id = "formation_env/Triangle-v0"
+    spec = gymnasium.registry.pop(env_id)
+    try:
+        gymnasium.register(id=env_id, entry_point="gymnasium.envs.classic_control:CartPoleEnv")
+        with pytest.warns(UserWarning, match="Triangle-v0.*already registered"):
+            register_envs()
+    finally:
+        gymnasium.registry[env_id] = spec
+
+
+def test_evaluation_and_cli_resolve_names_through_the_registry(tmp_path, capsys):
+    assert scenario_options("hard_tetrahedron") == ("hard_tetrahedron", {})
+    with pytest.raises(ValueError, match="unknown task"):
+        scenario_options("nope")
+    out = tmp_path / "run.npz"
+    assert cli.main(["simulate", "--task", "tetrahedron", "--t-final", "0.5", "--out",
+                     str(out)]) == 0
+    assert out.is_file()
+    assert cli.main(["tasks"]) == 0
+    text = capsys.readouterr().out
+    for name in TASKS:
+        assert name in text
+    assert cli.main(["tasks", "--markdown"]) == 0
+    assert "formation_env/HardTetrahedron-v0" in capsys.readouterr().out
