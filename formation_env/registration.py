@@ -2,6 +2,8 @@
 
 Every task with a ``gym_name`` gets ``formation_env/<Name>-v0`` (force mode) and
 ``formation_env/<Name>Residual-v0`` (residual mode), in the ``formation_env`` namespace only.
+``gymnasium.make_vec(id, num_envs, vectorization_mode="vector_entry_point")`` gives the native
+batched :class:`~formation_env.envs.vector.FormationVectorEnv`.
 Without importing the package first: ``gymnasium.make("formation_env:formation_env/<Name>-v0")``
 (Gymnasium imports the module named before the colon).
 """
@@ -15,6 +17,7 @@ import gymnasium
 from .task_registry import TASKS
 
 ENTRY_POINT = "formation_env.envs.gym_env:FormationGymEnv"
+VECTOR_ENTRY_POINT = "formation_env.envs.vector:FormationVectorEnv"
 MAX_EPISODE_STEPS = 600
 
 ENV_IDS: dict[str, tuple[str, dict]] = {}
@@ -39,6 +42,7 @@ def register_envs() -> None:
         gymnasium.register(
             id=env_id,
             entry_point=ENTRY_POINT,
+            vector_entry_point=VECTOR_ENTRY_POINT,
             max_episode_steps=MAX_EPISODE_STEPS,
             kwargs={"scenario": task, "max_steps": MAX_EPISODE_STEPS, **options},
         )

@@ -3,6 +3,7 @@
 from .gym_env import FormationGymEnv
 from .parallel import FormationParallelEnv, env, pack_actions, parallel_env
 from .task import REASONS, EnvConfig, FormationTask
+from .vector import FormationVectorEnv
 
 __all__ = [
     "REASONS",
@@ -10,6 +11,7 @@ __all__ = [
     "FormationGymEnv",
     "FormationParallelEnv",
     "FormationTask",
+    "FormationVectorEnv",
     "pack_actions",
     "env",
     "parallel_env",

@@ -1,195 +1,242 @@
-"""Batched simulation: B formations stepped at once on the batch-first core.
+"""Batched envs: :class:`FormationVectorEnv`, a ``gymnasium.vector.VectorEnv`` on the batched stepper.
 
-:class:`FormationVecEnv` is a Stable-Baselines3 ``VecEnv`` (needs the ``train`` extra) with
-auto-reset, ``terminal_observation`` in infos and ``seed()``/``reset()`` seeding. Two views:
+B formations of one task step as one batch (:class:`~formation_env.envs.batched.BatchedEpisodes`):
+no Python loop over environments, no second physics. Registered as the ``vector_entry_point`` of
+every Gymnasium id, so ``gymnasium.make_vec("formation_env/Tetrahedron-v0", num_envs=64,
+vectorization_mode="vector_entry_point")`` returns it.
 
-- ``view="centralized"``: one row per formation, observations and actions concatenated over
-  agents exactly as :class:`~formation_env.envs.gym_env.FormationGymEnv` (row b equals a
-  ``FormationGymEnv`` reset with seed ``seed + b``), reward = mean over agents;
-- ``view="shared"``: one row per (formation, agent) for parameter sharing: a planar agent's
-  velocity gets a zero z entry so that every agent's neighbour blocks start at column 3, rows are
-  zero-padded to the longest observation, then (``agent_id=True``) a one-hot agent index
-  follows; actions are padded to 3 (a planar agent's third entry is ignored); per-agent rewards.
+Views:
 
-No second physics: every step is one :meth:`FormationTask.transition` on the whole batch.
+- ``view="centralized"``: one row per formation, observations and actions concatenated over agents
+  exactly as :class:`~formation_env.envs.gym_env.FormationGymEnv`; reward = mean over agents. Row b
+  is that env reset with seed ``seed + b``, bit for bit (noise, frames and resets included).
+- ``view="grouped"``: agents grouped by kind, as TorchRL and BenchMARL expect: observations and
+  actions are ``Dict`` spaces ``{"planar": (n_planar, obs), "free": (n_free, obs)}`` (a group's
+  observations zero-padded to its longest), the reward is the team mean and
+  ``infos["agent_rewards"]`` holds the per-agent rewards per group.
+
+Autoreset (``autoreset_mode``, :class:`gymnasium.vector.AutoresetMode`): ``NEXT_STEP`` (default:
+the step after a done resets that formation, its action is ignored, reward 0), ``SAME_STEP`` (a
+done formation is reset at once; its last observation and info are in ``infos["final_obs"]`` and
+``infos["final_info"]``) or ``DISABLED`` (call ``reset(options={"reset_mask": mask})``).
+
+Infos (arrays over the batch, Gymnasium's ``"_key"`` masks beside them): ``reason`` (int code into
+:data:`~formation_env.envs.task.REASONS`: 0 running, 1 collision, 2 non-finite, 3 time limit),
+``max_error`` (max_k \\|e_k\\|, m) and ``n_clipped`` (clipped agent actions of the episode).
+
+The Stable-Baselines3 ``VecEnv`` is :class:`formation_env.envs.sb3.FormationVecEnv` (also
+importable from here; SB3 is imported only when it is used).
 """
 
 from __future__ import annotations
 
 import numpy as np
 from gymnasium import spaces
-from gymnasium.utils import seeding
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
 
 from .actions import ActionCheck, to_real_array
-from .task import REASONS, Batch, EnvConfig, FormationTask
+from .batched import BatchedEpisodes
+from .task import EnvConfig, FormationTask
 
-VIEWS = ("centralized", "shared")
+VIEWS = ("centralized", "grouped")
+KINDS = ("planar", "free")
 
 
-class FormationVecEnv(VecEnv):
-    """B formations in one SB3 VecEnv (see the module docstring for the two views)."""
+class FormationVectorEnv(VectorEnv):
+    """B formations of one task as a Gymnasium ``VectorEnv`` (see the module docstring).
 
-    def __init__(self, num_envs: int, scenario="paper_tetrahedron", view: str = "centralized",
-                 agent_id: bool = True, seed: int | None = None, **options):
-        if int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+    Parameters
+    ----------
+    num_envs : int
+        Number of formations B.
+    scenario : str or Scenario
+        A task of :mod:`formation_env.task_registry` or a Scenario.
+    view : {"centralized", "grouped"}
+    autoreset_mode : AutoresetMode or its value ("NextStep", "SameStep", "Disabled")
+    max_episode_steps : int, optional
+        Same as the env option ``max_steps`` (what ``gymnasium.make_vec`` passes).
+    **options
+        Env options (:class:`~formation_env.envs.task.EnvConfig`).
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 1, scenario="paper_tetrahedron", view: str = "centralized",
+                 autoreset_mode=AutoresetMode.NEXT_STEP, max_episode_steps: int | None = None,
+                 **options):
         if view not in VIEWS:
             raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
-        options.pop("render_mode", None)
+        try:
+            mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            raise ValueError(f"autoreset_mode must be one of {[m.value for m in AutoresetMode]}, "
+                             f"got {autoreset_mode!r}") from None
+        if max_episode_steps is not None:
+            if options.setdefault("max_steps", max_episode_steps) != max_episode_steps:
+                raise ValueError(f"max_episode_steps ({max_episode_steps}) and max_steps "
+                                 f"({options['max_steps']}) disagree")
+        if options.pop("render_mode", None) is not None:
+            raise ValueError("FormationVectorEnv does not render; use a single env to render")
         self.task = task = FormationTask(EnvConfig.make(scenario, **options))
-        self.n_formations = int(num_envs)
+        self.episodes = BatchedEpisodes(task, num_envs)
+        self.num_envs = self.episodes.num_envs
         self.view = view
-        self.agent_id = agent_id
-        n = task.n_agents
-        # flat action index -> (agent, axis)
-        self._act_agent = np.concatenate([np.full(int(k), i) for i, k in enumerate(task.n_free)])
-        self._act_axis = np.concatenate([np.arange(int(k)) for k in task.n_free])
-        if view == "centralized":
-            obs_space = spaces.Box(-np.inf, np.inf, (task.obs_total,), np.float32)
-            act_space = spaces.Box(-1.0, 1.0, (int(task.n_free.sum()),), np.float32)
-            rows = self.n_formations
-        else:
-            # scatter map from the flat observation to the padded rows; a planar agent's
-            # entries after its 2 velocity entries move one column right (v_z = 0)
-            cols = [np.arange(int(d)) + (np.arange(int(d)) >= 2) * (3 - int(nf))
-                    for d, nf in zip(task.obs_dims, task.n_free, strict=True)]
-            self._width = int(max(c.max() for c in cols)) + 1
-            self._pad = self._width + (n if agent_id else 0)
-            obs_space = spaces.Box(-np.inf, np.inf, (self._pad,), np.float32)
-            act_space = spaces.Box(-1.0, 1.0, (3,), np.float32)
-            rows = self.n_formations * n
-            self._obs_row = np.concatenate([np.full(int(d), i) for i, d in enumerate(task.obs_dims)])
-            self._obs_col = np.concatenate(cols)
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self.autoreset_mode = mode
         self.render_mode = None
-        super().__init__(rows, obs_space, act_space)
-        self._rngs = [seeding.np_random(None)[0] for _ in range(self.n_formations)]
-        self._batch = None
-        self._actions = None
         self._check = ActionCheck(task.names, task.n_free, task.config.on_invalid_action)
-        self._n_clipped = np.zeros(self.n_formations, dtype=np.int64)
-        if seed is not None:
-            self.seed(seed)
+        self._n_clipped = np.zeros(self.num_envs, dtype=np.int64)
+        self._prev_done = np.zeros(self.num_envs, dtype=bool)
+        n_free = task.n_free
+        if view == "centralized":
+            self.single_observation_space = spaces.Box(-np.inf, np.inf, (task.obs_total,),
+                                                       np.float32)
+            self.single_action_space = spaces.Box(-1.0, 1.0, (int(n_free.sum()),), np.float32)
+            self._act_agent = np.concatenate([np.full(int(k), i) for i, k in enumerate(n_free)])
+            self._act_axis = np.concatenate([np.arange(int(k)) for k in n_free])
+        else:
+            self.groups = {k: np.flatnonzero(task.agents.planar == (k == "planar"))
+                           for k in KINDS}
+            self.groups = {k: v for k, v in self.groups.items() if v.size}
+            self._width = {k: int(task.obs_dims[idx].max()) for k, idx in self.groups.items()}
+            self.single_observation_space = spaces.Dict({
+                k: spaces.Box(-np.inf, np.inf, (idx.size, self._width[k]), np.float32)
+                for k, idx in self.groups.items()})
+            self.single_action_space = spaces.Dict({
+                k: spaces.Box(-1.0, 1.0, (idx.size, 2 if k == "planar" else 3), np.float32)
+                for k, idx in self.groups.items()})
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
 
-    # -- helpers -----------------------------------------------------------------------------
-    def _to_rows(self, obs_flat: np.ndarray) -> np.ndarray:
+    # -- conversions ---------------------------------------------------------------------------
+    def _obs(self, obs_flat: np.ndarray):
         if self.view == "centralized":
-            return obs_flat
-        n = self.task.n_agents
-        out = np.zeros((obs_flat.shape[0], n, self._pad), dtype=np.float32)
-        out[:, self._obs_row, self._obs_col] = obs_flat
-        if self.agent_id:
-            out[:, np.arange(n), self._width + np.arange(n)] = 1.0
-        return out.reshape(-1, self._pad)
+            return obs_flat.copy()
+        task, out = self.task, {}
+        for k, idx in self.groups.items():
+            o = np.zeros((obs_flat.shape[0], idx.size, self._width[k]), np.float32)
+            for g, i in enumerate(idx):
+                off, d = int(task.obs_off[i]), int(task.obs_dims[i])
+                o[:, g, :d] = obs_flat[:, off:off + d]
+            out[k] = o
+        return out
 
-    def _unpack_actions(self, actions) -> np.ndarray:
-        a = to_real_array(actions, "actions").astype(np.float64, copy=False)
-        nb, n = self.n_formations, self.task.n_agents
+    def _actions(self, actions) -> np.ndarray:
+        task, nb = self.task, self.num_envs
+        out = np.zeros((nb, task.n_agents, 3))
         if self.view == "centralized":
-            if a.shape != (nb, self._act_agent.size):
-                raise ValueError(f"actions must have shape {(nb, self._act_agent.size)}, "
-                                 f"got {a.shape}")
-            out = np.zeros((nb, n, 3))
+            a = to_real_array(actions, "actions")
+            shape = (nb, self._act_agent.size)
+            if a.shape != shape:
+                raise ValueError(f"actions must have shape {shape}, got {a.shape}")
             out[:, self._act_agent, self._act_axis] = a
         else:
-            if a.shape != (nb * n, 3):
-                raise ValueError(f"actions must have shape {(nb * n, 3)}, got {a.shape}")
-            out = np.where(self.task.free_mask, a.reshape(nb, n, 3), 0.0)
+            if not isinstance(actions, dict) or set(actions) != set(self.groups):
+                raise ValueError(f"actions must be a dict with keys {sorted(self.groups)}, got "
+                                 f"{type(actions).__name__}"
+                                 f"{sorted(actions) if isinstance(actions, dict) else ''}")
+            for k, idx in self.groups.items():
+                a = to_real_array(actions[k], f"actions[{k!r}]")
+                shape = (nb, *self.single_action_space[k].shape)
+                if a.shape != shape:
+                    raise ValueError(f"actions[{k!r}] must have shape {shape}, got {a.shape}")
+                out[:, idx, : shape[2]] = a
         out, clipped = self._check(out, batched=True)
         self._n_clipped += clipped
         return out
 
-    def _sample(self, idx) -> None:
-        for b in idx:
-            self._batch.put([b], self.task.sample(self._rngs[b], 1))
+    def _infos(self, tr_reason, summary, mask=None) -> dict:
+        mask = np.ones(self.num_envs, dtype=bool) if mask is None else mask
+        info = {"reason": tr_reason.astype(np.int64), "_reason": mask.copy(),
+                "max_error": np.abs(summary.err).max(axis=1), "_max_error": mask.copy(),
+                "n_clipped": self._n_clipped.copy(), "_n_clipped": mask.copy()}
+        return info
 
-    # -- VecEnv API --------------------------------------------------------------------------
-    def seed(self, seed: int | None = None):
-        if seed is None:
-            seed = int(np.random.SeedSequence().generate_state(1)[0])
-        self._seeds = [seed + b for b in range(self.n_formations)]
-        return self._seeds
-
-    def reset(self):
-        for b, s in enumerate(self._seeds[: self.n_formations]):
-            if s is not None:
-                self._rngs[b] = seeding.np_random(s)[0]
-        self._batch = Batch.concat([self.task.sample(self._rngs[b], 1)
-                                    for b in range(self.n_formations)])
-        self._reset_seeds()
-        self._reset_options()
-        self._n_clipped[:] = 0
-        summary = self.task.summarize(self._batch, self._noise_rngs())
-        return self._to_rows(summary.obs)
-
-    def _noise_rngs(self):
-        return self._rngs if self.task.config.obs_noise > 0 else None
-
-    def step_async(self, actions) -> None:
-        self._actions = self._unpack_actions(actions)
-
-    def step_wait(self):
-        if self._batch is None:
-            raise RuntimeError("step() called before reset()")
-        task = self.task
-        tr = task.transition(self._batch, self._actions, self._noise_rngs())
-        done = tr.terminated | tr.truncated
-        obs = tr.summary.obs
-        if self.view == "centralized":
-            rew = tr.rewards.mean(axis=1).astype(np.float32)
-            dones = done
+    # -- VectorEnv API -------------------------------------------------------------------------
+    def reset(self, *, seed=None, options=None):
+        """Reset every formation (``seed``: an int, formation b gets ``seed + b``, or a list of
+        one seed per formation), or those of ``options["reset_mask"]`` (B,) bool."""
+        mask = None if not options else options.get("reset_mask")
+        if mask is not None:
+            mask = np.asarray(mask)
+            if mask.dtype != np.bool_ or mask.shape != (self.num_envs,):
+                raise ValueError(f"options['reset_mask'] must be a bool array of shape "
+                                 f"({self.num_envs},), got {mask.dtype} {mask.shape}")
+        if seed is not None:
+            self.episodes.seed(seed)
+        if mask is None:
+            summary = self.episodes.reset()
+            self._n_clipped[:] = 0
+            self._prev_done[:] = False
         else:
-            rew = tr.rewards.reshape(-1).astype(np.float32)
-            dones = np.repeat(done, task.n_agents)
-        rows_per = 1 if self.view == "centralized" else task.n_agents
-        infos = [{} for _ in range(self.num_envs)]
-        idx = np.flatnonzero(done)
-        if idx.size:
-            terminal = self._to_rows(obs[idx])
-            self._sample(idx)
-            fresh = task.summarize(self._batch.take(idx),
-                                   [self._rngs[b] for b in idx] if self._noise_rngs() else None)
-            obs = obs.copy()
-            obs[idx] = fresh.obs
-            for n_, b in enumerate(idx):
-                for r in range(rows_per):
-                    info = infos[b * rows_per + r]
-                    info["terminal_observation"] = terminal[n_ * rows_per + r]
-                    info["TimeLimit.truncated"] = bool(tr.truncated[b])
-                    info["reason"] = REASONS[int(tr.reason[b])]
-                    info["reason_code"] = int(tr.reason[b])
-                    info["n_clipped"] = int(self._n_clipped[b])
-            self._n_clipped[idx] = 0
-        return self._to_rows(obs), rew, dones, infos
+            summary = self.episodes.reset(mask)
+            self._n_clipped[mask] = 0
+            self._prev_done[mask] = False
+        codes = np.zeros(self.num_envs, dtype=np.int64)
+        return self._obs(summary.obs), self._infos(codes, summary)
 
-    def close(self) -> None:
-        self._batch = None
+    def step(self, actions):
+        ep = self.episodes
+        if ep.batch is None:
+            raise RuntimeError("step() called before reset(); call reset() first")
+        a = self._actions(actions)
+        mode = self.autoreset_mode
+        resetting = self._prev_done if mode == AutoresetMode.NEXT_STEP else None
+        if resetting is not None and resetting.any():
+            ep.reset(resetting)
+            self._n_clipped[resetting] = 0
+            tr = ep.step(a, active=~resetting)
+        else:
+            tr = ep.step(a)
+        done = tr.terminated | tr.truncated
+        rewards = tr.rewards
+        infos = self._infos(tr.reason, tr.summary)
+        if self.view == "grouped":
+            infos["agent_rewards"] = {k: rewards[:, idx].astype(np.float32)
+                                      for k, idx in self.groups.items()}
+            infos["_agent_rewards"] = np.ones(self.num_envs, dtype=bool)
+        reward = rewards.mean(axis=1)
+        if mode == AutoresetMode.NEXT_STEP:
+            self._prev_done = done.copy()
+            obs = self._obs(tr.summary.obs)
+        elif mode == AutoresetMode.SAME_STEP and done.any():
+            final = self._obs(tr.summary.obs)
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            for b in np.flatnonzero(done):
+                final_obs[b] = (final[b] if self.view == "centralized"
+                                else {k: v[b] for k, v in final.items()})
+            infos["final_obs"], infos["_final_obs"] = final_obs, done.copy()
+            infos["final_info"] = {k: v.copy() for k, v in infos.items()
+                                   if not k.startswith("_") and k != "final_obs"}
+            infos["final_info"].update({f"_{k}": done.copy() for k in list(infos["final_info"])})
+            infos["_final_info"] = done.copy()
+            ep.reset(done)
+            self._n_clipped[done] = 0
+            obs = self._obs(ep.summary.obs)
+        else:
+            obs = self._obs(tr.summary.obs)
+        return obs, reward, tr.terminated.copy(), tr.truncated.copy(), infos
 
-    def get_attr(self, attr_name, indices=None):
-        return [getattr(self, attr_name)] * len(list(self._get_indices(indices)))
-
-    def set_attr(self, attr_name, value, indices=None) -> None:
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
-        return [getattr(self, method_name)(*method_args, **method_kwargs)
-                for _ in self._get_indices(indices)]
-
-    def env_is_wrapped(self, wrapper_class, indices=None):
-        return [False] * len(list(self._get_indices(indices)))
-
-    def get_images(self):
-        return [None] * self.num_envs
-
-    # -- extras ------------------------------------------------------------------------------
     def state(self) -> np.ndarray:
         """Global state of every formation, (B, 9N) float64."""
-        if self._batch is None:
+        if self.episodes.batch is None:
             raise RuntimeError("state() called before reset(); call reset() first")
-        return self.task.state_vector(self._batch)
+        return self.task.state_vector(self.episodes.batch)
+
+    def close_extras(self, **kwargs) -> None:
+        self.episodes.batch = None
 
 
-def make_vec_env(num_envs: int, scenario="paper_tetrahedron", view="centralized", seed=None,
-                 **options) -> FormationVecEnv:
-    """A seeded :class:`FormationVecEnv` (``seed`` + b seeds formation b at the first reset)."""
-    return FormationVecEnv(num_envs, scenario, view=view, seed=seed, **options)
+def make_vector_env(num_envs: int, scenario="paper_tetrahedron", **kwargs) -> FormationVectorEnv:
+    """The Gymnasium vector env (what ``gymnasium.make_vec(..., "vector_entry_point")`` builds)."""
+    return FormationVectorEnv(num_envs, scenario, **kwargs)
+
+
+def __getattr__(name):  # the SB3 adapter, imported only when asked for
+    if name in ("FormationVecEnv", "make_vec_env"):
+        from . import sb3
+
+        return getattr(sb3, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+

@@ -1,0 +1,113 @@
+"""One batched stepper: B episodes of one task with per-episode generators and reset masks.
+
+:class:`BatchedEpisodes` is what every batched consumer drives: the Gymnasium vector env
+(:mod:`formation_env.envs.vector`), the Stable-Baselines3 adapter (:mod:`formation_env.envs.sb3`)
+and the evaluation harness. Episode b draws everything random (initial state, plant parameters,
+frames, sensor noise) from its own generator, so with seed ``s + b`` it is bit for bit the single
+env reset with seed ``s + b``, through any number of resets.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium.utils import seeding
+
+from .task import Batch, FormationTask, Summary, Transition
+
+
+class BatchedEpisodes:
+    """B episodes of ``task``, stepped as one batch.
+
+    ``batch`` holds the state (None before the first :meth:`reset`); ``summary`` the observations,
+    edge errors and statistics of the current state of every episode.
+    """
+
+    def __init__(self, task: FormationTask, num_envs: int):
+        if isinstance(num_envs, (bool, np.bool_)) or int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        self.task = task
+        self.num_envs = int(num_envs)
+        self.rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
+        self.batch: Batch | None = None
+        self.summary: Summary | None = None
+
+    def seed(self, seeds) -> None:
+        """New generators: ``seeds`` is one int (episode b gets ``seed + b``) or one per episode
+        (``None`` keeps that episode's generator)."""
+        if seeds is None:
+            return
+        if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, (bool, np.bool_)):
+            seeds = [int(seeds) + b for b in range(self.num_envs)]
+        seeds = list(seeds)
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"seed must be an int or a list of {self.num_envs} seeds, got "
+                             f"{len(seeds)}")
+        for b, s in enumerate(seeds):
+            if s is not None:
+                self.rngs[b] = seeding.np_random(s)[0]
+
+    def noise_rngs(self, idx=None):
+        """The generators that draw the sensor noise of episodes ``idx`` (None: when noise-free)."""
+        if self.task.config.obs_noise <= 0:
+            return None
+        return self.rngs if idx is None else [self.rngs[b] for b in idx]
+
+    def reset(self, mask=None) -> Summary:
+        """Start new episodes: all of them (``mask=None``) or those where ``mask`` (B,) is True.
+
+        Returns the summary of the whole batch, with fresh rows for the reset episodes written
+        in place (into the summary of the last :meth:`step`: read its final rows before).
+        """
+        task = self.task
+        if mask is None or self.batch is None:
+            self.batch = Batch.concat([task.sample(g, 1) for g in self.rngs])
+            self.summary = task.summarize(self.batch, self.noise_rngs())
+            return self.summary
+        idx = np.flatnonzero(mask)
+        if idx.size:
+            for b in idx:
+                self.batch.put([b], task.sample(self.rngs[b], 1))
+            fresh = task.summarize(self.batch.take(idx), self.noise_rngs(idx))
+            s = self.summary
+            s.obs[idx], s.err[idx], s.stats[idx] = fresh.obs, fresh.err, fresh.stats
+        return self.summary
+
+    def step(self, actions: np.ndarray, active=None) -> Transition:
+        """One control period for every episode (or those where ``active`` (B,) is True; the
+        others keep their state and draw nothing). ``actions`` (B, N, 3) are validated."""
+        if self.batch is None:
+            raise RuntimeError("step() called before reset(); call reset() first")
+        task = self.task
+        if active is None or active.all():
+            tr = task.transition(self.batch, actions, self.noise_rngs())
+            self.summary = tr.summary  # reset(mask) updates it in place: take final rows first
+            return tr
+        idx = np.flatnonzero(active)
+        nb, n = self.num_envs, task.n_agents
+        if idx.size == 0:
+            z3 = np.zeros((nb, n, 3))
+            no = np.zeros(nb, dtype=bool)
+            return Transition(np.zeros((nb, n)), no, no.copy(), np.zeros(nb, dtype=np.int64), z3,
+                              np.zeros((nb, n)), z3.copy(), _copy(self.summary))
+        sub = self.batch.take(idx)
+        part = task.transition(sub, actions[idx], self.noise_rngs(idx))
+        self.batch.put(idx, sub)
+        s = self.summary
+        s.obs[idx], s.err[idx], s.stats[idx] = part.summary.obs, part.summary.err, \
+            part.summary.stats
+        return _expand(part, idx, nb, _copy(s))
+
+
+def _copy(s: Summary) -> Summary:
+    return Summary(s.obs.copy(), s.err.copy(), s.stats.copy())
+
+
+def _expand(part: Transition, idx, nb: int, summary: Summary) -> Transition:
+    """A transition of episodes ``idx`` spread over the whole batch (zeros elsewhere)."""
+    def put(x, fill=0):
+        out = np.full((nb, *x.shape[1:]), fill, dtype=x.dtype)
+        out[idx] = x
+        return out
+
+    return Transition(put(part.rewards), put(part.terminated), put(part.truncated),
+                      put(part.reason), put(part.u), put(part.lam), put(part.u_ref), summary)

@@ -1,0 +1,176 @@
+"""Stable-Baselines3 adapter: :class:`FormationVecEnv`, an SB3 ``VecEnv`` on the batched stepper.
+
+Needs the ``train`` extra (this module is the only one of the envs that imports SB3; it is
+imported when the class is first used). Auto-reset in SB3's convention (the observation after a
+done is the next episode's first, the last one is ``infos[i]["terminal_observation"]``),
+``TimeLimit.truncated``, ``reason``/``reason_code`` and ``n_clipped`` in the infos of a done,
+``seed()``/``reset()`` seeding. Two views:
+
+- ``view="centralized"``: one row per formation, observations and actions concatenated over
+  agents exactly as :class:`~formation_env.envs.gym_env.FormationGymEnv` (row b equals a
+  ``FormationGymEnv`` reset with seed ``seed + b``), reward = mean over agents;
+- ``view="shared"``: one row per (formation, agent) for parameter sharing: a planar agent's
+  velocity gets a zero z entry so that every agent's neighbour blocks start at column 3, rows are
+  zero-padded to the longest observation, then (``agent_id=True``) a one-hot agent index
+  follows; actions are padded to 3 (a planar agent's third entry is ignored); per-agent rewards.
+
+No second physics: every step is one :meth:`BatchedEpisodes.step` on the whole batch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from .actions import ActionCheck, to_real_array
+from .batched import BatchedEpisodes
+from .task import REASONS, EnvConfig, FormationTask
+
+VIEWS = ("centralized", "shared")
+
+
+class FormationVecEnv(VecEnv):
+    """B formations in one SB3 VecEnv (see the module docstring for the two views)."""
+
+    def __init__(self, num_envs: int, scenario="paper_tetrahedron", view: str = "centralized",
+                 agent_id: bool = True, seed: int | None = None, **options):
+        if view not in VIEWS:
+            raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+        options.pop("render_mode", None)
+        self.task = task = FormationTask(EnvConfig.make(scenario, **options))
+        self.episodes = BatchedEpisodes(task, num_envs)
+        self.n_formations = self.episodes.num_envs
+        self.view = view
+        self.agent_id = agent_id
+        n = task.n_agents
+        # flat action index -> (agent, axis)
+        self._act_agent = np.concatenate([np.full(int(k), i) for i, k in enumerate(task.n_free)])
+        self._act_axis = np.concatenate([np.arange(int(k)) for k in task.n_free])
+        if view == "centralized":
+            obs_space = spaces.Box(-np.inf, np.inf, (task.obs_total,), np.float32)
+            act_space = spaces.Box(-1.0, 1.0, (int(task.n_free.sum()),), np.float32)
+            rows = self.n_formations
+        else:
+            # scatter map from the flat observation to the padded rows; a planar agent's
+            # entries after its 2 velocity entries move one column right (v_z = 0)
+            cols = [np.arange(int(d)) + (np.arange(int(d)) >= 2) * (3 - int(nf))
+                    for d, nf in zip(task.obs_dims, task.n_free, strict=True)]
+            self._width = int(max(c.max() for c in cols)) + 1
+            self._pad = self._width + (n if agent_id else 0)
+            obs_space = spaces.Box(-np.inf, np.inf, (self._pad,), np.float32)
+            act_space = spaces.Box(-1.0, 1.0, (3,), np.float32)
+            rows = self.n_formations * n
+            self._obs_row = np.concatenate([np.full(int(d), i) for i, d in enumerate(task.obs_dims)])
+            self._obs_col = np.concatenate(cols)
+        self.render_mode = None
+        super().__init__(rows, obs_space, act_space)
+        self._actions = None
+        self._check = ActionCheck(task.names, task.n_free, task.config.on_invalid_action)
+        self._n_clipped = np.zeros(self.n_formations, dtype=np.int64)
+        if seed is not None:
+            self.seed(seed)
+
+    # -- helpers -----------------------------------------------------------------------------
+    def _to_rows(self, obs_flat: np.ndarray) -> np.ndarray:
+        if self.view == "centralized":
+            return obs_flat
+        n = self.task.n_agents
+        out = np.zeros((obs_flat.shape[0], n, self._pad), dtype=np.float32)
+        out[:, self._obs_row, self._obs_col] = obs_flat
+        if self.agent_id:
+            out[:, np.arange(n), self._width + np.arange(n)] = 1.0
+        return out.reshape(-1, self._pad)
+
+    def _unpack_actions(self, actions) -> np.ndarray:
+        a = to_real_array(actions, "actions").astype(np.float64, copy=False)
+        nb, n = self.n_formations, self.task.n_agents
+        if self.view == "centralized":
+            if a.shape != (nb, self._act_agent.size):
+                raise ValueError(f"actions must have shape {(nb, self._act_agent.size)}, "
+                                 f"got {a.shape}")
+            out = np.zeros((nb, n, 3))
+            out[:, self._act_agent, self._act_axis] = a
+        else:
+            if a.shape != (nb * n, 3):
+                raise ValueError(f"actions must have shape {(nb * n, 3)}, got {a.shape}")
+            out = np.where(self.task.free_mask, a.reshape(nb, n, 3), 0.0)
+        out, clipped = self._check(out, batched=True)
+        self._n_clipped += clipped
+        return out
+
+    # -- VecEnv API --------------------------------------------------------------------------
+    def seed(self, seed: int | None = None):
+        if seed is None:
+            seed = int(np.random.SeedSequence().generate_state(1)[0])
+        self._seeds = [seed + b for b in range(self.n_formations)]
+        return self._seeds
+
+    def reset(self):
+        self.episodes.seed(self._seeds[: self.n_formations])
+        self._reset_seeds()  # the next reset continues the generators
+        self._reset_options()
+        self._n_clipped[:] = 0
+        return self._to_rows(self.episodes.reset().obs)
+
+    def step_async(self, actions) -> None:
+        self._actions = self._unpack_actions(actions)
+
+    def step_wait(self):
+        task, ep = self.task, self.episodes
+        tr = ep.step(self._actions)
+        done = tr.terminated | tr.truncated
+        if self.view == "centralized":
+            rew = tr.rewards.mean(axis=1).astype(np.float32)
+            dones = done
+        else:
+            rew = tr.rewards.reshape(-1).astype(np.float32)
+            dones = np.repeat(done, task.n_agents)
+        rows_per = 1 if self.view == "centralized" else task.n_agents
+        infos = [{} for _ in range(self.num_envs)]
+        idx = np.flatnonzero(done)
+        if idx.size:
+            terminal = self._to_rows(tr.summary.obs[idx])
+            ep.reset(done)
+            for n_, b in enumerate(idx):
+                for r in range(rows_per):
+                    info = infos[b * rows_per + r]
+                    info["terminal_observation"] = terminal[n_ * rows_per + r]
+                    info["TimeLimit.truncated"] = bool(tr.truncated[b])
+                    info["reason"] = REASONS[int(tr.reason[b])]
+                    info["reason_code"] = int(tr.reason[b])
+                    info["n_clipped"] = int(self._n_clipped[b])
+            self._n_clipped[idx] = 0
+        return self._to_rows(ep.summary.obs), rew, dones, infos
+
+    def close(self) -> None:
+        self.episodes.batch = None
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self, attr_name)] * len(list(self._get_indices(indices)))
+
+    def set_attr(self, attr_name, value, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        return [getattr(self, method_name)(*method_args, **method_kwargs)
+                for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * len(list(self._get_indices(indices)))
+
+    def get_images(self):
+        return [None] * self.num_envs
+
+    # -- extras ------------------------------------------------------------------------------
+    def state(self) -> np.ndarray:
+        """Global state of every formation, (B, 9N) float64."""
+        if self.episodes.batch is None:
+            raise RuntimeError("state() called before reset(); call reset() first")
+        return self.task.state_vector(self.episodes.batch)
+
+
+def make_vec_env(num_envs: int, scenario="paper_tetrahedron", view="centralized", seed=None,
+                 **options) -> FormationVecEnv:
+    """A seeded :class:`FormationVecEnv` (``seed`` + b seeds formation b at the first reset)."""
+    return FormationVecEnv(num_envs, scenario, view=view, seed=seed, **options)
