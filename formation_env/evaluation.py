@@ -379,30 +379,6 @@ class Episodes:
     metrics: dict = field(default_factory=dict)  # name -> (M,) array
 
 
-def _join(batches):
-    from dataclasses import fields
-
-    from .envs.task import Batch
-
-    return Batch(**{f.name: np.concatenate([getattr(b, f.name) for b in batches])
-                    for f in fields(Batch)})
-
-
-def _view(b, i):
-    from dataclasses import fields
-
-    from .envs.task import Batch
-
-    return Batch(**{f.name: getattr(b, f.name)[i:i + 1] for f in fields(Batch)})
-
-
-def _observe(task, b, rngs):
-    if task.config.obs_noise == 0:
-        return task.observe(b, None)
-    per = [task.observe(_view(b, i), rng) for i, rng in enumerate(rngs)]
-    return [np.concatenate([p[a] for p in per]) for a in range(task.n_agents)]
-
-
 def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0.05,
             progress: bool = False) -> Episodes:
     """Run ``runner`` on every seed (one batch) for ``t_final`` s and compute the metrics.
@@ -410,9 +386,8 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
     Seed s reproduces ``env.reset(seed=s)`` of the env with ``runner.options`` exactly: its
     initial state and parameters come from ``np_random(s)``, and so does its sensor noise.
     """
-    from gymnasium.utils import seeding
-
     from .core.simulate import settling_time
+    from .envs.batched import BatchedEpisodes
     from .envs.task import EnvConfig, FormationTask
 
     seeds = np.asarray(list(seeds), dtype=int)
@@ -421,30 +396,35 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
     n_steps = int(round(t_final / dt))
     opts["max_steps"] = n_steps
     task = FormationTask(EnvConfig.make(scenario, **opts))
-    rngs = [seeding.np_random(int(s))[0] for s in seeds]
-    b = _join([task.sample(rng, 1) for rng in rngs])
     m = len(seeds)
+    episodes = BatchedEpisodes(task, m)  # the stepper of the vector envs: seed s = reset(seed=s)
+    episodes.seed([int(s) for s in seeds])
+    summary = episodes.reset()
     runner.reset(task, m)
+
+    def split(obs):
+        return [obs[:, o:o + d] for o, d in zip(task.obs_off, task.obs_dims, strict=True)]
 
     max_err = np.empty((n_steps + 1, m))
     rms_err = np.empty((n_steps + 1, m))
     q_first = np.empty((n_steps + 1, task.n_agents, 3))
-    e = task.edge_errors(b)
-    max_err[0], rms_err[0], q_first[0] = np.abs(e).max(-1), np.sqrt((e * e).mean(-1)), b.q[0]
+    e = summary.err
+    max_err[0], rms_err[0] = np.abs(e).max(-1), np.sqrt((e * e).mean(-1))
+    q_first[0] = episodes.batch.q[0]
     alive = np.ones(m, dtype=bool)
     reason = np.zeros(m, dtype=int)
     peak_lam = np.zeros(m)
     effort = np.zeros(m)
-    obs = _observe(task, b, rngs)
+    obs = split(summary.obs)
     steps = range(n_steps)
     if progress:
         from tqdm.auto import tqdm
 
         steps = tqdm(steps, desc=runner.label, unit="step", leave=False)
     for k in steps:
-        action = runner.act(task, obs)
-        tr = task.transition(b, action)
-        e = task.edge_errors(b)
+        # ended episodes keep stepping (their values are held): one batch, no per-seed Python
+        tr = episodes.step(runner.act(task, obs))
+        b, e = episodes.batch, tr.summary.err
         now_max, now_rms = np.abs(e).max(-1), np.sqrt((e * e).mean(-1))
         max_err[k + 1] = np.where(alive, now_max, max_err[k])
         rms_err[k + 1] = np.where(alive, now_rms, rms_err[k])
@@ -457,7 +437,7 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
             max_err[k + 2:], rms_err[k + 2:], q_first[k + 2:] = max_err[k + 1], rms_err[k + 1], \
                 q_first[k + 1]
             break
-        obs = _observe(task, b, rngs)
+        obs = split(tr.summary.obs)
     t = dt * np.arange(n_steps + 1)
     from .envs.task import REASONS
 
