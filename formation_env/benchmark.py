@@ -1,9 +1,11 @@
 """Throughput benchmark: our envs side by side with MPE2, VMAS and JaxMARL in the same run.
 
-Run ``python benchmarks/throughput.py`` or ``formation-env benchmark``. Every number is the
-median of ``repeats`` timed repeats after a warm-up; peers come from the optional ``peers`` extra
-and are skipped (with a note) when missing. The machine is shared: read the ratios, which are
-measured side by side, rather than the absolute numbers.
+Run ``formation-env benchmark`` or ``python benchmarks/throughput.py``. Every number is the
+median of ``repeats`` timed repeats after a warm-up; the peer benchmarks are
+:mod:`formation_env.peers`, the peers themselves come from the optional ``peers`` extra and are
+skipped (with a note) when missing. Only the core dependencies are needed (the batched env is the
+Gymnasium-native :class:`~formation_env.envs.vector.FormationVectorEnv`, no SB3). The machine is
+shared: read the ratios, which are measured side by side, rather than the absolute numbers.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import json
 import platform
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -63,32 +66,35 @@ def parallel_env_step(scenario="paper_tetrahedron", n_steps=2000, repeats=3, see
 
 def vec_env_step(num_envs: int, scenario="paper_tetrahedron", n_steps=None, repeats=3, seed=0,
                  **options):
-    """Env-steps/s of :class:`~formation_env.envs.vector.FormationVecEnv` (centralized view)."""
-    from formation_env.envs.vector import FormationVecEnv
+    """Env-steps/s of :class:`~formation_env.envs.vector.FormationVectorEnv` (centralized view,
+    Gymnasium ``VectorEnv``, next-step autoreset): ``num_envs`` env-steps per ``step`` call."""
+    from formation_env.envs.vector import FormationVectorEnv
 
     options.setdefault("action_mode", "residual")
     if n_steps is None:
         n_steps = max(5, min(2000, 200_000 // num_envs))
-    venv = FormationVecEnv(num_envs, scenario, seed=seed, **options)
-    venv.reset()
+    venv = FormationVectorEnv(num_envs, scenario, **options)
+    venv.reset(seed=seed)
     rng = np.random.default_rng(seed)
-    acts = rng.uniform(-1, 1, (8, num_envs, venv.action_space.shape[0])).astype(np.float32)
+    acts = rng.uniform(-1, 1, (8, *venv.action_space.shape)).astype(np.float32)
 
     def run():
         for k in range(n_steps):
             venv.step(acts[k % 8])
 
     t = _median_time(run, repeats)
-    return _result(f"formation_env VecEnv {scenario}", {"num_envs": num_envs, **options}, t,
+    return _result(f"formation_env VectorEnv {scenario}", {"num_envs": num_envs, **options}, t,
                    n_steps, num_envs, repeats)
 
 
-def scaling(ns=SCALING_N, repeats=3, seed=0):
+def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
     """ParallelEnv step time on seeded random rigid formations of N agents."""
     out = []
     for n in ns:
-        steps = max(20, 20_000 // n)
-        out.append(parallel_env_step(f"random_{n}", n_steps=steps, repeats=repeats, seed=seed))
+        steps = max(5, 2_000 // n) if quick else max(20, 20_000 // n)
+        r = parallel_env_step(f"random_{n}", n_steps=steps, repeats=repeats, seed=seed)
+        r["n_agents"] = n
+        out.append(r)
     return out
 
 
@@ -99,24 +105,13 @@ def _peer(fn, *args, **kwargs):
         return None, str(exc)
 
 
-def load_peers():
-    """The peer benchmarks (``benchmarks/peers.py`` of a source checkout), or None."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "peers.py"
-    if not path.exists():
-        return None
-    spec = importlib.util.spec_from_file_location("formation_env_peers", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=False,
             peers=True) -> dict:
     """Measure everything, ours and the peers side by side (peers missing: noted and skipped)."""
-    peer_mod = load_peers() if peers else None
+    if peers:
+        from . import peers as peer_mod  # light: each peer is imported inside its function
+    else:
+        peer_mod = None
     n_single = 300 if quick else 3000
     res: dict = {"machine": {"python": platform.python_version(),
                              "cpu": platform.processor() or platform.machine(),
@@ -141,9 +136,7 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
                 if why and not any(why in note for note in res["notes"]):
                     res["notes"].append(f"{key} skipped: {why}")
         res["batched"].append(row)
-    res["scaling"] = scaling(scaling_ns, repeats=repeats)
-    if peers and peer_mod is None:
-        res["notes"].append("peers not found: run from a source checkout (benchmarks/peers.py)")
+    res["scaling"] = scaling(scaling_ns, repeats=repeats, quick=quick)
     res["machine"]["load_end"] = _load()
     return res
 
@@ -165,7 +158,6 @@ def _cores():
 
 def _fmt(x):
     return "—" if x is None else f"{x:,.0f}"
-
 
 
 def format_tables(res: dict) -> str:
@@ -195,11 +187,11 @@ def format_tables(res: dict) -> str:
     lines += ["", "(env-steps/s, wall clock)", "", "| N agents | us per ParallelEnv.step |",
               "|---:|---:|"]
     sc = res["scaling"]
-    for r, n in zip(sc, SCALING_N, strict=False):
-        lines.append(f"| {n} | {r['median_s_per_call'] * 1e6:,.0f} |")
-    if len(sc) >= 3:
-        ratio = sc[2]["median_s_per_call"] / sc[1]["median_s_per_call"]
-        lines.append(f"\nt(1000)/t(100) = {ratio:.2f}")
+    for r in sc:
+        lines.append(f"| {r['n_agents']} | {r['median_s_per_call'] * 1e6:,.0f} |")
+    by_n = {r["n_agents"]: r["median_s_per_call"] for r in sc}
+    if 100 in by_n and 1000 in by_n:
+        lines.append(f"\nt(1000)/t(100) = {by_n[1000] / by_n[100]:.2f}")
     for note in res["notes"]:
         lines.append(f"\nnote: {note}")
     return "\n".join(lines)
@@ -220,7 +212,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.json is not None and (why := unwritable(args.json)):
         p.error(f"argument --json: {why}")
-    res = run_all(repeats=args.repeats, quick=args.quick, peers=not args.no_peers)
+    try:
+        res = run_all(repeats=args.repeats, quick=args.quick, peers=not args.no_peers)
+    except ImportError as exc:  # an optional piece missing: one line naming the extra
+        print(f"formation-env benchmark: {exc}", file=sys.stderr)
+        return 1
     print(format_tables(res))
     if args.json:
         with open(args.json, "w") as fh:
