@@ -47,8 +47,15 @@ class Policy:
                   for i in range(a.n_agents)]
         self.degree = [int(x) for x in task.degree]
         self.model = a
-        self.theta_at = [self.n_free[i] + 4 * self.degree[i] if cfg.obs_theta else None
-                         for i in range(a.n_agents)]
+        # where each agent's blocks sit in its observation (task.layout)
+        lay = task.layout
+        self.v_at = [lay.find(i, "v").offset for i in range(a.n_agents)]
+        # (k_i, 3) entries of r_ij of each neighbour block, in neighbour order
+        self.r_at = [np.array([[blk.offset + x for x in range(3)]
+                               for blk in lay.neighbour_blocks(i)], dtype=np.int64).reshape(-1, 3)
+                     for i in range(a.n_agents)]
+        theta = [lay.find(i, "theta") for i in range(a.n_agents)]
+        self.theta_at = [None if blk is None else blk.offset for blk in theta]
         self.reset()
 
     def reset(self) -> None:
@@ -57,11 +64,10 @@ class Policy:
     def _parse(self, i: int, obs_i: np.ndarray):
         """Own velocity (3, agent frame) and neighbours' relative positions (k_i, 3)."""
         o = np.asarray(obs_i, dtype=np.float64)
-        nf = self.n_free[i]
+        nf, k = self.n_free[i], self.v_at[i]
         v = np.zeros(3)
-        v[:nf] = o[:nf]
-        rel = o[nf:nf + 4 * self.degree[i]].reshape(self.degree[i], 4)
-        return v, rel[:, :3]
+        v[:nf] = o[k:k + nf]
+        return v, o[self.r_at[i]]
 
     def force(self, i: int, obs_i: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         """Agent i's force (3, agent frame) from its own observation."""

@@ -3,11 +3,13 @@
 from .controllers import (
     CONTROLLERS,
     Adaptive,
+    CompiledForm,
     Controller,
     Gradient,
     IdaPbc,
     ZeroController,
     make_controller,
+    register_controller,
 )
 from .dynamics import EdgeOps
 from .integrate import METHODS, State
@@ -23,6 +25,7 @@ __all__ = [
     "PRESETS",
     "Adaptive",
     "AgentParams",
+    "CompiledForm",
     "Controller",
     "EdgeOps",
     "Formation",
@@ -36,5 +39,6 @@ __all__ = [
     "make_scenario",
     "paper_tetrahedron",
     "random_formation",
+    "register_controller",
     "simulate",
 ]

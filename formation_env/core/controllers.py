@@ -15,18 +15,71 @@ Note :math:`B_{ik} z_k = q_i - q_j = -r_{ij}` whatever the orientation of edge k
 
 The controllers output a 3-vector per agent, as eq. (5) does; on a planar agent the z-component
 only changes the constraint force :math:`\\lambda_i`, never the motion.
+
+Every controller is one :class:`Controller` subclass registered with :func:`register_controller`
+into :data:`CONTROLLERS`: it carries its ``name``, its parameters (dataclass fields, and in
+``env_options`` the env options passed to them), its numpy form (:meth:`Controller.axis_terms` or
+``__call__``) and, optionally, its compiled form (:meth:`Controller.compiled`, a
+:class:`CompiledForm`); without one it runs on the numpy path only.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
 from .dynamics import EdgeOps, damping_regressor, grad_spring_energy, to_body
 from .params import DAMPING_MODELS, AgentParams, Formation, _per_agent_vec3
 
-CONTROLLERS = ("ida-pbc", "adaptive", "gradient", "zero")
+CONTROLLERS: dict[str, type[Controller]] = {}
+"""The registered controllers, name -> class, in registration order (filled by
+:func:`register_controller`): what :func:`make_controller`, the env's ``reference`` option and the
+CLI's ``--controller`` accept."""
+
+
+def register_controller(cls: type[Controller]) -> type[Controller]:
+    """Class decorator: register a :class:`Controller` subclass under its ``name``.
+
+    That is all a new controller needs: the env (``reference=<name>``, numpy path when it has no
+    :meth:`~Controller.compiled` form), :func:`make_controller`, :func:`~formation_env.core.simulate`
+    and the CLI pick it up from :data:`CONTROLLERS`.
+    """
+    if not (isinstance(cls, type) and issubclass(cls, Controller)):
+        raise TypeError(f"register_controller takes a Controller subclass, got {cls!r}")
+    name = cls.__dict__.get("name")
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{cls.__name__} must set a class attribute name (a non-empty str) to "
+                         "be registered")
+    if CONTROLLERS.get(name, cls) is not cls:
+        raise ValueError(f"controller name {name!r} is already registered by "
+                         f"{CONTROLLERS[name].__name__}")
+    CONTROLLERS[name] = cls
+    return cls
+
+
+class CompiledForm(NamedTuple):
+    """A controller as the compiled integrator (:func:`formation_env.core.kernels.integrate`)
+    evaluates it.
+
+    ``kind`` selects the law, with :math:`\\xi` the regressor of damping model ``regressor``
+    (``None``: the model's own) and every term along the agent's body axes:
+
+    - 0: no feedback at all, :math:`u = 0`;
+    - 1: :math:`(c_i \\xi(v_i) - R_{di}) v_i` (IDA-PBC, damping cancelled and injected);
+    - 2: :math:`(\\theta_i \\xi(v_i) - R_{di}) v_i`,
+      :math:`\\dot\\theta_i = -\\gamma_i \\xi(v_i) v_i^2` (adaptive; ``gamma`` (N, 3));
+    - 3: :math:`-k_{v,i} v_i` (damping injection; ``k_v`` (N, 3), ``None``: :math:`R_{di}`);
+
+    kinds 1-3 add the gravity compensation and the spring force of the controller's model and
+    formation.
+    """
+
+    kind: int
+    regressor: str | None = None
+    gamma: np.ndarray | None = None
+    k_v: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,8 +90,13 @@ class Controller:
     model: AgentParams
     ops: EdgeOps = field(init=False, repr=False)
 
-    adaptive = False
-    name = "controller"
+    name: ClassVar[str] = "controller"
+    """Registry name (:func:`register_controller`)."""
+    adaptive: ClassVar[bool] = False
+    """Whether the controller integrates an estimate ``theta``."""
+    env_options: ClassVar[tuple[str, ...]] = ()
+    """Env options (:class:`~formation_env.envs.task.EnvConfig` fields) the env passes to the
+    constructor, by the same name, when this controller is the ``reference``."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "ops", EdgeOps(self.formation.edges, self.model.n_agents))
@@ -67,17 +125,13 @@ class Controller:
         """:math:`\\nabla P_i = m_i g_i`, shape (N, 3)."""
         return self.model.m[:, None] * self.model.g
 
-
-@dataclass(frozen=True, eq=False)
-class ZeroController(Controller):
-    """:math:`u = 0`."""
-
-    name = "zero"
-
-    def __call__(self, q, v, theta=None, yaw=None):
-        return np.zeros(np.broadcast_shapes(q.shape, v.shape)), None
+    def compiled(self) -> CompiledForm | None:
+        """This controller's form in the compiled integrator, or ``None`` when it has none (it
+        then runs on the numpy path only)."""
+        return None
 
 
+@register_controller
 @dataclass(frozen=True, eq=False)
 class IdaPbc(Controller):
     """IDA-PBC with known damping (paper eq. (5)).
@@ -91,7 +145,11 @@ class IdaPbc(Controller):
         m = self.model
         return (m.c * damping_regressor(vb, m.damping) - m.R_d) * vb, None
 
+    def compiled(self) -> CompiledForm:
+        return CompiledForm(kind=1)
 
+
+@register_controller
 @dataclass(frozen=True, eq=False)
 class Adaptive(Controller):
     """Adaptive IDA-PBC (paper eqs. (13)-(14)) with a diagonal estimate :math:`\\theta_i \\in \\mathbb{R}^3`.
@@ -116,6 +174,7 @@ class Adaptive(Controller):
 
     adaptive = True
     name = "adaptive"
+    env_options = ("gamma",)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -137,7 +196,11 @@ class Adaptive(Controller):
         xi = damping_regressor(vb, self.regressor)
         return (theta * xi - self.model.R_d) * vb, -self.gamma * xi * vb * vb
 
+    def compiled(self) -> CompiledForm:
+        return CompiledForm(kind=2, regressor=self.regressor, gamma=self.gamma)
 
+
+@register_controller
 @dataclass(frozen=True, eq=False)
 class Gradient(Controller):
     """Distance-gradient law with damping injection, the usual non-pH baseline.
@@ -163,13 +226,29 @@ class Gradient(Controller):
     def axis_terms(self, vb, theta):
         return -self.k_v * vb, None
 
+    def compiled(self) -> CompiledForm:
+        return CompiledForm(kind=3, k_v=self.k_v)
+
+
+@register_controller
+@dataclass(frozen=True, eq=False)
+class ZeroController(Controller):
+    """:math:`u = 0`."""
+
+    name = "zero"
+
+    def __call__(self, q, v, theta=None, yaw=None):
+        return np.zeros(np.broadcast_shapes(q.shape, v.shape)), None
+
+    def compiled(self) -> CompiledForm:
+        return CompiledForm(kind=0)
+
 
 def make_controller(name: str, formation: Formation, model: AgentParams, **kwargs) -> Controller:
     """Build a controller by name: one of :data:`CONTROLLERS`."""
-    classes = {"ida-pbc": IdaPbc, "adaptive": Adaptive, "gradient": Gradient, "zero": ZeroController}
-    if name not in classes:
-        raise ValueError(f"controller must be one of {CONTROLLERS}, got {name!r}")
-    return classes[name](formation, model, **kwargs)
+    if name not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {tuple(CONTROLLERS)}, got {name!r}")
+    return CONTROLLERS[name](formation, model, **kwargs)
 
 
 # --- local (per-agent) forms ------------------------------------------------------------------

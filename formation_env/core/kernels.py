@@ -6,8 +6,9 @@ loops over batch, stages, agents and edges in machine code, so many small steps 
 microseconds instead of milliseconds. Install the ``fast`` extra (``numba``) to use it; without
 it :func:`available` is ``False`` and callers fall back to the numpy path.
 
-Damping models and controllers are passed as integer codes (:data:`DAMPING_CODE`,
-:data:`CONTROLLER_CODE`).
+Damping models are passed as integer codes (:data:`DAMPING_CODE`), controllers as their
+:meth:`~formation_env.core.controllers.Controller.compiled` form (a law code and its arrays); a
+controller without one has no compiled path.
 """
 
 from __future__ import annotations
@@ -16,11 +17,10 @@ import os
 
 import numpy as np
 
-from .controllers import Adaptive, Controller, Gradient, IdaPbc, ZeroController
+from .controllers import CompiledForm, Controller
 from .params import AgentParams, Formation
 
 DAMPING_CODE = {"paper": 0, "quadratic": 1, "linear": 2, "none": 3}
-CONTROLLER_CODE = {"zero": 0, "ida-pbc": 1, "adaptive": 2, "gradient": 3}
 METHOD_CODE = {"rk4": 0, "euler": 1}
 
 try:  # pragma: no cover - exercised when numba is installed
@@ -40,6 +40,36 @@ def available() -> bool:
     return HAVE_NUMBA
 
 
+def use_compiled(backend: str, controller: Controller | None, option: str = "controller") -> bool:
+    """Whether ``backend`` (``"auto"``, ``"numba"`` or ``"numpy"``) runs ``controller`` on the
+    compiled path.
+
+    ``"numba"`` raises ``ImportError`` without numba, and ``ValueError`` naming the controller
+    and ``option`` (the argument that chose it) when the controller has no
+    :meth:`~formation_env.core.controllers.Controller.compiled` form. ``"auto"`` takes the
+    compiled path when numba is installed and the controller has a compiled form; without one it
+    warns once, naming the controller, and takes the numpy path.
+    """
+    compiled = controller is None or controller.compiled() is not None
+    if backend == "numba":
+        if not available():
+            raise ImportError("backend='numba' needs numba: pip install 'formation-env[fast]'")
+        if not compiled:
+            raise ValueError(f"{option}={controller.name!r} ({type(controller).__name__}) has no "
+                             "compiled form, so backend='numba' cannot run it; use "
+                             "backend='auto' or backend='numpy'")
+        return True
+    if backend != "auto" or not available():
+        return False
+    if not compiled:
+        import warnings
+
+        warnings.warn(f"{option}={controller.name!r} ({type(controller).__name__}) has no compiled "
+                      "form; it runs on the numpy path (slower than the compiled one)",
+                      RuntimeWarning, stacklevel=3)
+    return compiled
+
+
 @_njit
 def _xi(v, model):
     if model == 0:
@@ -57,6 +87,8 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
               u_first, uref_first, lam_first):
     """Advance a batch (B, N, 3) in place by ``n_steps`` steps of size ``h``.
 
+    ``kind`` is the controller's law (:class:`~formation_env.core.controllers.CompiledForm`),
+    ``cm, cg, cc, cRd`` its model's parameters, ``creg`` its regressor's damping code.
     ``m`` (B, N) and ``c`` (B, N, 3) are per element, ``cy``/``sy`` (B, N). ``u_first``,
     ``uref_first`` (B, N, 3) and ``lam_first`` (B, N) receive the input, the controller's force
     and the constraint force at the start of the first step (``n_steps=0`` only evaluates them).
@@ -322,7 +354,9 @@ def _own(a, dtype=None) -> np.ndarray:
 class CompiledLoop:
     """Packs a plant and a controller into the arrays :func:`integrate` takes.
 
-    ``controller=None`` means no feedback (only the external input acts).
+    ``controller=None`` means no feedback (only the external input acts). A controller whose
+    :meth:`~formation_env.core.controllers.Controller.compiled` is ``None`` raises ``TypeError``
+    (see :func:`use_compiled`).
     """
 
     def __init__(self, agents: AgentParams, formation: Formation, controller: Controller | None,
@@ -337,25 +371,16 @@ class CompiledLoop:
         self.R_d = _own(agents.R_d, f64)
         self.damp = DAMPING_CODE[agents.damping]
         model = agents if controller is None else controller.model
-        gamma = np.ones((n, 3))
-        k_v = _own(model.R_d, f64)
-        creg = DAMPING_CODE[model.damping]
-        if controller is None or isinstance(controller, ZeroController):
-            kind = 0
-        elif isinstance(controller, Adaptive):
-            kind = 2
-            gamma = _own(controller.gamma, f64)
-            creg = DAMPING_CODE[controller.regressor]
-        elif isinstance(controller, IdaPbc):
-            kind = 1
-        elif isinstance(controller, Gradient):
-            kind = 3
-            k_v = _own(np.broadcast_to(controller.k_v, (n, 3)), f64)
-        else:
-            raise TypeError(f"no compiled form for controller {type(controller).__name__}")
+        form = CompiledForm(kind=0) if controller is None else controller.compiled()
+        if form is None:
+            raise TypeError(f"no compiled form for controller {type(controller).__name__} "
+                            f"({controller.name!r}); run it on the numpy path")
+        gamma = np.ones((n, 3)) if form.gamma is None else _own(form.gamma, f64)
+        k_v = _own(model.R_d if form.k_v is None else np.broadcast_to(form.k_v, (n, 3)), f64)
+        creg = DAMPING_CODE[model.damping if form.regressor is None else form.regressor]
         if controller is not None:
             formation = controller.formation
-        self.ctrl = (kind, _own(model.m, f64), _own(model.g, f64),
+        self.ctrl = (int(form.kind), _own(model.m, f64), _own(model.g, f64),
                      _own(model.c, f64), _own(model.R_d, f64),
                      creg, gamma, k_v)
         e = formation.edges
@@ -415,16 +440,19 @@ class CompiledLoop:
 
 @_njit
 def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d, pair_start,
-                  n_free, obs_off, nv, nr, ei, ej, d, K, ell, gamma, adaptive, pi, pj,
+                  n_free, v_col, nbr_col, nv, nr, ei, ej, d, K, ell, gamma, adaptive, pi, pj,
                   g, obs, err_out, stats):
     """Observations and summaries of a batch after a step, in one pass.
 
-    Writes each agent's own velocity and, per neighbour pair, the relative position and its
-    distance error into ``obs`` (B, total) at ``obs_off[i]`` (noise ``nv`` (B, N, 3), ``nr``
-    (B, P, 3) is added in the world frame first, then vectors are turned into the agent's frame).
-    ``err_out`` (B, E) gets :math:`\\|z_k\\| - d_k`; ``stats`` (B, 7) gets [kinetic energy,
-    H_s, estimate term of V, gravity potential, min distance over the pairs (pi, pj),
-    max |entry| of q, p, theta (NaN if any is NaN), -mean_k (\\|z_k\\| - d_k)^2].
+    Writes each agent's own velocity (``n_free[i]`` entries from column ``v_col[i]``) and, per
+    neighbour pair k, the relative position and its distance error (4 entries from column
+    ``nbr_col[k]``) into ``obs`` (B, total), columns from
+    :class:`~formation_env.envs.layout.ObsLayout` (noise ``nv`` (B, N, 3), ``nr`` (B, P, 3) is
+    added in the world frame first, then vectors are turned into the agent's frame).
+    ``err_out`` (B, E) gets :math:`\\|z_k\\| - d_k`; ``stats`` (B, 7) gets the columns of
+    :class:`~formation_env.envs.task.Stat`, in order: kinetic energy, H_s, estimate term of V,
+    gravity potential, min distance over the pairs (pi, pj), max |entry| of q, p, theta (NaN if
+    any is NaN), -mean_k (\\|z_k\\| - d_k)^2.
     """
     nb = q.shape[0]
     n = q.shape[1]
@@ -434,7 +462,7 @@ def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d
         pot = 0.0
         est = 0.0
         for a in range(n):
-            base = obs_off[a]
+            base = v_col[a]
             vx = p[b, a, 0] / m[b, a] + nv[b, a, 0]
             vy = p[b, a, 1] / m[b, a] + nv[b, a, 1]
             vz = 0.0 if planar[a] else p[b, a, 2] / m[b, a] + nv[b, a, 2]
@@ -448,8 +476,8 @@ def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d
             obs[b, base + 1] = oy
             if n_free[a] == 3:
                 obs[b, base + 2] = vz
-            off = base + n_free[a]
             for k in range(pair_start[a], pair_start[a + 1]):
+                off = nbr_col[k]
                 i = pair_i[k]
                 j = pair_j[k]
                 rx = q[b, j, 0] - q[b, i, 0] + nr[b, k, 0]
@@ -464,7 +492,6 @@ def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d
                 obs[b, off + 1] = ry
                 obs[b, off + 2] = rz
                 obs[b, off + 3] = np.sqrt(rx * rx + ry * ry + rz * rz) - pair_d[k]
-                off += 4
             for x in range(3):
                 kin += 0.5 * p[b, a, x] * p[b, a, x] / m[b, a]
                 pot += m[b, a] * g[a, x] * q[b, a, x]

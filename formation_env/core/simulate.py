@@ -26,12 +26,10 @@ class SimulationDiverged(RuntimeError):
     """The closed-loop state stopped being finite."""
 
 
-def _use_numba(backend: str) -> bool:
+def _use_numba(backend: str, controller: Controller | None = None) -> bool:
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    if backend == "numba" and not kernels.available():
-        raise ImportError("backend='numba' needs numba: pip install 'formation-env[fast]'")
-    return backend == "numba" or (backend == "auto" and kernels.available())
+    return kernels.use_compiled(backend, controller, "controller")
 
 
 @dataclass
@@ -152,7 +150,7 @@ def simulate(
     ops = EdgeOps(scenario.formation.edges, agents.n_agents)
 
     rec: dict[str, list] = {k: [] for k in ("t", "q", "p", "theta", "acc", "u", "lam")}
-    use_numba = _use_numba(backend)
+    use_numba = _use_numba(backend, controller)
     lead = q.shape[:-2]
     if use_numba:
         loop = kernels.CompiledLoop(agents, scenario.formation, controller, u_sat)

@@ -214,7 +214,7 @@ class FormationParallelEnv(ParallelEnv):
 
     def obs_layout(self, agent) -> list[str]:
         """Names of the entries of ``agent``'s observation, in order."""
-        return [n for n, _ in self.task.obs_layout(self._agent_index(agent))]
+        return self.task.layout.entries(self._agent_index(agent))
 
     # -- API ---------------------------------------------------------------------------------
     def reset(self, seed=None, options=None):

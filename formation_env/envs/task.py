@@ -8,6 +8,7 @@ validate actions and convert between dicts and arrays.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from enum import IntEnum
 from types import SimpleNamespace
 
 import numpy as np
@@ -20,6 +21,7 @@ from ..core.integrate import METHODS, State, rates, step
 from ..core.params import DAMPING_MODELS, Scenario
 from ..core.presets import validate_scenario
 from ..task_registry import get_task
+from .layout import NBR_SIZE, OBS_OPTIONS, OPTIONAL_BLOCKS, ObsLayout
 
 ACTION_MODES = ("force", "residual")
 FRAMES = ("world", "local")
@@ -48,7 +50,7 @@ _REAL_LIMITS = {
 }
 # option -> (lo, hi): substeps beyond 1000 per period would make one step take seconds
 _INT_LIMITS = {"substeps": (1, 1000), "max_steps": (1, 10**8)}
-_FLAGS = ("obs_theta", "obs_u_ref", "obs_time")
+_FLAGS = OBS_OPTIONS
 
 
 @dataclass(frozen=True)
@@ -135,15 +137,35 @@ REASONS = (None, "collision", "non_finite", "time_limit")
 """``info["reason"]`` by code: 0 running, 1 collision, 2 non-finite state, 3 time limit."""
 
 
+class Stat(IntEnum):
+    """Columns of :attr:`Summary.stats`."""
+
+    KINETIC = 0  # sum_i |p_i|^2 / 2 m_i, J
+    SPRING = 1  # H_s, J
+    ESTIMATE = 2  # estimate term of V, sum (theta - c)^2 / 2 gamma (adaptive reference), else 0
+    GRAVITY = 3  # gravity potential, J
+    MIN_DISTANCE = 4  # smallest distance over the collision pairs, m
+    MAX_ABS_STATE = 5  # max |entry| of q, p, theta; NaN if any entry is NaN
+    TEAM_REWARD = 6  # -mean_k e_k^2, m^2
+
+
+STATS_FIELDS = tuple(s.name.lower() for s in Stat)
+"""Names of the columns of :attr:`Summary.stats`, in order."""
+
+
 @dataclass
 class Summary:
     """Observations and summaries of a batch: ``obs`` (B, total) float32, ``err`` (B, E) edge
-    errors in m, ``stats`` (B, 7) [kinetic, H_s, estimate term of V, gravity potential,
-    minimum pair distance, max |entry| of q, p, theta, team distance reward]."""
+    errors in m, ``stats`` (B, 7) with the columns of :class:`Stat` (:data:`STATS_FIELDS`)."""
 
     obs: np.ndarray
     err: np.ndarray
     stats: np.ndarray
+
+    def stat(self, name: str | Stat) -> np.ndarray:
+        """Column ``name`` (one of :data:`STATS_FIELDS`, or a :class:`Stat`) of ``stats``, (B,)."""
+        col = name if isinstance(name, Stat) else Stat[name.upper()]
+        return self.stats[:, col]
 
 
 @dataclass
@@ -216,12 +238,11 @@ class FormationTask:
         self.n_free = a.n_free
         self.free_mask = a.free_mask
         self.ops = EdgeOps(f.edges, n)
-        kw = {"gamma": cfg.gamma} if cfg.reference == "adaptive" else {}
+        kw = {k: getattr(cfg, k) for k in CONTROLLERS[cfg.reference].env_options}
         self.reference = make_controller(cfg.reference, f, a, **kw)
         self.h = cfg.dt / cfg.substeps
-        self.use_numba = cfg.backend == "numba" or (cfg.backend == "auto" and kernels.available())
-        if cfg.backend == "numba" and not kernels.available():
-            raise ImportError("backend='numba' needs numba: pip install 'formation-env[fast]'")
+        # a reference without a compiled form runs on the numpy path ("auto", one warning)
+        self.use_numba = kernels.use_compiled(cfg.backend, self.reference, "reference")
         if self.use_numba:
             self.loop = kernels.CompiledLoop(a, f, self.reference, cfg.u_sat)
         self.rotate = cfg.frame == "local"
@@ -238,9 +259,19 @@ class FormationTask:
                                                                      strict=True)], dtype=int)
         self.pair_start = np.concatenate([[0], np.cumsum(self.degree)])
         self.pair_d = f.d[self.pair_edge]
-        # observation layout per agent
-        self.obs_dims = np.array([self._obs_dim(i) for i in range(n)])
+        # observation layout per agent: every offset below is read from it
+        self.layout = lay = ObsLayout.build(self.names, self.n_free, nbrs, cfg)
+        self.obs_dims = np.array(lay.dims)
         self.obs_max = int(self.obs_dims.max())
+        self.obs_off = np.array(lay.offset, dtype=np.int64)
+        self.obs_total = lay.total
+        self._v_scatter = lay.scatter("v")
+        self._v_col = lay.starts("v")
+        self._nbr_col = lay.neighbour_starts()  # (P,) in pair order
+        self._nbr_cols = self._nbr_col[:, None] + np.arange(NBR_SIZE)  # (P, 4)
+        # optional blocks that are on: where their entries go
+        self._optional = {name: lay.scatter(name) for flag, name, _ in OPTIONAL_BLOCKS
+                          if getattr(cfg, flag)}
         # incident edges per agent, for the local reward
         # (N, E) |B| normalised per row; sparse above the size where EdgeOps goes sparse too
         # (random_10000 would need 1.8 GB dense)
@@ -249,8 +280,6 @@ class FormationTask:
                             shape=(n, f.n_edges))
         inc = sp.diags(1.0 / np.maximum(np.asarray(inc.sum(axis=1)).ravel(), 1.0)) @ inc
         self.incidence_abs = inc.toarray() if self.ops.dense else inc.tocsr()
-        self.obs_off = np.concatenate([[0], np.cumsum(self.obs_dims)[:-1]]).astype(np.int64)
-        self.obs_total = int(self.obs_dims.sum())
         # pairs checked for collisions: all pairs up to 64 agents, the edges above
         if n <= 64:
             self._pi, self._pj = (x.astype(np.int64) for x in np.triu_indices(n, 1))
@@ -280,29 +309,10 @@ class FormationTask:
         return self._zero("yaw", (nb, self.n_agents))
 
     # ----------------------------------------------------------------------------------------
-    def _obs_dim(self, i: int) -> int:
-        cfg = self.config
-        dim = int(self.n_free[i]) + 4 * int(self.degree[i])
-        dim += 3 if cfg.obs_theta else 0
-        dim += int(self.n_free[i]) if cfg.obs_u_ref else 0
-        dim += 1 if cfg.obs_time else 0
-        return dim
-
     def obs_layout(self, i: int) -> list[tuple[str, int]]:
-        """Named blocks of agent i's observation, in order, with their sizes."""
-        cfg = self.config
-        axes = "xy" if self.agents.planar[i] else "xyz"
-        out = [(f"v_{ax}", 1) for ax in axes]
-        for j in self.neighbours[i]:
-            nm = self.names[j]
-            out += [(f"r_{nm}_x", 1), (f"r_{nm}_y", 1), (f"r_{nm}_z", 1), (f"err_{nm}", 1)]
-        if cfg.obs_theta:
-            out += [("theta_x", 1), ("theta_y", 1), ("theta_z", 1)]
-        if cfg.obs_u_ref:
-            out += [(f"u_ref_{ax}", 1) for ax in axes]
-        if cfg.obs_time:
-            out += [("time_left", 1)]
-        return out
+        """Named entries of agent i's observation, in order, each with its size (1); the blocks
+        are in :attr:`layout`."""
+        return [(e, 1) for e in self.layout.entries(i)]
 
     # ----------------------------------------------------------------------------------------
     def sample(self, rng: np.random.Generator, batch: int) -> Batch:
@@ -430,7 +440,7 @@ class FormationTask:
         noise = self._noise(nb, rng)
         obs = np.empty((nb, self.obs_total), dtype=np.float32)
         err = np.empty((nb, self.formation.n_edges))
-        stats = np.empty((nb, 7))
+        stats = np.empty((nb, len(Stat)))
         if self.use_numba:
             nv, nr = noise if noise is not None else (self._zero_nv(nb), self._zero_nr(nb))
             if self.rotate:
@@ -443,35 +453,38 @@ class FormationTask:
                 kernels.observe_batch(
                     b.q[sl], b.p[sl], b.theta[sl], b.c[sl], b.m[sl], self.agents.planar,
                     cy[sl], sy[sl], self.rotate, self.pair_i, self.pair_j, self.pair_d,
-                    self.pair_start, self.n_free, self.obs_off, nv[sl], nr[sl], self.ops.i,
-                    self.ops.j, self.formation.d, self.formation.K, self.formation.ell,
+                    self.pair_start, self.n_free, self._v_col, self._nbr_col, nv[sl], nr[sl],
+                    self.ops.i, self.ops.j, self.formation.d, self.formation.K, self.formation.ell,
                     self._gamma, self._adaptive, self._pi, self._pj, self.agents.g, obs[sl],
                     err[sl], stats[sl])
 
             kernels.run_batched(run, nb)
         else:
             self._summarize_numpy(b, noise, obs, err, stats)
-        if cfg.obs_theta or cfg.obs_u_ref or cfg.obs_time:
+        if self._optional:
             u_ref = to_body(self.reference_force(b), self._yaw(b)) if cfg.obs_u_ref else None
             self._fill_optional_blocks(obs, b, u_ref)
         return Summary(obs, err, stats)
 
-    def _fill_optional_blocks(self, obs, b: Batch, u_ref) -> None:
+    def _optional_values(self, name: str, b: Batch, u_ref) -> np.ndarray:
+        """Per-agent values (B, N, k) of optional block ``name`` (the fill code of
+        :data:`~formation_env.envs.layout.OPTIONAL_BLOCKS`)."""
         cfg = self.config
+        if name == "theta":
+            return b.theta
+        if name == "u_ref":  # the reference force in the agent's frame
+            return u_ref
+        if name == "time_left":
+            t_left = (cfg.max_steps - b.steps) / cfg.max_steps
+            return np.broadcast_to(t_left[:, None, None], (t_left.shape[0], self.n_agents, 1))
+        raise NotImplementedError(f"observation block {name!r} has no fill code in "
+                                  "FormationTask._optional_values")
+
+    def _fill_optional_blocks(self, obs, b: Batch, u_ref) -> None:
         # a state that is about to be rolled back (non_finite) may not fit in float32
         with np.errstate(over="ignore", invalid="ignore"):
-            t_left = (cfg.max_steps - b.steps) / cfg.max_steps
-            for i in range(self.n_agents):
-                k = int(self.obs_off[i] + self.n_free[i] + 4 * self.degree[i])
-                nf = int(self.n_free[i])
-                if cfg.obs_theta:
-                    obs[:, k:k + 3] = b.theta[:, i]
-                    k += 3
-                if cfg.obs_u_ref:
-                    obs[:, k:k + nf] = u_ref[:, i, :nf]
-                    k += nf
-                if cfg.obs_time:
-                    obs[:, k] = t_left
+            for name, (agent, entry, col) in self._optional.items():
+                obs[:, col] = self._optional_values(name, b, u_ref)[:, agent, entry]
 
     def _summarize_numpy(self, b: Batch, noise, obs, err, stats) -> None:
         """The numpy twin of :func:`formation_env.core.kernels.observe_batch`."""
@@ -487,28 +500,27 @@ class FormationTask:
             r = to_body(r, b.yaw[:, self.pair_i])
         rel = np.concatenate([r, (np.sqrt(np.sum(r * r, axis=-1)) - self.pair_d)[..., None]],
                              axis=-1)
-        for i in range(self.n_agents):
-            nf, off = int(self.n_free[i]), int(self.obs_off[i])
-            obs[:, off:off + nf] = v[:, i, :nf]
-            block = rel[:, self.pair_start[i]:self.pair_start[i + 1]].reshape(nb, -1)
-            obs[:, off + nf:off + nf + block.shape[1]] = block
+        agent, axis, col = self._v_scatter
+        obs[:, col] = v[:, agent, axis]
+        obs[:, self._nbr_cols] = rel
         z = self.ops.gather(b.q)
         err[...] = np.sqrt(np.sum(z * z, axis=-1)) - self.formation.d
-        stats[:, 0] = kinetic_energy(b.p, b.m)
-        stats[:, 1] = spring_energy(b.q, self.formation, self.ops)
+        stats[:, Stat.KINETIC] = kinetic_energy(b.p, b.m)
+        stats[:, Stat.SPRING] = spring_energy(b.q, self.formation, self.ops)
         if self._adaptive:
             dth = b.theta - b.c
-            stats[:, 2] = np.sum(dth * dth / (2.0 * self._gamma), axis=(-2, -1))
+            stats[:, Stat.ESTIMATE] = np.sum(dth * dth / (2.0 * self._gamma), axis=(-2, -1))
         else:
-            stats[:, 2] = 0.0
-        stats[:, 3] = hamiltonian(b.q, b.p, self._plant(b)) - stats[:, 0]
+            stats[:, Stat.ESTIMATE] = 0.0
+        stats[:, Stat.GRAVITY] = hamiltonian(b.q, b.p, self._plant(b)) - stats[:, Stat.KINETIC]
         zz = b.q[:, self._pi] - b.q[:, self._pj]
-        stats[:, 4] = np.sqrt(np.min(np.sum(zz * zz, axis=-1), axis=-1))
+        stats[:, Stat.MIN_DISTANCE] = np.sqrt(np.min(np.sum(zz * zz, axis=-1), axis=-1))
         x = np.concatenate([b.q.reshape(nb, -1), b.p.reshape(nb, -1), b.theta.reshape(nb, -1)],
                            axis=1)
         with np.errstate(invalid="ignore"):
-            stats[:, 5] = np.where(np.isnan(x).any(axis=1), np.nan, np.abs(x).max(axis=1))
-            stats[:, 6] = -np.mean(err * err, axis=-1)
+            stats[:, Stat.MAX_ABS_STATE] = np.where(np.isnan(x).any(axis=1), np.nan,
+                                                    np.abs(x).max(axis=1))
+            stats[:, Stat.TEAM_REWARD] = -np.mean(err * err, axis=-1)
 
     def observe(self, b: Batch, rng=None) -> list[np.ndarray]:
         """Per-agent observations: a list of N float32 arrays of shape (B, obs_dim_i)."""
@@ -523,7 +535,7 @@ class FormationTask:
     def rewards(self, summary: Summary, action: np.ndarray) -> np.ndarray:
         """Per-agent rewards (B, N) of a summarised state; see the env docstring."""
         cfg = self.config
-        team = summary.stats[:, 6]  # -mean_k e_k^2
+        team = summary.stats[:, Stat.TEAM_REWARD]  # -mean_k e_k^2
         r = np.empty((team.shape[0], self.n_agents))
         r[...] = team[:, None]
         if cfg.local_ratio > 0:
@@ -537,7 +549,9 @@ class FormationTask:
     @staticmethod
     def energies(stats: np.ndarray, acc: np.ndarray) -> dict[str, np.ndarray]:
         """V (Lyapunov function of the reference closed loop), H (plant), integrals; each (B,)."""
-        return {"V": stats[:, 0] + stats[:, 1] + stats[:, 2], "H": stats[:, 0] + stats[:, 3],
+        kin = stats[:, Stat.KINETIC]
+        return {"V": kin + stats[:, Stat.SPRING] + stats[:, Stat.ESTIMATE],
+                "H": kin + stats[:, Stat.GRAVITY],
                 "dissipated": acc[:, 0].copy(), "damping_work": acc[:, 1].copy(),
                 "effort": acc[:, 2].copy()}
 
@@ -567,7 +581,7 @@ class FormationTask:
         # summarised; it is detected just below and rolled back, so those warnings are noise
         with np.errstate(over="ignore", invalid="ignore"):
             summary = self.summarize(b, rng)
-        bad = ~(summary.stats[:, 5] < STATE_LIMIT)
+        bad = ~(summary.stats[:, Stat.MAX_ABS_STATE] < STATE_LIMIT)
         if bad.any():
             for dst, src in zip((b.q, b.p, b.theta, b.acc), before, strict=True):
                 dst[bad] = src[bad]
@@ -576,7 +590,7 @@ class FormationTask:
                        else [rng[i] for i in idx])
             fix = self.summarize(b.take(idx), sub_rng)
             summary.obs[idx], summary.err[idx], summary.stats[idx] = fix.obs, fix.err, fix.stats
-        collided = summary.stats[:, 4] < cfg.collision_dist
+        collided = summary.stats[:, Stat.MIN_DISTANCE] < cfg.collision_dist
         reason = np.where(bad, 2, np.where(collided, 1, 0))
         terminated = reason > 0
         truncated = ~terminated & (b.steps >= cfg.max_steps)

@@ -1,0 +1,156 @@
+"""The layout of every agent's observation, declared once.
+
+Agent i's observation is a sequence of named blocks, in this order:
+
+| block | size | meaning |
+|---|---|---|
+| ``v`` | n_i | own velocity (free coordinates) |
+| ``nbr:<name>`` per neighbour (ascending index) | 4 | r_ij = q_j - q_i (3) and the distance error \\|r_ij\\| - d_ij |
+| then the optional blocks of :data:`OPTIONAL_BLOCKS` whose option is on | | |
+
+:class:`ObsLayout` holds, per agent, its blocks with their offsets inside the agent's observation,
+the agent's offset in the flat (B, total) observation of a batch, its size, and the names of its
+entries. :class:`~formation_env.envs.task.FormationTask` builds it once; everything that writes or
+reads observations (the compiled kernel and its numpy twin, the optional blocks, the policies, the
+envs' spaces and ``obs_layout``) takes offsets from it.
+
+Adding an observation block: its entry in :data:`OPTIONAL_BLOCKS`, its option (a bool field of
+:class:`~formation_env.envs.task.EnvConfig`), its values in
+:meth:`FormationTask._optional_values <formation_env.envs.task.FormationTask._optional_values>`,
+and its test.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+AXES = "xyz"
+NBR = "nbr:"
+"""Prefix of the neighbour blocks' names (``nbr:<neighbour's name>``)."""
+NBR_SIZE = 4
+"""Size of a neighbour block: r_ij (x, y, z) and the distance error."""
+
+OPTIONAL_BLOCKS: tuple[tuple[str, str, Callable[[int], int]], ...] = (
+    # (option flag, block name, size as a function of the agent's free coordinates n_i)
+    ("obs_theta", "theta", lambda n_free: 3),  # own adaptive estimate
+    ("obs_u_ref", "u_ref", lambda n_free: n_free),  # reference force, agent frame (N)
+    ("obs_time", "time_left", lambda n_free: 1),  # (max_steps - step) / max_steps
+)
+"""The optional blocks, in observation order (after the neighbour blocks)."""
+
+OBS_OPTIONS: tuple[str, ...] = tuple(flag for flag, _, _ in OPTIONAL_BLOCKS)
+"""The env options (bool) that switch the optional blocks on."""
+
+
+@dataclass(frozen=True)
+class Block:
+    """A named block of one agent's observation: entries ``offset .. offset + size - 1``."""
+
+    name: str
+    size: int
+    offset: int
+
+    @property
+    def stop(self) -> int:
+        return self.offset + self.size
+
+    @property
+    def entries(self) -> tuple[str, ...]:
+        """Names of the block's entries: ``r_<j>_x, r_<j>_y, r_<j>_z, err_<j>`` for a neighbour
+        block, the block's name for a block of one entry, else ``<name>_x``, ``<name>_y`` ..."""
+        if self.name.startswith(NBR):
+            nm = self.name[len(NBR):]
+            return (f"r_{nm}_x", f"r_{nm}_y", f"r_{nm}_z", f"err_{nm}")
+        if self.size == 1:
+            return (self.name,)
+        if self.size <= len(AXES):
+            return tuple(f"{self.name}_{ax}" for ax in AXES[:self.size])
+        return tuple(f"{self.name}_{k}" for k in range(self.size))
+
+
+@dataclass(frozen=True)
+class ObsLayout:
+    """Blocks of every agent's observation and where each agent sits in the flat observation.
+
+    ``blocks[i]`` agent i's blocks in order, ``offset[i]`` its first column in the flat (B, total)
+    observation, ``dims[i]`` its size, ``total`` the flat size.
+    """
+
+    blocks: tuple[tuple[Block, ...], ...]
+    offset: tuple[int, ...]
+    dims: tuple[int, ...]
+    total: int
+
+    @classmethod
+    def build(cls, names: Sequence[str], n_free: Sequence[int],
+              neighbours: Sequence[Sequence[int]], options) -> ObsLayout:
+        """The layout of agents ``names`` with ``n_free[i]`` free coordinates and neighbours
+        ``neighbours[i]`` (indices, in observation order); ``options`` has the bool attributes of
+        :data:`OBS_OPTIONS` (an :class:`~formation_env.envs.task.EnvConfig`)."""
+        optional = [(name, size) for flag, name, size in OPTIONAL_BLOCKS if getattr(options, flag)]
+        blocks, offset, dims = [], [], []
+        start = 0
+        for i, nf in enumerate(n_free):
+            nf = int(nf)
+            sizes = [("v", nf)] + [(f"{NBR}{names[j]}", NBR_SIZE) for j in neighbours[i]]
+            sizes += [(name, int(size(nf))) for name, size in optional]
+            own, k = [], 0
+            for name, size in sizes:
+                own.append(Block(name, size, k))
+                k += size
+            blocks.append(tuple(own))
+            offset.append(start)
+            dims.append(k)
+            start += k
+        return cls(tuple(blocks), tuple(offset), tuple(dims), start)
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.blocks)
+
+    def entries(self, i: int) -> list[str]:
+        """Names of the entries of agent i's observation, in order."""
+        return [e for blk in self.blocks[i] for e in blk.entries]
+
+    def find(self, i: int, name: str) -> Block | None:
+        """Agent i's block ``name``, or ``None`` when its observation has no such block."""
+        for blk in self.blocks[i]:
+            if blk.name == name:
+                return blk
+        return None
+
+    def neighbour_blocks(self, i: int) -> tuple[Block, ...]:
+        """Agent i's neighbour blocks, in neighbour order."""
+        return tuple(blk for blk in self.blocks[i] if blk.name.startswith(NBR))
+
+    def neighbour_starts(self) -> np.ndarray:
+        """First flat column of every neighbour block, agent by agent in neighbour order (the
+        order of :attr:`FormationTask.pair_i <formation_env.envs.task.FormationTask>`), int64."""
+        return np.array([off + blk.offset for off, blks in zip(self.offset, self.blocks,
+                                                               strict=True)
+                         for blk in blks if blk.name.startswith(NBR)], dtype=np.int64)
+
+    def starts(self, name: str) -> np.ndarray:
+        """First flat column of block ``name`` of every agent (N,), int64; -1 where absent."""
+        out = np.full(self.n_agents, -1, dtype=np.int64)
+        for i in range(self.n_agents):
+            blk = self.find(i, name)
+            if blk is not None:
+                out[i] = self.offset[i] + blk.offset
+        return out
+
+    def scatter(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where the entries of block ``name`` go: ``(agent, entry, column)`` int64 arrays over
+        every agent that has it, so ``obs[:, column] = values[:, agent, entry]`` fills it from
+        per-agent values (B, N, k)."""
+        agent, entry, column = [], [], []
+        for i in range(self.n_agents):
+            blk = self.find(i, name)
+            if blk is not None:
+                agent += [i] * blk.size
+                entry += range(blk.size)
+                column += range(self.offset[i] + blk.offset, self.offset[i] + blk.stop)
+        return tuple(np.array(x, dtype=np.int64) for x in (agent, entry, column))
