@@ -34,10 +34,11 @@ bench: $(STAMP)
 # Regenerates baselines/RESULTS.md from scratch: residual SAC (~33 min) and residual PPO (~20 min)
 # on hard_tetrahedron, then the 100-seed evaluation against the analytic controllers.
 baselines: $(STAMP)
-	$(PY) baselines/sac.py --residual --scenario hard_tetrahedron --total-timesteps 150000 \
+	$(PY) baselines/sac.py --residual --task hard_tetrahedron --reward abs --obs-u-ref --obs-theta \
+	    --max-steps 300 --total-timesteps 150000 \
 	    --time-limit-min 33 --seed 0 --no-progress --runs runs/baseline_rsac
-	$(PY) baselines/ppo.py --residual --scenario hard_tetrahedron --reward log \
-	    --total-timesteps 800000 --time-limit-min 20 --n-envs 8 --n-steps 256 \
+	$(PY) baselines/ppo.py --residual --task hard_tetrahedron --reward log --obs-u-ref --obs-theta \
+	    --max-steps 300 --total-timesteps 800000 --time-limit-min 20 --n-envs 8 --n-steps 256 \
 	    --warmup-steps 20000 --seed 1 --no-progress --runs runs/baseline_rppo
 	$(VENV)/bin/formation-env evaluate --scenario hard_tetrahedron --seeds 100 \
 	    --policies zero adaptive ida-pbc gradient $$(ls -d runs/baseline_rsac/*/ | tail -1)model.zip \

@@ -1,15 +1,19 @@
-"""Shared pieces of the training scripts: env construction, run directories, saving, residual init.
+"""Shared pieces of the training scripts: arguments, env construction, run directories, saving.
 
-Every script builds its envs from one dict of env options (the keyword arguments of
-:class:`formation_env.FormationGymEnv`), saves that dict next to the model as JSON, and so lets
-``formation-env evaluate`` rebuild exactly the env a model was trained on:
+Every script builds its envs from a task of the registry (``--task tetrahedron``, or a
+registered Gymnasium id ``--env formation_env/Tetrahedron-v0``: its task and options) plus the
+flags that say otherwise (``None``: the task's value), and saves the model with
+:func:`formation_env.saved.save_policy`, so that ``formation-env evaluate`` rebuilds exactly the
+env it was trained on:
 
-    runs/<env>__<algo>__<seed>__<time>/
+    runs/<task>__<algo>__<seed>__<time>/
         model.zip            the SB3 model
-        model.json           {"algo", "interface", "scenario", "env_options", "normalize", ...}
+        model.json           formation_env.saved format: task, env options, interface, view, ...
         vecnormalize.pkl     observation statistics (when trained with --normalize)
-        checkpoints/         periodic checkpoints
+        checkpoints/         periodic checkpoints (each a run directory of its own)
         events.out.tfevents* tensorboard logs
+
+Arguments are a dataclass with a docstring per field, parsed with ``tyro.cli`` (CleanRL style).
 
 Seeds: training episodes use seeds < :data:`EVAL_SEED_START`; the evaluation harness uses
 ``EVAL_SEED_START, EVAL_SEED_START + 1, ...`` (held out).
@@ -17,35 +21,78 @@ Seeds: training episodes use seeds < :data:`EVAL_SEED_START`; the evaluation har
 
 from __future__ import annotations
 
-import json
 import random
 import time
 from dataclasses import asdict
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
+import tyro
 
-from formation_env.evaluation import EVAL_SEED_START, scenario_options
+from formation_env.evaluation import EVAL_SEED_START
+from formation_env.registration import ENV_IDS
+from formation_env.saved import save_policy
+from formation_env.task_registry import get_task
 
 __all__ = [
     "EVAL_SEED_START",
     "ActorWarmup",
     "Checkpoints",
+    "EnvId",
     "EpisodeStats",
+    "OptFloat",
+    "OptInt",
+    "OptStr",
     "ProgressBar",
+    "Reference",
+    "TaskBool",
+    "TaskFloat",
+    "TaskInt",
+    "TaskName",
     "WallClockLimit",
     "env_options",
     "error_reward",
     "make_gym_env",
     "make_shared_vec_env",
     "make_vec_env",
-    "parse_args",
+    "resolve_task",
     "run_dir",
     "save_run",
     "seed_everything",
+    "trainer_env",
     "zero_init_ppo",
     "zero_init_sac",
 ]
+
+
+# --- argument types (tyro) -------------------------------------------------------------------------
+
+_TASKS = "(default: the task's)"
+TaskBool = Annotated[tyro.conf.DisallowNone[bool | None], tyro.conf.arg(help_behavior_hint=_TASKS)]
+"""``--flag/--no-flag``; unset (None): the task's value."""
+TaskInt = Annotated[tyro.conf.DisallowNone[int | None], tyro.conf.arg(help_behavior_hint=_TASKS)]
+"""An integer env option; unset (None): the task's value."""
+TaskFloat = Annotated[tyro.conf.DisallowNone[float | None],
+                      tyro.conf.arg(help_behavior_hint=_TASKS)]
+"""A number env option; unset (None): the task's value."""
+Reference = Annotated[tyro.conf.DisallowNone[Literal["adaptive", "ida-pbc", "gradient"] | None],
+                      tyro.conf.arg(help_behavior_hint=_TASKS)]
+"""A reference controller; unset (None): the task's value."""
+EnvId = Annotated[tyro.conf.DisallowNone[Literal[tuple(ENV_IDS)] | None],
+                  tyro.conf.arg(metavar="ID", help_behavior_hint="(default: unset)")]
+"""A registered Gymnasium id of :data:`formation_env.registration.ENV_IDS`."""
+_SAID = tyro.conf.arg(help_behavior_hint=lambda _: "")  # the field's docstring says the default
+TaskName = Annotated[tyro.conf.DisallowNone[str | None],
+                     tyro.conf.arg(aliases=("--scenario",), metavar="NAME",
+                                   help_behavior_hint=lambda _: "")]
+"""A task name of :mod:`formation_env.task_registry` (``--scenario`` is an alias)."""
+OptInt = Annotated[tyro.conf.DisallowNone[int | None], _SAID]
+"""An integer whose unset value (None) the field's docstring explains."""
+OptFloat = Annotated[tyro.conf.DisallowNone[float | None], _SAID]
+"""A number whose unset value (None) the field's docstring explains."""
+OptStr = Annotated[tyro.conf.DisallowNone[str | None], _SAID]
+"""A string whose unset value (None) the field's docstring explains."""
 
 
 # --- seeding ---------------------------------------------------------------------------------------
@@ -68,10 +115,54 @@ def seed_everything(seed: int, torch_threads: int = 1) -> None:
 # --- envs ------------------------------------------------------------------------------------------
 
 
-def env_options(scenario: str, **overrides) -> tuple[str, dict]:
-    """(env scenario, options) of a named evaluation scenario plus ``overrides``."""
-    base, opts = scenario_options(scenario)
-    return base, {**opts, **overrides}
+def env_options(task: str, **overrides) -> tuple[str, dict]:
+    """(task name, env options): the ``overrides`` that are not None (None: the task's value).
+
+    The env applies the task's own options first (:class:`formation_env.EnvConfig.make`);
+    ``ValueError`` for an unknown task.
+    """
+    return get_task(task).name, {k: v for k, v in overrides.items() if v is not None}
+
+
+def resolve_task(env_id: str | None, task: str | None, default: str) -> tuple[str, dict]:
+    """(task name, the id's options) of ``--env`` / ``--task`` (neither: ``default``).
+
+    ``--env formation_env/<Name>[Residual]-v0`` names a task and options (``action_mode`` for
+    the residual ids) in :data:`formation_env.registration.ENV_IDS`; ``--task`` a task. Both
+    given: they must agree. ``ValueError`` names the flag.
+    """
+    if env_id is None:
+        try:
+            return get_task(default if task is None else task).name, {}
+        except ValueError as exc:
+            raise ValueError(f"--task: {exc}") from None
+    if env_id not in ENV_IDS:
+        raise ValueError(f"--env: unknown id {env_id!r}; the registered ids are "
+                         f"{', '.join(ENV_IDS)}")
+    name, options = ENV_IDS[env_id]
+    if task is not None and get_task(task).name != name:
+        raise ValueError(f"--env {env_id} is task {name!r} but --task says {task!r}: give one")
+    return name, dict(options)
+
+
+def trainer_env(args, default_task: str) -> tuple[str, dict, bool]:
+    """(task, env options, residual) of a trainer's arguments.
+
+    The options are the ``--env`` id's, then every env flag that is set (``obs_u_ref``,
+    ``obs_theta``, ``max_steps``, ``reference``, ``residual_scale``; unset: the task's value),
+    then ``action_mode="residual"`` with ``--residual``. ``residual`` is whether the resulting
+    env is in residual mode (``--residual`` or a ``...Residual-v0`` id).
+    """
+    from formation_env.envs.task import EnvConfig
+
+    task, id_options = resolve_task(args.env, args.task, default_task)
+    flags = dict(obs_u_ref=args.obs_u_ref, obs_theta=args.obs_theta, max_steps=args.max_steps,
+                 reference=args.reference, residual_scale=args.residual_scale,
+                 action_mode="residual" if args.residual else None)
+    task, options = env_options(task, **{**id_options,
+                                         **{k: v for k, v in flags.items() if v is not None}})
+    residual = EnvConfig.make(task, **options).action_mode == "residual"
+    return task, options, residual
 
 
 LOG_REWARD_EPS = 0.005
@@ -105,13 +196,13 @@ def error_reward(env, kind: str = "abs"):
     return ErrorReward(env)
 
 
-def make_gym_env(scenario: str, options: dict, reward: str = "env", seed: int | None = None):
+def make_gym_env(task: str, options: dict, reward: str = "env", seed: int | None = None):
     """A monitored :class:`~formation_env.FormationGymEnv` (``reward``: "env", "abs", "log")."""
     from stable_baselines3.common.monitor import Monitor
 
     from formation_env import FormationGymEnv
 
-    env = FormationGymEnv(scenario, **options)
+    env = FormationGymEnv(task, **options)
     if reward != "env":
         env = error_reward(env, reward)
     env = Monitor(env)
@@ -120,20 +211,20 @@ def make_gym_env(scenario: str, options: dict, reward: str = "env", seed: int | 
     return env
 
 
-def make_vec_env(scenario: str, options: dict, n_envs: int, seed: int, reward: str = "env"):
+def make_vec_env(task: str, options: dict, n_envs: int, seed: int, reward: str = "env"):
     """``n_envs`` centralized envs in a DummyVecEnv, env k seeded ``seed + k`` (train seeds)."""
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     if seed + n_envs > EVAL_SEED_START:
         raise ValueError(f"training seeds must stay below {EVAL_SEED_START}, got seed={seed} "
                          f"with n_envs={n_envs}")
-    venv = DummyVecEnv([lambda k=k: make_gym_env(scenario, options, reward, seed + k)
+    venv = DummyVecEnv([lambda k=k: make_gym_env(task, options, reward, seed + k)
                         for k in range(n_envs)])
     venv.seed(seed)
     return venv
 
 
-def make_shared_vec_env(scenario: str, options: dict, n_envs: int, seed: int):
+def make_shared_vec_env(task: str, options: dict, n_envs: int, seed: int):
     """Parameter sharing: every agent is one sub-env of an SB3 VecEnv (SuperSuit).
 
     Observations are zero-padded at the end to the longest agent observation and actions to the
@@ -143,7 +234,7 @@ def make_shared_vec_env(scenario: str, options: dict, n_envs: int, seed: int):
     import formation_env
 
     def env_fn():
-        return formation_env.parallel_env(scenario, **options)
+        return formation_env.parallel_env(task, **options)
 
     try:
         from formation_env.wrappers import shared_policy_vec_env
@@ -173,37 +264,14 @@ def run_dir(root: str | Path, env_name: str, algo: str, seed: int) -> Path:
     return path
 
 
-def save_run(path: Path, model, args, *, algo: str, interface: str, scenario: str,
-             env_scenario: str, options: dict, vecnorm=None, wall_time: float | None = None,
-             name: str = "model") -> Path:
-    """Save ``model`` as ``<name>.zip`` with ``<name>.json`` (env options) next to it."""
-    path.mkdir(parents=True, exist_ok=True)
-    model.save(path / f"{name}.zip")
-    meta = {
-        "algo": algo,
-        "sb3_class": type(model).__name__,
-        "interface": interface,  # "centralized" (FormationGymEnv) or "shared" (per agent)
-        "scenario": scenario,  # name of the evaluation scenario trained on
-        "env_scenario": env_scenario,  # the env's scenario argument
-        "env_options": options,
-        "normalize": vecnorm is not None,
-        "total_timesteps": int(model.num_timesteps),
-        "wall_time_s": wall_time,
-        "args": asdict(args) if hasattr(args, "__dataclass_fields__") else dict(args),
-    }
-    if vecnorm is not None:
-        vecnorm.save(str(path / "vecnormalize.pkl"))
-    with open(path / f"{name}.json", "w") as fh:
-        json.dump(meta, fh, indent=2, default=_json_default)
-    return path / f"{name}.zip"
-
-
-def _json_default(x):
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, (tuple, Path)):
-        return list(x) if isinstance(x, tuple) else str(x)
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+def save_run(path: Path, model, args, *, algo: str, view: str, task: str, options: dict,
+             vecnorm=None, wall_time: float | None = None, extra: dict | None = None) -> Path:
+    """Save ``model`` to ``path`` with :func:`formation_env.saved.save_policy`; return the
+    ``model.zip``. ``extra`` of ``model.json``: the arguments, the wall time and ``extra``."""
+    info = {"args": asdict(args) if hasattr(args, "__dataclass_fields__") else dict(args),
+            "wall_time_s": wall_time, **(extra or {})}
+    return save_policy(model, path, task=task, options=options, algo=algo, view=view,
+                       vecnormalize=vecnorm, extra=info)
 
 
 # --- residual policies: start exactly at the reference controller ---------------------------------
@@ -296,66 +364,6 @@ def EpisodeStats():
             return True
 
     return _EpisodeStats()
-
-
-# --- command line from a dataclass -----------------------------------------------------------------
-
-
-def field_docs(cls) -> dict[str, str]:
-    """The attribute docstrings of a dataclass (the string literal under each field)."""
-    import ast
-    import inspect
-    import textwrap
-
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body
-    docs = {}
-    for node, nxt in zip(body, body[1:], strict=False):
-        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                and isinstance(nxt.value.value, str)):
-            docs[node.target.id] = " ".join(nxt.value.value.split())
-    return docs
-
-
-def parse_args(cls, argv: list[str] | None = None):
-    """Build ``cls`` (a dataclass of arguments) from the command line, ``--field-name value``.
-
-    Booleans become ``--flag/--no-flag``; ``float | None`` accepts ``none``; the help of each
-    option is the field's docstring.
-    """
-    import argparse
-    import dataclasses
-    import typing
-
-    docs = field_docs(cls)
-    hints = typing.get_type_hints(cls)
-    parser = argparse.ArgumentParser(description=(cls.__doc__ or "").strip().split("\n")[0])
-    for f in dataclasses.fields(cls):
-        tp = hints[f.name]
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        helptext = f"{docs.get(f.name, '')} (default: {default})"
-        if tp is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default,
-                                help=helptext)
-            continue
-        optional = type(None) in typing.get_args(tp)  # X | None
-        base = next(a for a in typing.get_args(tp) if a is not type(None)) if optional else tp
-        if typing.get_origin(base) in (list, tuple):
-            inner = typing.get_args(base)[0]
-            parser.add_argument(flag, type=inner, nargs="+", default=default, help=helptext)
-            continue
-        conv = base if base in (int, float, str) else str
-
-        def typed(text, conv=conv, optional=optional):
-            if optional and text.lower() == "none":
-                return None
-            return conv(text)
-
-        parser.add_argument(flag, type=typed, default=default, help=helptext)
-    ns = parser.parse_args(argv)
-    return cls(**vars(ns))
 
 
 def ProgressBar(total: int):

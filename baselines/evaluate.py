@@ -6,8 +6,10 @@
 
 Policies: ``zero``, ``adaptive``, ``ida-pbc``, ``gradient`` (the continuous-time controllers,
 inside the integrator), ``policy:<name>[@<dt>]`` (the distributed force-mode policies of
-:mod:`formation_env.policies`), or a model saved by these scripts (``model.zip`` with its
-``model.json``). The library code is :mod:`formation_env.evaluation`.
+:mod:`formation_env.policies`), a model saved by these scripts (its run directory, or
+``model.zip`` with its ``model.json``: :mod:`formation_env.saved`), or ``module:function`` (a
+factory of any other policy with ``act(observations) -> actions``). The library code is
+:mod:`formation_env.evaluation`.
 """
 
 from __future__ import annotations

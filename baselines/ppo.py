@@ -7,14 +7,16 @@ starts at zero, so the untrained policy's deterministic action *is* the adaptive
 the first ``warmup_steps`` only the value function learns (Silver et al. 2018).
 
     # PPO with parameter sharing: one policy, every agent a sub-env (SuperSuit)
-    python baselines/ppo.py --shared --scenario tetrahedron --total-timesteps 200000
-    # residual PPO on the hard scenario
-    python baselines/ppo.py --residual --scenario hard_tetrahedron
+    python baselines/ppo.py --shared --task tetrahedron --total-timesteps 200000
+    # residual PPO on the hard task, from its registered Gymnasium id
+    python baselines/ppo.py --env formation_env/HardTetrahedronResidual-v0
     # evaluate on held-out seeds
-    formation-env evaluate --scenario hard_tetrahedron --policies adaptive runs/<run>/model.zip
+    formation-env evaluate --scenario hard_tetrahedron --policies adaptive runs/<run>
 
-Outputs go to ``runs/<scenario>__<algo>__<seed>__<time>/`` (tensorboard events, progress.csv,
-checkpoints/, model.zip + model.json with the env options, vecnormalize.pkl).
+The env is the task's own (``--task`` or ``--env``: a registered id's task and options) unless a
+flag says otherwise; ``python baselines/ppo.py --help`` lists every flag. Outputs go to
+``runs/<task>__<algo>__<seed>__<time>/`` (tensorboard events, progress.csv, checkpoints/,
+model.zip + model.json in the :mod:`formation_env.saved` format, vecnormalize.pkl).
 """
 
 from __future__ import annotations
@@ -23,58 +25,69 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
+
+import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from baselines.common import (
     ActorWarmup,
     Checkpoints,
+    EnvId,
     EpisodeStats,
+    OptFloat,
     ProgressBar,
+    Reference,
+    TaskBool,
+    TaskFloat,
+    TaskInt,
+    TaskName,
     WallClockLimit,
-    env_options,
     make_shared_vec_env,
     make_vec_env,
-    parse_args,
     run_dir,
     save_run,
     seed_everything,
+    trainer_env,
     zero_init_ppo,
 )
+
+DEFAULT_TASK = "tetrahedron"
 
 
 @dataclass
 class Args:
     """PPO / residual PPO / parameter-sharing PPO on the formation env."""
 
-    scenario: str = "tetrahedron"
-    """task name (formation_env.task_registry: `formation-env tasks` lists them)"""
+    env: EnvId = None
+    """a registered Gymnasium id (formation_env/<Name>-v0, formation_env/<Name>Residual-v0): its task and options"""
+    task: TaskName = None
+    """task name (`formation-env tasks` lists them); default tetrahedron, or the task of --env"""
     residual: bool = False
-    """learn a residual on the reference controller (action_mode='residual') instead of the force"""
-    reference: str = "adaptive"
+    """learn a residual on the reference controller (action_mode='residual'; implied by a ...Residual-v0 --env)"""
+    reference: Reference = None
     """reference controller of the residual: adaptive, ida-pbc or gradient"""
-    residual_scale: float = 10.0
+    residual_scale: TaskFloat = None
     """residual force per unit action, N"""
     warmup_steps: int = 20_000
     """residual only: env steps during which the policy is frozen and only the value learns"""
-    init_log_std: float | None = None
+    init_log_std: OptFloat = None
     """initial log-std of the Gaussian policy (default -2 with --residual, else 0)"""
     shared: bool = False
-    """parameter sharing: one policy for all agents (per-agent padded obs/actions, SuperSuit);
-    the reward is then the env's own"""
-    obs_u_ref: bool = True
+    """parameter sharing: one policy for all agents (per-agent padded obs/actions); trains on the env's reward"""
+    obs_u_ref: TaskBool = None
     """observe the reference controller's force"""
-    obs_theta: bool = True
+    obs_theta: TaskBool = None
     """observe the adaptive controller's damping estimate"""
-    max_steps: int = 300
-    """training episode length in control periods of 0.05 s (evaluation uses 600)"""
-    reward: str = "abs"
-    """training reward (centralized): 'abs' = -mean_k |e_k| (m), 'log' = -mean_k ln(1 + |e_k| / 5 mm),
-    'env' = -mean_k e_k^2"""
+    max_steps: TaskInt = None
+    """training episode length in control periods (evaluation uses the task's)"""
+    reward: Literal["env", "abs", "log"] = "env"
+    """training reward: 'env' = the task's -mean_k e_k^2, 'abs' = -mean_k |e_k|, 'log' = -mean_k ln(1 + |e_k| / 5 mm)"""
     total_timesteps: int = 200_000
     """env steps to train for (with --shared: agent steps, N per env step)"""
-    time_limit_min: float | None = None
-    """stop (and save) after this many minutes of wall-clock time"""
+    time_limit_min: OptFloat = None
+    """stop (and save) after this many minutes of wall-clock time (default: no limit)"""
     n_envs: int = 4
     """parallel envs (DummyVecEnv; with --shared: copies of the multi-agent env)"""
     seed: int = 0
@@ -114,22 +127,21 @@ class Args:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = parse_args(Args, argv)
+    args = tyro.cli(Args, args=argv)
+    task, options, args.residual = trainer_env(args, DEFAULT_TASK)
+    if args.shared and args.reward != "env":
+        raise ValueError(f"--reward {args.reward}: parameter sharing (--shared) trains on the "
+                         "env's own reward; drop --reward")
     algo = ("r" if args.residual else "") + "ppo" + ("_shared" if args.shared else "")
 
     # --- seeding -------------------------------------------------------------------------------
     seed_everything(args.seed, args.torch_threads)
 
     # --- envs ----------------------------------------------------------------------------------
-    overrides = dict(obs_u_ref=args.obs_u_ref, obs_theta=args.obs_theta, max_steps=args.max_steps)
-    if args.residual:
-        overrides.update(action_mode="residual", reference=args.reference,
-                         residual_scale=args.residual_scale)
-    env_scenario, options = env_options(args.scenario, **overrides)
     if args.shared:
-        venv = make_shared_vec_env(env_scenario, options, args.n_envs, args.seed)
+        venv = make_shared_vec_env(task, options, args.n_envs, args.seed)
     else:
-        venv = make_vec_env(env_scenario, options, args.n_envs, args.seed, reward=args.reward)
+        venv = make_vec_env(task, options, args.n_envs, args.seed, reward=args.reward)
     vecnorm = None
     if args.normalize:
         from stable_baselines3.common.vec_env import VecNormalize
@@ -153,15 +165,15 @@ def main(argv: list[str] | None = None) -> Path:
     if args.residual:
         zero_init_ppo(model, log_std=log_std)
 
-    path = run_dir(args.runs, args.scenario, algo, args.seed)
+    path = run_dir(args.runs, task, algo, args.seed)
     model.set_logger(configure(str(path), ["stdout", "csv", "tensorboard"]))
     t0 = time.perf_counter()
 
     def save(where: Path) -> Path:
         return save_run(where, model, args, algo=algo,
-                        interface="shared" if args.shared else "centralized",
-                        scenario=args.scenario, env_scenario=env_scenario, options=options,
-                        vecnorm=vecnorm, wall_time=time.perf_counter() - t0)
+                        view="shared" if args.shared else "centralized", task=task,
+                        options=options, vecnorm=vecnorm, wall_time=time.perf_counter() - t0,
+                        extra={"env_id": args.env, "reward": args.reward})
 
     callbacks = [EpisodeStats(), WallClockLimit(args.time_limit_min),
                  Checkpoints(args.checkpoint_every, save, path / "checkpoints")]

@@ -6,16 +6,20 @@ integrator stage (``action_mode="residual"``): u_i = u_ref,i + residual_scale * 
 mean layer starts at zero, so the untrained policy *is* the adaptive controller, and for the first
 ``warmup_steps`` only the critic learns (Silver et al. 2018, Residual Policy Learning).
 
-    # residual SAC on the hard scenario (saturation, mass/damping uncertainty, sensor noise)
-    python baselines/sac.py --residual --scenario hard_tetrahedron --total-timesteps 100000
+    # residual SAC on the hard task (saturation, mass/damping uncertainty, sensor noise)
+    python baselines/sac.py --residual --task hard_tetrahedron --total-timesteps 100000
+    # the same from its registered Gymnasium id
+    python baselines/sac.py --env formation_env/HardTetrahedronResidual-v0
     # plain SAC with parameter sharing (one policy for every agent, SuperSuit)
-    python baselines/sac.py --shared --scenario tetrahedron
+    python baselines/sac.py --shared --task tetrahedron
     # evaluate on 100 held-out seeds against the analytic controllers
     formation-env evaluate --scenario hard_tetrahedron --seeds 100 \
-        --policies adaptive ida-pbc runs/<run>/model.zip
+        --policies adaptive ida-pbc runs/<run>
 
-Outputs go to ``runs/<scenario>__<algo>__<seed>__<time>/`` (tensorboard events, progress.csv,
-checkpoints/, model.zip + model.json with the env options, vecnormalize.pkl).
+The env is the task's own (``--task`` or ``--env``: a registered id's task and options) unless a
+flag says otherwise; ``python baselines/sac.py --help`` lists every flag. Outputs go to
+``runs/<task>__<algo>__<seed>__<time>/`` (tensorboard events, progress.csv, checkpoints/,
+model.zip + model.json in the :mod:`formation_env.saved` format, vecnormalize.pkl).
 """
 
 from __future__ import annotations
@@ -24,60 +28,73 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
+
+import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from baselines.common import (
     ActorWarmup,
     Checkpoints,
+    EnvId,
     EpisodeStats,
+    OptFloat,
+    OptInt,
+    OptStr,
     ProgressBar,
+    Reference,
+    TaskBool,
+    TaskFloat,
+    TaskInt,
+    TaskName,
     WallClockLimit,
-    env_options,
     make_shared_vec_env,
     make_vec_env,
-    parse_args,
     run_dir,
     save_run,
     seed_everything,
+    trainer_env,
     zero_init_sac,
 )
+
+DEFAULT_TASK = "hard_tetrahedron"
 
 
 @dataclass
 class Args:
     """SAC / TD3 / residual SAC on the formation env."""
 
-    scenario: str = "hard_tetrahedron"
-    """task name (formation_env.task_registry: `formation-env tasks` lists them)"""
-    algo: str = "sac"
-    """off-policy algorithm: sac or td3"""
+    env: EnvId = None
+    """a registered Gymnasium id (formation_env/<Name>-v0, formation_env/<Name>Residual-v0): its task and options"""
+    task: TaskName = None
+    """task name (`formation-env tasks` lists them); default hard_tetrahedron, or the task of --env"""
+    algo: Literal["sac", "td3"] = "sac"
+    """off-policy algorithm"""
     residual: bool = False
-    """learn a residual on the reference controller (action_mode='residual') instead of the force"""
-    reference: str = "adaptive"
+    """learn a residual on the reference controller (action_mode='residual'; implied by a ...Residual-v0 --env)"""
+    reference: Reference = None
     """reference controller of the residual: adaptive, ida-pbc or gradient"""
-    residual_scale: float = 10.0
+    residual_scale: TaskFloat = None
     """residual force per unit action, N"""
     warmup_steps: int = 5_000
     """residual only: env steps during which the actor is frozen and only the critic learns"""
     init_log_std: float = -2.0
     """residual only: initial log-std of the actor (SAC) before the tanh"""
     shared: bool = False
-    """parameter sharing: one policy for all agents (per-agent padded obs/actions, SuperSuit)"""
-    obs_u_ref: bool = True
+    """parameter sharing: one policy for all agents (per-agent padded obs/actions); trains on the env's reward"""
+    obs_u_ref: TaskBool = None
     """observe the reference controller's force (residual: the force being corrected)"""
-    obs_theta: bool = True
+    obs_theta: TaskBool = None
     """observe the adaptive controller's damping estimate"""
-    max_steps: int = 300
-    """training episode length in control periods of 0.05 s (evaluation uses the scenario's own,
-    600; truncation is bootstrapped, so shorter episodes only diversify the starts)"""
-    reward: str = "abs"
-    """training reward: 'abs' = -mean_k |e_k| (m), 'log' = -mean_k ln(1 + |e_k| / 5 mm),
-    'env' = the env's -mean_k e_k^2"""
+    max_steps: TaskInt = None
+    """training episode length, control periods (truncation is bootstrapped: shorter episodes diversify the starts)"""
+    reward: Literal["env", "abs", "log"] = "env"
+    """training reward: 'env' = the task's -mean_k e_k^2, 'abs' = -mean_k |e_k|, 'log' = -mean_k ln(1 + |e_k| / 5 mm)"""
     total_timesteps: int = 100_000
     """env steps (transitions) to train for"""
-    time_limit_min: float | None = None
-    """stop (and save) after this many minutes of wall-clock time"""
+    time_limit_min: OptFloat = None
+    """stop (and save) after this many minutes of wall-clock time (default: no limit)"""
     n_envs: int = 1
     """parallel envs (DummyVecEnv, one process)"""
     seed: int = 0
@@ -96,13 +113,10 @@ class Args:
     """env steps (per env) between updates"""
     gradient_steps: int = 1
     """gradient steps per update"""
-    learning_starts: int | None = None
-    """steps of uniform random actions before learning (default 0 with --residual, so that the
-    data comes from the reference controller, else 5000)"""
-    ent_coef: str | None = None
-    """SAC entropy coefficient: 'auto', 'auto_<init>' or a number (default 'auto_0.001' with
-    --residual, so that the entropy bonus does not swamp rewards of ~0.05 per step at release,
-    else 'auto')"""
+    learning_starts: OptInt = None
+    """steps of uniform random actions before learning (default: 0 with --residual, else 5000)"""
+    ent_coef: OptStr = None
+    """SAC entropy coefficient: 'auto', 'auto_<init>' or a number (default: 'auto_0.001' with --residual)"""
     net_arch: list[int] = field(default_factory=lambda: [128, 128])
     """hidden layers of actor and critics"""
     normalize: bool = True
@@ -118,24 +132,21 @@ class Args:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = parse_args(Args, argv)
-    if args.algo not in ("sac", "td3"):
-        raise ValueError(f"algo must be 'sac' or 'td3', got {args.algo!r}")
+    args = tyro.cli(Args, args=argv)
+    task, options, args.residual = trainer_env(args, DEFAULT_TASK)
+    if args.shared and args.reward != "env":
+        raise ValueError(f"--reward {args.reward}: parameter sharing (--shared) trains on the "
+                         "env's own reward; drop --reward")
     algo = ("r" if args.residual else "") + args.algo + ("_shared" if args.shared else "")
 
     # --- seeding -------------------------------------------------------------------------------
     seed_everything(args.seed, args.torch_threads)
 
     # --- envs ----------------------------------------------------------------------------------
-    overrides = dict(obs_u_ref=args.obs_u_ref, obs_theta=args.obs_theta, max_steps=args.max_steps)
-    if args.residual:
-        overrides.update(action_mode="residual", reference=args.reference,
-                         residual_scale=args.residual_scale)
-    env_scenario, options = env_options(args.scenario, **overrides)
     if args.shared:
-        venv = make_shared_vec_env(env_scenario, options, args.n_envs, args.seed)
+        venv = make_shared_vec_env(task, options, args.n_envs, args.seed)
     else:
-        venv = make_vec_env(env_scenario, options, args.n_envs, args.seed, reward=args.reward)
+        venv = make_vec_env(task, options, args.n_envs, args.seed, reward=args.reward)
     vecnorm = None
     if args.normalize:
         from stable_baselines3.common.vec_env import VecNormalize
@@ -150,7 +161,7 @@ def main(argv: list[str] | None = None) -> Path:
     from stable_baselines3.common.noise import NormalActionNoise
 
     learning_starts = args.learning_starts
-    if learning_starts is None:
+    if learning_starts is None:  # residual: the first data comes from the reference controller
         learning_starts = 0 if args.residual else 5000
     common = dict(learning_rate=args.learning_rate, buffer_size=args.buffer_size,
                   batch_size=args.batch_size, gamma=args.gamma, tau=args.tau,
@@ -158,6 +169,8 @@ def main(argv: list[str] | None = None) -> Path:
                   learning_starts=learning_starts, seed=args.seed, verbose=0)
     if args.algo == "sac":
         kw = {"log_std_init": args.init_log_std} if args.residual else {}
+        # residual: a small initial entropy coefficient, so that the entropy bonus does not
+        # swamp rewards of ~0.05 per step when the actor is released
         ent_coef = args.ent_coef or ("auto_0.001" if args.residual else "auto")
         ent_coef = ent_coef if ent_coef.startswith("auto") else float(ent_coef)
         model = SAC("MlpPolicy", venv, policy_kwargs=dict(net_arch=args.net_arch, **kw),
@@ -170,15 +183,15 @@ def main(argv: list[str] | None = None) -> Path:
     if args.residual:
         zero_init_sac(model, log_std=args.init_log_std)
 
-    path = run_dir(args.runs, args.scenario, algo, args.seed)
+    path = run_dir(args.runs, task, algo, args.seed)
     model.set_logger(configure(str(path), ["stdout", "csv", "tensorboard"]))
     t0 = time.perf_counter()
 
     def save(where: Path) -> Path:
         return save_run(where, model, args, algo=algo,
-                        interface="shared" if args.shared else "centralized",
-                        scenario=args.scenario, env_scenario=env_scenario, options=options,
-                        vecnorm=vecnorm, wall_time=time.perf_counter() - t0)
+                        view="shared" if args.shared else "centralized", task=task,
+                        options=options, vecnorm=vecnorm, wall_time=time.perf_counter() - t0,
+                        extra={"env_id": args.env, "reward": args.reward})
 
     callbacks = [EpisodeStats(), WallClockLimit(args.time_limit_min),
                  Checkpoints(args.checkpoint_every, save, path / "checkpoints")]

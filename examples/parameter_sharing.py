@@ -1,6 +1,7 @@
 """One PPO policy shared by every agent (SuperSuit-style parameter sharing), seeded.
 
-    python examples/parameter_sharing.py --total-timesteps 8192 --seed 0
+    python examples/parameter_sharing.py --total-timesteps 8192 --seed 0 --save
+    formation-env evaluate --scenario tetrahedron --policies adaptive runs/tetrahedron__ppo_shared__0__<time>
 
 Each agent of each game is one entry of a Stable-Baselines3 ``VecEnv``: observations are
 zero-padded to the largest agent's (the planar agents' 14 entries become 15) and each agent uses
@@ -19,12 +20,13 @@ the shared policy has to tell them apart from the zero padding.
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass
+from typing import Annotated, Literal
 
 import numpy as np
+import tyro
 
 import formation_env
 from formation_env.wrappers import PaddedParallelEnv, shared_policy_vec_env
@@ -32,10 +34,12 @@ from formation_env.wrappers import PaddedParallelEnv, shared_policy_vec_env
 
 @dataclass
 class Args:
-    scenario: str = "tetrahedron"
-    """scenario of :func:`formation_env.parallel_env` (random initial shapes, masses, damping)"""
-    action_mode: str = "residual"
-    """"residual" (correct the embedded controller) or "force" (learn the whole force)"""
+    """One PPO policy shared by every agent (parameter sharing), seeded."""
+
+    task: Annotated[str, tyro.conf.arg(aliases=("--scenario",))] = "tetrahedron"
+    """task of formation_env.task_registry (tetrahedron: random initial shapes, masses, damping)"""
+    action_mode: Literal["residual", "force"] = "residual"
+    """'residual' (correct the embedded controller) or 'force' (learn the whole force)"""
     max_steps: int = 200
     """control periods (0.05 s) per training episode"""
     num_vec_envs: int = 4
@@ -53,19 +57,13 @@ class Args:
     torch_threads: int = 1
     """torch intra-op threads; a 64x64 MLP is fastest on one (more threads can be 10x slower)"""
     save: bool = False
-    """write the model to runs/<scenario>__ppo_shared__<seed>__<time>/model.zip"""
+    """save the model (formation_env.saved format) to <runs>/<task>__ppo_shared__<seed>__<time>/"""
+    runs: str = "runs"
+    """root directory of the run directories (with --save)"""
 
 
 def parse_args(argv=None) -> Args:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            ap.add_argument(flag, action="store_true")
-        else:
-            kind = {"int": int, "str": str, "float": float}.get(str(f.type), str)
-            ap.add_argument(flag, type=kind, default=f.default)
-    return Args(**vars(ap.parse_args(argv)))
+    return tyro.cli(Args, args=argv)
 
 
 def evaluate(model, args: Args, seed: int, episodes: int = 2) -> tuple[float, float]:
@@ -73,7 +71,7 @@ def evaluate(model, args: Args, seed: int, episodes: int = 2) -> tuple[float, fl
     out = []
     for use_model in (True, False):
         env = PaddedParallelEnv(formation_env.parallel_env(
-            args.scenario, action_mode=args.action_mode, max_steps=args.max_steps))
+            args.task, action_mode=args.action_mode, max_steps=args.max_steps))
         total = 0.0
         for ep in range(episodes):
             obs, _ = env.reset(seed=seed + ep)
@@ -94,10 +92,10 @@ def main(argv=None) -> dict:
     from stable_baselines3 import PPO
 
     torch.set_num_threads(args.torch_threads)
+    options = dict(action_mode=args.action_mode, max_steps=args.max_steps)
 
     def env_fn():
-        return formation_env.parallel_env(args.scenario, action_mode=args.action_mode,
-                                          max_steps=args.max_steps)
+        return formation_env.parallel_env(args.task, **options)
 
     venv = shared_policy_vec_env(env_fn, args.num_vec_envs, seed=args.seed)
     model = PPO("MlpPolicy", venv, n_steps=args.n_steps, batch_size=args.batch_size,
@@ -109,13 +107,17 @@ def main(argv=None) -> dict:
           f"({args.num_vec_envs} games x {venv.agents_per_game} agents) in {elapsed:.1f} s")
     ret_model, ret_zero = evaluate(model, args, seed=10_000 + args.seed)
     print(f"mean team return: shared PPO policy {ret_model:.3f}, zero residual {ret_zero:.3f}")
+    out = {"timesteps": model.num_timesteps, "return_model": ret_model, "return_zero": ret_zero}
     if args.save:
-        run = os.path.join("runs", f"{args.scenario}__ppo_shared__{args.seed}__{int(time.time())}")
-        os.makedirs(run, exist_ok=True)
-        model.save(os.path.join(run, "model.zip"))
-        print("saved", run)
+        from formation_env.saved import save_policy
+
+        run = os.path.join(args.runs, f"{args.task}__ppo_shared__{args.seed}__{int(time.time())}")
+        out["model"] = save_policy(model, run, task=args.task, options=options, algo="ppo_shared",
+                                   view="shared", extra={"args": asdict(args)})
+        print(f"saved {out['model']} (formation-env evaluate --scenario {args.task} "
+              f"--policies {run})")
     venv.close()
-    return {"timesteps": model.num_timesteps, "return_model": ret_model, "return_zero": ret_zero}
+    return out
 
 
 if __name__ == "__main__":

@@ -373,19 +373,32 @@ def _add_evaluate(sub) -> None:
 
     p = sub.add_parser(
         "evaluate",
-        help="evaluate policies (analytic controllers, saved SB3 models) on held-out seeds",
+        help="evaluate policies (analytic controllers, saved SB3 models, your own) on held-out "
+             "seeds",
         description="Run each policy on the same held-out seeds of a scenario and write a "
-                    "markdown and CSV table (final RMS/max distance error, 2%% settling time, "
-                    "control energy, peak constraint force, success rate; means with 95%% "
+                    "markdown and CSV table (final RMS/max distance error, 2% settling time, "
+                    "control energy, peak constraint force, success rate; means with 95% "
                     "intervals) and plots. Policies: zero, adaptive, ida-pbc, gradient "
                     "(continuous-time, inside the integrator), policy:<name>[@<dt>] (distributed "
-                    "force-mode policies), or a saved model's .zip (with its .json).",
+                    "force-mode policies), a saved model (formation_env.saved: a run directory, "
+                    "or its model.zip with model.json next to it), or module:function (e.g. "
+                    "mypkg.policies:make_policy; any other policy: RLlib, TorchRL, your own): "
+                    "function(env) is called once per episode with a FormationParallelEnv of "
+                    "the scenario and returns a policy with act(observations) -> actions, or a "
+                    "callable; observations are a dict {agent: array} as the ParallelEnv gives "
+                    "them, actions a dict {agent: array of the agent's action size} in [-1, 1]. "
+                    "Its env options are the scenario's, plus function.interface if set (a dict "
+                    "of interface options, e.g. {\"action_mode\": \"residual\"}); see "
+                    "formation_env.evaluation.",
     )
     p.add_argument("--scenario", "--task", type=scenario_name, default="paper_tetrahedron",
                    help=f"a task ({', '.join(task_names())}) "
                         "(default: %(default)s)")
     p.add_argument("--policies", nargs="+", default=["zero", "adaptive", "ida-pbc", "gradient"],
-                   metavar="SPEC", help="policy specs (default: %(default)s)")
+                   metavar="SPEC",
+                   help="policy specs: zero, adaptive, ida-pbc, gradient, policy:<name>[@<dt>], "
+                        "a saved model's run directory or model.zip, or module:function "
+                        "(default: %(default)s)")
     p.add_argument("--labels", nargs="+", default=None, metavar="NAME",
                    help="table labels of the policies, in order (default: derived from the spec)")
     p.add_argument("--seeds", type=positive_int, default=100, metavar="M",

@@ -8,9 +8,23 @@ A *policy spec* names what drives the env:
 - ``policy:<name>[@<dt>]``: a distributed policy of :mod:`formation_env.policies` in
   ``action_mode="force"`` (zero-order hold over the control period; with ``@<dt>``: ``dt=<dt>``,
   ``substeps=1``), ``u_max`` = :data:`DISTRIBUTED_U_MAX`;
-- ``path/to/model.zip`` (or its run directory): a saved SB3 model's deterministic action, in the
+- ``path/to/run_dir`` (or its ``model.zip`` / ``model.json``): a saved SB3 model
+  (:mod:`formation_env.saved`, written by every training script)'s deterministic action, in the
   env it was trained with: the interface options of ``model.json`` (:data:`INTERFACE_OPTIONS`)
-  on the evaluation scenario's physics.
+  on the evaluation scenario's physics;
+- ``module:function`` (e.g. ``mypkg.policies:make_policy``; dotted attributes allowed): any
+  other policy (RLlib, TorchRL, your own). ``module`` is imported and ``function(env)`` (or
+  ``function()``, if it takes no argument) is called once per episode, with ``env`` a
+  :class:`~formation_env.FormationParallelEnv` of the evaluated scenario (its
+  ``possible_agents``, ``observation_space(agent)``, ``action_space(agent)``, ``task``). It
+  returns a policy with ``act(observations) -> actions`` or a callable ``f(observations) ->
+  actions``: ``observations`` a dict ``{agent: float32 array (obs_dim_i,)}`` exactly as the
+  ParallelEnv gives them, ``actions`` a dict ``{agent: array (n_i,)}`` in [-1, 1] (checked,
+  clipped as the envs clip). Load heavy state (checkpoints) once, e.g. with
+  ``functools.cache``. The policy runs on the scenario's options plus, if ``function`` has an
+  ``interface`` attribute, those interface options (e.g. ``make_policy.interface =
+  {"action_mode": "residual", "obs_u_ref": True}``). A saved SB3 model is one too:
+  ``formation_env.saved.load_policy(path).act`` takes and gives such dicts.
 
 Every policy runs on the same scenario options and the same seeds; seed s gives exactly the
 episode of ``env.reset(seed=s)`` (the M episodes are integrated as one batch of the batch-first
@@ -33,13 +47,14 @@ success rate). Heavy dependencies (torch/SB3, matplotlib) are imported only when
 from __future__ import annotations
 
 import csv
-import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .saved import INTERFACE_OPTIONS  # how a learned policy acts and observes
 from .task_registry import get_task
 
 EVAL_SEED_START = 10_000
@@ -73,11 +88,6 @@ def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
 
 
 # --- policies ----------------------------------------------------------------------------------
-
-# env options that belong to how a learned policy acts and observes (taken from its model.json);
-# everything else (physics, initial states, horizon) comes from the evaluation scenario.
-INTERFACE_OPTIONS = ("dt", "substeps", "method", "action_mode", "reference", "gamma", "u_max",
-                     "residual_scale", "frame", "obs_theta", "obs_u_ref", "obs_time")
 
 DISTRIBUTED_U_MAX = 2000.0
 """Action scale (N) of ``policy:<name>@<dt>`` runs: large, so that only ``u_sat`` limits them."""
@@ -135,82 +145,43 @@ class DistributedRunner(Runner):
 
 
 class SB3Runner(Runner):
-    """A saved SB3 model (``model.zip`` + ``model.json`` [+ ``vecnormalize.pkl``])."""
+    """A saved SB3 model (:mod:`formation_env.saved`: ``model.zip`` + ``model.json``
+    [+ ``vecnormalize.pkl``])."""
 
     kind = "sb3"
 
-    def __init__(self, label, spec, options, meta, path: Path):
+    def __init__(self, label, spec, options, policy):
         super().__init__(label, spec, options)
-        self.meta, self.path = meta, path
-        self.model = None
-        self.vecnorm = None
+        self.policy = policy
+        self.path = policy.path
+
+    @property
+    def meta(self) -> dict:
+        """The model's ``model.json`` (converted to the current format)."""
+        return self.policy.meta
 
     def _load(self):
         """Load the model (and its observation statistics); ValueError names a bad file."""
-        import pickle
-
-        import stable_baselines3
-
-        name = self.meta.get("sb3_class") or _guess_class(self.meta)
-        cls = getattr(stable_baselines3, name, None)
-        if not (isinstance(cls, type) and hasattr(cls, "load")):
-            raise ValueError(f"{self.path.with_suffix('.json')}: key 'sb3_class' must name a "
-                             f"stable_baselines3 algorithm (PPO, SAC, TD3, ...), got {name!r}")
-        try:
-            model = cls.load(str(self.path), device="cpu")
-        except Exception as exc:  # a corrupt or foreign file can fail in any way: say which
-            raise ValueError(f"model {self.path}: cannot load it as an SB3 {name} model "
-                             f"({type(exc).__name__}: {exc})") from exc
-        vn = self.path.with_name("vecnormalize.pkl")
-        if self.meta.get("normalize"):
-            if not vn.is_file():
-                raise ValueError(f"model {self.path}: {self.path.with_suffix('.json').name} says "
-                                 f"normalize=true but {vn} does not exist")
-            try:
-                with open(vn, "rb") as fh:
-                    vecnorm = pickle.load(fh)
-                vecnorm.training = False
-                vecnorm.normalize_obs  # noqa: B018 - must be a VecNormalize
-            except Exception as exc:
-                raise ValueError(f"model {self.path}: cannot load {vn} "
-                                 f"({type(exc).__name__}: {exc})") from exc
-            self.vecnorm = vecnorm
-        self.model = model
+        self.policy.load()
 
     def check(self, task) -> None:
-        if self.model is None:
-            self._load()
-        obs = tuple(getattr(self.model.observation_space, "shape", None) or ())
-        act = tuple(getattr(self.model.action_space, "shape", None) or ())
-        nf = [int(x) for x in task.n_free]
-        if self.meta["interface"] == "shared":  # padded per-agent observations and actions
-            ok = len(obs) == len(act) == 1 and obs[0] >= task.obs_max and act[0] >= max(nf)
-            want = f"({task.obs_max},) and ({max(nf)},) at least"
-        else:
-            ok = obs == (task.obs_total,) and act == (sum(nf),)
-            want = f"({task.obs_total},) and ({sum(nf)},)"
-        if not ok:
-            raise ValueError(
-                f"model {self.path}: its observation and action shapes {obs} and {act} do not fit "
-                f"the {self.meta['interface']} env of this scenario, which needs {want} (trained "
-                f"on {self.meta.get('env_scenario', self.meta.get('scenario', '?'))!r})")
+        self.policy.check_task(task)
 
     def act(self, task, observations):
-        if self.model is None:
-            self._load()
         n = observations[0].shape[0]
         out = np.zeros((n, task.n_agents, 3))
-        if self.meta.get("interface", "centralized") == "shared":
-            width = int(self.model.observation_space.shape[0])
+        if self.policy.view == "shared":
+            width = int(self.policy.observation_shape[0])
             obs = np.zeros((n, task.n_agents, width), dtype=np.float32)
             for i, o in enumerate(observations):
                 obs[:, i, : o.shape[1]] = o
-            a = self._predict(obs.reshape(n * task.n_agents, width)).reshape(n, task.n_agents, -1)
+            a = self.policy.predict(obs.reshape(n * task.n_agents, width))
+            a = a.reshape(n, task.n_agents, -1)
             for i in range(task.n_agents):
                 nf = int(task.n_free[i])
                 out[:, i, :nf] = a[:, i, :nf]
             return out
-        a = self._predict(np.concatenate(observations, axis=-1).astype(np.float32))
+        a = self.policy.predict(np.concatenate(observations, axis=-1))
         k = 0
         for i in range(task.n_agents):
             nf = int(task.n_free[i])
@@ -218,24 +189,158 @@ class SB3Runner(Runner):
             k += nf
         return out
 
-    def _predict(self, obs: np.ndarray) -> np.ndarray:
-        if self.vecnorm is not None:
-            obs = self.vecnorm.normalize_obs(obs).astype(np.float32)
-        a, _ = self.model.predict(obs, deterministic=True)
-        # exactly what FormationGymEnv.step does with a float32 action: float64, clip to [-1, 1]
-        return np.clip(np.asarray(a, dtype=np.float32).astype(np.float64), -1.0, 1.0)
+
+CALLABLE_SPEC = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*")
+"""``module:function`` (dotted names on both sides): a policy factory to import."""
 
 
-def _guess_class(meta: dict) -> str:
-    algo = meta.get("algo", "")
-    for key, name in (("sac", "SAC"), ("td3", "TD3"), ("ppo", "PPO")):
-        if key in algo:
-            return name
-    raise ValueError(f"cannot tell the SB3 class of algo {algo!r}; add 'sb3_class' to model.json")
+class CallableRunner(DistributedRunner):
+    """A policy made by an importable factory ``module:function`` (see the module docstring).
+
+    Driven like :class:`DistributedRunner`: one policy per episode, each agent's observation
+    in, each agent's action out; the actions are checked (one per agent, of its own size,
+    finite) and clipped to [-1, 1] as the envs clip them.
+    """
+
+    kind = "callable"
+
+    def __init__(self, label, spec, options, factory):
+        Runner.__init__(self, label, spec, options)
+        self.factory = factory
+
+    def _env(self, task):
+        """The ParallelEnv handed to the factory: the evaluated task with this runner's options."""
+        from dataclasses import fields
+
+        from .envs import FormationParallelEnv
+
+        cfg = task.config
+        return FormationParallelEnv(cfg.scenario, **{f.name: getattr(cfg, f.name)
+                                                     for f in fields(cfg) if f.name != "scenario"})
+
+    def _make(self, env):
+        try:
+            pol = self.factory(env) if _takes_argument(self.factory) else self.factory()
+        except Exception as exc:  # the user's code: say whose, in one line
+            raise ValueError(f"policy {self.spec!r}: the factory raised "
+                             f"{type(exc).__name__}: {exc}") from exc
+        act = getattr(pol, "act", None)
+        if callable(act):
+            return pol
+        if callable(pol):
+            from types import SimpleNamespace
+
+            return SimpleNamespace(act=pol)
+        raise ValueError(f"policy {self.spec!r}: the factory must return a policy with "
+                         f"act(observations) -> actions, or a callable; got "
+                         f"{type(pol).__name__}")
+
+    def reset(self, task, n):
+        env = self._env(task)
+        self.policies = [self._make(env) for _ in range(n)]
+
+    def check(self, task) -> None:
+        """Make one policy and act once on a sampled episode's observations."""
+        from gymnasium.utils import seeding
+
+        rng = seeding.np_random(EVAL_SEED_START)[0]
+        obs = task.observe(task.sample(rng, 1), None)
+        self.policies = [self._make(self._env(task))]
+        self.act(task, obs)
+
+    def act(self, task, observations):
+        from .envs.parallel import pack_actions
+
+        n = observations[0].shape[0]
+        out = np.zeros((n, task.n_agents, 3))
+        for b, pol in enumerate(self.policies):
+            try:
+                acts = pol.act({nm: observations[i][b] for i, nm in enumerate(task.names)})
+            except Exception as exc:  # the user's code: say whose, in one line
+                raise ValueError(f"policy {self.spec!r}: act raised {type(exc).__name__}: "
+                                 f"{exc}") from exc
+            try:
+                out[b] = pack_actions(acts, task)[0]
+            except ValueError as exc:
+                raise ValueError(f"policy {self.spec!r}: {exc}") from None
+        if not np.isfinite(out).all():
+            b, i = (int(x) for x in np.argwhere(~np.isfinite(out))[0][:2])
+            raise ValueError(f"policy {self.spec!r}: agent {task.names[i]!r} got a non-finite "
+                             f"action {out[b, i, :int(task.n_free[i])].tolist()}")
+        return np.clip(out, -1.0, 1.0)
 
 
-def make_runner(spec: str, scenario_opts: dict, label: str | None = None) -> Runner:
-    """The :class:`Runner` of a policy spec (see the module docstring) on a scenario's options."""
+def _takes_argument(fn) -> bool:
+    """Whether ``fn`` can be called with one positional argument (else: with none)."""
+    import inspect
+
+    try:
+        sig = inspect.signature(fn)
+    except (TypeError, ValueError):  # a builtin without a signature: try the documented form
+        return True
+    try:
+        sig.bind(None)
+    except TypeError:
+        return False
+    return True
+
+
+def _import_factory(spec: str):
+    """The object named by ``module:attr.attr`` (ValueError naming what is missing)."""
+    import importlib
+
+    module_name, _, attrs = spec.partition(":")
+    try:
+        obj = importlib.import_module(module_name)
+    except Exception as exc:  # ImportError, or any error of the module's own code
+        raise ValueError(f"policy spec {spec!r}: cannot import module {module_name!r} "
+                         f"({type(exc).__name__}: {exc})") from None
+    for name in attrs.split("."):
+        if not hasattr(obj, name):
+            raise ValueError(f"policy spec {spec!r}: module {module_name!r} has no attribute "
+                             f"{attrs!r}")
+        obj = getattr(obj, name)
+    if not callable(obj):
+        raise ValueError(f"policy spec {spec!r}: {attrs!r} is not callable (expected a factory "
+                         f"returning a policy)")
+    return obj
+
+
+def _callable_runner(spec: str, base: dict, label: str | None) -> CallableRunner:
+    factory = _import_factory(spec)
+    interface = getattr(factory, "interface", None) or {}
+    if not isinstance(interface, dict):
+        raise ValueError(f"policy spec {spec!r}: its 'interface' attribute must be a dict of env "
+                         f"options, got {type(interface).__name__}")
+    bad = sorted(k for k in interface if k not in INTERFACE_OPTIONS)
+    if bad:
+        raise ValueError(f"policy spec {spec!r}: interface options {bad} are not among "
+                         f"{list(INTERFACE_OPTIONS)} (the physics comes from the scenario)")
+    return CallableRunner(label or spec.rpartition(":")[2], spec, {**base, **interface}, factory)
+
+
+def _differs(policy, eval_scenario: str | None, base: dict) -> list[str]:
+    """Env options (physics, not interface) in which the evaluation differs from training."""
+    from .envs.task import EnvConfig
+
+    skip = {*INTERFACE_OPTIONS, *policy.interface, "max_steps", "backend", "render_mode",
+            "scenario", "on_invalid_action"}
+    try:
+        trained = EnvConfig.make(policy.task, **policy.env_options)
+        evaluated = EnvConfig.make(eval_scenario or policy.task, **base)
+    except (ValueError, TypeError):  # reported by plan_evaluation, with the argument
+        return []
+    return sorted(k for k in EnvConfig.__dataclass_fields__
+                  if k not in skip and _norm(getattr(trained, k)) != _norm(getattr(evaluated, k)))
+
+
+def make_runner(spec: str, scenario_opts: dict, label: str | None = None,
+                scenario: str | None = None) -> Runner:
+    """The :class:`Runner` of a policy spec (see the module docstring) on a scenario's options.
+
+    ``scenario`` (the evaluated task) only serves the note of a saved model that was trained on
+    different physics (default: the task it was trained on).
+    """
     base = {k: v for k, v in scenario_opts.items()}
     if spec == "zero":
         return Runner(label or "zero", spec, {**base, "action_mode": "force"})
@@ -256,30 +361,21 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None) -> Run
                 raise ValueError(f"policy spec {spec!r}: dt must be a number, got {dt!r}") from None
         return DistributedRunner(label or spec[len("policy:"):], spec, opts, name)
     path = Path(spec)
-    if path.suffix == ".zip" or path.is_dir():
-        if path.is_dir():
-            path = path / "model.zip"
-        meta_path = path.with_suffix(".json")
-        if not meta_path.exists():
-            raise ValueError(f"model {path}: no {meta_path.name} next to it (the env options it "
-                             "was trained with); save models with baselines/common.save_run")
-        if not path.is_file():
-            raise ValueError(f"model {path}: no such file (next to {meta_path.name})")
-        meta = read_model_meta(meta_path)
-        trained = meta["env_options"]
-        opts = {**base, **{k: trained[k] for k in INTERFACE_OPTIONS if k in trained}}
-        physics = {k: v for k, v in trained.items()
-                   if k not in INTERFACE_OPTIONS and k != "max_steps"}
-        differs = sorted(k for k in set(physics) | set(base)
-                         if k != "max_steps" and _norm(physics.get(k)) != _norm(base.get(k)))
-        note = f"trained with different {', '.join(differs)}" if differs else ""
-        r = SB3Runner(label or meta.get("algo", path.stem), spec, opts, meta, path)
-        r.note = note
-        r._load()  # a missing or corrupt file fails here, before any rollout
+    if path.suffix in (".zip", ".json") or path.is_dir():
+        from .saved import load_policy
+
+        policy = load_policy(path)  # checks model.json: ValueError names the file and the key
+        policy.load()  # a missing or corrupt file fails here, before any rollout
+        differs = _differs(policy, scenario, base)
+        r = SB3Runner(label or policy.algo, spec, {**base, **policy.interface}, policy)
+        r.note = f"trained with different {', '.join(differs)}" if differs else ""
         return r
+    if CALLABLE_SPEC.fullmatch(spec):
+        return _callable_runner(spec, base, label)
     raise ValueError(
-        f"unknown policy spec {spec!r}: use zero, {', '.join(ANALYTIC)}, policy:<name>[@<dt>] "
-        "or the path of a saved model (.zip with a .json next to it)"
+        f"unknown policy spec {spec!r}: use zero, {', '.join(ANALYTIC)}, policy:<name>[@<dt>], "
+        "module:function (a policy factory) or the path of a saved model (its run directory, "
+        "or a .zip with a .json next to it)"
     )
 
 
@@ -287,62 +383,11 @@ def _norm(x):
     return list(x) if isinstance(x, tuple) else x
 
 
-MODEL_INTERFACES = ("centralized", "shared")
-
-
-def _json_type(v) -> str:
-    for types, name in ((bool, "a boolean"), ((int, float), "a number"), (str, "a string"),
-                        (list, "an array"), (dict, "an object"), (type(None), "null")):
-        if isinstance(v, types):
-            return name
-    return type(v).__name__
-
-
 def read_model_meta(meta_path: Path) -> dict:
-    """Read and check a saved model's ``model.json`` (see ``baselines/common.save_run``).
+    """Read and check a saved model's ``model.json`` (:func:`formation_env.saved.read_meta`)."""
+    from .saved import read_meta
 
-    Raises ValueError naming the file and the offending key: not a JSON object, a missing
-    ``interface`` or ``env_options``, a wrong type, or an interface option (``dt``, ``u_max``,
-    ...) that the env would reject.
-    """
-    where = str(meta_path)
-    try:
-        meta = json.loads(Path(meta_path).read_text())
-    except OSError as exc:
-        raise ValueError(f"{where}: cannot read it ({exc.strerror or exc})") from None
-    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
-        raise ValueError(f"{where}: not valid JSON ({exc})") from None
-    if not isinstance(meta, dict):
-        raise ValueError(f"{where}: must hold a JSON object, got {_json_type(meta)}")
-
-    def need(key, ok, expected, required=True):
-        if key not in meta:
-            if required:
-                raise ValueError(f"{where}: missing key {key!r} ({expected}); save models "
-                                 "with baselines/common.save_run")
-            return
-        if not ok(meta[key]):
-            raise ValueError(f"{where}: key {key!r} must be {expected}, got {meta[key]!r}")
-
-    need("interface", lambda v: v in MODEL_INTERFACES, " or ".join(map(repr, MODEL_INTERFACES)))
-    need("env_options", lambda v: isinstance(v, dict), "an object of env options")
-    need("algo", lambda v: isinstance(v, str), "a string", required=False)
-    need("sb3_class", lambda v: v is None or (isinstance(v, str) and v.isidentifier()),
-         "the name of a stable_baselines3 class (e.g. 'PPO')", required=False)
-    need("normalize", lambda v: isinstance(v, bool), "true or false", required=False)
-    if not meta.get("sb3_class"):
-        try:
-            _guess_class(meta)
-        except ValueError as exc:
-            raise ValueError(f"{where}: {exc}") from None
-    for key in INTERFACE_OPTIONS:
-        if key in meta["env_options"]:
-            try:
-                check_option("paper_tetrahedron", {}, key, meta["env_options"][key])
-            except (ValueError, TypeError) as exc:
-                raise ValueError(f"{where}: key 'env_options.{key}' = "
-                                 f"{meta['env_options'][key]!r}: {exc}") from None
-    return meta
+    return read_meta(meta_path)
 
 
 def _finite(v) -> bool:
@@ -693,7 +738,7 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
     runners = []
     for i, spec in enumerate(policies):
         try:
-            r = make_runner(spec, opts, labels[i] if i < len(labels) else None)
+            r = make_runner(spec, opts, labels[i] if i < len(labels) else None, env_scenario)
         except (ValueError, TypeError) as exc:
             raise EvalInputError("policies", str(exc)) from None
         ropts = dict(r.options)

@@ -1,0 +1,598 @@
+"""Saved policies: the one on-disk format of trained models, its writer and its loader.
+
+Every script that trains a model (``baselines/ppo.py``, ``baselines/sac.py``,
+``examples/parameter_sharing.py --save``) writes it with :func:`save_policy`, and
+``formation-env evaluate`` reads it with :func:`load_policy`. A saved policy is a directory::
+
+    <run_dir>/
+        model.zip           the Stable-Baselines3 model (``model.save``)
+        model.json          everything needed to act with it (below)
+        vecnormalize.pkl    observation statistics, when ``"normalize": true``
+
+``model.json`` (``format_version`` 1; every key is required unless marked optional)::
+
+    {
+      "format": "formation_env.saved_policy",
+      "format_version": 1,
+      "package_version": "0.1.0",          formation_env that wrote it
+      "sb3_version": "2.7.0",              optional: stable_baselines3 that wrote it
+      "sb3_class": "PPO",                  stable_baselines3 class that loads model.zip
+      "algo": "rppo",                      the trainer's name of its algorithm
+      "task": "hard_tetrahedron",          a task of formation_env.task_registry
+      "env_options": {"dt": 0.05, ...},    every EnvConfig option of the training env, resolved
+                                           (the task's defaults, then the trainer's overrides)
+      "interface": {"dt": 0.05, "substeps": 5, "method": "rk4", "action_mode": "residual",
+                    "reference": "adaptive", "gamma": 1.0, "u_max": 100.0,
+                    "residual_scale": 10.0, "frame": "world", "obs_theta": true,
+                    "obs_u_ref": true, "obs_time": false},
+                                           the options the policy needs to act (control period,
+                                           what an action means, which blocks it observes):
+                                           evaluation runs the policy with these on the
+                                           evaluated task's physics; keys of INTERFACE_OPTIONS
+      "view": "centralized",               "centralized" or "shared" (below)
+      "observation_shape": [64],           the model's observation shape
+      "action_shape": [11],                the model's action shape
+      "normalize": true,                   observations go through vecnormalize.pkl
+      "total_timesteps": 800000,           optional: env steps trained
+      "extra": {...}                       optional: free-form (trainer arguments, wall time)
+    }
+
+Views (how the model sees the team):
+
+- ``"centralized"``: one model for the team, as :class:`~formation_env.FormationGymEnv`: the
+  observation is every agent's observation concatenated in agent order (``task.obs_total``), the
+  action every agent's action concatenated (sum of the agents' dimensions);
+- ``"shared"``: one model per agent, shared by all (parameter sharing,
+  :class:`~formation_env.wrappers.PaddedParallelEnv`): an agent's observation is zero-padded at
+  the end to ``observation_shape``, and agent i uses the first n_i (2 planar, 3 free) entries of
+  the action.
+
+Actions are in [-1, 1] (clipped, exactly as the envs clip a float32 action). A ``model.json``
+without ``format_version`` (written by the training scripts before this module existed: keys
+``interface`` = the view, ``env_scenario`` and ``env_options`` = the overrides only) is read as
+format 0 and converted; nothing writes it any more.
+
+    from formation_env.saved import load_policy
+    policy = load_policy("runs/hard_tetrahedron__rsac__0__1797125401")
+    env = policy.make_env()              # the env it was trained on (shared: a ParallelEnv)
+    obs, _ = env.reset(seed=10_000)
+    obs, *_ = env.step(policy.act(obs))  # deterministic actions
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+from collections.abc import Iterable
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "INTERFACE_OPTIONS",
+    "VIEWS",
+    "SavedPolicy",
+    "load_policy",
+    "read_meta",
+    "save_policy",
+]
+
+FORMAT = "formation_env.saved_policy"
+"""Value of the ``format`` key of ``model.json``."""
+
+FORMAT_VERSION = 1
+"""The ``format_version`` this module writes (and the newest it reads)."""
+
+VIEWS = ("centralized", "shared")
+"""How a model sees the team: one flat observation/action, or one padded per agent."""
+
+INTERFACE_OPTIONS = ("dt", "substeps", "method", "action_mode", "reference", "gamma", "u_max",
+                     "residual_scale", "frame", "obs_theta", "obs_u_ref", "obs_time")
+"""Env options that belong to how a learned policy acts and observes; everything else (physics,
+initial states, sensor noise, horizon) belongs to the task it is evaluated on."""
+
+_NOT_RECORDED = ("scenario", "render_mode")  # EnvConfig fields that are not env_options
+
+MODEL, META, VECNORM = "model.zip", "model.json", "vecnormalize.pkl"
+
+
+# --- writing ---------------------------------------------------------------------------------
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def _resolve(task: str, options: dict):
+    """(task name, EnvConfig) of ``task`` with ``options``; ValueError for a bad one."""
+    from .envs.task import EnvConfig
+    from .task_registry import get_task
+
+    if not isinstance(task, str):
+        raise ValueError(f"task must be the name of a task of formation_env.task_registry, got "
+                         f"{task!r}")
+    name = get_task(task).name
+    if "scenario" in options:
+        raise ValueError("options must not contain 'scenario': the task names it")
+    return name, EnvConfig.make(name, **options)
+
+
+def _spaces(model) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    obs = tuple(int(x) for x in (getattr(model.observation_space, "shape", None) or ()))
+    act = tuple(int(x) for x in (getattr(model.action_space, "shape", None) or ()))
+    return obs, act
+
+
+def _fit(view: str, obs: tuple, act: tuple, task, exact: bool = False) -> str | None:
+    """Why a model with spaces ``obs``/``act`` cannot drive ``task`` in ``view`` (None: it can).
+
+    Shared view: the padded spaces must be at least the task's widest (``exact``: equal to them,
+    as the padded env of the task itself makes them)."""
+    nf = [int(x) for x in task.n_free]
+    if view == "shared":  # padded per-agent observations and actions
+        if exact:
+            ok = obs == (task.obs_max,) and act == (max(nf),)
+        else:
+            ok = len(obs) == len(act) == 1 and obs[0] >= task.obs_max and act[0] >= max(nf)
+        want = f"({task.obs_max},) and ({max(nf)},)" + ("" if exact else " at least")
+    else:
+        ok = obs == (task.obs_total,) and act == (sum(nf),)
+        want = f"({task.obs_total},) and ({sum(nf)},)"
+    if ok:
+        return None
+    return (f"its observation and action shapes {obs} and {act} do not fit the {view} env of "
+            f"this task, which needs {want}")
+
+
+def save_policy(model, run_dir, *, task: str, options: dict | None = None,
+                interface: Iterable[str] | None = None, algo: str, view: str,
+                vecnormalize=None, extra: dict | None = None) -> Path:
+    """Save an SB3 ``model`` in the format of this module; return the path of ``model.zip``.
+
+    Parameters
+    ----------
+    model : stable_baselines3 model
+        The trained model (``model.save`` writes ``model.zip``).
+    run_dir : path
+        Directory to write to (created).
+    task : str
+        The task trained on (a name of :mod:`formation_env.task_registry`).
+    options : dict
+        The env options given on top of the task's own (what the env was built with);
+        ``model.json`` records them resolved: every option of the training env.
+    interface : names of env options, optional
+        The options the policy needs to act (default :data:`INTERFACE_OPTIONS`).
+    algo : str
+        Name of the algorithm (``"ppo"``, ``"rsac"``, ...).
+    view : str
+        ``"centralized"`` or ``"shared"`` (see the module docstring).
+    vecnormalize : VecNormalize, optional
+        Observation statistics, written to ``vecnormalize.pkl``.
+    extra : dict, optional
+        Free-form JSON-serialisable information (trainer arguments, wall time, ...).
+
+    Raises ValueError (before writing anything) for an unknown task, bad options, an unknown
+    view or interface option, or a model whose spaces do not fit the task in that view.
+    """
+    import formation_env
+
+    from .envs.task import FormationTask
+
+    options = dict(options or {})
+    name, cfg = _resolve(task, options)
+    if view not in VIEWS:
+        raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+    keys = list(INTERFACE_OPTIONS if interface is None else interface)
+    bad = [k for k in keys if k not in INTERFACE_OPTIONS]
+    if bad:
+        raise ValueError(f"interface: {bad} are not interface options; those are "
+                         f"{list(INTERFACE_OPTIONS)}")
+    obs, act = _spaces(model)
+    why = _fit(view, obs, act, FormationTask(cfg), exact=True)
+    if why:
+        raise ValueError(f"model of task {name!r} with options {options}: {why}")
+    resolved = {k: v for k, v in asdict(cfg).items() if k not in _NOT_RECORDED}
+    try:
+        import stable_baselines3
+
+        sb3_version = stable_baselines3.__version__
+    except ImportError:  # pragma: no cover - a model without SB3 installed cannot exist
+        sb3_version = None
+    meta = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "package_version": formation_env.__version__,
+        "sb3_version": sb3_version,
+        "sb3_class": type(model).__name__,
+        "algo": str(algo),
+        "task": name,
+        "env_options": resolved,
+        "interface": {k: resolved[k] for k in keys},
+        "view": view,
+        "observation_shape": list(obs),
+        "action_shape": list(act),
+        "normalize": vecnormalize is not None,
+        "total_timesteps": int(getattr(model, "num_timesteps", 0)),
+        "extra": dict(extra or {}),
+    }
+    text = json.dumps(_jsonable(meta), indent=2)  # a TypeError here: before writing anything
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    model.save(run_dir / MODEL)
+    if vecnormalize is not None:
+        vecnormalize.save(str(run_dir / VECNORM))
+    (run_dir / META).write_text(text + "\n")
+    return run_dir / MODEL
+
+
+# --- reading ---------------------------------------------------------------------------------
+
+
+def _json_type(v) -> str:
+    for types, name in ((bool, "a boolean"), ((int, float), "a number"), (str, "a string"),
+                        (list, "an array"), (dict, "an object"), (type(None), "null")):
+        if isinstance(v, types):
+            return name
+    return type(v).__name__
+
+
+def _finite(v) -> bool:
+    if isinstance(v, float):
+        return math.isfinite(v)
+    if isinstance(v, (list, tuple)):
+        return all(_finite(x) for x in v)
+    return True
+
+
+def _option_error(key: str, value) -> str | None:
+    """Why env option ``key=value`` is invalid on its own (None: it is valid)."""
+    from .envs.task import EnvConfig
+
+    if not _finite(value):
+        return f"{key} must be finite, got {value!r}"
+    try:
+        EnvConfig.make("paper_tetrahedron", **{key: value})
+    except (ValueError, TypeError) as exc:
+        return str(exc)
+    return None
+
+
+def _guess_class(algo) -> str:
+    for key, name in (("sac", "SAC"), ("td3", "TD3"), ("ppo", "PPO")):
+        if key in str(algo):
+            return name
+    raise ValueError(f"cannot tell the SB3 class of algo {algo!r}; add 'sb3_class' to model.json")
+
+
+def _tupled(options: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()}
+
+
+def read_meta(meta_path) -> dict:
+    """Read and check a ``model.json``; return it converted to format 1.
+
+    Raises ValueError naming the file and the offending key: unreadable, not JSON, not an
+    object, a missing key, a wrong type or value, an option the env would reject, or a format
+    newer than this module reads.
+    """
+    where = str(meta_path)
+    try:
+        meta = json.loads(Path(meta_path).read_text())
+    except OSError as exc:
+        raise ValueError(f"{where}: cannot read it ({exc.strerror or exc})") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise ValueError(f"{where}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{where}: must hold a JSON object, got {_json_type(meta)}")
+
+    def need(key, ok, expected, required=True):
+        if key not in meta:
+            if required:
+                raise ValueError(f"{where}: missing key {key!r} ({expected}); save models with "
+                                 "formation_env.saved.save_policy")
+            return
+        if not ok(meta[key]):
+            raise ValueError(f"{where}: key {key!r} must be {expected}, got {meta[key]!r}")
+
+    def check_options(key, options, names=None):
+        for name in names if names is not None else options:
+            if name in options and (why := _option_error(name, options[name])):
+                raise ValueError(f"{where}: key '{key}.{name}' = {options[name]!r}: {why}")
+
+    def is_shape(v):
+        return (isinstance(v, list) and len(v) >= 1
+                and all(isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in v))
+
+    is_class = (lambda v: isinstance(v, str) and v.isidentifier(),
+                "the name of a stable_baselines3 class (e.g. 'PPO')")
+    if "format_version" not in meta:  # format 0: the training scripts' json before format 1
+        need("interface", lambda v: v in VIEWS, " or ".join(map(repr, VIEWS)))
+        need("env_options", lambda v: isinstance(v, dict), "an object of env options")
+        need("algo", lambda v: isinstance(v, str), "a string", required=False)
+        need("sb3_class", lambda v: v is None or is_class[0](v), is_class[1], required=False)
+        need("normalize", lambda v: isinstance(v, bool), "true or false", required=False)
+        need("env_scenario", lambda v: isinstance(v, str), "a task name", required=False)
+        sb3_class = meta.get("sb3_class")
+        if not sb3_class:
+            try:
+                sb3_class = _guess_class(meta.get("algo", ""))
+            except ValueError as exc:
+                raise ValueError(f"{where}: {exc}") from None
+        trained = meta["env_options"]
+        check_options("env_options", trained, INTERFACE_OPTIONS)
+        task = meta.get("env_scenario") or meta.get("scenario") or "paper_tetrahedron"
+        try:
+            task, cfg = _resolve(task, _tupled(trained))
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"{where}: key 'env_options': {exc}") from None
+        resolved = {k: v for k, v in asdict(cfg).items() if k not in _NOT_RECORDED}
+        extra = {k: v for k, v in meta.items()
+                 if k not in ("algo", "sb3_class", "interface", "env_scenario", "env_options",
+                              "normalize", "total_timesteps")}
+        return {"format": FORMAT, "format_version": 0, "package_version": None,
+                "sb3_class": sb3_class, "algo": meta.get("algo") or sb3_class.lower(),
+                "task": task, "env_options": resolved,
+                "interface": {k: resolved[k] for k in INTERFACE_OPTIONS},
+                "view": meta["interface"], "observation_shape": None, "action_shape": None,
+                "normalize": bool(meta.get("normalize", False)),
+                "total_timesteps": meta.get("total_timesteps"), "extra": extra}
+
+    need("format", lambda v: v == FORMAT, repr(FORMAT))
+    need("format_version", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+         "an integer")
+    if meta["format_version"] > FORMAT_VERSION:
+        raise ValueError(f"{where}: key 'format_version' is {meta['format_version']}, written by "
+                         f"a newer formation_env (package_version "
+                         f"{meta.get('package_version')!r}); this one reads up to "
+                         f"{FORMAT_VERSION}: upgrade formation_env")
+    need("sb3_class", *is_class)
+    need("algo", lambda v: isinstance(v, str) and v != "", "a non-empty string")
+    need("task", lambda v: isinstance(v, str), "a task name")
+    need("env_options", lambda v: isinstance(v, dict), "an object of env options")
+    need("interface", lambda v: isinstance(v, dict)
+         and all(k in INTERFACE_OPTIONS for k in v),
+         f"an object of interface options (keys among {list(INTERFACE_OPTIONS)})")
+    need("view", lambda v: v in VIEWS, " or ".join(map(repr, VIEWS)))
+    need("observation_shape", is_shape, "an array of integers >= 1")
+    need("action_shape", is_shape, "an array of integers >= 1")
+    need("normalize", lambda v: isinstance(v, bool), "true or false")
+    need("total_timesteps", lambda v: v is None or (isinstance(v, int) and v >= 0),
+         "an integer >= 0", required=False)
+    need("extra", lambda v: isinstance(v, dict), "an object", required=False)
+    check_options("interface", meta["interface"])
+    check_options("env_options", meta["env_options"])
+    for key, value in meta["interface"].items():
+        if key in meta["env_options"] and meta["env_options"][key] != value:
+            raise ValueError(f"{where}: key 'interface.{key}' = {value!r} is not "
+                             f"'env_options.{key}' = {meta['env_options'][key]!r}: the policy "
+                             "acts as it was trained")
+    from .task_registry import get_task
+
+    try:
+        get_task(meta["task"])
+    except ValueError as exc:
+        raise ValueError(f"{where}: key 'task': {exc}") from None
+    try:
+        task, _ = _resolve(meta["task"], _tupled(meta["env_options"]))
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: key 'env_options': {exc}") from None
+    out = dict(meta)
+    out["task"] = task
+    out.setdefault("total_timesteps", None)
+    out.setdefault("extra", {})
+    return out
+
+
+def _paths(path) -> tuple[Path, Path]:
+    """(model.zip, model.json) of a run directory, a model.zip or a model.json."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / MODEL
+    if path.suffix == ".json":
+        return path.with_suffix(".zip"), path
+    if path.suffix != ".zip":
+        raise ValueError(f"model {path}: expected a run directory, a .zip model or its .json")
+    return path, path.with_suffix(".json")
+
+
+def load_policy(path) -> SavedPolicy:
+    """The :class:`SavedPolicy` saved at ``path`` (run directory, ``model.zip`` or
+    ``model.json``).
+
+    ``model.json`` is read and checked now (ValueError naming the file and the key); the SB3
+    model is loaded on first use (or by :meth:`SavedPolicy.load`).
+    """
+    model_path, meta_path = _paths(path)
+    if not meta_path.exists():
+        raise ValueError(f"model {model_path}: no {meta_path.name} next to it (the env options "
+                         "it was trained with); save models with formation_env.saved.save_policy")
+    if not model_path.is_file():
+        raise ValueError(f"model {model_path}: no such file (next to {meta_path.name})")
+    return SavedPolicy(model_path, meta_path, read_meta(meta_path))
+
+
+class SavedPolicy:
+    """A saved SB3 policy: its ``model.json`` (checked) and its model (loaded lazily).
+
+    Attributes mirror ``model.json``: ``task``, ``env_options``, ``interface``, ``view``,
+    ``algo``, ``sb3_class``, ``observation_shape``, ``action_shape``, ``normalize`` and
+    ``meta`` (the whole dict, converted to format 1 keys). ``path`` is the ``model.zip``.
+    """
+
+    def __init__(self, path: Path, meta_path: Path, meta: dict):
+        self.path, self.meta_path, self.meta = Path(path), Path(meta_path), meta
+        self.task: str = meta["task"]
+        self.env_options: dict = _tupled(meta["env_options"])
+        self.interface: dict = _tupled(meta["interface"])
+        self.view: str = meta["view"]
+        self.algo: str = meta["algo"]
+        self.sb3_class: str = meta["sb3_class"]
+        self.normalize: bool = meta["normalize"]
+        self.observation_shape = (tuple(meta["observation_shape"])
+                                  if meta["observation_shape"] else None)
+        self.action_shape = tuple(meta["action_shape"]) if meta["action_shape"] else None
+        self._model = None
+        self._vecnorm = None
+        self._layout = None
+
+    def __repr__(self) -> str:
+        return (f"SavedPolicy({str(self.path)!r}, algo={self.algo!r}, task={self.task!r}, "
+                f"view={self.view!r})")
+
+    # --- loading -------------------------------------------------------------------------------
+
+    @property
+    def model(self):
+        """The SB3 model (loaded on first access)."""
+        if self._model is None:
+            self.load()
+        return self._model
+
+    @property
+    def vecnormalize(self):
+        """The observation statistics (``VecNormalize``) or None."""
+        if self._model is None:
+            self.load()
+        return self._vecnorm
+
+    def load(self) -> SavedPolicy:
+        """Load the model (and its statistics) now; ValueError names a bad file. Returns self."""
+        if self._model is not None:
+            return self
+        import stable_baselines3
+
+        cls = getattr(stable_baselines3, self.sb3_class, None)
+        if not (isinstance(cls, type) and hasattr(cls, "load")):
+            raise ValueError(f"{self.meta_path}: key 'sb3_class' must name a stable_baselines3 "
+                             f"algorithm (PPO, SAC, TD3, ...), got {self.sb3_class!r}")
+        try:
+            model = cls.load(str(self.path), device="cpu")
+        except Exception as exc:  # a corrupt or foreign file can fail in any way: say which
+            raise ValueError(f"model {self.path}: cannot load it as an SB3 {self.sb3_class} "
+                             f"model ({type(exc).__name__}: {exc})") from exc
+        obs, act = _spaces(model)
+        for key, want, got in (("observation_shape", self.observation_shape, obs),
+                               ("action_shape", self.action_shape, act)):
+            if want is not None and tuple(want) != got:
+                raise ValueError(f"model {self.path}: its {key.split('_')[0]} shape {got} is not "
+                                 f"{self.meta_path.name}'s {key} {list(want)}")
+        self.observation_shape, self.action_shape = obs, act
+        vn = self.path.with_name(VECNORM)
+        if self.normalize:
+            if not vn.is_file():
+                raise ValueError(f"model {self.path}: {self.meta_path.name} says normalize=true "
+                                 f"but {vn} does not exist")
+            try:
+                with open(vn, "rb") as fh:
+                    vecnorm = pickle.load(fh)
+                vecnorm.training = False
+                vecnorm.normalize_obs  # noqa: B018 - must be a VecNormalize
+            except Exception as exc:
+                raise ValueError(f"model {self.path}: cannot load {vn} "
+                                 f"({type(exc).__name__}: {exc})") from exc
+            self._vecnorm = vecnorm
+        self._model = model
+        return self
+
+    # --- acting --------------------------------------------------------------------------------
+
+    def check_task(self, task) -> None:
+        """ValueError unless this policy can drive ``task`` (a FormationTask) in its view."""
+        obs, act = _spaces(self.model)
+        why = _fit(self.view, obs, act, task)
+        if why:
+            raise ValueError(f"model {self.path}: {why} (trained on {self.task!r})")
+
+    def predict(self, obs) -> np.ndarray:
+        """Deterministic action(s) for observation(s) of the model's own shape: one observation
+        (``observation_shape``) or a batch (B, ``*observation_shape``); float64 in [-1, 1]."""
+        obs = np.asarray(obs, dtype=np.float32)
+        shape = self.model.observation_space.shape
+        if obs.shape[obs.ndim - len(shape):] != shape or obs.ndim > len(shape) + 1:
+            raise ValueError(f"model {self.path}: observations must have shape {shape} or a "
+                             f"batch of them {('B', *shape)}, got {obs.shape}")
+        if self.vecnormalize is not None:
+            obs = self._vecnorm.normalize_obs(obs).astype(np.float32)
+        a, _ = self.model.predict(obs, deterministic=True)
+        # exactly what FormationGymEnv.step does with a float32 action: float64, clip to [-1, 1]
+        return np.clip(np.asarray(a, dtype=np.float32).astype(np.float64), -1.0, 1.0)
+
+    def _agents(self):
+        """(names, obs dims, action dims) of the training task's agents."""
+        if self._layout is None:
+            from .envs.task import FormationTask
+
+            _, cfg = _resolve(self.task, self.env_options)
+            t = FormationTask(cfg)
+            self._layout = (list(t.names), [int(d) for d in t.obs_dims],
+                            [int(n) for n in t.n_free])
+        return self._layout
+
+    def act(self, observations):
+        """Deterministic actions in [-1, 1].
+
+        ``observations`` is either what the model sees (an array of ``observation_shape``, or a
+        batch of them: see :meth:`predict`), or a dict ``{agent: observation}`` of per-agent
+        observations as :func:`formation_env.parallel_env` gives them (each of the agent's own
+        size; batches (B, obs_dim_i) allowed), which gives a dict ``{agent: action}`` of the
+        agents' own sizes. Agents are those of the task trained on.
+        """
+        if not isinstance(observations, dict):
+            return self.predict(observations)
+        names, obs_dims, act_dims = self._agents()
+        missing = [a for a in names if a not in observations]
+        if missing or len(observations) != len(names):
+            raise ValueError(f"observations must have one entry per agent {names}; got "
+                             f"{sorted(observations)}")
+        per = [np.asarray(observations[a], dtype=np.float32) for a in names]
+        single = per[0].ndim == 1
+        width = self.observation_shape[0] if self.view == "shared" else None
+        for a, p, d in zip(names, per, obs_dims, strict=True):
+            ok = p.ndim == per[0].ndim and p.ndim in (1, 2) and p.shape[:-1] == per[0].shape[:-1]
+            # shared: the agent's own observation, or one already padded to the model's width
+            if not (ok and (p.shape[-1] == d or (width is not None and p.shape[-1] == width))):
+                raise ValueError(f"agent {a!r}: observation must have shape ({d},) or (B, {d}) "
+                                 f"like every other agent's, got {p.shape}")
+        per = [p[None] if single else p for p in per]
+        n = per[0].shape[0]
+        if self.view == "shared":
+            padded = np.zeros((n, len(names), width), dtype=np.float32)
+            for i, p in enumerate(per):
+                padded[:, i, : p.shape[1]] = p
+            a = self.predict(padded.reshape(n * len(names), width)).reshape(n, len(names), -1)
+            out = {nm: a[:, i, : act_dims[i]] for i, nm in enumerate(names)}
+        else:
+            a = self.predict(np.concatenate(per, axis=-1))
+            k = np.cumsum([0, *act_dims])
+            out = {nm: a[:, k[i]:k[i + 1]] for i, nm in enumerate(names)}
+        return {nm: (v[0] if single else v) for nm, v in out.items()}
+
+    __call__ = act
+
+    def make_env(self, **overrides):
+        """The env the policy was trained on (``overrides`` replace env options): a
+        :class:`~formation_env.FormationGymEnv` for the centralized view (``act`` takes its
+        observation), a :class:`~formation_env.FormationParallelEnv` for the shared view
+        (``act`` takes its observation dict and pads it)."""
+        options = {**self.env_options, **overrides}
+        if self.view == "shared":
+            from . import parallel_env
+
+            return parallel_env(self.task, **options)
+        from . import FormationGymEnv
+
+        return FormationGymEnv(self.task, **options)
