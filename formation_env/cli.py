@@ -280,8 +280,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     except SimulationDiverged as exc:
         print(f"{PROG} simulate: diverged: {exc}", file=sys.stderr)
         return 1
-    except ImportError as exc:  # backend=numba without numba
-        args.parser.error(str(exc))
+    except (ImportError, ValueError) as exc:  # backend=numba: no numba, or no compiled form
+        args.parser.error(f"argument --backend: {exc}")
     wall = time.perf_counter() - t0
 
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()

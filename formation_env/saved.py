@@ -70,6 +70,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .envs.layout import OBS_OPTIONS
+
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
@@ -91,7 +93,7 @@ VIEWS = ("centralized", "shared")
 """How a model sees the team: one flat observation/action, or one padded per agent."""
 
 INTERFACE_OPTIONS = ("dt", "substeps", "method", "action_mode", "reference", "gamma", "u_max",
-                     "residual_scale", "frame", "obs_theta", "obs_u_ref", "obs_time")
+                     "residual_scale", "frame", *OBS_OPTIONS)
 """Env options that belong to how a learned policy acts and observes; everything else (physics,
 initial states, sensor noise, horizon) belongs to the task it is evaluated on."""
 

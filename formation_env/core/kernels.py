@@ -53,7 +53,7 @@ def use_compiled(backend: str, controller: Controller | None, option: str = "con
     compiled = controller is None or controller.compiled() is not None
     if backend == "numba":
         if not available():
-            raise ImportError("backend='numba' needs numba: pip install 'formation-env[fast]'")
+            raise ImportError("backend='numba' needs numba (a core dependency): pip install numba")
         if not compiled:
             raise ValueError(f"{option}={controller.name!r} ({type(controller).__name__}) has no "
                              "compiled form, so backend='numba' cannot run it; use "
