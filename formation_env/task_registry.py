@@ -23,6 +23,9 @@ from .core.params import Scenario
 from .core.presets import PRESETS, make_scenario
 
 _RANDOM = re.compile(r"random_(\d+)")
+MAX_RANDOM_AGENTS = 20_000
+"""Largest ``random_<N>`` (``random_10000`` builds in about 6 s and 0.3 GB; the Henneberg
+construction grows faster than linearly)."""
 
 
 @dataclass(frozen=True)
@@ -112,11 +115,11 @@ def get_task(name) -> TaskSpec:
         if name in TASKS:
             return TASKS[name]
         m = _RANDOM.fullmatch(name)
-        if m and int(m.group(1)) >= 2:
+        if m and 2 <= int(m.group(1)) <= MAX_RANDOM_AGENTS:
             return TaskSpec(name, name, {}, f"A seeded random minimally rigid framework of "
                                             f"{m.group(1)} agents (Henneberg 0-extensions).")
     raise ValueError(f"unknown task {name!r}; the tasks are {', '.join(task_names())} "
-                     "(random_<N> with an integer N >= 2)")
+                     f"(random_<N> with an integer 2 <= N <= {MAX_RANDOM_AGENTS})")
 
 
 def tasks() -> dict[str, TaskSpec]:

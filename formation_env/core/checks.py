@@ -25,7 +25,10 @@ def real(name: str, value, lo: float, hi: float, *, lo_open: bool = False,
     expected = f"a finite number in {lb}{lo:g}, {hi:g}{rb}"
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be {expected}, got {_given(value)}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an int or Fraction beyond the float range
+        raise ValueError(f"{name} must be {expected}, got {value!r}") from None
     ok = math.isfinite(x) and (x > lo if lo_open else x >= lo) and (x < hi if hi_open else x <= hi)
     if not ok:
         raise ValueError(f"{name} must be {expected}, got {value!r}")
@@ -65,7 +68,7 @@ def real_range(name: str, value, lo: float, hi: float) -> tuple[float, float] | 
     if value is None:
         return None
     expected = f"None or a pair (lo, hi) with {lo:g} <= lo <= hi <= {hi:g}"
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+    if not isinstance(value, (tuple, list, np.ndarray)) or len(value) != 2:
         raise TypeError(f"{name} must be {expected}, got {_given(value)}")
     a = real(f"{name}[0]", value[0], lo, hi)
     b = real(f"{name}[1]", value[1], lo, hi)

@@ -533,8 +533,10 @@ def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d
             z1 = q[b, pi[k], 1] - q[b, pj[k], 1]
             z2 = q[b, pi[k], 2] - q[b, pj[k], 2]
             r2 = z0 * z0 + z1 * z1 + z2 * z2
-            if r2 < dmin:
+            if r2 < dmin or r2 != r2:  # a NaN distance must not be skipped
                 dmin = r2
+                if r2 != r2:
+                    break
         stats[b, 0] = kin
         stats[b, 1] = hs / (2.0 * ell)
         stats[b, 2] = est

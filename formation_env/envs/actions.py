@@ -11,6 +11,7 @@ or rejected (``"raise"``). A rejected step changes nothing.
 
 from __future__ import annotations
 
+import sys
 import warnings
 
 import numpy as np
@@ -20,21 +21,33 @@ CLIP_WARNING = ("actions outside [-1, 1] were clipped (warned once per env; info
                 "this an error)")
 
 
+_LIBRARY_MODULES = ("formation_env", "gymnasium", "stable_baselines3", "pettingzoo", "supersuit")
+
+
+def _caller_level() -> int:
+    """``stacklevel`` of the first frame outside the env libraries: the line that called step()."""
+    frame, level = sys._getframe(1), 1
+    while frame is not None and frame.f_globals.get("__name__", "").split(".")[0] in \
+            _LIBRARY_MODULES:
+        frame, level = frame.f_back, level + 1
+    return level
+
+
 def to_real_array(x, who: str, shape: tuple | None = None) -> np.ndarray:
     """``x`` as a real numeric numpy array (not copied when it already is one); ``shape`` is
     the expected shape, for the messages."""
     what = "a real numeric array" + (f" of shape {shape}" if shape is not None else "")
     if type(x) is not np.ndarray:
-        if hasattr(x, "detach") and hasattr(x, "cpu"):  # a torch tensor, maybe with grad
-            x = x.detach().cpu().numpy()
         if isinstance(x, np.ma.MaskedArray):
             if np.ma.getmaskarray(x).any():
                 raise ValueError(f"{who}: action has masked entries; fill them (np.ma.filled) or "
                                  "pass a plain array")
             x = np.ma.getdata(x)
         try:
+            if hasattr(x, "detach") and hasattr(x, "cpu"):  # a torch tensor, maybe with grad
+                x = x.detach().cpu().numpy()
             x = np.asarray(x)
-        except (ValueError, TypeError) as exc:
+        except (ValueError, TypeError, RuntimeError) as exc:
             raise ValueError(f"{who}: action must be {what}, got "
                              f"{type(x).__name__} that numpy cannot convert ({exc})") from None
     if x.dtype.kind not in "fiu":
@@ -71,5 +84,5 @@ class ActionCheck:
                              f"{out[b, i, :self.n_free[i]].tolist()}")
         if not self.warned:
             self.warned = True
-            warnings.warn(CLIP_WARNING, stacklevel=4)
+            warnings.warn(CLIP_WARNING, stacklevel=_caller_level())
         return np.clip(out, -1.0, 1.0), over.sum(axis=1)
