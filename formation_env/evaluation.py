@@ -127,12 +127,9 @@ class DistributedRunner(Runner):
         self.name = name
 
     def reset(self, task, n):
-        from types import SimpleNamespace
-
         from .policies import make_policy
 
-        env = SimpleNamespace(task=task)
-        self.policies = [make_policy(self.name, env) for _ in range(n)]
+        self.policies = [make_policy(self.name, task) for _ in range(n)]
 
     def act(self, task, observations):
         n = observations[0].shape[0]

@@ -1,6 +1,6 @@
 """The paper's controllers as distributed reference policies.
 
-Every policy is built from an env (``AdaptivePolicy(env)``) and computes each agent's action
+Every policy is built from an env or its task (``AdaptivePolicy(env)``) and computes each agent's action
 **only from that agent's own observation** and its own known (nominal) parameters: its mass,
 gravity, damping coefficients and desired damping, and the desired distances and gains of its
 incident edges. That is what "distributed" means here. Forces are computed in the agent's frame
@@ -20,13 +20,22 @@ from .core.controllers import adaptive_local, gradient_local, ida_pbc_local
 from .core.dynamics import damping_regressor
 
 
+def _task_of(env):
+    """The :class:`~formation_env.envs.task.FormationTask` of an env, a wrapped env or a task."""
+    from .envs.task import FormationTask
+
+    if isinstance(env, FormationTask):
+        return env
+    return getattr(env, "task", None) or env.unwrapped.task
+
+
 class Policy:
     """Base class: ``reset()``, ``act(observations) -> actions`` and ``forces(observations)``."""
 
     needs_force_mode = True
 
     def __init__(self, env):
-        task = getattr(env, "task", None) or env.unwrapped.task
+        task = _task_of(env)
         self.task = task
         cfg = task.config
         if self.needs_force_mode and cfg.action_mode != "force":
@@ -125,7 +134,7 @@ class AdaptivePolicy(Policy):
     """
 
     def __init__(self, env, gamma=None):
-        task = getattr(env, "task", None) or env.unwrapped.task
+        task = _task_of(env)
         self.gamma = task.config.gamma if gamma is None else float(gamma)
         super().__init__(env)
 

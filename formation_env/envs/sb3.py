@@ -54,8 +54,10 @@ class FormationVecEnv(VecEnv):
         else:
             # scatter map from the flat observation to the padded rows; a planar agent's
             # entries after its 2 velocity entries move one column right (v_z = 0)
-            cols = [np.arange(int(d)) + (np.arange(int(d)) >= 2) * (3 - int(nf))
-                    for d, nf in zip(task.obs_dims, task.n_free, strict=True)]
+            # (the velocity block's end and the sizes come from the declared layout)
+            v_end = [task.layout.find(i, "v").stop for i in range(n)]
+            cols = [np.arange(int(d)) + (np.arange(int(d)) >= e) * (3 - int(nf))
+                    for d, e, nf in zip(task.obs_dims, v_end, task.n_free, strict=True)]
             self._width = int(max(c.max() for c in cols)) + 1
             self._pad = self._width + (n if agent_id else 0)
             obs_space = spaces.Box(-np.inf, np.inf, (self._pad,), np.float32)
