@@ -170,7 +170,7 @@ def test_lambda_is_minus_the_other_z_forces(mode, frame):
 # -------------------------------------------------------------------------------------------------
 # episode ends
 def test_collision_terminates_with_penalty_and_reason():
-    env = formation_env.FormationGymEnv("paper_tetrahedron")
+    env = formation_env.FormationGymEnv("paper_tetrahedron", reward="quadratic")
     env.reset(seed=0)
     par = env.par
     for _ in range(200):
@@ -193,7 +193,7 @@ def test_collision_terminates_with_penalty_and_reason():
 
 def test_non_finite_state_terminates_cleanly():
     """``paper`` damping (R = c diag(v), not passive) with no control escapes in finite time."""
-    env = formation_env.parallel_env("paper_tetrahedron", damping="paper")
+    env = formation_env.parallel_env("paper_tetrahedron", damping="paper", reward="quadratic")
     env.reset(seed=0)
     steps = 0
     while env.agents:
@@ -270,7 +270,9 @@ def test_u_sat_limits_each_agents_force(mode):
 
 
 def test_reward_formula():
-    env = formation_env.parallel_env("tetrahedron", local_ratio=0.25, effort_coef=0.1)
+    """The v0 reward, kept by name: reward="quadratic"."""
+    env = formation_env.parallel_env("tetrahedron", local_ratio=0.25, effort_coef=0.1,
+                                     reward="quadratic")
     rng = np.random.default_rng(0)
     env.reset(seed=1)
     f = env.task.formation

@@ -410,7 +410,15 @@ VALID = {
     "obs_theta": st.sampled_from([True, False, np.bool_(True)]),
     "obs_u_ref": st.sampled_from([True, False, np.bool_(False)]),
     "obs_time": st.sampled_from([True, False]),
-    "effort_coef": _unit(0.0, 1e6),
+    "obs_delay": st.integers(0, 3),
+    "dropout": st.floats(0.0, 0.99),
+    "sense_radius": st.one_of(st.none(), st.floats(0.5, 20.0)),
+    "obs_links": st.sampled_from([None, True, False]),
+    "act_delay": st.integers(0, 3),
+    "actuator_tau": st.one_of(st.just(0.0), st.floats(1e-3, 100.0)),
+    "reference_input": st.sampled_from(["true", "measured"]),
+    "reward": st.sampled_from(["bounded", "quadratic"]),
+    "effort_coef": _unit(0.0, 1.0),  # [0, 1] for the bounded reward (the default)
     "local_ratio": st.floats(0.0, 1.0),
     "collision_dist": st.one_of(st.floats(0.0, 0.5), st.just(0)),
     "collision_penalty": _unit(0.0, 1e9),
@@ -521,7 +529,7 @@ def test_extreme_physics_inside_the_limits_stays_finite(backend, scenario, dt, m
                 reference=reference, frame=frame, u_max=big, residual_scale=big, u_sat=u_sat,
                 mass_range=mass, damping_range=mass, gamma=gamma, obs_theta=True,
                 obs_u_ref=True, obs_time=True, effort_coef=1e6, collision_penalty=1e9,
-                max_steps=8, backend=backend, obs_noise=100.0)
+                reward="quadratic", max_steps=8, backend=backend, obs_noise=100.0)
     if scenario == "coincident":
         env = formation_env.parallel_env(coincident_scenario(), init="fixed", collision_dist=0.0,
                                          **opts)

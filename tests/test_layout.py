@@ -16,8 +16,9 @@ from formation_env.envs.task import STATS_FIELDS, EnvConfig, FormationTask, Stat
 from formation_env.policies import AdaptivePolicy, IdaPbcPolicy
 
 BACKENDS = ["numpy"] + (["numba"] if kernels.available() else [])
-FLAG_SETS = [dict(zip(OBS_OPTIONS, bits, strict=True))
-             for bits in itertools.product([False, True], repeat=len(OBS_OPTIONS))]
+_BLOCK_FLAGS = tuple(flag for flag, _, _ in OPTIONAL_BLOCKS)
+FLAG_SETS = [dict(zip(_BLOCK_FLAGS, bits, strict=True))
+             for bits in itertools.product([False, True], repeat=len(_BLOCK_FLAGS))]
 
 
 def _old_entries(task: FormationTask, i: int) -> list[str]:
@@ -69,6 +70,26 @@ def test_layout_names_sizes_and_offsets(scenario, flags):
     assert lay.total == task.obs_total == start
 
 
+@pytest.mark.parametrize("scenario", ["paper_tetrahedron", "square"])
+def test_link_blocks_follow_the_optional_blocks(scenario):
+    task = FormationTask(EnvConfig.make(scenario, backend="numpy", obs_time=True,
+                                        obs_links=True))
+    for i in range(task.n_agents):
+        names = [blk.name for blk in task.layout.blocks[i]]
+        deg = int(task.degree[i])
+        assert names[-deg:] == [f"link:{task.names[j]}" for j in task.neighbours[i]]
+        assert names[-deg - 1] == "time_left"
+        ent = task.layout.entries(i)
+        j = task.names[task.neighbours[i][0]]
+        assert ent[-2 * deg:][:2] == [f"valid_{j}", f"age_{j}"]
+    assert task.layout.link_starts().size == task.pair_i.size
+    # on by default exactly when they carry information
+    assert EnvConfig.make(scenario, dropout=0.1).obs_links
+    assert EnvConfig.make(scenario, sense_radius=6.0).obs_links
+    assert not EnvConfig.make(scenario).obs_links
+    assert not EnvConfig.make(scenario, dropout=0.1, obs_links=False).obs_links
+
+
 def test_every_column_is_written_exactly_once():
     task = FormationTask(EnvConfig.make("square", backend="numpy", obs_theta=True,
                                         obs_u_ref=True, obs_time=True))
@@ -86,8 +107,8 @@ def test_optional_blocks_are_declared_once():
     names = [name for _, name, _ in OPTIONAL_BLOCKS]
     assert len(set(names)) == len(names) and not any(n == "v" or n.startswith("nbr:")
                                                       for n in names)
-    for flag in OBS_OPTIONS:
-        assert fields[flag].default is False  # an EnvConfig option, off by default
+    for flag in OBS_OPTIONS:  # an EnvConfig option, off by default (links: automatic)
+        assert fields[flag].default is (None if flag == "obs_links" else False)
     from formation_env.evaluation import INTERFACE_OPTIONS
 
     assert set(OBS_OPTIONS) <= set(INTERFACE_OPTIONS)  # a learned policy keeps what it observes

@@ -72,6 +72,10 @@ def _feed(h, x) -> None:
         h.update(repr(x).encode())
 
 
+PINNED_DEFAULTS = {"reward": "quadratic"}
+"""Options whose default changed after the pins were taken (v1): the pins hold their v0 value."""
+
+
 def rollout_hash(scenario: str, options: dict, backend: str, steps: int = STEPS,
                  seed: int = 0) -> str:
     """sha256 of a seeded rollout of ``parallel_env(scenario, backend=backend, **options)``."""
@@ -79,7 +83,7 @@ def rollout_hash(scenario: str, options: dict, backend: str, steps: int = STEPS,
 
     import formation_env
 
-    env = formation_env.parallel_env(scenario, backend=backend, **options)
+    env = formation_env.parallel_env(scenario, backend=backend, **{**PINNED_DEFAULTS, **options})
     act_rng = np.random.default_rng(seed + 12345)
     scale = 0.3 if options.get("action_mode", "force") == "force" else 1.0
     h = hashlib.sha256()

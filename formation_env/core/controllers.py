@@ -121,6 +121,15 @@ class Controller:
     def force(self, q, v, theta=None, yaw=None) -> np.ndarray:
         return self(q, v, theta, yaw)[0]
 
+    def sampled(self, vb: np.ndarray, spring: np.ndarray, theta=None):
+        """The sampled-data, distributed form: ``(u, theta_dot)`` (..., N, 3) in each agent's own
+        frame from what the agent measures: its velocity ``vb`` in its frame and ``spring``, its
+        spring force :math:`-\nabla_{q_i} H_s` computed from its neighbours' measured relative
+        positions (:func:`spring_force_local`). Gravity acts along z, which every agent's frame
+        shares, so the same law holds in every frame."""
+        axis, theta_dot = self.axis_terms(vb, theta)
+        return self.gravity_compensation() + axis + spring, theta_dot
+
     def gravity_compensation(self) -> np.ndarray:
         """:math:`\\nabla P_i = m_i g_i`, shape (N, 3)."""
         return self.model.m[:, None] * self.model.g
@@ -239,6 +248,9 @@ class ZeroController(Controller):
 
     def __call__(self, q, v, theta=None, yaw=None):
         return np.zeros(np.broadcast_shapes(q.shape, v.shape)), None
+
+    def sampled(self, vb, spring, theta=None):
+        return np.zeros_like(vb), None
 
     def compiled(self) -> CompiledForm:
         return CompiledForm(kind=0)

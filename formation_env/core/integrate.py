@@ -112,15 +112,23 @@ def _axpy(x: State, h: float, k: State) -> State:
     return State(*(a + h * b for a, b in zip(x, k, strict=True)))
 
 
+def _input_at(u_ext, t: float):
+    """``u_ext`` at time ``t`` after the step's start: a callable of t, or held (an array/None)."""
+    return u_ext(t) if callable(u_ext) else u_ext
+
+
 def rk4_step(state: State, h: float, agents, controller, u_ext=None, u_sat=None, **kw):
     """One classical Runge-Kutta step of size ``h``; returns ``(new_state, info_at_start)``.
 
-    ``kw`` (``yaw``, ``apply_controller``) is passed to :func:`rates`.
+    ``u_ext`` is held over the step, or a function of the time since the step's start (an
+    actuator lag). ``kw`` (``yaw``, ``apply_controller``) is passed to :func:`rates`.
     """
-    k1, info = rates(state, agents, controller, u_ext, u_sat, **kw)
-    k2, _ = rates(_axpy(state, 0.5 * h, k1), agents, controller, u_ext, u_sat, **kw)
-    k3, _ = rates(_axpy(state, 0.5 * h, k2), agents, controller, u_ext, u_sat, **kw)
-    k4, _ = rates(_axpy(state, h, k3), agents, controller, u_ext, u_sat, **kw)
+    k1, info = rates(state, agents, controller, _input_at(u_ext, 0.0), u_sat, **kw)
+    k2, _ = rates(_axpy(state, 0.5 * h, k1), agents, controller, _input_at(u_ext, 0.5 * h),
+                  u_sat, **kw)
+    k3, _ = rates(_axpy(state, 0.5 * h, k2), agents, controller, _input_at(u_ext, 0.5 * h),
+                  u_sat, **kw)
+    k4, _ = rates(_axpy(state, h, k3), agents, controller, _input_at(u_ext, h), u_sat, **kw)
     new = State(
         *(
             x + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d)
@@ -132,7 +140,7 @@ def rk4_step(state: State, h: float, agents, controller, u_ext=None, u_sat=None,
 
 def euler_step(state: State, h: float, agents, controller, u_ext=None, u_sat=None, **kw):
     """Semi-implicit (symplectic) Euler: momentum first, then position with the new momentum."""
-    k, info = rates(state, agents, controller, u_ext, u_sat, **kw)
+    k, info = rates(state, agents, controller, _input_at(u_ext, 0.0), u_sat, **kw)
     p = state.p + h * k.p
     v = p / agents.m[..., None]
     v[..., agents.planar, 2] = 0.0

@@ -84,8 +84,13 @@ def _xi(v, model):
 @_njit
 def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, damp, kind, cm, cg,
               cc, cRd, creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy, sy,
-              u_first, uref_first, lam_first):
+              u_first, uref_first, lam_first, ulag, inv_tau):
     """Advance a batch (B, N, 3) in place by ``n_steps`` steps of size ``h``.
+
+    ``uext`` (B, N, 3) is the commanded external input. With ``inv_tau > 0`` a first-order
+    actuator lag of time constant ``1 / inv_tau`` acts on it: at time t after the start the input
+    is ``uext + (ulag - uext) exp(-t inv_tau)`` (exact for a command held over the call), with
+    ``ulag`` the actuator's output at the start.
 
     ``kind`` is the controller's law (:class:`~formation_env.core.controllers.CompiledForm`),
     ``cm, cg, cc, cRd`` its model's parameters, ``creg`` its regressor's damping code.
@@ -123,6 +128,7 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
             for stage in range(n_stages):
                 # stage input: q + w k_prev (RK4), or the state itself
                 w = 0.0 if stage == 0 else (0.5 * h if stage < 3 else h)
+                lagf = np.exp(-(s * h + w) * inv_tau) if inv_tau > 0.0 else 0.0
                 for a in range(n):
                     for x in range(3):
                         if stage == 0:
@@ -209,10 +215,13 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
                             ur[a, x] = cm[a] * cg[a, x] + ub[x] - grad[a, x]
                         else:
                             ur[a, x] = 0.0
+                        ue = uext[b, a, x]
+                        if inv_tau > 0.0:
+                            ue = ue + (ulag[b, a, x] - ue) * lagf
                         if apply:
-                            uu[a, x] = ur[a, x] + uext[b, a, x]
+                            uu[a, x] = ur[a, x] + ue
                         else:
-                            uu[a, x] = uext[b, a, x]
+                            uu[a, x] = ue
                     if has_sat:
                         nrm2 = 0.0
                         for x in range(nfree):
@@ -399,11 +408,13 @@ class CompiledLoop:
         return z
 
     def advance(self, q, p, theta, acc, n_steps: int, h: float, method: str = "rk4", u_ext=None,
-                *, m=None, c=None, yaw=None, apply_controller: bool = True):
+                *, m=None, c=None, yaw=None, apply_controller: bool = True, u_lag=None,
+                tau: float = 0.0):
         """Advance (B, N, 3) arrays in place; returns ``(u, lam, u_ref)`` at the start.
 
         ``m`` (B, N) and ``c`` (B, N, 3) override the plant's masses and damping coefficients per
-        batch element; ``yaw`` (B, N) turns each agent's damping axes (body frame).
+        batch element; ``yaw`` (B, N) turns each agent's damping axes (body frame). ``tau > 0``:
+        ``u_ext`` is the command of a first-order actuator whose output starts at ``u_lag``.
         """
         nb = q.shape[0]
         n = self.n_agents
@@ -424,15 +435,18 @@ class CompiledLoop:
         u0 = np.empty_like(q)
         ur0 = np.empty_like(q)
         lam0 = np.empty(q.shape[:2])
-        per_b = (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0)
+        inv_tau = 1.0 / tau if tau > 0 else 0.0
+        if u_lag is None:
+            u_lag = u_ext
+        per_b = (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0, u_lag)
 
         def run(sl):
-            q_, p_, th_, acc_, ue_, m_, c_, cy_, sy_, u0_, ur0_, lam0_ = (
+            q_, p_, th_, acc_, ue_, m_, c_, cy_, sy_, u0_, ur0_, lam0_, ul_ = (
                 per_b if sl is None else [a[sl] for a in per_b])
             integrate(q_, p_, th_, acc_, int(n_steps), float(h), METHOD_CODE[method], ue_, m_,
                       self.planar, self.g, c_, self.R_d, self.damp, *self.ctrl, *self.edges,
                       self.usat, self.has_sat, bool(apply_controller), rot, cy_, sy_, u0_, ur0_,
-                      lam0_)
+                      lam0_, ul_, inv_tau)
 
         run_batched(run, nb)
         return u0, lam0, ur0

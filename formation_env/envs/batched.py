@@ -47,8 +47,9 @@ class BatchedEpisodes:
                 self.rngs[b] = seeding.np_random(s)[0]
 
     def noise_rngs(self, idx=None):
-        """The generators that draw the sensor noise of episodes ``idx`` (None: when noise-free)."""
-        if self.task.config.obs_noise <= 0:
+        """The generators that draw the sensor model's random numbers (noise, dropout) of
+        episodes ``idx`` (None: when the sensor model draws none)."""
+        if not self.task.needs_rng:
             return None
         return self.rngs if idx is None else [self.rngs[b] for b in idx]
 
@@ -61,13 +62,13 @@ class BatchedEpisodes:
         task = self.task
         if mask is None or self.batch is None:
             self.batch = Batch.concat([task.sample(g, 1) for g in self.rngs])
-            self.summary = task.summarize(self.batch, self.noise_rngs())
+            self.summary = task.reset_observation(self.batch, self.noise_rngs())
             return self.summary
         idx = np.flatnonzero(mask)
         if idx.size:
-            for b in idx:
-                self.batch.put([b], task.sample(self.rngs[b], 1))
-            fresh = task.summarize(self.batch.take(idx), self.noise_rngs(idx))
+            fresh_batch = Batch.concat([task.sample(self.rngs[b], 1) for b in idx])
+            fresh = task.reset_observation(fresh_batch, self.noise_rngs(idx))
+            self.batch.put(idx, fresh_batch)
             s = self.summary
             s.obs[idx], s.err[idx], s.stats[idx] = fresh.obs, fresh.err, fresh.stats
         return self.summary

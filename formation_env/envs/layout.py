@@ -41,8 +41,15 @@ OPTIONAL_BLOCKS: tuple[tuple[str, str, Callable[[int], int]], ...] = (
 )
 """The optional blocks, in observation order (after the neighbour blocks)."""
 
-OBS_OPTIONS: tuple[str, ...] = tuple(flag for flag, _, _ in OPTIONAL_BLOCKS)
-"""The env options (bool) that switch the optional blocks on."""
+LINK = "link:"
+"""Prefix of the per-neighbour link blocks (``link:<neighbour's name>``, option ``obs_links``):
+``valid`` (1 when the neighbour block holds a measurement, 0 when it is masked: out of
+``sense_radius`` or never received) and ``age`` (control periods since it was last received)."""
+LINK_SIZE = 2
+
+OBS_OPTIONS: tuple[str, ...] = (*(flag for flag, _, _ in OPTIONAL_BLOCKS), "obs_links")
+"""The env options (bool) that switch the optional blocks on (``obs_links``: the link blocks,
+one per neighbour, after the other optional blocks)."""
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,9 @@ class Block:
         if self.name.startswith(NBR):
             nm = self.name[len(NBR):]
             return (f"r_{nm}_x", f"r_{nm}_y", f"r_{nm}_z", f"err_{nm}")
+        if self.name.startswith(LINK):
+            nm = self.name[len(LINK):]
+            return (f"valid_{nm}", f"age_{nm}")
         if self.size == 1:
             return (self.name,)
         if self.size <= len(AXES):
@@ -97,6 +107,8 @@ class ObsLayout:
             nf = int(nf)
             sizes = [("v", nf)] + [(f"{NBR}{names[j]}", NBR_SIZE) for j in neighbours[i]]
             sizes += [(name, int(size(nf))) for name, size in optional]
+            if getattr(options, "obs_links", False):
+                sizes += [(f"{LINK}{names[j]}", LINK_SIZE) for j in neighbours[i]]
             own, k = [], 0
             for name, size in sizes:
                 own.append(Block(name, size, k))
@@ -132,6 +144,12 @@ class ObsLayout:
         return np.array([off + blk.offset for off, blks in zip(self.offset, self.blocks,
                                                                strict=True)
                          for blk in blks if blk.name.startswith(NBR)], dtype=np.int64)
+
+    def link_starts(self) -> np.ndarray:
+        """First flat column of every link block, in pair order (empty without ``obs_links``)."""
+        return np.array([off + blk.offset for off, blks in zip(self.offset, self.blocks,
+                                                               strict=True)
+                         for blk in blks if blk.name.startswith(LINK)], dtype=np.int64)
 
     def starts(self, name: str) -> np.ndarray:
         """First flat column of block ``name`` of every agent (N,), int64; -1 where absent."""

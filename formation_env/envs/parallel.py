@@ -226,8 +226,8 @@ class FormationParallelEnv(ParallelEnv):
         self._batch = self.task.sample(self.np_random, 1)
         self.agents = list(self.possible_agents)
         self._n_clipped = 0
+        summary = self._summary = self.task.reset_observation(self._batch, self.np_random)
         u_ref = self.task.reference_force(self._batch)
-        summary = self._summary = self.task.summarize(self._batch, self.np_random)
         zeros = np.zeros_like(u_ref)
         return self._obs_dict(summary), self._infos(summary, zeros, zeros[..., 0], u_ref, 0)
 

@@ -21,7 +21,8 @@ from ..core.integrate import METHODS, State, rates, step
 from ..core.params import DAMPING_MODELS, Scenario
 from ..core.presets import validate_scenario
 from ..task_registry import get_task
-from .layout import NBR_SIZE, OBS_OPTIONS, OPTIONAL_BLOCKS, ObsLayout
+from .layout import LINK_SIZE, NBR_SIZE, OBS_OPTIONS, OPTIONAL_BLOCKS, ObsLayout
+from .rewards import R_MIN, REWARDS, bounded
 
 ACTION_MODES = ("force", "residual")
 FRAMES = ("world", "local")
@@ -47,9 +48,16 @@ _REAL_LIMITS = {
     "local_ratio": (0.0, 1.0, False),
     "collision_dist": (0.0, 100.0, False),
     "collision_penalty": (0.0, 1e9, False),
+    "actuator_tau": (0.0, 100.0, False),
 }
+_REAL_LIMITS_OPEN_TOP = {"dropout": (0.0, 1.0)}  # [0, 1): a link that always drops is no link
 # option -> (lo, hi): substeps beyond 1000 per period would make one step take seconds
-_INT_LIMITS = {"substeps": (1, 1000), "max_steps": (1, 10**8)}
+_INT_LIMITS = {"substeps": (1, 1000), "max_steps": (1, 10**8), "obs_delay": (0, 100),
+               "act_delay": (0, 100)}
+REFERENCE_INPUTS = ("true", "measured")
+"""What the embedded reference acts on in residual mode: ``"true"`` (the true state, inside every
+integrator stage: privileged) or ``"measured"`` (the agent's own observation, sampled at the
+control rate and held: the information a learned policy has)."""
 _FLAGS = OBS_OPTIONS
 
 
@@ -81,6 +89,14 @@ class EnvConfig:
     obs_theta: bool = False
     obs_u_ref: bool = False
     obs_time: bool = False
+    obs_delay: int = 0
+    dropout: float = 0.0
+    sense_radius: float | None = None
+    obs_links: bool | None = None
+    act_delay: int = 0
+    actuator_tau: float = 0.0
+    reference_input: str = "true"
+    reward: str = "bounded"
     effort_coef: float = 0.0
     local_ratio: float = 0.0
     collision_dist: float = 0.2
@@ -97,8 +113,12 @@ class EnvConfig:
         if not isinstance(self.scenario, (str, Scenario)):
             raise TypeError(f"scenario must be a task name (str) or a Scenario, got "
                             f"{type(self.scenario).__name__}")
+        if self.obs_links is None:  # the link blocks come with what makes them informative
+            put("obs_links", bool(self.dropout) or self.sense_radius is not None)
         for name, (lo, hi, lo_open) in _REAL_LIMITS.items():
             put(name, checks.real(name, getattr(self, name), lo, hi, lo_open=lo_open))
+        for name, (lo, hi) in _REAL_LIMITS_OPEN_TOP.items():
+            put(name, checks.real(name, getattr(self, name), lo, hi, hi_open=True))
         for name, (lo, hi) in _INT_LIMITS.items():
             put(name, checks.integer(name, getattr(self, name), lo, hi))
         for name in _FLAGS:
@@ -107,6 +127,14 @@ class EnvConfig:
             put(name, checks.real_range(name, getattr(self, name), *FACTOR_LIMITS))
         if self.u_sat is not None:
             put("u_sat", checks.real("u_sat", self.u_sat, 0.0, FORCE_LIMIT, lo_open=True))
+        if self.sense_radius is not None:
+            put("sense_radius", checks.real("sense_radius", self.sense_radius, 0.0, 1e6,
+                                            lo_open=True))
+        checks.choice("reference_input", self.reference_input, REFERENCE_INPUTS)
+        checks.choice("reward", self.reward, REWARDS)
+        if self.reward == "bounded" and self.effort_coef > 1.0:
+            raise ValueError(f"effort_coef must be in [0, 1] with reward='bounded' (it weighs "
+                             f"the effort term of a reward in [0, 1]), got {self.effort_coef!r}")
         checks.choice("method", self.method, METHODS)
         checks.choice("damping", self.damping, DAMPING_MODELS, allow_none=True)
         checks.choice("init", self.init, INITS, allow_none=True)
@@ -188,7 +216,8 @@ class Batch:
 
     ``q, p, theta`` (B, N, 3); ``acc`` (B, 3) running integrals (see
     :mod:`formation_env.core.integrate`); ``m`` (B, N) and ``c`` (B, N, 3) the true plant
-    parameters of each episode; ``yaw`` (B, N) each agent's frame; ``steps`` (B,) int.
+    parameters of each episode; ``yaw`` (B, N) each agent's frame; ``steps`` (B,) int; then the
+    state of the sensing and actuation models (see :meth:`FormationTask.sense`).
     """
 
     q: np.ndarray
@@ -199,6 +228,15 @@ class Batch:
     c: np.ndarray
     yaw: np.ndarray
     steps: np.ndarray
+    # sensing and actuation state (empty along their second axis when the option is off):
+    held: np.ndarray  # (B, P, 4) last received neighbour blocks (agent frame)
+    age: np.ndarray  # (B, P) control periods since each neighbour block was received
+    valid: np.ndarray  # (B, P) 1 where the neighbour block holds a measurement, else 0
+    obs_hist: np.ndarray  # (B, obs_delay, total) measurements not yet delivered, oldest first
+    cmd_hist: np.ndarray  # (B, act_delay, N, 3) commands not yet applied, oldest first
+    u_lag: np.ndarray  # (B, N, 3) actuator output (world frame, N)
+    u_meas: np.ndarray  # (B, N, 3) sampled reference force from the observations (world, N)
+    theta_dot_meas: np.ndarray  # (B, N, 3) sampled estimate rate from the observations
 
     def take(self, idx) -> Batch:
         return Batch(**{k: np.array(v[idx], copy=True) for k, v in asdict(self).items()})
@@ -241,10 +279,17 @@ class FormationTask:
         kw = {k: getattr(cfg, k) for k in CONTROLLERS[cfg.reference].env_options}
         self.reference = make_controller(cfg.reference, f, a, **kw)
         self.h = cfg.dt / cfg.substeps
+        # reference_input="measured": the reference acts on the observations, sampled at the
+        # control rate (FormationTask.sense); the integrator then carries no controller
+        self.measured = cfg.reference_input == "measured"
+        self._loop_controller = None if self.measured else self.reference
         # a reference without a compiled form runs on the numpy path ("auto", one warning)
         self.use_numba = kernels.use_compiled(cfg.backend, self.reference, "reference")
         if self.use_numba:
-            self.loop = kernels.CompiledLoop(a, f, self.reference, cfg.u_sat)
+            self.loop = kernels.CompiledLoop(a, f, self._loop_controller, cfg.u_sat)
+        self.sensing = bool(cfg.dropout > 0 or cfg.sense_radius is not None or cfg.obs_links)
+        self.needs_rng = bool(cfg.obs_noise > 0 or cfg.dropout > 0)
+        """Whether the sensor model draws random numbers (noise, dropout) at every step."""
         self.rotate = cfg.frame == "local"
         # neighbour pairs (i, j) in observation order, and edge index of each pair
         nbrs = f.neighbours(n)
@@ -269,6 +314,8 @@ class FormationTask:
         self._v_col = lay.starts("v")
         self._nbr_col = lay.neighbour_starts()  # (P,) in pair order
         self._nbr_cols = self._nbr_col[:, None] + np.arange(NBR_SIZE)  # (P, 4)
+        self._link_cols = lay.link_starts()[:, None] + np.arange(LINK_SIZE)  # (P, 2) or (0, 2)
+        self.pair_K = f.K[self.pair_edge]
         # optional blocks that are on: where their entries go
         self._optional = {name: lay.scatter(name) for flag, name, _ in OPTIONAL_BLOCKS
                           if getattr(cfg, flag)}
@@ -340,7 +387,14 @@ class FormationTask:
         theta = np.broadcast_to(
             self.reference.theta0 if isinstance(self.reference, Adaptive) else 0.0, (batch, n, 3)
         ).copy()
-        return Batch(q, p, theta, np.zeros((batch, 3)), m, c, yaw, np.zeros(batch, dtype=int))
+        n_pairs = self.pair_i.size if self.sensing else 0
+        return Batch(q, p, theta, np.zeros((batch, 3)), m, c, yaw, np.zeros(batch, dtype=int),
+                     held=np.zeros((batch, n_pairs, NBR_SIZE)), age=np.zeros((batch, n_pairs)),
+                     valid=np.zeros((batch, n_pairs)),
+                     obs_hist=np.zeros((batch, cfg.obs_delay, self.obs_total), np.float32),
+                     cmd_hist=np.zeros((batch, cfg.act_delay, n, 3)),
+                     u_lag=np.zeros((batch, n, 3)), u_meas=np.zeros((batch, n, 3)),
+                     theta_dot_meas=np.zeros((batch, n, 3)))
 
     def _random_positions(self, rng: np.random.Generator) -> np.ndarray:
         """Target shape turned by a random yaw, shifted, and perturbed; no pair too close."""
@@ -382,25 +436,39 @@ class FormationTask:
         return to_body(u, b.yaw, inverse=True) if self.rotate else u
 
     def advance(self, b: Batch, u_ext: np.ndarray):
-        """Integrate one control period in place; returns ``(u, lam, u_ref)`` at its start."""
+        """Integrate one control period in place; returns ``(u, lam, u_ref)`` at its start.
+
+        ``u_ext`` (B, N, 3, world frame) is the command held over the period; with
+        ``actuator_tau > 0`` the actuator's output follows it as a first-order lag from
+        ``b.u_lag``, integrated exactly (the exponential is evaluated at every stage time).
+        """
         cfg = self.config
-        apply = cfg.action_mode == "residual"
+        apply = cfg.action_mode == "residual" and not self.measured
+        tau = cfg.actuator_tau
         if self.use_numba:
             return self.loop.advance(b.q, b.p, b.theta, b.acc, cfg.substeps, self.h, cfg.method,
                                      np.ascontiguousarray(u_ext), m=b.m, c=b.c,
-                                     yaw=self._yaw(b), apply_controller=apply)
+                                     yaw=self._yaw(b), apply_controller=apply, u_lag=b.u_lag,
+                                     tau=tau)
         st = State(b.q, b.p, b.theta, b.acc)
         info = None
         plant = self._plant(b)
-        for _ in range(cfg.substeps):
-            st, inf = step(st, self.h, plant, self.reference, u_ext, cfg.u_sat, cfg.method,
+        for k in range(cfg.substeps):
+            u_in = u_ext
+            if tau > 0:
+                def u_in(t, t0=k * self.h, x0=b.u_lag):
+                    return u_ext + (x0 - u_ext) * np.exp(-(t0 + t) / tau)
+            st, inf = step(st, self.h, plant, self._loop_controller, u_in, cfg.u_sat, cfg.method,
                            yaw=self._yaw(b), apply_controller=apply)
             info = info or inf
         b.q[...], b.p[...], b.theta[...], b.acc[...] = st
         return info.u, info.lam, info.u_ref
 
     def reference_force(self, b: Batch) -> np.ndarray:
-        """The reference controller's force (B, N, 3) at the current state (world frame)."""
+        """The reference controller's force (B, N, 3) at the current state (world frame); with
+        ``reference_input="measured"`` the one sampled from the current observations."""
+        if self.measured:
+            return b.u_meas.copy()
         if self.use_numba:
             q, p, th, acc = (np.array(x, copy=True) for x in (b.q, b.p, b.theta, b.acc))
             return self.loop.advance(q, p, th, acc, 0, self.h, self.config.method, None, m=b.m,
@@ -435,7 +503,6 @@ class FormationTask:
 
         Agent i's observation is ``obs[:, obs_off[i]:obs_off[i] + obs_dims[i]]``.
         """
-        cfg = self.config
         nb = b.q.shape[0]
         noise = self._noise(nb, rng)
         obs = np.empty((nb, self.obs_total), dtype=np.float32)
@@ -462,9 +529,14 @@ class FormationTask:
         else:
             self._summarize_numpy(b, noise, obs, err, stats)
         if self._optional:
-            u_ref = to_body(self.reference_force(b), self._yaw(b)) if cfg.obs_u_ref else None
-            self._fill_optional_blocks(obs, b, u_ref)
+            self._fill_optional_blocks(obs, b, self._u_ref_body(b))
         return Summary(obs, err, stats)
+
+    def _u_ref_body(self, b: Batch):
+        """The u_ref block's values (agent frame), or None when the block is off."""
+        if not self.config.obs_u_ref:
+            return None
+        return to_body(self.reference_force(b), self._yaw(b))
 
     def _optional_values(self, name: str, b: Batch, u_ref) -> np.ndarray:
         """Per-agent values (B, N, k) of optional block ``name`` (the fill code of
@@ -522,6 +594,101 @@ class FormationTask:
                                                     np.abs(x).max(axis=1))
             stats[:, Stat.TEAM_REWARD] = -np.mean(err * err, axis=-1)
 
+    # -- the sensing model ------------------------------------------------------------------------
+    def _uniform(self, nb: int, k: int, rng) -> np.ndarray:
+        """(B, k) uniform draws: from one generator, or one row from each of ``rng``'s."""
+        if rng is None:
+            raise RuntimeError("the sensor model draws random numbers: pass the episodes' "
+                               "generators")
+        if isinstance(rng, np.random.Generator):
+            return rng.random((nb, k))
+        return np.stack([g.random(k) for g in rng])
+
+    def sense(self, b: Batch, summary: Summary, rng=None, first: bool = False) -> Summary:
+        """Turn fresh measurements into what the agents observe, in place; returns ``summary``.
+
+        ``summary.obs`` holds the measurement of the current state (with ``obs_noise``). Then, in
+        this order: a neighbour beyond ``sense_radius`` (true distance) is not measured: its
+        block is zero and its link ``valid`` entry 0; a neighbour measurement within range is
+        lost with probability ``dropout`` (drawn from the episode's generator): its last
+        received block is held and its ``age`` grows by one period; ``obs_delay`` k delivers the
+        measurement taken k periods earlier (the own-state blocks theta, u_ref, time_left are
+        not measurements and stay current). With ``reference_input="measured"`` the reference's
+        force and estimate rate are then sampled from the delivered observation
+        (:meth:`sampled_reference`) and held over the next period. ``first``: an episode start
+        (no earlier measurement: lost neighbours are masked, the delay line is filled with the
+        first measurement).
+        """
+        cfg = self.config
+        obs = summary.obs
+        if self.sensing:
+            nb, n_pairs = obs.shape[0], self.pair_i.size
+            block = obs[:, self._nbr_cols].astype(np.float64)  # (B, P, 4)
+            if cfg.sense_radius is not None:
+                z = b.q[:, self.pair_j] - b.q[:, self.pair_i]
+                in_range = np.sum(z * z, axis=-1) <= cfg.sense_radius ** 2
+            else:
+                in_range = np.ones((nb, n_pairs), dtype=bool)
+            got = in_range
+            if cfg.dropout > 0:
+                got = in_range & (self._uniform(nb, n_pairs, rng) >= cfg.dropout)
+            if first:
+                b.age[...] = 0.0
+                b.valid[...] = got
+            else:
+                b.age += 1.0
+                b.age[got] = 0.0
+                b.valid[...] = in_range & (got | (b.valid > 0))
+            b.held[got] = block[got]
+            obs[:, self._nbr_cols] = np.where(b.valid[..., None] > 0, b.held, 0.0)
+            if cfg.obs_links:
+                obs[:, self._link_cols[:, 0]] = b.valid
+                obs[:, self._link_cols[:, 1]] = b.age
+        if cfg.obs_delay:
+            if first:
+                b.obs_hist[...] = obs[:, None]
+            delivered = b.obs_hist[:, 0].copy()
+            b.obs_hist[:, :-1] = b.obs_hist[:, 1:]
+            b.obs_hist[:, -1] = obs
+            obs[...] = delivered
+            if self._optional:  # own state: current
+                self._fill_optional_blocks(obs, b, self._u_ref_body(b) if not self.measured
+                                           else None)
+        if self.measured:
+            u_body, theta_dot = self.sampled_reference(obs, b)
+            b.u_meas[...] = to_body(u_body, b.yaw, inverse=True) if self.rotate else u_body
+            b.theta_dot_meas[...] = 0.0 if theta_dot is None else theta_dot
+            if cfg.obs_u_ref:
+                agent, entry, col = self._optional["u_ref"]
+                obs[:, col] = u_body[:, agent, entry]
+        return summary
+
+    def sampled_reference(self, obs: np.ndarray, b: Batch):
+        """The reference controller's sampled-data form from the observations (B, total):
+        ``(u, theta_dot)`` (B, N, 3) in each agent's frame, each agent from its own velocity and
+        its neighbour blocks only (a masked neighbour, a zero block, exerts no spring force)."""
+        f = self.formation
+        nb = obs.shape[0]
+        vb = np.zeros((nb, self.n_agents, 3))
+        agent, entry, col = self._v_scatter
+        vb[:, agent, entry] = obs[:, col]
+        r = obs[:, self._nbr_cols[:, :3]].astype(np.float64)  # (B, P, 3): r_ij measured
+        r2 = np.sum(r * r, axis=-1)
+        if f.ell == 2:
+            coef = self.pair_K * (r2 - self.pair_d ** 2)
+        else:
+            nr = np.sqrt(r2)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                coef = self.pair_K * (nr ** f.ell - self.pair_d ** f.ell) * nr ** (f.ell - 2)
+            coef = np.where(r2 > 0, coef, 0.0)
+        spring = np.add.reduceat(coef[..., None] * r, self.pair_start[:-1], axis=1)
+        theta = b.theta if self.reference.adaptive else None
+        return self.reference.sampled(vb, spring, theta)
+
+    def reset_observation(self, b: Batch, rng=None) -> Summary:
+        """The first observation of new episodes (measurement, then :meth:`sense`)."""
+        return self.sense(b, self.summarize(b, rng), rng, first=True)
+
     def observe(self, b: Batch, rng=None) -> list[np.ndarray]:
         """Per-agent observations: a list of N float32 arrays of shape (B, obs_dim_i)."""
         obs = self.summarize(b, rng).obs
@@ -533,8 +700,11 @@ class FormationTask:
         return np.sqrt(np.sum(z * z, axis=-1)) - self.formation.d
 
     def rewards(self, summary: Summary, action: np.ndarray) -> np.ndarray:
-        """Per-agent rewards (B, N) of a summarised state; see the env docstring."""
+        """Per-agent rewards (B, N) of a summarised state (:mod:`formation_env.envs.rewards`)."""
         cfg = self.config
+        if cfg.reward == "bounded":
+            return bounded(summary.err, self.formation.d, self.incidence_abs, action,
+                           self.free_mask, self.n_free, cfg.local_ratio, cfg.effort_coef)
         team = summary.stats[:, Stat.TEAM_REWARD]  # -mean_k e_k^2
         r = np.empty((team.shape[0], self.n_agents))
         r[...] = team[:, None]
@@ -571,11 +741,26 @@ class FormationTask:
         cfg = self.config
         before = (b.q.copy(), b.p.copy(), b.theta.copy(), b.acc.copy())
         u_ext = self.action_to_force(action, b)
+        if self.measured:
+            u_ref_start = b.u_meas.copy()
+            if cfg.action_mode == "residual":
+                u_ext = u_ext + u_ref_start
+        if cfg.act_delay:  # the command of act_delay periods ago acts now
+            cmd = u_ext
+            u_ext = b.cmd_hist[:, 0].copy()
+            b.cmd_hist[:, :-1] = b.cmd_hist[:, 1:]
+            b.cmd_hist[:, -1] = cmd
         if self.use_numba:
             u, lam, u_ref = self.advance(b, u_ext)
         else:
             with np.errstate(all="ignore"):
                 u, lam, u_ref = self.advance(b, u_ext)
+        if cfg.actuator_tau > 0:  # the actuator's output at the end of the period (exact)
+            b.u_lag[...] = u_ext + (b.u_lag - u_ext) * np.exp(-cfg.dt / cfg.actuator_tau)
+        if self.measured:
+            u_ref = u_ref_start
+            if self.reference.adaptive:  # the estimate, sampled and held like the force
+                b.theta += cfg.dt * b.theta_dot_meas
         b.steps += 1
         # a state that blew up in this period may overflow float32 or a product while it is
         # summarised; it is detected just below and rolled back, so those warnings are noise
@@ -590,13 +775,17 @@ class FormationTask:
                        else [rng[i] for i in idx])
             fix = self.summarize(b.take(idx), sub_rng)
             summary.obs[idx], summary.err[idx], summary.stats[idx] = fix.obs, fix.err, fix.stats
+        self.sense(b, summary, rng)
         collided = summary.stats[:, Stat.MIN_DISTANCE] < cfg.collision_dist
         reason = np.where(bad, 2, np.where(collided, 1, 0))
         terminated = reason > 0
         truncated = ~terminated & (b.steps >= cfg.max_steps)
         rewards = self.rewards(summary, action)
         if terminated.any():
-            rewards[terminated] -= cfg.collision_penalty
+            if cfg.reward == "bounded":  # ending an episode earns nothing more, ever
+                rewards[terminated] = R_MIN
+            else:
+                rewards[terminated] -= cfg.collision_penalty
         if truncated.any():
             reason[truncated] = 3
         return Transition(rewards, terminated, truncated, reason, u, lam, u_ref, summary)

@@ -1,0 +1,59 @@
+"""Rewards of the formation envs, as pure functions of edge errors and actions.
+
+``reward="bounded"`` (the default from v1 on) is a per-step reward in [R_MIN, R_MAX] = [0, 1]:
+
+.. math::
+
+    s_k = \\frac{1}{1 + (e_k / (\\sigma d_k))^2}, \\qquad
+    r_i = (1 - w) \\big[(1 - \\rho)\\,\\overline{s}_{\\text{all}} + \\rho\\,\\overline{s}_{k \\ni i}\\big]
+          + w \\big(1 - \\overline{\\|a_j\\|^2 / n_j}\\big),
+
+with :math:`e_k = \\|z_k\\| - d_k`, :math:`\\sigma` = :data:`ERROR_SCALE` (errors measured relative
+to each edge's desired distance, so every task has the same scale), :math:`\\rho` = ``local_ratio``
+and :math:`w` = ``effort_coef`` (in [0, 1] for this reward). Every term lies in [0, 1]; the
+distance term has a heavy tail (a learner far from the formation still sees a gradient). On a
+termination (collision, non-finite state) the step's reward is :data:`R_MIN` = 0 and nothing
+follows: ending an episode can never score more than continuing to the time limit with any
+policy, however bad, from the same state.
+
+``reward="quadratic"`` is the v0 reward, kept by name for comparison:
+:math:`r_i = (1 - \\rho)(-\\overline{e^2}) + \\rho(-\\overline{e^2}_{k \\ni i})
+- w\\,\\overline{\\|a_j\\|^2}` and ``- collision_penalty`` on a termination. It is unbounded below
+(a free agent falling 80 m costs ~1600 per step against a collision penalty of 100), so ending an
+episode early can pay.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+REWARDS = ("bounded", "quadratic")
+R_MIN, R_MAX = 0.0, 1.0
+"""Bounds of the ``bounded`` per-step reward."""
+ERROR_SCALE = 0.1
+"""sigma: the distance error (relative to d_k) at which an edge's score is 1/2."""
+
+
+def edge_scores(err: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """:math:`s_k = 1 / (1 + (e_k / (\\sigma d_k))^2)` in (0, 1], shape of ``err`` (B, E)."""
+    x = err / (ERROR_SCALE * d)
+    return 1.0 / (1.0 + x * x)
+
+
+def bounded(err, d, incidence, action, free_mask, n_free, local_ratio, effort_coef):
+    """Per-agent ``bounded`` rewards (B, N) in [0, 1] of a non-terminated step.
+
+    ``incidence`` (N, E) is the row-normalised incidence (dense or sparse) that averages over an
+    agent's edges; ``action`` (B, N, 3) the validated actions (zero-padded).
+    """
+    s = edge_scores(err, d)
+    nb, n = err.shape[0], free_mask.shape[0]
+    r = np.empty((nb, n))
+    r[...] = s.mean(axis=-1)[:, None]
+    if local_ratio > 0:
+        local = (incidence @ s.T).T
+        r = (1.0 - local_ratio) * r + local_ratio * local
+    if effort_coef > 0:
+        a2 = np.sum(np.where(free_mask, action, 0.0) ** 2, axis=-1) / n_free  # (B, N) in [0, 1]
+        r = (1.0 - effort_coef) * r + effort_coef * (1.0 - a2.mean(axis=-1))[:, None]
+    return r
