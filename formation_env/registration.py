@@ -1,7 +1,8 @@
 """Gymnasium ids, generated from the task registry (:mod:`formation_env.task_registry`).
 
-Every task with a ``gym_name`` gets ``formation_env/<Name>-v0`` (force mode) and
-``formation_env/<Name>Residual-v0`` (residual mode), in the ``formation_env`` namespace only.
+Every task with a ``gym_name`` gets ``formation_env/<Name>-v1`` (force mode) and
+``formation_env/<Name>Residual-v1`` (residual mode), in the ``formation_env`` namespace only, and
+the same with ``-v0`` for the first release's reward (:data:`~formation_env.task_registry.VERSIONS`).
 ``gymnasium.make_vec(id, num_envs, vectorization_mode="vector_entry_point")`` gives the native
 batched :class:`~formation_env.envs.vector.FormationVectorEnv`.
 Without importing the package first: ``gymnasium.make("formation_env:formation_env/<Name>-v0")``
@@ -14,7 +15,7 @@ import warnings
 
 import gymnasium
 
-from .task_registry import TASKS
+from .task_registry import TASKS, VERSIONS
 
 ENTRY_POINT = "formation_env.envs.gym_env:FormationGymEnv"
 VECTOR_ENTRY_POINT = "formation_env.envs.vector:FormationVectorEnv"
@@ -24,9 +25,10 @@ ENV_IDS: dict[str, tuple[str, dict]] = {}
 """Every registered id -> (task name, options the id adds to the task's own)."""
 for _task in TASKS.values():
     if _task.gym_name is not None:
-        _force, _residual = _task.gym_ids
-        ENV_IDS[_force] = (_task.name, {})
-        ENV_IDS[_residual] = (_task.name, {"action_mode": "residual"})
+        for _v, _opts in VERSIONS.items():
+            ENV_IDS[f"formation_env/{_task.gym_name}-{_v}"] = (_task.name, dict(_opts))
+            ENV_IDS[f"formation_env/{_task.gym_name}Residual-{_v}"] = (
+                _task.name, {"action_mode": "residual", **_opts})
 
 
 def register_envs() -> None:

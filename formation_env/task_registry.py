@@ -63,11 +63,22 @@ class TaskSpec:
 
     @property
     def gym_ids(self) -> tuple[str, ...]:
-        """The Gymnasium ids of this task (force and residual action modes)."""
+        """The Gymnasium ids of this task: every version of :data:`VERSIONS`, newest first, in
+        force and residual action mode."""
         if self.gym_name is None:
             return ()
-        return (f"formation_env/{self.gym_name}-v0", f"formation_env/{self.gym_name}Residual-v0")
+        return tuple(f"formation_env/{self.gym_name}{mode}-{v}" for v in VERSIONS
+                     for mode in ("", "Residual"))
 
+
+VERSIONS: dict[str, dict] = {
+    "v1": {},
+    "v0": {"reward": "quadratic"},
+}
+"""Versions of the Gymnasium ids, newest first: the options that turn today's defaults into that
+version's. v1: the bounded reward in [0, 1] where a termination earns nothing (and the sensing
+and actuation options, off by default). v0: the first release (reward -mean e^2, collision
+penalty 100), kept by name for comparison."""
 
 _HARD = dict(u_sat=50.0, mass_range=(0.8, 1.2), damping_range=(0.5, 2.0), obs_noise=0.01)
 

@@ -201,7 +201,7 @@ def test_gymnasium_check_env(scenario, opts):
 def test_sb3_check_env_on_registered_env():
     from stable_baselines3.common.env_checker import check_env
 
-    env = gymnasium.make("formation_env/Tetrahedron-v0")
+    env = gymnasium.make("formation_env/Tetrahedron-v1")
     check_env(env, warn=True)
 
 
@@ -209,7 +209,7 @@ FRESH_INTERPRETER = """
 import json, sys
 import gymnasium
 assert "formation_env" not in sys.modules
-env = gymnasium.make("formation_env:formation_env/PaperTetrahedron-v0")
+env = gymnasium.make("formation_env:formation_env/PaperTetrahedron-v1")
 obs, info = env.reset(seed=0)
 obs2, r, term, trunc, info = env.step(env.action_space.sample())
 print(json.dumps({"id": env.spec.id, "max_episode_steps": env.spec.max_episode_steps,
@@ -224,7 +224,7 @@ def test_make_with_module_prefix_in_fresh_interpreter():
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["imported"] and res["max_episode_steps"] == MAX_EPISODE_STEPS
-    assert res["id"] == "formation_env/PaperTetrahedron-v0" and res["obs"] == [57]
+    assert res["id"] == "formation_env/PaperTetrahedron-v1" and res["obs"] == [57]
     assert res["entry"] == "formation_env.envs.gym_env:FormationGymEnv"
 
 
@@ -240,13 +240,13 @@ def test_every_registered_id(env_id):
         for _ in range(3):
             obs, r, term, trunc, info = env.step(env.action_space.sample())
             assert np.isfinite(obs).all() and np.isfinite(r)
-        residual = env_id.endswith("Residual-v0")
+        residual = "Residual-v" in env_id
         assert env.unwrapped.task.config.action_mode == ("residual" if residual else "force")
         env.close()
 
 
 def test_time_limit_is_600_steps():
-    env = gymnasium.make("formation_env/PaperTetrahedronResidual-v0")
+    env = gymnasium.make("formation_env/PaperTetrahedronResidual-v1")
     env.reset(seed=0)
     a = np.zeros(env.action_space.shape, np.float32)
     steps, term, trunc = 0, False, False
@@ -257,11 +257,11 @@ def test_time_limit_is_600_steps():
 
 
 def test_make_kwargs_are_env_options():
-    env = gymnasium.make("formation_env/PaperTetrahedron-v0", dt=0.01, frame="local")
+    env = gymnasium.make("formation_env/PaperTetrahedron-v1", dt=0.01, frame="local")
     cfg = env.unwrapped.task.config
     assert (cfg.dt, cfg.frame) == (0.01, "local")
     with pytest.raises(ValueError, match=r"unknown option\(s\) \['not_an_option'\]"):
-        gymnasium.make("formation_env/PaperTetrahedron-v0", not_an_option=1)
+        gymnasium.make("formation_env/PaperTetrahedron-v1", not_an_option=1)
 
 
 # -------------------------------------------------------------------------------------------------

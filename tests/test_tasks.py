@@ -51,7 +51,7 @@ def test_gym_ids_are_generated_from_the_registry_and_namespaced():
     assert set(ENV_IDS) == expected
     ours = {k for k, s in gymnasium.registry.items() if s.entry_point == ENTRY_POINT}
     assert ours == expected and all(k.startswith("formation_env/") for k in ours)
-    env = gymnasium.make("formation_env/HardTetrahedron-v0")
+    env = gymnasium.make("formation_env/HardTetrahedron-v1")
     assert env.unwrapped.task.config.u_sat == 50.0
 
 
@@ -79,4 +79,14 @@ def test_evaluation_and_cli_resolve_names_through_the_registry(tmp_path, capsys)
     for name in TASKS:
         assert name in text
     assert cli.main(["tasks", "--markdown"]) == 0
-    assert "formation_env/HardTetrahedron-v0" in capsys.readouterr().out
+    assert "formation_env/HardTetrahedron-v1" in capsys.readouterr().out
+
+
+def test_versions_keep_the_old_reward_reachable():
+    """v1 (bounded reward) is the current meaning of an id; v0 keeps the first release's."""
+    v1 = gymnasium.make("formation_env/Tetrahedron-v1").unwrapped.task.config
+    v0 = gymnasium.make("formation_env/Tetrahedron-v0").unwrapped.task.config
+    assert (v1.reward, v0.reward) == ("bounded", "quadratic")
+    assert v1 == EnvConfig.make("tetrahedron", max_steps=600)
+    assert gymnasium.make("formation_env/TetrahedronResidual-v1").unwrapped.task.config \
+        .action_mode == "residual"

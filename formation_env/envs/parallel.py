@@ -97,9 +97,29 @@ class FormationParallelEnv(ParallelEnv):
     r). ``env.obs_layout(agent)`` names every entry.
 
     ## Rewards
-    Per agent, with e_k = \\|z_k\\| - d_k:
-    ``r_i = (1 - local_ratio) * (-mean_k e_k^2) + local_ratio * (-mean_{k incident to i} e_k^2)
-    - effort_coef * mean_j \\|a_j\\|^2``, and ``- collision_penalty`` on a termination.
+    ``reward="bounded"`` (default, v1): per step in [0, 1]. With e_k = \\|z_k\\| - d_k and the edge
+    score s_k = 1 / (1 + (e_k / (0.1 d_k))^2) (1 on the formation, 1/2 at a 10% error):
+    ``r_i = (1 - effort_coef) * [(1 - local_ratio) * mean_k s_k + local_ratio * mean_{k incident
+    to i} s_k] + effort_coef * (1 - mean_j \\|a_j\\|^2 / n_j)`` (effort_coef in [0, 1]). A
+    terminated step (collision, non-finite state) earns 0 and the episode ends: from any state,
+    ending the episode never scores more than continuing to the time limit, with any policy.
+    ``reward="quadratic"`` (v0, kept for comparison): ``r_i = (1 - local_ratio) * (-mean_k e_k^2)
+    + local_ratio * (-mean_{k incident to i} e_k^2) - effort_coef * mean_j \\|a_j\\|^2`` and
+    ``- collision_penalty`` on a termination; unbounded below, so crashing can pay.
+
+    ## Sensing and actuation (the same for every controller)
+    Each agent's observation is what its sensors deliver: ``obs_noise`` (Gaussian, m and m/s),
+    ``sense_radius`` (m; a neighbour farther away is not measured: its block is zero, its link
+    ``valid`` entry 0), ``dropout`` (probability that a neighbour's measurement is lost in a
+    period: the last received block is held, its link ``age`` counts the periods), ``obs_delay``
+    (periods: the measurement taken that many periods earlier). The link blocks
+    (``obs_links``, on by default with dropout or a sense radius) follow the other blocks.
+    Commands: ``act_delay`` (periods between a command and its application) and
+    ``actuator_tau`` (s; first-order lag of the applied force, integrated exactly).
+    ``reference_input="measured"``: the embedded reference (residual mode, the u_ref block and
+    info) is computed from the agent's own observation at the control rate and held (zero-order
+    hold), like any policy's; ``"true"`` (default): from the true state inside every integrator
+    stage, which is privileged information.
 
     ## Starting State
     ``init="fixed"``: the scenario's initial condition (Table I for ``paper_tetrahedron``).
@@ -143,8 +163,15 @@ class FormationParallelEnv(ParallelEnv):
     | u_sat | None | actuator limit on each agent's force norm, N |
     | obs_noise | 0.0 | sensor noise std |
     | obs_theta, obs_u_ref, obs_time | False | optional observation blocks |
+    | obs_delay, act_delay | 0 | sensing / actuation delay, control periods |
+    | dropout | 0.0 | probability of losing a neighbour's measurement per period |
+    | sense_radius | None | sensing range, m |
+    | obs_links | None | per-neighbour valid/age entries (None: with dropout or sense_radius) |
+    | actuator_tau | 0.0 | actuator time constant, s (0: none) |
+    | reference_input | "true" | "measured": the reference acts on the observations |
+    | reward | "bounded" | or "quadratic" (v0) |
     | effort_coef, local_ratio | 0.0 | reward terms |
-    | collision_dist, collision_penalty | 0.2, 100.0 | termination threshold (m) and penalty |
+    | collision_dist, collision_penalty | 0.2, 100.0 | termination threshold (m), v0 penalty |
     | max_steps | 600 | truncation |
     | on_invalid_action | "clip" | or "raise" for actions outside [-1, 1] |
     | backend | "auto" | "numba" (compiled integrator) or "numpy"; same numbers |
@@ -158,10 +185,12 @@ class FormationParallelEnv(ParallelEnv):
     ((14,), (15,))
 
     ## Version History
-    - v0: initial release.
+    - v1: bounded reward in [0, 1], a termination earns nothing (``reward="bounded"``); the
+      sensing and actuation options (off by default: same dynamics and observations as v0).
+    - v0: initial release (``reward="quadratic"``).
     """
 
-    metadata = {"render_modes": ["rgb_array", "human"], "name": "formation_v0",
+    metadata = {"render_modes": ["rgb_array", "human"], "name": "formation_v1",
                 "is_parallelizable": True, "render_fps": 20}
 
     def __init__(self, scenario="paper_tetrahedron", **options):
