@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 OUT ?= results
 
-.PHONY: demo test lint format bench baselines clean
+.PHONY: demo test lint format bench baselines sweeps clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -44,6 +44,19 @@ baselines: $(STAMP)
 	    --policies zero adaptive ida-pbc gradient $$(ls -d runs/baseline_rsac/*/ | tail -1)model.zip \
 	    $$(ls -d runs/baseline_rppo/*/ | tail -1)model.zip --labels zero adaptive ida-pbc gradient "residual SAC" \
 	    "residual PPO" --out-dir results/hard_tetrahedron --markdown baselines/RESULTS.md
+
+# README "Where analytic control breaks": sampled-data analytic controllers (the agents'
+# information) against the privileged continuous-time ones, 50 held-out seeds per value.
+SWEEP = $(VENV)/bin/formation-env sweep --task tetrahedron --seeds 50 --no-progress \
+	--policies sampled:adaptive sampled:ida-pbc sampled:gradient adaptive ida-pbc gradient
+AT100HZ = --set dt=0.01 --set substeps=1 --t-final 30
+sweeps: $(STAMP)
+	$(SWEEP) --axis control_rate --values 5 10 20 50 100 200 --out-dir $(OUT)/sweeps/control_rate
+	# the other axes at 100 Hz (dt = 10 ms), where the sampled controllers work without them
+	$(SWEEP) $(AT100HZ) --axis obs_delay --values 0 1 2 5 10 --out-dir $(OUT)/sweeps/obs_delay
+	$(SWEEP) $(AT100HZ) --axis obs_noise --values 0 0.005 0.01 0.02 0.05 \
+	    --out-dir $(OUT)/sweeps/obs_noise
+	$(SWEEP) $(AT100HZ) --axis dropout --values 0 0.1 0.2 0.3 0.5 --out-dir $(OUT)/sweeps/dropout
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache

@@ -507,6 +507,104 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_sweep(sub) -> None:
+    from .evaluation import EVAL_SEED_START
+    from .sweep import AXES
+
+    p = sub.add_parser(
+        "sweep",
+        help="where analytic control breaks: every policy at every value of one axis",
+        description="Evaluate every policy at every value of one axis (control rate, delays, "
+                    "noise, dropout, actuator lag or limit, mass error) on the same held-out "
+                    "seeds, and write sweep.csv (success with its Wilson interval, final max "
+                    "error, 2%% settling time, control energy, collisions) and one PNG per "
+                    "metric. Policy specs as for evaluate; sampled:<name> is an analytic "
+                    "controller with the agents' information (reference_input=measured); the "
+                    "plain names are the privileged continuous-time ones.",
+    )
+    p.add_argument("--task", "--scenario", dest="scenario", type=scenario_name,
+                   default="hard_tetrahedron", help="a task (default: %(default)s)")
+    p.add_argument("--axis", choices=sorted(AXES), required=True, help="the swept quantity")
+    p.add_argument("--values", nargs="+", type=finite_float, required=True, metavar="V",
+                   help="the axis values, in the axis' unit (see formation_env.sweep)")
+    p.add_argument("--policies", nargs="+", metavar="SPEC",
+                   default=["sampled:adaptive", "sampled:ida-pbc", "sampled:gradient",
+                            "adaptive"], help="policy specs (default: %(default)s)")
+    p.add_argument("--labels", nargs="+", default=None, metavar="NAME",
+                   help="labels of the policies, in order")
+    p.add_argument("--seeds", type=positive_int, default=50, metavar="M",
+                   help="held-out seeds per value (default: %(default)s)")
+    p.add_argument("--seed-start", type=nonnegative_int, default=EVAL_SEED_START, metavar="S",
+                   help="first seed (default: %(default)s)")
+    p.add_argument("--tol", type=positive_float, default=0.05, metavar="M",
+                   help="success tolerance on the final max distance error, m (default: "
+                        "%(default)s)")
+    p.add_argument("--t-final", type=positive_float, default=None, metavar="S",
+                   help="episode length, s (default: the task's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="another env option at every value (as for evaluate); repeatable")
+    p.add_argument("--out-dir", type=path_arg, default=Path("results/sweep"),
+                   help="directory for sweep.csv and the plots (default: %(default)s)")
+    p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
+                   help="write one PNG per metric (needs matplotlib)")
+    add_progress_arg(p)
+    p.set_defaults(func=_cmd_sweep, check=_check_sweep, parser=p)
+
+
+def _check_sweep(args: argparse.Namespace) -> None:
+    from .evaluation import EvalInputError
+    from .sweep import plan_sweep
+
+    if args.labels is not None and len(args.labels) != len(args.policies):
+        args.parser.error(f"argument --labels: needs one name per policy ({len(args.policies)}), "
+                          f"got {len(args.labels)}")
+    options = parse_overrides(args)
+    check_writable(args, "--out-dir", args.out_dir, directory=True)
+    if args.plots:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            args.parser.error("argument --plots: needs matplotlib (pip install "
+                              "'formation-env[plot]'); or pass --no-plots")
+    args.show_progress = want_progress(args)
+    flags = {**EVAL_FLAGS, "axis": "--axis", "values": "--values"}
+    try:
+        args.plan = plan_sweep(args.scenario, args.axis, args.values, args.policies,
+                               n_seeds=args.seeds, seed_start=args.seed_start, tol=args.tol,
+                               options=options, labels=args.labels, t_final=args.t_final)
+    except EvalInputError as exc:
+        args.parser.error(f"argument {flags.get(exc.argument, exc.argument)}: {exc}")
+    except ImportError as exc:
+        args.parser.error(f"argument --policies: {exc}")
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    import shlex
+
+    from .sweep import run_sweep
+
+    t0 = time.perf_counter()
+    res = run_sweep(args.plan, progress=args.show_progress)
+    try:
+        args.out_dir.mkdir(parents=True, exist_ok=True)
+        files = [res.write_csv(args.out_dir / "sweep.csv")]
+        if args.plots:
+            files += res.plot(args.out_dir)
+    except OSError as exc:
+        args.parser.error(f"argument --out-dir: cannot write to {args.out_dir}: {exc}")
+    cmd = ["sweep", "--task", args.scenario, "--axis", args.axis, "--values",
+           *[f"{v:g}" for v in args.values], "--policies", *args.policies, "--seeds",
+           str(args.seeds)]
+    print(f"{PROG} " + shlex.join(cmd))
+    print(f"{'policy':<22} {'value':>8} {'success':>8} {'final max (m)':>14} {'settling (s)':>12}"
+          f" {'collisions':>10}")
+    for r in res.rows:
+        print(f"{r['policy'][:22]:<22} {r['value']:>8g} {r['success']:>8.0%} "
+              f"{r['final_max']:>14.4g} {r['settling']:>12.2f} {r['collisions']:>10d}")
+    print(f"wrote {len(files)} files to {args.out_dir} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 # --- entry point -----------------------------------------------------------------------------------
 
 def _add_benchmark(sub) -> None:
@@ -574,7 +672,7 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 SUBCOMMANDS: list[Callable] = [_add_tasks, _add_simulate, _add_reproduce, _add_evaluate,
-                               _add_benchmark]
+                               _add_sweep, _add_benchmark]
 """Parser builders, one per subcommand, in the order ``--help`` lists them."""
 
 

@@ -4,7 +4,11 @@ A *policy spec* names what drives the env:
 
 - ``zero``: ``action_mode="force"`` with action 0 (no actuation at all);
 - ``adaptive``, ``ida-pbc``, ``gradient``: ``action_mode="residual"``, ``reference=<spec>``, action
-  0, i.e. the continuous-time controller, evaluated inside every integrator stage;
+  0, i.e. the continuous-time controller, evaluated inside every integrator stage on the true
+  state: **privileged** (it sees more than the agents do), and labelled so in every table;
+- ``sampled:<name>`` (``name`` one of those three): the same controller as a sampled-data policy
+  with the agents' information: ``reference_input="measured"``, computed from each agent's own
+  observation (noise, delay, dropout, sensing range) at the control rate and held;
 - ``policy:<name>[@<dt>]``: a distributed policy of :mod:`formation_env.policies` in
   ``action_mode="force"`` (zero-order hold over the control period; with ``@<dt>``: ``dt=<dt>``,
   ``substeps=1``), ``u_max`` = :data:`DISTRIBUTED_U_MAX`;
@@ -88,6 +92,9 @@ def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
 
 
 # --- policies ----------------------------------------------------------------------------------
+
+PRIVILEGED = "privileged: acts on the true state inside every integrator stage"
+"""The note of the continuous-time analytic controllers, wherever results are reported."""
 
 DISTRIBUTED_U_MAX = 2000.0
 """Action scale (N) of ``policy:<name>@<dt>`` runs: large, so that only ``u_sat`` limits them."""
@@ -342,8 +349,18 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None,
     if spec == "zero":
         return Runner(label or "zero", spec, {**base, "action_mode": "force"})
     if spec in ANALYTIC:
-        return Runner(label or spec, spec,
-                      {**base, "action_mode": "residual", "reference": spec})
+        r = Runner(label or spec, spec, {**base, "action_mode": "residual", "reference": spec,
+                                         "reference_input": "true"})
+        r.note = PRIVILEGED
+        return r
+    if spec.startswith("sampled:"):
+        name = spec[len("sampled:"):]
+        if name not in ANALYTIC:
+            raise ValueError(f"policy spec {spec!r}: name must be one of {ANALYTIC}")
+        return Runner(label or f"{name} (sampled)", spec,
+                      {**base, "action_mode": "residual", "reference": name,
+                       "reference_input": "measured"},
+                      "sampled at the control rate from the agents' observations")
     if spec.startswith("policy:"):
         name, _, dt = spec[len("policy:"):].partition("@")
         from .policies import POLICIES
@@ -522,7 +539,8 @@ def wilson(k: float, n: int, level: float = 0.95) -> tuple[float, float, float]:
     den = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return p, max(0.0, centre - half), min(1.0, centre + half)
+    # (at k = 0 or k = n the bound is p itself; clamp the rounding)
+    return p, min(p, max(0.0, centre - half)), max(p, min(1.0, centre + half))
 
 
 def summarize(ep: Episodes) -> dict:
