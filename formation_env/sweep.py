@@ -100,16 +100,19 @@ class SweepResult:
                               "'formation-env[plot]'") from exc
         files = []
         policies = list(dict.fromkeys(r["policy"] for r in self.rows))
+        # one colour per controller: its sampled form solid, its privileged form dashed
+        base = {r["policy"]: r["spec"].removeprefix("sampled:") for r in self.rows}
+        colour = {b: f"C{k}" for k, b in enumerate(dict.fromkeys(base.values()))}
         for metric, ylabel in PLOTTED.items():
             fig, ax = plt.subplots(figsize=(6.4, 4.2))
-            for k, pol in enumerate(policies):
+            for pol in policies:
                 rows = [r for r in self.rows if r["policy"] == pol]
                 x = [r["value"] for r in rows]
                 y = [r[metric] for r in rows]
                 lo = [r[f"{metric}_lo"] for r in rows]
                 hi = [r[f"{metric}_hi"] for r in rows]
                 style = "--" if rows[0]["privileged"] else "-"
-                line, = ax.plot(x, y, style, marker="o", ms=3, color=f"C{k}",
+                line, = ax.plot(x, y, style, marker="o", ms=3, color=colour[base[pol]],
                                 label=pol + (" (privileged)" if rows[0]["privileged"] else ""))
                 ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.15, lw=0)
             ax.set_xlabel(AXES[self.axis][0])
