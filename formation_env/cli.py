@@ -367,8 +367,46 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 # --- evaluate --------------------------------------------------------------------------------------
 
 
-def _add_evaluate(sub) -> None:
+def add_rollout_args(p: argparse.ArgumentParser, *, seeds: int) -> None:
+    """``--labels --seeds --seed-start --tol --t-final --set``: how policies are rolled out
+    (evaluate, sweep)."""
     from .evaluation import EVAL_SEED_START
+
+    p.add_argument("--labels", nargs="+", default=None, metavar="NAME",
+                   help="table labels of the policies, in order (default: derived from the spec)")
+    p.add_argument("--seeds", type=positive_int, default=seeds, metavar="M",
+                   help="number of held-out seeds (default: %(default)s)")
+    p.add_argument("--seed-start", type=nonnegative_int, default=EVAL_SEED_START, metavar="S",
+                   help="first seed (default: %(default)s; training uses seeds below it)")
+    p.add_argument("--tol", type=positive_float, default=0.05, metavar="M",
+                   help="success tolerance on the final max distance error, m "
+                        "(default: %(default)s)")
+    p.add_argument("--t-final", type=positive_float, default=None, metavar="S",
+                   help="episode length, s (default: the task's max_steps * dt = 30 s)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override an env option of the task (VALUE parsed as JSON, e.g. "
+                        "u_sat=60 or mass_range=[0.8,1.2]); repeatable")
+
+
+def check_rollout_args(args: argparse.Namespace) -> dict:
+    """The checks :func:`add_rollout_args` (and ``--plots``, ``--progress``) need before any
+    work; returns the ``--set`` options."""
+    if args.labels is not None and len(args.labels) != len(args.policies):
+        args.parser.error(f"argument --labels: needs one name per policy ({len(args.policies)}), "
+                          f"got {len(args.labels)}")
+    options = parse_overrides(args)
+    check_writable(args, "--out-dir", args.out_dir, directory=True)
+    if args.plots:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            args.parser.error("argument --plots: needs matplotlib (pip install "
+                              "'formation-env[plot]'); or pass --no-plots")
+    args.show_progress = want_progress(args)
+    return options
+
+
+def _add_evaluate(sub) -> None:
     from .task_registry import task_names
 
     p = sub.add_parser(
@@ -399,20 +437,7 @@ def _add_evaluate(sub) -> None:
                    help="policy specs: zero, adaptive, ida-pbc, gradient, policy:<name>[@<dt>], "
                         "a saved model's run directory or model.zip, or module:function "
                         "(default: %(default)s)")
-    p.add_argument("--labels", nargs="+", default=None, metavar="NAME",
-                   help="table labels of the policies, in order (default: derived from the spec)")
-    p.add_argument("--seeds", type=positive_int, default=100, metavar="M",
-                   help="number of held-out seeds (default: %(default)s)")
-    p.add_argument("--seed-start", type=nonnegative_int, default=EVAL_SEED_START, metavar="S",
-                   help="first seed (default: %(default)s; training uses seeds below it)")
-    p.add_argument("--tol", type=positive_float, default=0.05, metavar="M",
-                   help="success tolerance on the final max distance error, m "
-                        "(default: %(default)s)")
-    p.add_argument("--t-final", type=positive_float, default=None, metavar="S",
-                   help="episode length, s (default: the scenario's max_steps * dt = 30 s)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
-                   help="override an env option of the scenario (VALUE parsed as JSON, e.g. "
-                        "u_sat=60 or mass_range=[0.8,1.2]); repeatable")
+    add_rollout_args(p, seeds=100)
     p.add_argument("--out-dir", type=path_arg, default=Path("results/eval"),
                    help="directory for results.md/.csv, episodes.csv and plots "
                         "(default: %(default)s)")
@@ -453,19 +478,8 @@ def parse_overrides(args: argparse.Namespace) -> dict:
 def _check_evaluate(args: argparse.Namespace) -> None:
     from .evaluation import EvalInputError, plan_evaluation
 
-    if args.labels is not None and len(args.labels) != len(args.policies):
-        args.parser.error(f"argument --labels: needs one name per policy ({len(args.policies)}), "
-                          f"got {len(args.labels)}")
-    options = parse_overrides(args)
-    check_writable(args, "--out-dir", args.out_dir, directory=True)
+    options = check_rollout_args(args)
     check_writable(args, "--markdown", args.markdown)
-    if args.plots:
-        try:
-            import matplotlib  # noqa: F401
-        except ImportError:
-            args.parser.error("argument --plots: needs matplotlib (pip install "
-                              "'formation-env[plot]'); or pass --no-plots")
-    args.show_progress = want_progress(args)
     try:
         args.plan = plan_evaluation(args.policies, args.scenario, n_seeds=args.seeds,
                                     seed_start=args.seed_start, tol=args.tol, options=options,
@@ -508,7 +522,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _add_sweep(sub) -> None:
-    from .evaluation import EVAL_SEED_START
     from .sweep import AXES
 
     p = sub.add_parser(
@@ -530,19 +543,7 @@ def _add_sweep(sub) -> None:
     p.add_argument("--policies", nargs="+", metavar="SPEC",
                    default=["sampled:adaptive", "sampled:ida-pbc", "sampled:gradient",
                             "adaptive"], help="policy specs (default: %(default)s)")
-    p.add_argument("--labels", nargs="+", default=None, metavar="NAME",
-                   help="labels of the policies, in order")
-    p.add_argument("--seeds", type=positive_int, default=50, metavar="M",
-                   help="held-out seeds per value (default: %(default)s)")
-    p.add_argument("--seed-start", type=nonnegative_int, default=EVAL_SEED_START, metavar="S",
-                   help="first seed (default: %(default)s)")
-    p.add_argument("--tol", type=positive_float, default=0.05, metavar="M",
-                   help="success tolerance on the final max distance error, m (default: "
-                        "%(default)s)")
-    p.add_argument("--t-final", type=positive_float, default=None, metavar="S",
-                   help="episode length, s (default: the task's)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
-                   help="another env option at every value (as for evaluate); repeatable")
+    add_rollout_args(p, seeds=50)
     p.add_argument("--out-dir", type=path_arg, default=Path("results/sweep"),
                    help="directory for sweep.csv and the plots (default: %(default)s)")
     p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
@@ -555,18 +556,7 @@ def _check_sweep(args: argparse.Namespace) -> None:
     from .evaluation import EvalInputError
     from .sweep import plan_sweep
 
-    if args.labels is not None and len(args.labels) != len(args.policies):
-        args.parser.error(f"argument --labels: needs one name per policy ({len(args.policies)}), "
-                          f"got {len(args.labels)}")
-    options = parse_overrides(args)
-    check_writable(args, "--out-dir", args.out_dir, directory=True)
-    if args.plots:
-        try:
-            import matplotlib  # noqa: F401
-        except ImportError:
-            args.parser.error("argument --plots: needs matplotlib (pip install "
-                              "'formation-env[plot]'); or pass --no-plots")
-    args.show_progress = want_progress(args)
+    options = check_rollout_args(args)
     flags = {**EVAL_FLAGS, "axis": "--axis", "values": "--values"}
     try:
         args.plan = plan_sweep(args.scenario, args.axis, args.values, args.policies,
