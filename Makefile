@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 OUT ?= results
 
-.PHONY: demo test lint format bench baselines sweeps clean
+.PHONY: demo test lint format bench baselines baselines-quick sweeps clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -44,6 +44,13 @@ baselines: $(STAMP)
 	    --policies zero adaptive ida-pbc gradient $$(ls -d runs/baseline_rsac/*/ | tail -1)model.zip \
 	    $$(ls -d runs/baseline_rppo/*/ | tail -1)model.zip --labels zero adaptive ida-pbc gradient "residual SAC" \
 	    "residual PPO" --out-dir results/hard_tetrahedron --markdown baselines/RESULTS.md
+
+# Decentralized PPO from scratch on tetrahedron (one network per agent kind, own observations,
+# 4M formation-steps: ~8 min at ~8,000 env-steps/s on 2 cores), then the held-out comparison
+# (100 seeds) against the sampled and the privileged analytic controllers: results/quick/.
+baselines-quick: $(STAMP)
+	$(PY) baselines/ippo.py --task tetrahedron --num-envs 64 --num-steps 128 \
+	    --total-timesteps 4000000 --seed 0 --runs runs/quick --results-dir $(OUT)/quick
 
 # README "Where analytic control breaks": sampled-data analytic controllers (the agents'
 # information) against the privileged continuous-time ones, 50 held-out seeds per value.

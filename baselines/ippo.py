@@ -77,6 +77,12 @@ class Args:
     """torch threads"""
     eval_seeds: int = 100
     """held-out seeds (10000 and up) of the final evaluation; 0 skips it"""
+    compare: tuple[str, ...] = ("zero", "sampled:adaptive", "sampled:ida-pbc", "sampled:gradient",
+                                "adaptive", "ida-pbc", "gradient")
+    """policy specs evaluated on the same seeds beside the trained policy (formation-env
+    evaluate's specs; the plain analytic names are privileged)"""
+    results_dir: str | None = None
+    """write the comparison (results.md, results.csv, episodes.csv) here"""
     time_limit_min: float | None = None
     """stop after this many minutes (the run is saved as it is)"""
     runs: str = "runs"
@@ -270,15 +276,18 @@ def main(args: Args) -> dict:
     summary = {"task": task, "env_steps": steps, "wall_s": wall,
                "env_steps_per_s": steps / wall, "run_dir": str(out)}
     if args.eval_seeds:
-        from formation_env.envs.task import EnvConfig
-        from formation_env.evaluation import eval_seeds, rollout, summarize
+        from formation_env.evaluation import plan_evaluation, run_plan
 
-        cfg = EnvConfig.make(task, **options)
-        runner = IppoRunner(agents, groups, dict(options))
-        ep = rollout(runner, task, eval_seeds(args.eval_seeds), t_final=cfg.max_steps * cfg.dt)
-        s = summarize(ep)
+        plan = plan_evaluation(list(args.compare), task, n_seeds=args.eval_seeds, options=options)
+        plan.runners.append(IppoRunner(agents, groups, dict(options)))
+        res = run_plan(plan)
+        res.command = ("python baselines/ippo.py " + " ".join(sys.argv[1:])).strip()
+        s = res.summaries[-1]
         summary["eval"] = {m: s[m] for m in ("success", "final_max", "settling", "energy")}
         summary["eval"]["collisions"] = s["collisions"]
+        if args.results_dir is not None:
+            res.write(args.results_dir, plots=False)
+            print(res.markdown())
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     print(json.dumps(summary, indent=1, default=float))
     return summary
