@@ -305,14 +305,18 @@ import json, pickle
 import numpy as np
 import formation_env
 from formation_env.core import kernels
+from formation_env.envs import compiled
 env = formation_env.parallel_env("paper_tetrahedron", backend="numba")
 env.reset(seed=0)
 zero = {a: np.zeros(env.action_space(a).shape) for a in env.possible_agents}
 env.step(zero)
-n_fresh = len(kernels.integrate.signatures)
+def n_compiled():
+    return [len(k.signatures) for k in (kernels.integrate, compiled.control_period)]
+n_fresh = n_compiled()
 twin = pickle.loads(pickle.dumps(env))
+twin.reset(seed=0)
 twin.step(zero)
-print(json.dumps([n_fresh, len(kernels.integrate.signatures)]))
+print(json.dumps([n_fresh, n_compiled()]))
 """
 
 
@@ -327,6 +331,7 @@ def test_unpickled_env_reuses_the_compiled_kernel():
                          text=True, cwd=ROOT, timeout=300, check=False)
     assert out.returncode == 0, out.stderr
     n_fresh, n_after = json.loads(out.stdout.strip().splitlines()[-1])
+    assert min(n_fresh) >= 1  # the integrator (reset) and the control period (step) ran
     assert n_after == n_fresh
 
 

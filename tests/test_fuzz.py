@@ -683,7 +683,11 @@ def test_one_transition_numba_equals_numpy(case):
     _same_bits_or_nan(t1.summary.obs, t2.summary.obs, "obs")
     _same_bits_or_nan(t1.summary.err, t2.summary.err, "err")
     np.testing.assert_array_equal(t1.summary.stats[:, 4:], t2.summary.stats[:, 4:])
-    np.testing.assert_allclose(t1.summary.stats[:, :3], t2.summary.stats[:, :3], rtol=1e-12)
+    # the energies are summed in another order: last-bit differences, which for a subnormal
+    # energy (below 2.2e-308 J; hypothesis found a kinetic energy of 3.7e-315 J) are large
+    # relative ones
+    np.testing.assert_allclose(t1.summary.stats[:, :3], t2.summary.stats[:, :3], rtol=1e-12,
+                               atol=1e-300)
     assert np.isfinite(t1.summary.obs).all() and np.isfinite(t1.rewards).all()
     assert set(t1.reason.tolist()) <= set(range(len(REASONS)))
 

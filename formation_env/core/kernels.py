@@ -26,7 +26,9 @@ METHOD_CODE = {"rk4": 0, "euler": 1}
 try:  # pragma: no cover - exercised when numba is installed
     import numba as _nb
 
-    _njit = _nb.njit(cache=True, nogil=True)
+    # error_model="numpy": a float division by zero gives inf or NaN, as numpy does (the
+    # default raises, which costs a branch at every division of the integrator)
+    _njit = _nb.njit(cache=True, nogil=True, error_model="numpy")
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
@@ -70,6 +72,27 @@ def use_compiled(backend: str, controller: Controller | None, option: str = "con
     return compiled
 
 
+# -- packed arguments ----------------------------------------------------------------------------
+# numba's dispatcher unboxes every array argument of a call from Python (~60 ns each: with the
+# ~60 arrays of a control period, more than its arithmetic for a small formation), so the kernels
+# take their constant arrays stacked by the index they run over, built once (CompiledLoop.packed,
+# Observer.packed), and name the rows first thing. Per-episode arrays come first (run_split
+# slices them for the thread pool).
+
+PLANT_VEC = ("g", "R_d", "cg", "cc", "cRd", "gamma", "k_v")
+"""Rows of CompiledLoop's (7, N, 3) pack: the plant's gravity and damping injection, then the
+controller's gravity, damping, injection, adaptation gains and velocity gains (the arguments of
+:func:`integrate` by these names)."""
+PLANT_SCALAR = ("cm", "usat")
+"""Rows of CompiledLoop's (2, N) pack: the controller's masses, the saturation limits."""
+OBS_AGENT = ("planar", "n_free", "v_col")
+"""Rows of Observer's (3, N) int pack (the arguments of :func:`observe_batch` by these names)."""
+OBS_AGENT_VEC = ("g", "gamma")
+"""Rows of Observer's (2, N, 3) pack."""
+OBS_PAIR = ("pair_i", "pair_j", "nbr_col")
+"""Rows of Observer's (3, P) int pack."""
+
+
 @_njit
 def _xi(v, model):
     if model == 0:
@@ -82,9 +105,9 @@ def _xi(v, model):
 
 
 @_njit
-def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, damp, kind, cm, cg,
-              cc, cRd, creg, gamma, k_v, ei, ej, d, K, ell, usat, has_sat, apply, rot, cy, sy,
-              u_first, uref_first, lam_first, ulag, inv_tau):
+def integrate(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first, ulag,
+              n_steps, h, method, apply, rot, inv_tau,
+              planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat):
     """Advance a batch (B, N, 3) in place by ``n_steps`` steps of size ``h``.
 
     ``uext`` (B, N, 3) is the commanded external input. With ``inv_tau > 0`` a first-order
@@ -98,27 +121,29 @@ def integrate(q, p, th, acc, n_steps, h, method, uext, m, planar, g, c, R_d, dam
     ``uref_first`` (B, N, 3) and ``lam_first`` (B, N) receive the input, the controller's force
     and the constraint force at the start of the first step (``n_steps=0`` only evaluates them).
 
+    The constant arrays come stacked by the index they run over (:class:`CompiledLoop` builds
+    them once; a call from Python unboxes every array argument, ~60 ns each): ``vec`` (7, N, 3)
+    holds :data:`PLANT_VEC`, ``scal`` (2, N) :data:`PLANT_SCALAR`, ``edge_idx`` (2, E) the edges'
+    ends ``ei, ej``, ``edge_val`` (2, E) their ``d, K``.
+
     The right-hand side is written out once inside the stage loop rather than called: a call
     with this many array arguments costs more than one evaluation's arithmetic.
     """
+    g, R_d, cg, cc, cRd, gamma, k_v = vec[0], vec[1], vec[2], vec[3], vec[4], vec[5], vec[6]
+    cm, usat = scal[0], scal[1]
+    ei, ej = edge_idx[0], edge_idx[1]
+    d, K = edge_val[0], edge_val[1]
     nb = q.shape[0]
     n = q.shape[1]
     ne = ei.shape[0]
-    grad = np.empty((n, 3))
-    scr = np.empty((4, 3))
-    qs = np.empty((n, 3))
-    ps = np.empty((n, 3))
-    ts = np.empty((n, 3))
-    kq = np.empty((n, 3))
-    kp = np.empty((n, 3))
-    kt = np.empty((n, 3))
-    ka = np.empty(3)
-    sq = np.empty((n, 3))
-    sp = np.empty((n, 3))
-    st = np.empty((n, 3))
-    sa = np.empty(3)
-    uu = np.empty((n, 3))
-    ur = np.empty((n, 3))
+    # scratch, in two allocations (one per array costs more than a step of a small formation)
+    work = np.empty((12, n, 3))
+    grad, qs, ps, ts = work[0], work[1], work[2], work[3]
+    kq, kp, kt = work[4], work[5], work[6]  # stage rates
+    sq, sp, st = work[7], work[8], work[9]  # weighted sums of the rates
+    uu, ur = work[10], work[11]
+    small = np.empty((6, 3))
+    scr, ka, sa = small[0:4], small[4], small[5]
     ll = np.empty(n)
     rk4 = method == 0
     n_stages = 4 if rk4 else 1
@@ -337,10 +362,14 @@ def n_threads() -> int:
 
 def run_batched(fn, nb: int) -> None:
     """Call ``fn(sl)`` over the batch: once with ``sl=None`` (the whole batch), or with
-    contiguous slices on a thread pool for large batches."""
+    contiguous slices on a thread pool for large batches (the thread count is read only for
+    those)."""
     global _POOL
+    if nb < PARALLEL_MIN_BATCH:
+        fn(None)
+        return
     k = n_threads()
-    if nb < PARALLEL_MIN_BATCH or k <= 1:
+    if k <= 1:
         fn(None)
         return
     if _POOL is None or _POOL._max_workers != k:
@@ -352,6 +381,17 @@ def run_batched(fn, nb: int) -> None:
                                                                       strict=True)]
     for f in futures:
         f.result()
+
+
+def run_split(kernel, per_episode: tuple, shared: tuple) -> None:
+    """``kernel(*per_episode, *shared)`` over the batch (the leading axis of the ``per_episode``
+    arrays): one call, or one per contiguous slice on the thread pool (:func:`run_batched`)."""
+    nb = per_episode[0].shape[0]
+    if nb < PARALLEL_MIN_BATCH:
+        kernel(*per_episode, *shared)
+        return
+    run_batched(lambda sl: kernel(*(per_episode if sl is None else [a[sl] for a in per_episode]),
+                                  *shared), nb)
 
 
 def _own(a, dtype=None) -> np.ndarray:
@@ -400,6 +440,12 @@ class CompiledLoop:
         self.has_sat = u_sat is not None
         self.usat = (_own(np.broadcast_to(np.asarray(u_sat, f64), (n,)))
                      if u_sat is not None else np.zeros(n))
+        # the same arrays packed for integrate (see PLANT_VEC, PLANT_SCALAR)
+        kind, cm, cg, cc, cRd, creg, gamma, k_v = self.ctrl
+        ei, ej, d, K, ell = self.edges
+        self.packed = (self.planar, _own(np.stack([self.g, self.R_d, cg, cc, cRd, gamma, k_v])),
+                       _own(np.stack([cm, self.usat])), _own(np.stack([ei, ej])),
+                       _own(np.stack([d, K])), self.damp, kind, creg, ell, self.has_sat)
 
     def _zeros(self, nb: int) -> np.ndarray:
         z = self._zero_cache.get(nb)
@@ -438,24 +484,16 @@ class CompiledLoop:
         inv_tau = 1.0 / tau if tau > 0 else 0.0
         if u_lag is None:
             u_lag = u_ext
-        per_b = (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0, u_lag)
-
-        def run(sl):
-            q_, p_, th_, acc_, ue_, m_, c_, cy_, sy_, u0_, ur0_, lam0_, ul_ = (
-                per_b if sl is None else [a[sl] for a in per_b])
-            integrate(q_, p_, th_, acc_, int(n_steps), float(h), METHOD_CODE[method], ue_, m_,
-                      self.planar, self.g, c_, self.R_d, self.damp, *self.ctrl, *self.edges,
-                      self.usat, self.has_sat, bool(apply_controller), rot, cy_, sy_, u0_, ur0_,
-                      lam0_, ul_, inv_tau)
-
-        run_batched(run, nb)
+        run_split(integrate, (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0, u_lag),
+                  (int(n_steps), float(h), METHOD_CODE[method], bool(apply_controller), rot,
+                   inv_tau, *self.packed))
         return u0, lam0, ur0
 
 
 @_njit
-def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d, pair_start,
-                  n_free, v_col, nbr_col, nv, nr, ei, ej, d, K, ell, gamma, adaptive, pi, pj,
-                  g, obs, err_out, stats):
+def observe_batch(q, p, theta, c, m, cy, sy, nv, nr, obs, err_out, stats,
+                  rot, agent, agent_vec, pair, pair_d, pair_start, edge_idx, edge_val, ell,
+                  adaptive, coll):
     """Observations and summaries of a batch after a step, in one pass.
 
     Writes each agent's own velocity (``n_free[i]`` entries from column ``v_col[i]``) and, per
@@ -467,7 +505,18 @@ def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d
     :class:`~formation_env.envs.task.Stat`, in order: kinetic energy, H_s, estimate term of V,
     gravity potential, min distance over the pairs (pi, pj), max |entry| of q, p, theta (NaN if
     any is NaN), -mean_k (\\|z_k\\| - d_k)^2.
+
+    The constant arrays come stacked by the index they run over (:class:`Observer` builds them
+    once): ``agent`` (3, N) holds :data:`OBS_AGENT`, ``agent_vec`` (2, N, 3)
+    :data:`OBS_AGENT_VEC`, ``pair`` (3, P) :data:`OBS_PAIR`, ``edge_idx`` (2, E) ``ei, ej``,
+    ``edge_val`` (2, E) ``d, K``, ``coll`` (2, C) the collision pairs ``pi, pj``.
     """
+    planar, n_free, v_col = agent[0], agent[1], agent[2]
+    g, gamma = agent_vec[0], agent_vec[1]
+    pair_i, pair_j, nbr_col = pair[0], pair[1], pair[2]
+    ei, ej = edge_idx[0], edge_idx[1]
+    d, K = edge_val[0], edge_val[1]
+    pi, pj = coll[0], coll[1]
     nb = q.shape[0]
     n = q.shape[1]
     ne = ei.shape[0]
@@ -558,3 +607,27 @@ def observe_batch(q, p, theta, c, m, planar, cy, sy, rot, pair_i, pair_j, pair_d
         stats[b, 4] = np.sqrt(dmin)
         stats[b, 5] = big
         stats[b, 6] = -sq_err / ne
+
+
+class Observer:
+    """The constant arrays of :func:`observe_batch` for one observation layout, packed once.
+
+    Arguments by the names of :func:`observe_batch` (``ei, ej, d, K, ell``: the formation whose
+    edge errors and spring energy are summarised; ``pi, pj``: the collision pairs).
+    """
+
+    def __init__(self, planar, n_free, v_col, g, gamma, adaptive, pair_i, pair_j, nbr_col,
+                 pair_d, pair_start, ei, ej, d, K, ell, pi, pj):
+        i64, f64 = np.int64, np.float64
+        self.packed = (_own(np.stack([planar, n_free, v_col]), i64),
+                       _own(np.stack([g, gamma]), f64),
+                       _own(np.stack([pair_i, pair_j, nbr_col]), i64), _own(pair_d, f64),
+                       _own(pair_start, i64), _own(np.stack([ei, ej]), i64),
+                       _own(np.stack([d, K]), f64), int(ell), bool(adaptive),
+                       _own(np.stack([pi, pj]), i64))
+
+    def observe(self, q, p, theta, c, m, cy, sy, rot: bool, nv, nr, obs, err, stats) -> None:
+        """Write the observations, edge errors and statistics of a batch into ``obs``, ``err``,
+        ``stats`` (see :func:`observe_batch`)."""
+        run_split(observe_batch, (q, p, theta, c, m, cy, sy, nv, nr, obs, err, stats),
+                  (rot, *self.packed))

@@ -63,6 +63,14 @@ class ActionCheck:
         self.n_free = [int(k) for k in n_free]
         self.on_invalid = on_invalid
         self.warned = False
+        self._no_clips: dict[int, np.ndarray] = {}  # read-only zero counts per batch size
+
+    def _zero_counts(self, nb: int) -> np.ndarray:
+        z = self._no_clips.get(nb)
+        if z is None:
+            z = self._no_clips[nb] = np.zeros(nb, dtype=np.int64)
+            z.flags.writeable = False
+        return z
 
     def _who(self, b: int, i: int, batched: bool) -> str:
         return f"env {b}, agent {self.names[i]!r}" if batched else f"agent {self.names[i]!r}"
@@ -70,6 +78,9 @@ class ActionCheck:
     def __call__(self, out: np.ndarray, batched: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Check ``out`` (B, N, 3, zero-padded); return it clipped and the clipped-agent counts
         per env (B,)."""
+        # one reduction when every entry is in [-1, 1] (NaN compares False: checked below)
+        if np.maximum.reduce(np.abs(out), axis=None, initial=0.0) <= 1.0:
+            return out, self._zero_counts(out.shape[0])
         if not np.isfinite(out).all():
             b, i = (int(x) for x in np.argwhere(~np.isfinite(out))[0][:2])
             raise ValueError(f"{self._who(b, i, batched)}: action must be finite, got "
@@ -77,7 +88,7 @@ class ActionCheck:
         mag = np.abs(out).max(axis=-1)
         over = mag > 1.0
         if not over.any():
-            return out, np.zeros(out.shape[0], dtype=np.int64)
+            return out, self._zero_counts(out.shape[0])
         if self.on_invalid == "raise":
             b, i = (int(x) for x in np.argwhere(over)[0])
             raise ValueError(f"{self._who(b, i, batched)}: action must lie in [-1, 1], got "

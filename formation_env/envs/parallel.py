@@ -24,13 +24,11 @@ def pack_actions(actions, task: FormationTask) -> np.ndarray:
     names = task.names
     if not isinstance(actions, dict):
         raise ValueError(f"actions must be a dict {{agent: array}}, got {type(actions).__name__}")
-    if len(actions) != len(names) or any(k not in actions for k in names):
+    if actions.keys() != task.name_set:
         _missing_or_unknown(actions, names)
     out = np.zeros((1, task.n_agents, 3))
-    row = out[0]
-    for i, name in enumerate(names):
+    for name, shape, where in zip(names, task.action_shapes, task.action_index, strict=True):
         a = actions[name]
-        shape = task.action_shapes[i]
         # fast path: a plain numeric array of the right shape
         if type(a) is not np.ndarray or a.shape != shape or a.dtype.kind not in "fiu":
             a = to_real_array(a, f"agent {name!r}", shape)
@@ -38,7 +36,7 @@ def pack_actions(actions, task: FormationTask) -> np.ndarray:
                 kind = "planar" if shape[0] == 2 else "free"
                 raise ValueError(f"agent {name!r}: action must have shape {shape} ({kind} agent), "
                                  f"got shape {a.shape}")
-        row[i, : shape[0]] = a
+        out[where] = a
     return out
 
 
@@ -225,7 +223,11 @@ class FormationParallelEnv(ParallelEnv):
         eidx = np.tile(np.arange(edges.shape[0]), 2)
         order = np.lexsort((eidx, node))
         counts = np.bincount(node, minlength=self.task.n_agents)
-        self._incident = np.split(eidx[order], np.cumsum(counts)[:-1])
+        # agent i's edges are self._incident_all[self._incident_slices[i]]: one gather per step
+        self._incident_all = eidx[order]
+        ends = np.cumsum(counts)
+        self._incident_slices = [slice(int(e - k), int(e)) for e, k in zip(ends, counts,
+                                                                          strict=True)]
 
     # -- spaces (built once: the same object on every call) ---------------------------------
     def observation_space(self, agent):
@@ -271,7 +273,7 @@ class FormationParallelEnv(ParallelEnv):
         terminated, truncated = bool(tr.terminated[0]), bool(tr.truncated[0])
         code = int(tr.reason[0])
         names = self.possible_agents
-        rew = tr.rewards[0].tolist()
+        rew = tr.rewards.tolist()[0]
         obs = self._obs_dict(tr.summary)
         infos = self._infos(tr.summary, tr.u, tr.lam, tr.u_ref, code)
         rewards = dict(zip(names, rew, strict=True))
@@ -290,18 +292,22 @@ class FormationParallelEnv(ParallelEnv):
 
     def _infos(self, summary, u, lam, u_ref, code: int) -> dict:
         b = self._batch
-        err = summary.err[0]
-        shared = {k: float(v[0]) for k, v in self.task.energies(summary.stats, b.acc).items()}
-        shared["reason"] = REASONS[code]
-        shared["reason_code"] = code
-        shared["n_clipped"] = self._n_clipped
-        theta = b.theta[0].copy()
-        lam = lam[0].tolist()
-        return {
-            ag: {"edge_errors": err[inc], "lambda": lam[i], "theta": theta[i], "u_ref": u_ref[0, i],
-                 "u": u[0, i], **shared}
-            for i, (ag, inc) in enumerate(zip(self.possible_agents, self._incident, strict=True))
-        }
+        # every agent's dict: its own entries, then the shared ones (one template, copied)
+        info = {"edge_errors": None, "lambda": None, "theta": None, "u_ref": None, "u": None,
+                **self.task.episode_energies(summary.stats.tolist()[0], b.acc.tolist()[0]),
+                "reason": REASONS[code], "reason_code": code, "n_clipped": self._n_clipped}
+        err = summary.err[0, self._incident_all]  # each agent's incident edges: a slice
+        infos = {}
+        for ag, inc, lam_i, theta_i, u_ref_i, u_i in zip(
+                self.possible_agents, self._incident_slices, lam.tolist()[0], b.theta[0].copy(),
+                u_ref[0], u[0], strict=True):
+            d = infos[ag] = info.copy()
+            d["edge_errors"] = err[inc]
+            d["lambda"] = lam_i
+            d["theta"] = theta_i
+            d["u_ref"] = u_ref_i
+            d["u"] = u_i
+        return infos
 
     def state(self) -> np.ndarray:
         if self._batch is None:

@@ -49,7 +49,7 @@ def bounded(err, d, incidence, action, free_mask, n_free, local_ratio, effort_co
     s = edge_scores(err, d)
     nb, n = err.shape[0], free_mask.shape[0]
     r = np.empty((nb, n))
-    r[...] = s.mean(axis=-1)[:, None]
+    r[...] = (np.add.reduce(s, axis=-1) / s.shape[-1])[:, None]  # the mean, as np.mean sums it
     if local_ratio > 0:
         local = (incidence @ s.T).T
         r = (1.0 - local_ratio) * r + local_ratio * local

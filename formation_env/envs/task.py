@@ -21,8 +21,9 @@ from ..core.integrate import METHODS, State, rates, step
 from ..core.params import DAMPING_MODELS, Scenario
 from ..core.presets import validate_scenario
 from ..task_registry import get_task
+from .compiled import PAIRWISE_BLOCK, CompiledPeriod
 from .layout import LINK_SIZE, NBR_SIZE, OBS_OPTIONS, OPTIONAL_BLOCKS, ObsLayout
-from .rewards import R_MIN, REWARDS, bounded
+from .rewards import ERROR_SCALE, R_MIN, REWARDS, bounded
 
 ACTION_MODES = ("force", "residual")
 FRAMES = ("world", "local")
@@ -113,12 +114,12 @@ class EnvConfig:
         if not isinstance(self.scenario, (str, Scenario)):
             raise TypeError(f"scenario must be a task name (str) or a Scenario, got "
                             f"{type(self.scenario).__name__}")
-        if self.obs_links is None:  # the link blocks come with what makes them informative
-            put("obs_links", bool(self.dropout) or self.sense_radius is not None)
         for name, (lo, hi, lo_open) in _REAL_LIMITS.items():
             put(name, checks.real(name, getattr(self, name), lo, hi, lo_open=lo_open))
         for name, (lo, hi) in _REAL_LIMITS_OPEN_TOP.items():
             put(name, checks.real(name, getattr(self, name), lo, hi, hi_open=True))
+        if self.obs_links is None:  # the link blocks come with what makes them informative
+            put("obs_links", bool(self.dropout) or self.sense_radius is not None)
         for name, (lo, hi) in _INT_LIMITS.items():
             put(name, checks.integer(name, getattr(self, name), lo, hi))
         for name in _FLAGS:
@@ -179,6 +180,7 @@ class Stat(IntEnum):
 
 STATS_FIELDS = tuple(s.name.lower() for s in Stat)
 """Names of the columns of :attr:`Summary.stats`, in order."""
+N_STATS = len(STATS_FIELDS)
 
 
 @dataclass
@@ -337,23 +339,51 @@ class FormationTask:
                        else np.ones((n, 3)))
         self.n_free = np.ascontiguousarray(self.n_free, dtype=np.int64)
         self.action_shapes = [(int(k),) for k in self.n_free]
+        self.action_index = [(0, i, slice(0, int(k))) for i, k in enumerate(self.n_free)]
+        """Where agent i's action goes in a packed (1, N, 3) array."""
+        self.name_set = frozenset(self.names)
+        self._n_edges = f.n_edges
+        # force per unit action on each free coordinate, 0 on the others: a * (scale * mask)
+        # has the bits of scale * (a * mask) (the mask is 0 or 1)
+        scale = cfg.u_max if cfg.action_mode == "force" else cfg.residual_scale
+        self._action_scale = scale * self.free_mask.astype(np.float64)
         self.pair_start = self.pair_start.astype(np.int64)
         self._zeros = {}
+        if self.use_numba:
+            self.observer = kernels.Observer(
+                a.planar, self.n_free, self._v_col, a.g, self._gamma, self._adaptive, self.pair_i,
+                self.pair_j, self._nbr_col, self.pair_d, self.pair_start, self.ops.i, self.ops.j,
+                f.d, f.K, f.ell, self._pi, self._pj)
+        # numba without a sampled reference: a control period is one compiled call (integrate,
+        # then observe the new state); a sampled reference updates theta in between
+        self._fused = self.use_numba and not self.measured
+        self._apply = cfg.action_mode == "residual" and not self.measured
+        """Whether the integrator adds the embedded reference to the input."""
+        if self._fused:  # the compiled period also scores the default reward
+            scored = (cfg.reward == "bounded" and not cfg.local_ratio and not cfg.effort_coef
+                      and f.n_edges <= PAIRWISE_BLOCK)
+            self._period_call = CompiledPeriod(
+                self.loop, self.observer, cfg.substeps, self.h, cfg.method, self.rotate,
+                self._apply, cfg.actuator_tau, STATE_LIMIT, cfg.collision_dist, cfg.max_steps,
+                ERROR_SCALE * f.d if scored else None)
+        self._senses = self.sensing or bool(cfg.obs_delay) or self.measured
+        """Whether :meth:`sense` changes anything (sensing, a delay or a sampled reference)."""
 
-    def _zero(self, key, shape):
-        z = self._zeros.get((key, shape))
-        if z is None:
-            z = self._zeros[(key, shape)] = np.zeros(shape)
-        return z
-
-    def _zero_nv(self, nb):
-        return self._zero("nv", (nb, self.n_agents, 3))
-
-    def _zero_nr(self, nb):
-        return self._zero("nr", (nb, self.pair_i.size, 3))
-
-    def _zero_yaw(self, nb):
-        return self._zero("yaw", (nb, self.n_agents))
+    def _kernel_inputs(self, b: Batch, rng):
+        """The compiled kernels' sensor noise ``nv`` (B, N, 3), ``nr`` (B, P, 3) (drawn from
+        ``rng``, see :meth:`_noise`) and the frames' ``cos, sin`` of yaw (B, N); zeros for what is
+        off (cached per batch size: the kernels only read them)."""
+        nb = b.q.shape[0]
+        zeros = self._zeros.get(nb)
+        if zeros is None:
+            zeros = self._zeros[nb] = (np.zeros((nb, self.n_agents, 3)),
+                                       np.zeros((nb, self.pair_i.size, 3)),
+                                       np.zeros((nb, self.n_agents)))
+        noise = self._noise(nb, rng)
+        nv, nr = zeros[:2] if noise is None else noise
+        if self.rotate:
+            return nv, nr, np.cos(b.yaw), np.sin(b.yaw)
+        return nv, nr, zeros[2], zeros[2]
 
     # ----------------------------------------------------------------------------------------
     def obs_layout(self, i: int) -> list[tuple[str, int]]:
@@ -430,9 +460,7 @@ class FormationTask:
 
     def action_to_force(self, action: np.ndarray, b: Batch) -> np.ndarray:
         """Scale (B, N, 3) actions in [-1, 1] (zero-padded) and turn them into the world frame."""
-        cfg = self.config
-        scale = cfg.u_max if cfg.action_mode == "force" else cfg.residual_scale
-        u = scale * (action * self.free_mask)
+        u = action * self._action_scale
         return to_body(u, b.yaw, inverse=True) if self.rotate else u
 
     def advance(self, b: Batch, u_ext: np.ndarray):
@@ -443,7 +471,7 @@ class FormationTask:
         ``b.u_lag``, integrated exactly (the exponential is evaluated at every stage time).
         """
         cfg = self.config
-        apply = cfg.action_mode == "residual" and not self.measured
+        apply = self._apply
         tau = cfg.actuator_tau
         if self.use_numba:
             return self.loop.advance(b.q, b.p, b.theta, b.acc, cfg.substeps, self.h, cfg.method,
@@ -463,6 +491,66 @@ class FormationTask:
             info = info or inf
         b.q[...], b.p[...], b.theta[...], b.acc[...] = st
         return info.u, info.lam, info.u_ref
+
+    def _summary_arrays(self, nb: int):
+        return (np.empty((nb, self.obs_total), dtype=np.float32),
+                np.empty((nb, self._n_edges)), np.empty((nb, N_STATS)))
+
+    def _control_period(self, b: Batch, u_ext: np.ndarray, rng):
+        """The control period on the compiled path, in one call
+        (:class:`~formation_env.envs.compiled.CompiledPeriod`): ``(u, lam, u_ref, summary,
+        (reason, terminated, truncated))`` as :meth:`_period` returns them, and the rewards of
+        the default reward (else None). The sensor noise is drawn first (nothing else draws in
+        between)."""
+        nv, nr, cy, sy = self._kernel_inputs(b, rng)
+        obs, err, stats = self._summary_arrays(b.q.shape[0])
+        u, lam, u_ref, outcome, rewards = self._period_call(
+            b.q, b.p, b.theta, b.acc, b.steps, np.ascontiguousarray(u_ext), b.m, b.c, cy, sy,
+            b.u_lag, nv, nr, obs, err, stats)
+        self._actuator_output(b, u_ext)
+        if self._optional:  # the own-state blocks of the new state (its step counted)
+            with np.errstate(over="ignore", invalid="ignore"):
+                self._fill_optional_blocks(obs, b, self._u_ref_body(b))
+        return u, lam, u_ref, Summary(obs, err, stats), outcome, rewards
+
+    def _period(self, b: Batch, u_ext: np.ndarray, rng):
+        """The control period step by step (the numpy path, and a sampled reference, which
+        updates the estimate between the integration and the summary): integrate, count the step,
+        summarise the new state and judge it; an episode whose state stopped being finite is put
+        back to its state at the start. Returns ``(u, lam, u_ref, summary, (reason, terminated,
+        truncated))`` (the summary of a put-back episode is still that of the state that blew
+        up)."""
+        cfg = self.config
+        before = (b.q.copy(), b.p.copy(), b.theta.copy(), b.acc.copy())
+        if self.use_numba:
+            u, lam, u_ref = self.advance(b, u_ext)
+        else:
+            with np.errstate(all="ignore"):
+                u, lam, u_ref = self.advance(b, u_ext)
+        self._actuator_output(b, u_ext)
+        if self.measured and self.reference.adaptive:  # the estimate, sampled and held
+            b.theta += cfg.dt * b.theta_dot_meas
+        b.steps += 1
+        # a state that blew up in this period may overflow float32 or a product while it is
+        # summarised; it is detected just below and rolled back, so those warnings are noise
+        with np.errstate(over="ignore", invalid="ignore"):
+            summary = self.summarize(b, rng)
+        bad = ~(summary.stats[:, Stat.MAX_ABS_STATE] < STATE_LIMIT)
+        if bad.any():
+            for dst, src in zip((b.q, b.p, b.theta, b.acc), before, strict=True):
+                dst[bad] = src[bad]
+        collided = summary.stats[:, Stat.MIN_DISTANCE] < cfg.collision_dist
+        reason = np.where(bad, 2, np.where(collided, 1, 0))
+        terminated = reason > 0
+        truncated = ~terminated & (b.steps >= cfg.max_steps)
+        reason[truncated] = 3
+        return u, lam, u_ref, summary, (reason, terminated, truncated)
+
+    def _actuator_output(self, b: Batch, u_ext: np.ndarray) -> None:
+        """The actuator's output at the end of the period (exact first-order lag), in place."""
+        tau = self.config.actuator_tau
+        if tau > 0:
+            b.u_lag[...] = u_ext + (b.u_lag - u_ext) * np.exp(-self.config.dt / tau)
 
     def reference_force(self, b: Batch) -> np.ndarray:
         """The reference controller's force (B, N, 3) at the current state (world frame); with
@@ -504,30 +592,13 @@ class FormationTask:
         Agent i's observation is ``obs[:, obs_off[i]:obs_off[i] + obs_dims[i]]``.
         """
         nb = b.q.shape[0]
-        noise = self._noise(nb, rng)
-        obs = np.empty((nb, self.obs_total), dtype=np.float32)
-        err = np.empty((nb, self.formation.n_edges))
-        stats = np.empty((nb, len(Stat)))
+        obs, err, stats = self._summary_arrays(nb)
         if self.use_numba:
-            nv, nr = noise if noise is not None else (self._zero_nv(nb), self._zero_nr(nb))
-            if self.rotate:
-                cy, sy = np.cos(b.yaw), np.sin(b.yaw)
-            else:
-                cy = sy = self._zero_yaw(nb)
-
-            def run(sl):
-                sl = slice(None) if sl is None else sl
-                kernels.observe_batch(
-                    b.q[sl], b.p[sl], b.theta[sl], b.c[sl], b.m[sl], self.agents.planar,
-                    cy[sl], sy[sl], self.rotate, self.pair_i, self.pair_j, self.pair_d,
-                    self.pair_start, self.n_free, self._v_col, self._nbr_col, nv[sl], nr[sl],
-                    self.ops.i, self.ops.j, self.formation.d, self.formation.K, self.formation.ell,
-                    self._gamma, self._adaptive, self._pi, self._pj, self.agents.g, obs[sl],
-                    err[sl], stats[sl])
-
-            kernels.run_batched(run, nb)
+            nv, nr, cy, sy = self._kernel_inputs(b, rng)
+            self.observer.observe(b.q, b.p, b.theta, b.c, b.m, cy, sy, self.rotate, nv, nr, obs,
+                                  err, stats)
         else:
-            self._summarize_numpy(b, noise, obs, err, stats)
+            self._summarize_numpy(b, self._noise(nb, rng), obs, err, stats)
         if self._optional:
             self._fill_optional_blocks(obs, b, self._u_ref_body(b))
         return Summary(obs, err, stats)
@@ -719,11 +790,16 @@ class FormationTask:
     @staticmethod
     def energies(stats: np.ndarray, acc: np.ndarray) -> dict[str, np.ndarray]:
         """V (Lyapunov function of the reference closed loop), H (plant), integrals; each (B,)."""
-        kin = stats[:, Stat.KINETIC]
-        return {"V": kin + stats[:, Stat.SPRING] + stats[:, Stat.ESTIMATE],
-                "H": kin + stats[:, Stat.GRAVITY],
-                "dissipated": acc[:, 0].copy(), "damping_work": acc[:, 1].copy(),
-                "effort": acc[:, 2].copy()}
+        return FormationTask.episode_energies(stats.T, acc.T.copy())
+
+    @staticmethod
+    def episode_energies(stats, acc) -> dict:
+        """:meth:`energies` from the columns of ``stats`` and ``acc``: one episode's rows as
+        floats (``stats[b].tolist()``, ``acc[b].tolist()``) give floats, the same sums."""
+        kin = stats[Stat.KINETIC]
+        return {"V": kin + stats[Stat.SPRING] + stats[Stat.ESTIMATE],
+                "H": kin + stats[Stat.GRAVITY],
+                "dissipated": acc[0], "damping_work": acc[1], "effort": acc[2]}
 
     def state_vector(self, b: Batch) -> np.ndarray:
         """Global state ``[q.ravel(), p.ravel(), theta.ravel()]`` per episode, (B, 9N) float64."""
@@ -739,7 +815,6 @@ class FormationTask:
         sensor noise of the new observations (see :meth:`summarize`).
         """
         cfg = self.config
-        before = (b.q.copy(), b.p.copy(), b.theta.copy(), b.acc.copy())
         u_ext = self.action_to_force(action, b)
         if self.measured:
             u_ref_start = b.u_meas.copy()
@@ -750,42 +825,32 @@ class FormationTask:
             u_ext = b.cmd_hist[:, 0].copy()
             b.cmd_hist[:, :-1] = b.cmd_hist[:, 1:]
             b.cmd_hist[:, -1] = cmd
-        if self.use_numba:
-            u, lam, u_ref = self.advance(b, u_ext)
+        if self._fused:  # the whole period in one compiled call
+            u, lam, u_ref, summary, outcome, rewards = self._control_period(b, u_ext, rng)
         else:
-            with np.errstate(all="ignore"):
-                u, lam, u_ref = self.advance(b, u_ext)
-        if cfg.actuator_tau > 0:  # the actuator's output at the end of the period (exact)
-            b.u_lag[...] = u_ext + (b.u_lag - u_ext) * np.exp(-cfg.dt / cfg.actuator_tau)
-        if self.measured:
-            u_ref = u_ref_start
-            if self.reference.adaptive:  # the estimate, sampled and held like the force
-                b.theta += cfg.dt * b.theta_dot_meas
-        b.steps += 1
-        # a state that blew up in this period may overflow float32 or a product while it is
-        # summarised; it is detected just below and rolled back, so those warnings are noise
-        with np.errstate(over="ignore", invalid="ignore"):
-            summary = self.summarize(b, rng)
-        bad = ~(summary.stats[:, Stat.MAX_ABS_STATE] < STATE_LIMIT)
-        if bad.any():
-            for dst, src in zip((b.q, b.p, b.theta, b.acc), before, strict=True):
-                dst[bad] = src[bad]
-            idx = np.flatnonzero(bad)
-            sub_rng = (rng if rng is None or isinstance(rng, np.random.Generator)
-                       else [rng[i] for i in idx])
-            fix = self.summarize(b.take(idx), sub_rng)
-            summary.obs[idx], summary.err[idx], summary.stats[idx] = fix.obs, fix.err, fix.stats
-        self.sense(b, summary, rng)
-        collided = summary.stats[:, Stat.MIN_DISTANCE] < cfg.collision_dist
-        reason = np.where(bad, 2, np.where(collided, 1, 0))
-        terminated = reason > 0
-        truncated = ~terminated & (b.steps >= cfg.max_steps)
-        rewards = self.rewards(summary, action)
-        if terminated.any():
+            u, lam, u_ref, summary, outcome = self._period(b, u_ext, rng)
+            rewards = None
+            if self.measured:
+                u_ref = u_ref_start
+        reason, terminated, truncated = outcome
+        # (np.count_nonzero: the cheapest "any" of a small bool array)
+        ended = np.count_nonzero(terminated)
+        if ended:
+            bad = reason == 2  # put back to the start of the period: observe that state
+            if np.count_nonzero(bad):
+                idx = np.flatnonzero(bad)
+                sub_rng = (rng if rng is None or isinstance(rng, np.random.Generator)
+                           else [rng[i] for i in idx])
+                fix = self.summarize(b.take(idx), sub_rng)
+                summary.obs[idx], summary.err[idx], summary.stats[idx] = (fix.obs, fix.err,
+                                                                          fix.stats)
+        if self._senses:
+            self.sense(b, summary, rng)
+        if rewards is None:
+            rewards = self.rewards(summary, action)
+        if ended:
             if cfg.reward == "bounded":  # ending an episode earns nothing more, ever
                 rewards[terminated] = R_MIN
             else:
                 rewards[terminated] -= cfg.collision_penalty
-        if truncated.any():
-            reason[truncated] = 3
         return Transition(rewards, terminated, truncated, reason, u, lam, u_ref, summary)
