@@ -615,8 +615,10 @@ class EvalResult:
             f"Wilson interval). Success: final max |e_k| < {self.tol:g} m and no collision. "
             f"Settling: 2% settling time of max_k |e_k|(t) (relative to its peak); an episode that "
             f"never settles, or fails, counts as T = {self.t_final:g} s. ∫‖u‖² dt: actuated force "
-            "of all agents. Analytic controllers run in continuous time (inside the integrator, "
-            "residual mode with zero residual); `zero` applies no force.",
+            "of all agents. The analytic controllers by their plain names run in continuous "
+            "time on the true state (inside the integrator, residual mode with zero residual): "
+            "privileged; `(sampled)` ones act on the agents' observations at the control rate; "
+            "`zero` applies no force.",
         ]
         if self.options.get("obs_noise", 0):
             lines.append(
