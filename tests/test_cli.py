@@ -13,22 +13,13 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import run_cli as run
 from reference import reference_solution
 
 from formation_env.cli import main
 from formation_env.core import make_scenario
 
 TRAJ_KEYS = {"t", "q", "p", "e", "dist_err", "lam", "u", "V", "H", "dissipated", "effort"}
-
-
-def run(argv, capsys):
-    """``main(argv)`` -> (exit code, stdout, stderr); argparse errors give their SystemExit code."""
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.mark.parametrize("controller", ["ida-pbc", "adaptive", "gradient", "zero"])

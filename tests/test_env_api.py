@@ -19,6 +19,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import pytest
+from helpers import canon
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 import formation_env
@@ -48,20 +49,6 @@ def zero_actions(env):
 def random_actions(env, rng, scale=1.0):
     return {a: (scale * rng.uniform(-1, 1, env.action_space(a).shape)).astype(np.float32)
             for a in env.possible_agents}
-
-
-def canon(x):
-    """A hashable, bit-exact image of nested dicts/lists/arrays/floats (for ``==``)."""
-    if isinstance(x, dict):
-        return tuple(sorted((k, canon(v)) for k, v in x.items()))
-    if isinstance(x, list | tuple):
-        return tuple(canon(v) for v in x)
-    if isinstance(x, np.ndarray | np.generic):
-        a = np.asarray(x)
-        return ("nd", a.dtype.str, a.shape, a.tobytes())
-    if isinstance(x, float):
-        return ("f", np.float64(x).tobytes())
-    return x
 
 
 def record(env, n_steps, action_seed, first_seed, reset_every=None, options=None):

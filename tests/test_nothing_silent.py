@@ -21,6 +21,7 @@ import warnings
 
 import numpy as np
 import pytest
+from helpers import canon
 
 import formation_env
 from formation_env.core import kernels
@@ -30,20 +31,6 @@ from formation_env.envs.task import EnvConfig, FormationTask
 from formation_env.envs.vector import FormationVecEnv
 
 BACKENDS = ("numba", "numpy")
-
-
-def canon(x):
-    """A hashable, bit-exact image of nested dicts/lists/arrays/floats (for ``==``)."""
-    if isinstance(x, dict):
-        return tuple(sorted((k, canon(v)) for k, v in x.items()))
-    if isinstance(x, list | tuple):
-        return tuple(canon(v) for v in x)
-    if isinstance(x, np.ndarray | np.generic):
-        a = np.asarray(x)
-        return ("nd", a.dtype.str, a.shape, a.tobytes())
-    if isinstance(x, float):
-        return ("f", np.float64(x).tobytes())
-    return x
 
 
 def zero_actions(env):

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import run_cli as run
 
 from formation_env import EnvConfig, FormationGymEnv, __version__, parallel_env
-from formation_env.cli import main
 from formation_env.evaluation import EVAL_SEED_START, METRICS, make_runner, rollout
 from formation_env.saved import (
     FORMAT,
@@ -29,15 +29,6 @@ from formation_env.saved import (
 sb3 = pytest.importorskip("stable_baselines3")
 
 OPTIONS = {"action_mode": "residual", "obs_u_ref": True, "max_steps": 40}
-
-
-def run(argv, capsys):
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def one_line_error(code, err, *names) -> str:
