@@ -31,26 +31,20 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/throughput.py
 
-# Regenerates baselines/RESULTS.md from scratch: residual SAC (~33 min) and residual PPO (~20 min)
-# on hard_tetrahedron, then the 100-seed evaluation against the analytic controllers.
+# The learned-controller benchmark (README "Learned controllers"): decentralized, centralized and
+# residual PPO (true-state and measured base) on tetrahedron and digital_tetrahedron, 3 training
+# seeds each (baselines/hyperparams/*.yml), 2 runs at a time; then every trained policy and the
+# analytic controllers on 100 held-out seeds per regime, intervals over training seeds, learning
+# curves and time-to-threshold: results/baselines/ (~85 min on 2 cores).
 baselines: $(STAMP)
-	$(PY) baselines/sac.py --residual --task hard_tetrahedron --reward abs --obs-u-ref --obs-theta \
-	    --max-steps 300 --total-timesteps 150000 \
-	    --time-limit-min 33 --seed 0 --no-progress --runs runs/baseline_rsac
-	$(PY) baselines/ppo.py --residual --task hard_tetrahedron --reward log --obs-u-ref --obs-theta \
-	    --max-steps 300 --total-timesteps 800000 --time-limit-min 20 --n-envs 8 --n-steps 256 \
-	    --warmup-steps 20000 --seed 1 --no-progress --runs runs/baseline_rppo
-	$(VENV)/bin/formation-env evaluate --scenario hard_tetrahedron --seeds 100 \
-	    --policies zero adaptive ida-pbc gradient $$(ls -d runs/baseline_rsac/*/ | tail -1)model.zip \
-	    $$(ls -d runs/baseline_rppo/*/ | tail -1)model.zip --labels zero adaptive ida-pbc gradient "residual SAC" \
-	    "residual PPO" --out-dir results/hard_tetrahedron --markdown baselines/RESULTS.md
+	$(PY) baselines/suite.py --runs runs/baselines --out-dir $(OUT)/baselines --jobs 2
 
 # Decentralized PPO from scratch on tetrahedron (one network per agent kind, own observations,
-# 4M formation-steps: ~8 min at ~8,000 env-steps/s on 2 cores), then the held-out comparison
-# (100 seeds) against the sampled and the privileged analytic controllers: results/quick/.
+# 4M formation-steps: ~8 min on 2 cores), then the held-out comparison (100 seeds) against the
+# sampled and the privileged analytic controllers: results/quick/.
 baselines-quick: $(STAMP)
-	$(PY) baselines/ippo.py --task tetrahedron --num-envs 64 --num-steps 128 \
-	    --total-timesteps 4000000 --seed 0 --runs runs/quick --results-dir $(OUT)/quick
+	$(PY) baselines/vec_ppo.py --env formation_env/Tetrahedron-v1 --seed 0 --runs runs/quick \
+	    --results-dir $(OUT)/quick
 
 # README "Where analytic control breaks": sampled-data analytic controllers (the agents'
 # information) against the privileged continuous-time ones, 50 held-out seeds per value.

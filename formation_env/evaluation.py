@@ -64,12 +64,13 @@ from .task_registry import get_task
 EVAL_SEED_START = 10_000
 """First held-out evaluation seed; training uses seeds below it."""
 
-METRICS = ("success", "final_rms", "final_max", "settling", "energy", "peak_lambda")
+METRICS = ("success", "final_rms", "final_max", "settling", "return", "energy", "peak_lambda")
 METRIC_LABELS = {
     "success": "success",
     "final_rms": "final RMS err (m)",
     "final_max": "final max err (m)",
     "settling": "2% settling (s)",
+    "return": "episode return",
     "energy": "∫‖u‖² dt (N² s)",
     "peak_lambda": "peak |λ| (N)",
 }
@@ -148,11 +149,11 @@ class DistributedRunner(Runner):
         return out
 
 
-class SB3Runner(Runner):
-    """A saved SB3 model (:mod:`formation_env.saved`: ``model.zip`` + ``model.json``
-    [+ ``vecnormalize.pkl``])."""
+class SavedRunner(Runner):
+    """A saved policy (:mod:`formation_env.saved`: an SB3 ``model.zip`` or an MLP ``policy.npz``,
+    with its ``model.json``)."""
 
-    kind = "sb3"
+    kind = "saved"
 
     def __init__(self, label, spec, options, policy):
         super().__init__(label, spec, options)
@@ -172,26 +173,7 @@ class SB3Runner(Runner):
         self.policy.check_task(task)
 
     def act(self, task, observations):
-        n = observations[0].shape[0]
-        out = np.zeros((n, task.n_agents, 3))
-        if self.policy.view == "shared":
-            width = int(self.policy.observation_shape[0])
-            obs = np.zeros((n, task.n_agents, width), dtype=np.float32)
-            for i, o in enumerate(observations):
-                obs[:, i, : o.shape[1]] = o
-            a = self.policy.predict(obs.reshape(n * task.n_agents, width))
-            a = a.reshape(n, task.n_agents, -1)
-            for i in range(task.n_agents):
-                nf = int(task.n_free[i])
-                out[:, i, :nf] = a[:, i, :nf]
-            return out
-        a = self.policy.predict(np.concatenate(observations, axis=-1))
-        k = 0
-        for i in range(task.n_agents):
-            nf = int(task.n_free[i])
-            out[:, i, :nf] = a[:, k:k + nf]
-            k += nf
-        return out
+        return self.policy.act_batch(task, observations)
 
 
 CALLABLE_SPEC = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*")
@@ -381,7 +363,7 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None,
         policy = load_policy(path)  # checks model.json: ValueError names the file and the key
         policy.load()  # a missing or corrupt file fails here, before any rollout
         differs = _differs(policy, scenario, base)
-        r = SB3Runner(label or policy.algo, spec, {**base, **policy.interface}, policy)
+        r = SavedRunner(label or policy.algo, spec, {**base, **policy.interface}, policy)
         r.note = f"trained with different {', '.join(differs)}" if differs else ""
         return r
     if CALLABLE_SPEC.fullmatch(spec):
@@ -474,6 +456,7 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
     reason = np.zeros(m, dtype=int)
     peak_lam = np.zeros(m)
     effort = np.zeros(m)
+    ep_return = np.zeros(m)
     obs = split(summary.obs)
     steps = range(n_steps)
     if progress:
@@ -490,6 +473,7 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
         q_first[k + 1] = b.q[0] if alive[0] else q_first[k]
         peak_lam = np.where(alive, np.maximum(peak_lam, np.abs(tr.lam).max(-1)), peak_lam)
         effort = np.where(alive, b.acc[:, 2], effort)
+        ep_return += np.where(alive, tr.rewards.mean(-1), 0.0)  # the env's (team-mean) reward
         reason = np.where(alive, tr.reason, reason)
         alive &= ~(tr.terminated | tr.truncated)
         if not alive.any():  # every episode has ended: hold the last values
@@ -509,6 +493,7 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
         "final_rms": rms_err[-1],
         "final_max": max_err[-1],
         "settling": settle,
+        "return": ep_return,
         "energy": effort,
         "peak_lambda": peak_lam,
     }
@@ -614,7 +599,10 @@ class EvalResult:
             f"Mean ± half-width of the 95% Student-t interval over seeds (success: rate and 95% "
             f"Wilson interval). Success: final max |e_k| < {self.tol:g} m and no collision. "
             f"Settling: 2% settling time of max_k |e_k|(t) (relative to its peak); an episode that "
-            f"never settles, or fails, counts as T = {self.t_final:g} s. ∫‖u‖² dt: actuated force "
+            f"never settles, or fails, counts as T = {self.t_final:g} s. Episode return: the "
+            f"sum of the env's reward (mean over agents) up to the episode's end, with the "
+            f"reward of the evaluated env ({self.options.get('reward', 'bounded')}). "
+            "∫‖u‖² dt: actuated force "
             "of all agents. The analytic controllers by their plain names run in continuous "
             "time on the true state (inside the integrator, residual mode with zero residual): "
             "privileged; `(sampled)` ones act on the agents' observations at the control rate; "

@@ -47,6 +47,19 @@ Views (how the model sees the team):
   the end to ``observation_shape``, and agent i uses the first n_i (2 planar, 3 free) entries of
   the action.
 
+MLP policies (``format_version`` 2, written by :func:`save_mlp_policy`; the trainers on the
+batched env, ``baselines/vec_ppo.py``, write them) hold their weights in ``policy.npz`` instead of
+``model.zip``: no SB3 and no torch is needed to act with them. Their ``model.json`` has
+``"backend": "mlp"``, no ``sb3_class`` and ``"networks"``: one entry per network, each
+``{"observation_shape": [d], "action_shape": [k], "layers": L}`` (weights ``<name>/<l>/W`` (in,
+out) and ``<name>/<l>/b`` of the npz, tanh between layers, linear output). Their views:
+
+- ``"centralized"``: one network ``"team"`` as above;
+- ``"grouped"``: one network per agent kind, ``"planar"`` and ``"free"`` (those the task has);
+  agent i of a kind acts on its own observation zero-padded to the network's width, with the
+  network's action (2 or 3 entries), as :class:`~formation_env.envs.vector.FormationVectorEnv`
+  with ``view="grouped"`` gives them.
+
 Actions are in [-1, 1] (clipped, exactly as the envs clip a float32 action). A ``model.json``
 without ``format_version`` (written by the training scripts before this module existed: keys
 ``interface`` = the view, ``env_scenario`` and ``env_options`` = the overrides only) is read as
@@ -79,27 +92,34 @@ __all__ = [
     "VIEWS",
     "SavedPolicy",
     "load_policy",
+    "mlp_act",
     "read_meta",
+    "save_mlp_policy",
     "save_policy",
 ]
 
 FORMAT = "formation_env.saved_policy"
 """Value of the ``format`` key of ``model.json``."""
 
-FORMAT_VERSION = 1
-"""The ``format_version`` this module writes (and the newest it reads)."""
+FORMAT_VERSION = 2
+"""The newest ``format_version`` this module reads. It writes 1 for SB3 models (the format has
+not changed for them) and 2 for MLP policies (``"backend": "mlp"``, which version 2 added)."""
 
-VIEWS = ("centralized", "shared")
-"""How a model sees the team: one flat observation/action, or one padded per agent."""
+VIEWS = ("centralized", "shared", "grouped")
+"""How a model sees the team: one flat observation/action, one padded per agent, or one network
+per agent kind (MLP policies only)."""
 
-INTERFACE_OPTIONS = ("dt", "substeps", "method", "action_mode", "reference", "gamma", "u_max",
-                     "residual_scale", "frame", *OBS_OPTIONS)
+BACKENDS = ("sb3", "mlp")
+"""What holds the weights: an SB3 ``model.zip``, or a plain tanh MLP in ``policy.npz``."""
+
+INTERFACE_OPTIONS = ("dt", "substeps", "method", "action_mode", "reference", "reference_input",
+                     "gamma", "u_max", "residual_scale", "frame", *OBS_OPTIONS)
 """Env options that belong to how a learned policy acts and observes; everything else (physics,
 initial states, sensor noise, horizon) belongs to the task it is evaluated on."""
 
 _NOT_RECORDED = ("scenario", "render_mode")  # EnvConfig fields that are not env_options
 
-MODEL, META, VECNORM = "model.zip", "model.json", "vecnormalize.pkl"
+MODEL, META, VECNORM, NPZ = "model.zip", "model.json", "vecnormalize.pkl", "policy.npz"
 
 
 # --- writing ---------------------------------------------------------------------------------
@@ -216,7 +236,7 @@ def save_policy(model, run_dir, *, task: str, options: dict | None = None,
         sb3_version = None
     meta = {
         "format": FORMAT,
-        "format_version": FORMAT_VERSION,
+        "format_version": 1,  # unchanged for SB3 models by version 2
         "package_version": formation_env.__version__,
         "sb3_version": sb3_version,
         "sb3_class": type(model).__name__,
@@ -239,6 +259,129 @@ def save_policy(model, run_dir, *, task: str, options: dict | None = None,
         vecnormalize.save(str(run_dir / VECNORM))
     (run_dir / META).write_text(text + "\n")
     return run_dir / MODEL
+
+
+def _kind_groups(task) -> dict[str, np.ndarray]:
+    """Agent indices per kind (``planar``, ``free``) of a FormationTask, kinds it has only."""
+    planar = np.asarray(task.agents.planar, dtype=bool)
+    groups = {"planar": np.flatnonzero(planar), "free": np.flatnonzero(~planar)}
+    return {k: v for k, v in groups.items() if v.size}
+
+
+def mlp_shapes(view: str, task) -> dict[str, tuple[tuple[int], tuple[int]]]:
+    """``{network: (observation_shape, action_shape)}`` an MLP policy needs for ``task``."""
+    if view == "centralized":
+        return {"team": ((int(task.obs_total),), (int(np.sum(task.n_free)),))}
+    if view == "grouped":
+        return {k: ((int(np.max(task.obs_dims[idx])),), (2 if k == "planar" else 3,))
+                for k, idx in _kind_groups(task).items()}
+    raise ValueError(f"an MLP policy's view must be 'centralized' or 'grouped', got {view!r}")
+
+
+def _mlp_fit(view: str, networks: dict, task) -> str | None:
+    """Why MLP ``networks`` ({name: (obs_shape, act_shape)}) cannot drive ``task``."""
+    want = mlp_shapes(view, task)
+    got = {k: (tuple(v[0]), tuple(v[1])) for k, v in networks.items()}
+    if view == "grouped":  # a network per kind of this task; padded widths may be larger
+        ok = set(want) <= set(got) and all(
+            got[k][1] == want[k][1] and got[k][0][0] >= want[k][0][0] for k in want)
+    else:
+        ok = got == want
+    if ok:
+        return None
+    return (f"its networks {got} do not fit the {view} view of this task, which needs "
+            f"{want}" + (" (observation widths at least)" if view == "grouped" else ""))
+
+
+def save_mlp_policy(networks: dict, run_dir, *, task: str, options: dict | None = None,
+                    algo: str, view: str, total_timesteps: int | None = None,
+                    extra: dict | None = None) -> Path:
+    """Save a tanh MLP policy (``format_version`` 2); return the path of ``policy.npz``.
+
+    ``networks`` maps each network name (``"team"`` for the centralized view, ``"planar"`` /
+    ``"free"`` for the grouped one) to its layers, a list of ``(W, b)`` with W (in, out): tanh
+    after every layer but the last, whose output is the mean action (clipped to [-1, 1] when
+    acting). The other arguments are those of :func:`save_policy`. ValueError (before writing
+    anything) for an unknown task or view, bad options, or networks that do not fit the task.
+    """
+    import formation_env
+
+    from .envs.task import FormationTask
+
+    options = dict(options or {})
+    name, cfg = _resolve(task, options)
+    arrays, shapes = {}, {}
+    for net, layers in networks.items():
+        layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in layers]
+        for i, (w, b) in enumerate(layers):
+            if w.ndim != 2 or b.shape != (w.shape[1],) or (
+                    i and w.shape[0] != layers[i - 1][0].shape[1]):
+                raise ValueError(f"network {net!r}: layer {i} has W {w.shape} and b {b.shape}, "
+                                 "which do not chain (W is (in, out), b is (out,))")
+            arrays[f"{net}/{i}/W"], arrays[f"{net}/{i}/b"] = w, b
+        if not layers:
+            raise ValueError(f"network {net!r} has no layers")
+        shapes[net] = ((layers[0][0].shape[0],), (layers[-1][0].shape[1],), len(layers))
+    why = _mlp_fit(view, {k: v[:2] for k, v in shapes.items()}, FormationTask(cfg))
+    if why:
+        raise ValueError(f"MLP policy of task {name!r} with options {options}: {why}")
+    resolved = {k: v for k, v in asdict(cfg).items() if k not in _NOT_RECORDED}
+    meta = {
+        "format": FORMAT,
+        "format_version": 2,
+        "package_version": formation_env.__version__,
+        "backend": "mlp",
+        "algo": str(algo),
+        "task": name,
+        "env_options": resolved,
+        "interface": {k: resolved[k] for k in INTERFACE_OPTIONS},
+        "view": view,
+        "networks": {k: {"observation_shape": list(o), "action_shape": list(a), "layers": n}
+                     for k, (o, a, n) in shapes.items()},
+        "normalize": False,
+        "total_timesteps": None if total_timesteps is None else int(total_timesteps),
+        "extra": dict(extra or {}),
+    }
+    text = json.dumps(_jsonable(meta), indent=2)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    np.savez(run_dir / NPZ, **arrays)
+    (run_dir / META).write_text(text + "\n")
+    return run_dir / NPZ
+
+
+def mlp_forward(layers, x: np.ndarray) -> np.ndarray:
+    """The MLP's output for inputs ``x`` (..., in): tanh hidden layers, linear output."""
+    h = np.asarray(x, dtype=np.float32)
+    for w, b in layers[:-1]:
+        h = np.tanh(h @ w + b)
+    w, b = layers[-1]
+    return h @ w + b
+
+
+def mlp_act(view: str, networks: dict, task, observations: list) -> np.ndarray:
+    """Deterministic actions (B, N, 3) in [-1, 1] of MLP ``networks`` ({name: layers}) in
+    ``view`` for every agent of ``task`` (a FormationTask) from the per-agent observations (a list
+    of N arrays (B, obs_dim_i)), zero-padded as the vector env pads them."""
+    n = observations[0].shape[0]
+    out = np.zeros((n, task.n_agents, 3))
+    if view == "grouped":
+        for kind, idx in _kind_groups(task).items():
+            layers = networks[kind]
+            obs = np.zeros((n, idx.size, layers[0][0].shape[0]), dtype=np.float32)
+            for g, i in enumerate(idx):
+                obs[:, g, : observations[i].shape[1]] = observations[i]
+            a = np.clip(mlp_forward(layers, obs).astype(np.float64), -1.0, 1.0)
+            out[:, idx, : a.shape[2]] = a
+        return out
+    a = np.clip(mlp_forward(networks["team"], np.concatenate(observations, axis=-1))
+                .astype(np.float64), -1.0, 1.0)
+    k = 0
+    for i in range(task.n_agents):
+        nf = int(task.n_free[i])
+        out[:, i, :nf] = a[:, k:k + nf]
+        k += nf
+    return out
 
 
 # --- reading ---------------------------------------------------------------------------------
@@ -361,17 +504,34 @@ def read_meta(meta_path) -> dict:
                          f"a newer formation_env (package_version "
                          f"{meta.get('package_version')!r}); this one reads up to "
                          f"{FORMAT_VERSION}: upgrade formation_env")
-    need("sb3_class", *is_class)
+    need("backend", lambda v: v in BACKENDS, " or ".join(map(repr, BACKENDS)), required=False)
+    mlp = meta.get("backend", "sb3") == "mlp"
+    if not mlp:
+        need("sb3_class", *is_class)
     need("algo", lambda v: isinstance(v, str) and v != "", "a non-empty string")
     need("task", lambda v: isinstance(v, str), "a task name")
     need("env_options", lambda v: isinstance(v, dict), "an object of env options")
     need("interface", lambda v: isinstance(v, dict)
          and all(k in INTERFACE_OPTIONS for k in v),
          f"an object of interface options (keys among {list(INTERFACE_OPTIONS)})")
-    need("view", lambda v: v in VIEWS, " or ".join(map(repr, VIEWS)))
-    need("observation_shape", is_shape, "an array of integers >= 1")
-    need("action_shape", is_shape, "an array of integers >= 1")
-    need("normalize", lambda v: isinstance(v, bool), "true or false")
+    if mlp:
+        need("view", lambda v: v in ("centralized", "grouped"), "'centralized' or 'grouped'")
+
+        def is_networks(v):
+            return isinstance(v, dict) and len(v) >= 1 and all(
+                isinstance(n, dict) and is_shape(n.get("observation_shape"))
+                and is_shape(n.get("action_shape")) and isinstance(n.get("layers"), int)
+                and not isinstance(n.get("layers"), bool) and n["layers"] >= 1
+                for n in v.values())
+
+        need("networks", is_networks, "an object {name: {observation_shape, action_shape, "
+                                      "layers}}")
+        need("normalize", lambda v: v is False, "false (MLP policies see raw observations)")
+    else:
+        need("view", lambda v: v in ("centralized", "shared"), "'centralized' or 'shared'")
+        need("observation_shape", is_shape, "an array of integers >= 1")
+        need("action_shape", is_shape, "an array of integers >= 1")
+        need("normalize", lambda v: isinstance(v, bool), "true or false")
     need("total_timesteps", lambda v: v is None or (isinstance(v, int) and v >= 0),
          "an integer >= 0", required=False)
     need("extra", lambda v: isinstance(v, dict), "an object", required=False)
@@ -394,20 +554,33 @@ def read_meta(meta_path) -> dict:
         raise ValueError(f"{where}: key 'env_options': {exc}") from None
     out = dict(meta)
     out["task"] = task
+    out.setdefault("backend", "sb3")
+    out.setdefault("sb3_class", None)
+    out.setdefault("observation_shape", None)
+    out.setdefault("action_shape", None)
     out.setdefault("total_timesteps", None)
     out.setdefault("extra", {})
     return out
 
 
 def _paths(path) -> tuple[Path, Path]:
-    """(model.zip, model.json) of a run directory, a model.zip or a model.json."""
+    """(model file, model.json) of a run directory, a model.zip / policy.npz or a model.json
+    (the model file of a run directory or a json is read from the json's ``backend``)."""
     path = Path(path)
     if path.is_dir():
-        path = path / MODEL
+        path = path / META
+    if path.suffix == ".npz":
+        return path, path.with_name(META)
     if path.suffix == ".json":
-        return path.with_suffix(".zip"), path
+        backend = "sb3"
+        try:
+            backend = json.loads(path.read_text()).get("backend", "sb3")
+        except (OSError, ValueError, AttributeError):
+            pass  # read_meta says what is wrong with it
+        return (path.with_name(NPZ) if backend == "mlp" else path.with_suffix(".zip")), path
     if path.suffix != ".zip":
-        raise ValueError(f"model {path}: expected a run directory, a .zip model or its .json")
+        raise ValueError(f"model {path}: expected a run directory, a .zip or .npz model or its "
+                         ".json")
     return path, path.with_suffix(".json")
 
 
@@ -428,11 +601,12 @@ def load_policy(path) -> SavedPolicy:
 
 
 class SavedPolicy:
-    """A saved SB3 policy: its ``model.json`` (checked) and its model (loaded lazily).
+    """A saved policy (SB3 or MLP): its ``model.json`` (checked) and its model (loaded lazily).
 
     Attributes mirror ``model.json``: ``task``, ``env_options``, ``interface``, ``view``,
     ``algo``, ``sb3_class``, ``observation_shape``, ``action_shape``, ``normalize`` and
-    ``meta`` (the whole dict, converted to format 1 keys). ``path`` is the ``model.zip``.
+    ``meta`` (the whole dict, converted to the current keys), ``backend`` and ``networks`` (MLP
+    policies). ``path`` is the ``model.zip`` (or ``policy.npz``).
     """
 
     def __init__(self, path: Path, meta_path: Path, meta: dict):
@@ -442,7 +616,9 @@ class SavedPolicy:
         self.interface: dict = _tupled(meta["interface"])
         self.view: str = meta["view"]
         self.algo: str = meta["algo"]
-        self.sb3_class: str = meta["sb3_class"]
+        self.sb3_class: str | None = meta["sb3_class"]
+        self.backend: str = meta.get("backend", "sb3")
+        self.networks: dict | None = meta.get("networks")
         self.normalize: bool = meta["normalize"]
         self.observation_shape = (tuple(meta["observation_shape"])
                                   if meta["observation_shape"] else None)
@@ -459,7 +635,8 @@ class SavedPolicy:
 
     @property
     def model(self):
-        """The SB3 model (loaded on first access)."""
+        """The SB3 model, or for an MLP policy ``{network: [(W, b), ...]}`` (loaded on first
+        access)."""
         if self._model is None:
             self.load()
         return self._model
@@ -475,6 +652,8 @@ class SavedPolicy:
         """Load the model (and its statistics) now; ValueError names a bad file. Returns self."""
         if self._model is not None:
             return self
+        if self.backend == "mlp":
+            return self._load_mlp()
         import stable_baselines3
 
         cls = getattr(stable_baselines3, self.sb3_class, None)
@@ -510,19 +689,85 @@ class SavedPolicy:
         self._model = model
         return self
 
+    def _load_mlp(self) -> SavedPolicy:
+        try:
+            with np.load(self.path) as z:
+                arrays = {k: z[k] for k in z.files}
+        except Exception as exc:
+            raise ValueError(f"model {self.path}: cannot load it as an npz of MLP weights "
+                             f"({type(exc).__name__}: {exc})") from exc
+        nets = {}
+        for name, spec in self.networks.items():
+            layers = []
+            for i in range(spec["layers"]):
+                w, b = arrays.get(f"{name}/{i}/W"), arrays.get(f"{name}/{i}/b")
+                if w is None or b is None or w.ndim != 2 or b.shape != (w.shape[1],) or (
+                        layers and w.shape[0] != layers[-1][0].shape[1]):
+                    raise ValueError(f"model {self.path}: network {name!r} layer {i}: missing "
+                                     f"or misshapen weights ({name}/{i}/W, {name}/{i}/b)")
+                layers.append((w.astype(np.float32), b.astype(np.float32)))
+            got = ((layers[0][0].shape[0],), (layers[-1][0].shape[1],))
+            want = (tuple(spec["observation_shape"]), tuple(spec["action_shape"]))
+            if got != want:
+                raise ValueError(f"model {self.path}: network {name!r} maps {got[0]} to {got[1]}, "
+                                 f"not {self.meta_path.name}'s {want[0]} to {want[1]}")
+            nets[name] = layers
+        self._model = nets
+        return self
+
     # --- acting --------------------------------------------------------------------------------
 
     def check_task(self, task) -> None:
         """ValueError unless this policy can drive ``task`` (a FormationTask) in its view."""
-        obs, act = _spaces(self.model)
-        why = _fit(self.view, obs, act, task)
+        if self.backend == "mlp":
+            why = _mlp_fit(self.view, {k: (v["observation_shape"], v["action_shape"])
+                                       for k, v in self.networks.items()}, task)
+        else:
+            obs, act = _spaces(self.model)
+            why = _fit(self.view, obs, act, task)
         if why:
             raise ValueError(f"model {self.path}: {why} (trained on {self.task!r})")
+
+    def act_batch(self, task, observations: list) -> np.ndarray:
+        """Deterministic actions (B, N, 3) in [-1, 1] (zero-padded) of every agent of ``task``
+        (a FormationTask the policy fits) from the per-agent observations, a list of N arrays
+        (B, obs_dim_i): what :mod:`formation_env.evaluation` calls."""
+        if self.backend == "mlp":
+            return mlp_act(self.view, self.model, task, observations)
+        n = observations[0].shape[0]
+        out = np.zeros((n, task.n_agents, 3))
+        if self.view == "shared":
+            width = int(self.observation_shape[0])
+            obs = np.zeros((n, task.n_agents, width), dtype=np.float32)
+            for i, o in enumerate(observations):
+                obs[:, i, : o.shape[1]] = o
+            a = self.predict(obs.reshape(n * task.n_agents, width)).reshape(n, task.n_agents, -1)
+            for i in range(task.n_agents):
+                nf = int(task.n_free[i])
+                out[:, i, :nf] = a[:, i, :nf]
+            return out
+        a = self.predict(np.concatenate(observations, axis=-1))
+        k = 0
+        for i in range(task.n_agents):
+            nf = int(task.n_free[i])
+            out[:, i, :nf] = a[:, k:k + nf]
+            k += nf
+        return out
 
     def predict(self, obs) -> np.ndarray:
         """Deterministic action(s) for observation(s) of the model's own shape: one observation
         (``observation_shape``) or a batch (B, ``*observation_shape``); float64 in [-1, 1]."""
         obs = np.asarray(obs, dtype=np.float32)
+        if self.backend == "mlp":
+            if self.view != "centralized":
+                raise ValueError(f"model {self.path}: a {self.view} MLP policy has one network "
+                                 "per agent kind: use act() with per-agent observations")
+            layers = self.model["team"]
+            shape = (layers[0][0].shape[0],)
+            if obs.shape[-1:] != shape or obs.ndim > 2:
+                raise ValueError(f"model {self.path}: observations must have shape {shape} or a "
+                                 f"batch of them {('B', *shape)}, got {obs.shape}")
+            return np.clip(mlp_forward(layers, obs).astype(np.float64), -1.0, 1.0)
         shape = self.model.observation_space.shape
         if obs.shape[obs.ndim - len(shape):] != shape or obs.ndim > len(shape) + 1:
             raise ValueError(f"model {self.path}: observations must have shape {shape} or a "
@@ -571,7 +816,13 @@ class SavedPolicy:
                                  f"like every other agent's, got {p.shape}")
         per = [p[None] if single else p for p in per]
         n = per[0].shape[0]
-        if self.view == "shared":
+        if self.view == "grouped":
+            from .envs.task import FormationTask
+
+            _, cfg = _resolve(self.task, self.env_options)
+            a = self.act_batch(FormationTask(cfg), per)
+            out = {nm: a[:, i, : act_dims[i]] for i, nm in enumerate(names)}
+        elif self.view == "shared":
             padded = np.zeros((n, len(names), width), dtype=np.float32)
             for i, p in enumerate(per):
                 padded[:, i, : p.shape[1]] = p
@@ -588,10 +839,10 @@ class SavedPolicy:
     def make_env(self, **overrides):
         """The env the policy was trained on (``overrides`` replace env options): a
         :class:`~formation_env.FormationGymEnv` for the centralized view (``act`` takes its
-        observation), a :class:`~formation_env.FormationParallelEnv` for the shared view
+        observation), a :class:`~formation_env.FormationParallelEnv` for the shared and grouped views
         (``act`` takes its observation dict and pads it)."""
         options = {**self.env_options, **overrides}
-        if self.view == "shared":
+        if self.view in ("shared", "grouped"):
             from . import parallel_env
 
             return parallel_env(self.task, **options)

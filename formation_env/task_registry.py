@@ -81,6 +81,7 @@ and actuation options, off by default). v0: the first release (reward -mean e^2,
 penalty 100), kept by name for comparison."""
 
 _HARD = dict(u_sat=50.0, mass_range=(0.8, 1.2), damping_range=(0.5, 2.0), obs_noise=0.01)
+_DIGITAL = dict(obs_noise=0.01, obs_delay=1, reference_input="measured")
 
 TASKS: dict[str, TaskSpec] = {t.name: t for t in [
     TaskSpec("paper_tetrahedron", "paper_tetrahedron", {},
@@ -98,6 +99,16 @@ TASKS: dict[str, TaskSpec] = {t.name: t for t in [
              "(|u_i| <= 50 N; the free agent needs m g ~ 39 N to hover), masses x U(0.8, 1.2) "
              "(gravity is compensated with the nominal mass), damping x U(0.5, 2) and 1 cm "
              "sensor noise.", "HardTetrahedron"),
+    TaskSpec("digital_tetrahedron", "paper_tetrahedron",
+             dict(init="random", damping_range=(0.5, 2.0), mass_range=(0.9, 1.1), **_DIGITAL),
+             "The equal-information digital regime: ``tetrahedron`` as a sampled-data loop sees "
+             "it. Control at 20 Hz (dt = 0.05 s, zero-order hold), 1 cm sensor noise, the "
+             "observations one control period old (``obs_delay=1``), and the residual mode's "
+             "reference acting on those observations (``reference_input='measured'``), so a "
+             "residual policy and its base know what the agents know. The sweeps (README, "
+             "'Where analytic control breaks') put the sampled analytic controllers below 15% "
+             "success here, while the privileged continuous-time ones stay at 100%.",
+             "DigitalTetrahedron"),
     TaskSpec("triangle", "triangle", {},
              "Three planar agents on an equilateral triangle of side 5 m.", "Triangle"),
     TaskSpec("square", "square", {},

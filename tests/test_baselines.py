@@ -253,19 +253,3 @@ def test_error_rewards(kind):
     assert r == pytest.approx(-want)
     with pytest.raises(ValueError, match="reward must be"):
         common.make_gym_env(env_scenario, options, reward="nonsense")
-
-
-def test_ippo_smoke_logs_episodes_and_evaluates(tmp_path):
-    """Decentralized PPO (one network per agent kind, own observations) on the vector env:
-    episode statistics come from the env's final infos; the policy evaluates on held-out seeds."""
-    import csv
-
-    from baselines import ippo
-
-    summary = ippo.main(ippo.Args(task="triangle", total_timesteps=2048, num_envs=8,
-                                  num_steps=64, eval_seeds=2, runs=str(tmp_path)))
-    run = Path(summary["run_dir"])
-    rows = list(csv.DictReader(open(run / "progress.csv")))
-    assert rows and int(rows[-1]["env_steps"]) == 2048
-    assert (run / "policy.pt").is_file() and summary["eval"]["collisions"] >= 0
-    assert 0.0 <= summary["eval"]["success"][0] <= 1.0

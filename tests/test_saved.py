@@ -83,7 +83,7 @@ def test_model_json_records_the_format(centralized):
     cfg = EnvConfig.make("tetrahedron", **OPTIONS)
     full = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()
             if k not in ("scenario", "render_mode")}
-    assert meta["format"] == FORMAT and meta["format_version"] == FORMAT_VERSION == 1
+    assert meta["format"] == FORMAT and meta["format_version"] == 1 and FORMAT_VERSION == 2
     assert meta["package_version"] == __version__ and meta["sb3_version"] == sb3.__version__
     assert meta["sb3_class"] == "PPO" and meta["algo"] == "rppo"
     assert meta["task"] == "tetrahedron" and meta["view"] == "centralized"
