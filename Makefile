@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 OUT ?= results
 
-.PHONY: demo test lint format bench baselines baselines-quick sweeps clean
+.PHONY: demo test lint format bench baselines baselines-quick baselines-sb3 sweeps clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,20 @@ bench: $(STAMP)
 # curves and time-to-threshold: results/baselines/ (~85 min on 2 cores).
 baselines: $(STAMP)
 	$(PY) baselines/suite.py --runs runs/baselines --out-dir $(OUT)/baselines --jobs 2
+
+# SB3 residual SAC (~33 min) and residual PPO (~20 min) on hard_tetrahedron, then the 100-seed
+# evaluation against the privileged analytic controllers: baselines/RESULTS.md.
+baselines-sb3: $(STAMP)
+	$(PY) baselines/sac.py --residual --task hard_tetrahedron --reward abs --obs-u-ref --obs-theta \
+	    --max-steps 300 --total-timesteps 150000 \
+	    --time-limit-min 33 --seed 0 --no-progress --runs runs/baseline_rsac
+	$(PY) baselines/ppo.py --residual --task hard_tetrahedron --reward log --obs-u-ref --obs-theta \
+	    --max-steps 300 --total-timesteps 800000 --time-limit-min 20 --n-envs 8 --n-steps 256 \
+	    --warmup-steps 20000 --seed 1 --no-progress --runs runs/baseline_rppo
+	$(VENV)/bin/formation-env evaluate --scenario hard_tetrahedron --seeds 100 \
+	    --policies zero adaptive ida-pbc gradient $$(ls -d runs/baseline_rsac/*/ | tail -1)model.zip \
+	    $$(ls -d runs/baseline_rppo/*/ | tail -1)model.zip --labels zero adaptive ida-pbc gradient "residual SAC" \
+	    "residual PPO" --out-dir results/hard_tetrahedron --markdown baselines/RESULTS.md
 
 # Decentralized PPO from scratch on tetrahedron (one network per agent kind, own observations,
 # 4M formation-steps: ~8 min on 2 cores), then the held-out comparison (100 seeds) against the

@@ -105,9 +105,11 @@ TASKS: dict[str, TaskSpec] = {t.name: t for t in [
              "it. Control at 20 Hz (dt = 0.05 s, zero-order hold), 1 cm sensor noise, the "
              "observations one control period old (``obs_delay=1``), and the residual mode's "
              "reference acting on those observations (``reference_input='measured'``), so a "
-             "residual policy and its base know what the agents know. The sweeps (README, "
-             "'Where analytic control breaks') put the sampled analytic controllers below 15% "
-             "success here, while the privileged continuous-time ones stay at 100%.",
+             "residual policy and its base know what the agents know. At 20 Hz alone the sampled "
+             "analytic controllers are below 15% success (README, 'Where analytic control "
+             "breaks'); with the noise and the delay all three are at 0% (sampled adaptive and "
+             "IDA-PBC collide on every seed), while the privileged continuous-time adaptive "
+             "controller stays at 100%.",
              "DigitalTetrahedron"),
     TaskSpec("triangle", "triangle", {},
              "Three planar agents on an equilateral triangle of side 5 m.", "Triangle"),

@@ -176,3 +176,41 @@ def test_summary_and_model_json_record_the_run(tmp_path):
     assert meta["extra"]["hyperparameters"]["total_timesteps"] == 1024
     assert json.loads((run / "summary.json").read_text())["env_steps"] == 1024
     assert list(csv.reader(open(run / "curve.csv")))[1:] == []  # no validation seeds: no points
+
+
+def test_report_aggregates_training_seeds(tmp_path):
+    """baselines/report.py on two tiny training seeds: every analytic row and the learned row
+    (interval over training seeds), the per-run csv, the learning curves."""
+    from baselines import report
+
+    pytest.importorskip("rliable")
+    for seed in (0, 1):
+        vec_ppo.main(vec_ppo.Args(task="tetrahedron", seed=seed,
+                                  runs=str(tmp_path / "runs" / "tetrahedron" / "ippo"),
+                                  **{**TINY, "eval_seeds": 0}))
+    md = report.main(report.Args(runs=str(tmp_path / "runs"), out_dir=str(tmp_path / "out"),
+                                 regimes=("tetrahedron",), configs=("ippo",), eval_seeds=3))
+    text = md.read_text()
+    for row in ("| zero |", "| adaptive (sampled) |", "| adaptive | privileged",
+                "| decentralized PPO | agents' observations"):
+        assert row in text
+    runs = list(csv.DictReader(open(tmp_path / "out" / "runs.csv")))
+    assert sorted(int(r["seed"]) for r in runs) == [0, 1]
+    assert (tmp_path / "out" / "curves_tetrahedron.png").stat().st_size > 10_000
+    per_seed = np.array([float(r["success"]) for r in runs])
+    rows = {r["policy"]: r for r in csv.DictReader(open(tmp_path / "out" / "results.csv"))}
+    assert float(rows["decentralized PPO"]["success_mean"]) == pytest.approx(per_seed.mean())
+
+
+def test_report_helpers():
+    from baselines import report
+
+    pytest.importorskip("rliable")
+    mu, lo, hi = report.interval(np.array([0.8, 0.9, 1.0]))
+    assert mu == pytest.approx(0.9) and 0.8 <= lo <= mu <= hi <= 1.0
+    assert report.interval(np.array([0.5, 0.5])) == (0.5, 0.5, 0.5)
+    curve = {"env_steps": np.array([0, 10, 20, 30]), "wall_s": np.array([0.0, 1.0, 2.0, 3.0]),
+             "val_success": np.array([0.0, 0.5, 0.91, 0.8])}
+    assert report.time_to_threshold(curve) == (20.0, 2.0)
+    curve["val_success"] = np.zeros(4)
+    assert all(np.isnan(report.time_to_threshold(curve)))
