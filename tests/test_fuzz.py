@@ -626,10 +626,12 @@ def test_summarize_numba_equals_numpy_on_any_state(case):
     # energies: summation order (rtol 1e-12) on moderate states; overflow order differs beyond
     moderate = (np.isfinite(x) & (np.abs(x) < 1e100)).all(axis=(0, 2, 3))
     s1, s2 = nba.stats[moderate], npy.stats[moderate]
-    np.testing.assert_allclose(s1[:, :3], s2[:, :3], rtol=1e-12, atol=0)
+    # (atol: below the smallest normal double, 2.2e-308, relative precision is lost to
+    # gradual underflow: a momentum of 1e-156 has a subnormal kinetic energy)
+    np.testing.assert_allclose(s1[:, :3], s2[:, :3], rtol=1e-12, atol=1e-300)
     # stats[:, 3] is H - kinetic on the numpy path: exact up to the kinetic energy's rounding
     # (see test_gravity_potential_matches_numpy_to_1e_12 below)
-    tol = 1e-12 * (np.abs(s1[:, 0]) + np.abs(s1[:, 3]))
+    tol = 1e-12 * (np.abs(s1[:, 0]) + np.abs(s1[:, 3])) + 1e-300
     assert np.all(np.abs(s1[:, 3] - s2[:, 3]) <= tol), (s1[:, 3], s2[:, 3])
 
 

@@ -9,6 +9,12 @@ it :func:`available` is ``False`` and callers fall back to the numpy path.
 Damping models are passed as integer codes (:data:`DAMPING_CODE`), controllers as their
 :meth:`~formation_env.core.controllers.Controller.compiled` form (a law code and its arrays); a
 controller without one has no compiled path.
+
+The integrator comes in two layouts with the same numbers bit for bit (``tests/test_soa.py``):
+:func:`integrate_rows` steps one episode after the other in the batch's (B, N, 3) layout (small
+batches, single envs); :func:`integrate_lanes` holds chunks of :data:`LANES` episodes with the
+episode index innermost, so its loops compile to vector instructions (batches from
+:data:`LANES_MIN_BATCH` episodes on). :func:`integrate` picks one by batch size.
 """
 
 from __future__ import annotations
@@ -107,8 +113,28 @@ def _xi(v, model):
 @_njit
 def integrate(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first, ulag,
               n_steps, h, method, apply, rot, inv_tau,
-              planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat):
-    """Advance a batch (B, N, 3) in place by ``n_steps`` steps of size ``h``.
+              planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat, lanes_min):
+    """Advance a batch (B, N, 3) in place by ``n_steps`` steps of size ``h``: the arguments of
+    :func:`integrate_rows`, then ``lanes_min``: batches of at least this many episodes run on
+    :func:`integrate_lanes` (the same numbers, vectorised over episodes), smaller ones on
+    :func:`integrate_rows` (:class:`CompiledLoop` sets it from :data:`LANES_MIN_BATCH` and
+    :data:`LANES_MAX_AGENTS`)."""
+    if q.shape[0] >= lanes_min:
+        integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first, ulag,
+                        n_steps, h, method, apply, rot, inv_tau,
+                        planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat)
+    else:
+        integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first, ulag,
+                       n_steps, h, method, apply, rot, inv_tau,
+                       planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat)
+
+
+@_njit
+def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first, ulag,
+                   n_steps, h, method, apply, rot, inv_tau,
+                   planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat):
+    """Advance a batch (B, N, 3) in place by ``n_steps`` steps of size ``h``, one episode after
+    the other (the episode's arrays in the (B, N, 3) layout).
 
     ``uext`` (B, N, 3) is the commanded external input. With ``inv_tau > 0`` a first-order
     actuator lag of time constant ``1 / inv_tau`` acts on it: at time t after the start the input
@@ -323,6 +349,363 @@ def integrate(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first,
                     acc[b, x] += h * ka[x]
 
 
+LANES = 16
+"""Episodes per chunk of :func:`integrate_lanes`: its episode loops run over up to LANES
+contiguous float64 (four AVX2 registers)."""
+
+# Rows of integrate_lanes' scratch array W (n + 1, 3, _NS, LANES): per agent a and axis x, one
+# row of LANES episodes per quantity (per-agent quantities on axis 0, per-episode ones on agent
+# 0). Two rows of one (a, x) are a compile-time constant apart (every dimension after the first
+# is a constant), which is what lets LLVM prove that they do not overlap and vectorise the
+# episode loops without runtime checks. The running sums over agents go from row a to row a + 1
+# (a constant distance again): row n holds the sums over all agents.
+_Q, _P, _T, _C, _UE, _UL = 0, 1, 2, 3, 4, 5  # state, damping coefficients, input, actuator
+_QS, _PS, _TS, _GRAD = 6, 7, 8, 9  # stage input, spring gradient
+_SQ, _SP, _ST = 10, 11, 12  # weighted sums of the stage rates (Euler: the rates)
+_UU, _UR = 13, 14  # input and reference force at the stage
+_M, _CY, _SY, _LL = 15, 16, 17, 18  # per agent (axis 0): mass, frame, constraint force
+_ACC, _KA, _SA = 19, 20, 21  # per episode (agent 0, axis): integrals, their rates and sums
+_ARD, _AR, _AU = 22, 23, 24  # the integrals' rates, summed over the agents (axis 0)
+_NS = 25
+
+
+@_njit
+def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first, ulag,
+                    n_steps, h, method, apply, rot, inv_tau,
+                    planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat):
+    """:func:`integrate_rows` (the same arguments, the same numbers bit for bit) with the batch
+    in chunks of :data:`LANES` episodes held with the episode index last (structure of arrays),
+    so that the edge and agent loops run over contiguous episodes and compile to vector
+    instructions (SIMD).
+
+    Every episode goes through the operations of :func:`integrate_rows` in the same order (no
+    fastmath: LLVM neither reassociates nor contracts into FMAs); only independent episodes
+    share a vector register. A branch on a per-agent or per-call flag inside an episode loop is
+    a select (both sides computed, one kept), which keeps the loop straight-line. Only NaN
+    payloads may differ (which NaN an operation with NaN operands returns is not fixed).
+    """
+    g, R_d, cg, cc, cRd, gamma, k_v = vec[0], vec[1], vec[2], vec[3], vec[4], vec[5], vec[6]
+    cm, usat = scal[0], scal[1]
+    ei, ej = edge_idx[0], edge_idx[1]
+    d, K = edge_val[0], edge_val[1]
+    nb = q.shape[0]
+    n = q.shape[1]
+    ne = ei.shape[0]
+    W = np.empty((n + 1, 3, _NS, LANES))
+    rk4 = method == 0
+    n_stages = 4 if rk4 else 1
+    total = n_steps if n_steps > 0 else 1
+    k1, k2, k3, on = kind == 1, kind == 2, kind == 3, kind != 0
+    lagged = inv_tau > 0.0
+    # the regressors' codes as flags (a branch on a code would become a switch, which the
+    # vectoriser does not take)
+    cr0, cr1, cr2 = creg == 0, creg == 1, creg == 2
+    dm0, dm1, dm2 = damp == 0, damp == 1, damp == 2
+    fe = float(ell)
+    for b0 in range(0, nb, LANES):
+        nl = min(LANES, nb - b0)
+        for l in range(nl):
+            b = b0 + l
+            for a in range(n):
+                W[a, 0, _M, l] = m[b, a]
+                W[a, 0, _CY, l] = cy[b, a]
+                W[a, 0, _SY, l] = sy[b, a]
+                for x in range(3):
+                    W[a, x, _Q, l] = q[b, a, x]
+                    W[a, x, _P, l] = p[b, a, x]
+                    W[a, x, _T, l] = th[b, a, x]
+                    W[a, x, _C, l] = c[b, a, x]
+                    W[a, x, _UE, l] = uext[b, a, x]
+                    W[a, x, _UL, l] = ulag[b, a, x]
+            for x in range(3):
+                W[0, x, _ACC, l] = acc[b, x]
+        for a in range(n):
+            for x in range(3):
+                for l in range(nl):
+                    W[a, x, _QS, l] = W[a, x, _Q, l]
+                    W[a, x, _PS, l] = W[a, x, _P, l]
+                    W[a, x, _TS, l] = W[a, x, _T, l]
+                    W[a, x, _GRAD, l] = 0.0
+        for l in range(nl):
+            W[0, 0, _ARD, l] = 0.0
+            W[0, 0, _AR, l] = 0.0
+            W[0, 0, _AU, l] = 0.0
+        for s in range(total):
+            for stage in range(n_stages):
+                first = stage == 0
+                w = 0.0 if first else (0.5 * h if stage < 3 else h)
+                lagf = np.exp(-(s * h + w) * inv_tau) if lagged else 0.0
+                wt = 1.0 if (stage == 0 or stage == 3) else 2.0
+                # the next stage's input is written here (the stage input of stage 0 by the
+                # update of the step before)
+                nxt = rk4 and stage < 3
+                wn = 0.5 * h if stage < 2 else h
+                if on:
+                    for k in range(ne):
+                        i = ei[k]
+                        j = ej[k]
+                        dk = d[k]
+                        Kk = K[k]
+                        if ell == 2:
+                            for l in range(nl):
+                                z0 = W[i, 0, _QS, l] - W[j, 0, _QS, l]
+                                z1 = W[i, 1, _QS, l] - W[j, 1, _QS, l]
+                                z2 = W[i, 2, _QS, l] - W[j, 2, _QS, l]
+                                r2 = z0 * z0 + z1 * z1 + z2 * z2
+                                coef = Kk * (r2 - dk * dk)
+                                W[i, 0, _GRAD, l] += coef * z0
+                                W[i, 1, _GRAD, l] += coef * z1
+                                W[i, 2, _GRAD, l] += coef * z2
+                                W[j, 0, _GRAD, l] -= coef * z0
+                                W[j, 1, _GRAD, l] -= coef * z1
+                                W[j, 2, _GRAD, l] -= coef * z2
+                        else:
+                            for l in range(nl):
+                                z0 = W[i, 0, _QS, l] - W[j, 0, _QS, l]
+                                z1 = W[i, 1, _QS, l] - W[j, 1, _QS, l]
+                                z2 = W[i, 2, _QS, l] - W[j, 2, _QS, l]
+                                r2 = z0 * z0 + z1 * z1 + z2 * z2
+                                if r2 > 0.0:
+                                    r = np.sqrt(r2)
+                                    coef = Kk * (r**fe - dk ** fe) * r ** (fe - 2.0)
+                                else:
+                                    coef = 0.0  # ell = 1 at coincident agents: no direction
+                                W[i, 0, _GRAD, l] += coef * z0
+                                W[i, 1, _GRAD, l] += coef * z1
+                                W[i, 2, _GRAD, l] += coef * z2
+                                W[j, 0, _GRAD, l] -= coef * z0
+                                W[j, 1, _GRAD, l] -= coef * z1
+                                W[j, 2, _GRAD, l] -= coef * z2
+                for a in range(n):
+                    pl = planar[a]
+                    ua = usat[a]
+                    cca0, cca1, cca2 = cc[a, 0], cc[a, 1], cc[a, 2]
+                    cra0, cra1, cra2 = cRd[a, 0], cRd[a, 1], cRd[a, 2]
+                    ga0, ga1, ga2 = gamma[a, 0], gamma[a, 1], gamma[a, 2]
+                    kv0, kv1, kv2 = k_v[a, 0], k_v[a, 1], k_v[a, 2]
+                    base0, base1, base2 = cm[a] * cg[a, 0], cm[a] * cg[a, 1], cm[a] * cg[a, 2]
+                    g0, g1, g2 = g[a, 0], g[a, 1], g[a, 2]
+                    rd0, rd1, rd2 = R_d[a, 0], R_d[a, 1], R_d[a, 2]
+                    for l in range(nl):
+                        ma = W[a, 0, _M, l]
+                        v0 = W[a, 0, _PS, l] / ma
+                        v1 = W[a, 1, _PS, l] / ma
+                        v2 = 0.0 if pl else W[a, 2, _PS, l] / ma
+                        cya = W[a, 0, _CY, l]
+                        sya = W[a, 0, _SY, l]
+                        vb0 = cya * v0 + sya * v1 if rot else v0
+                        vb1 = -sya * v0 + cya * v1 if rot else v1
+                        vb2 = v2
+                        # controller: body-axis terms, then gravity compensation and springs
+                        xc0 = vb0 if cr0 else (abs(vb0) if cr1 else (1.0 if cr2 else 0.0))
+                        xc1 = vb1 if cr0 else (abs(vb1) if cr1 else (1.0 if cr2 else 0.0))
+                        xc2 = vb2 if cr0 else (abs(vb2) if cr1 else (1.0 if cr2 else 0.0))
+                        ts0 = W[a, 0, _TS, l]
+                        ts1 = W[a, 1, _TS, l]
+                        ts2 = W[a, 2, _TS, l]
+                        ub0 = ((cca0 * xc0 - cra0) * vb0 if k1 else
+                               ((ts0 * xc0 - cra0) * vb0 if k2 else
+                                (-kv0 * vb0 if k3 else 0.0)))
+                        ub1 = ((cca1 * xc1 - cra1) * vb1 if k1 else
+                               ((ts1 * xc1 - cra1) * vb1 if k2 else
+                                (-kv1 * vb1 if k3 else 0.0)))
+                        ub2 = ((cca2 * xc2 - cra2) * vb2 if k1 else
+                               ((ts2 * xc2 - cra2) * vb2 if k2 else
+                                (-kv2 * vb2 if k3 else 0.0)))
+                        kt0 = -ga0 * xc0 * vb0 * vb0 if k2 else 0.0
+                        kt1 = -ga1 * xc1 * vb1 * vb1 if k2 else 0.0
+                        kt2 = -ga2 * xc2 * vb2 * vb2 if k2 else 0.0
+                        xd0 = vb0 if dm0 else (abs(vb0) if dm1 else (1.0 if dm2 else 0.0))
+                        xd1 = vb1 if dm0 else (abs(vb1) if dm1 else (1.0 if dm2 else 0.0))
+                        xd2 = vb2 if dm0 else (abs(vb2) if dm1 else (1.0 if dm2 else 0.0))
+                        rb0 = W[a, 0, _C, l] * xd0 * vb0
+                        rb1 = W[a, 1, _C, l] * xd1 * vb1
+                        rb2 = W[a, 2, _C, l] * xd2 * vb2
+                        if rot:
+                            wu0 = cya * ub0 - sya * ub1
+                            wu1 = sya * ub0 + cya * ub1
+                            wr0 = cya * rb0 - sya * rb1
+                            wr1 = sya * rb0 + cya * rb1
+                        else:
+                            wu0 = ub0
+                            wu1 = ub1
+                            wr0 = rb0
+                            wr1 = rb1
+                        ur0 = base0 + wu0 - W[a, 0, _GRAD, l] if on else 0.0
+                        ur1 = base1 + wu1 - W[a, 1, _GRAD, l] if on else 0.0
+                        ur2 = base2 + ub2 - W[a, 2, _GRAD, l] if on else 0.0
+                        W[a, 0, _GRAD, l] = 0.0  # for the next stage
+                        W[a, 1, _GRAD, l] = 0.0
+                        W[a, 2, _GRAD, l] = 0.0
+                        e0 = W[a, 0, _UE, l]
+                        e1 = W[a, 1, _UE, l]
+                        e2 = W[a, 2, _UE, l]
+                        if lagged:
+                            e0 = e0 + (W[a, 0, _UL, l] - e0) * lagf
+                            e1 = e1 + (W[a, 1, _UL, l] - e1) * lagf
+                            e2 = e2 + (W[a, 2, _UL, l] - e2) * lagf
+                        u0 = ur0 + e0 if apply else e0
+                        u1 = ur1 + e1 if apply else e1
+                        u2 = ur2 + e2 if apply else e2
+                        if has_sat:
+                            nrm2 = 0.0
+                            nrm2 += u0 * u0
+                            nrm2 += u1 * u1
+                            if not pl:
+                                nrm2 += u2 * u2
+                            nrm = np.sqrt(nrm2)
+                            over = nrm > ua
+                            scale = ua / nrm
+                            u0 = u0 * scale if over else u0
+                            u1 = u1 * scale if over else u1
+                            u2 = u2 * scale if over and not pl else u2
+                        W[a, 0, _UU, l] = u0
+                        W[a, 1, _UU, l] = u1
+                        W[a, 2, _UU, l] = u2
+                        W[a, 0, _UR, l] = ur0
+                        W[a, 1, _UR, l] = ur1
+                        W[a, 2, _UR, l] = ur2
+                        # plant; a planar agent's z force is taken by the constraint
+                        f2 = u2 - ma * g2 - rb2
+                        W[a, 0, _LL, l] = -f2 if pl else 0.0
+                        kp0 = u0 - ma * g0 - wr0
+                        kp1 = u1 - ma * g1 - wr1
+                        kp2 = 0.0 if pl else f2
+                        s_rd = W[a, 0, _ARD, l]
+                        s_rd += v0 * rd0 * v0
+                        s_rd += v1 * rd1 * v1
+                        s_rd += v2 * rd2 * v2
+                        W[a + 1, 0, _ARD, l] = s_rd
+                        s_r = W[a, 0, _AR, l]
+                        s_r += v0 * wr0
+                        s_r += v1 * wr1
+                        s_r += v2 * rb2
+                        W[a + 1, 0, _AR, l] = s_r
+                        s_u = W[a, 0, _AU, l]
+                        s_u += u0 * u0
+                        s_u += u1 * u1
+                        if not pl:
+                            s_u += u2 * u2
+                        W[a + 1, 0, _AU, l] = s_u
+                        # the rates' weighted sums (RK4; Euler's one stage: the rates)
+                        # and the next stage's input
+                        W[a, 0, _SQ, l] = v0 if first else W[a, 0, _SQ, l] + wt * v0
+                        W[a, 1, _SQ, l] = v1 if first else W[a, 1, _SQ, l] + wt * v1
+                        W[a, 2, _SQ, l] = v2 if first else W[a, 2, _SQ, l] + wt * v2
+                        W[a, 0, _SP, l] = kp0 if first else W[a, 0, _SP, l] + wt * kp0
+                        W[a, 1, _SP, l] = kp1 if first else W[a, 1, _SP, l] + wt * kp1
+                        W[a, 2, _SP, l] = kp2 if first else W[a, 2, _SP, l] + wt * kp2
+                        W[a, 0, _ST, l] = kt0 if first else W[a, 0, _ST, l] + wt * kt0
+                        W[a, 1, _ST, l] = kt1 if first else W[a, 1, _ST, l] + wt * kt1
+                        W[a, 2, _ST, l] = kt2 if first else W[a, 2, _ST, l] + wt * kt2
+                        if nxt:
+                            W[a, 0, _QS, l] = W[a, 0, _Q, l] + wn * v0
+                            W[a, 1, _QS, l] = W[a, 1, _Q, l] + wn * v1
+                            W[a, 2, _QS, l] = W[a, 2, _Q, l] + wn * v2
+                            W[a, 0, _PS, l] = W[a, 0, _P, l] + wn * kp0
+                            W[a, 1, _PS, l] = W[a, 1, _P, l] + wn * kp1
+                            W[a, 2, _PS, l] = W[a, 2, _P, l] + wn * kp2
+                            W[a, 0, _TS, l] = W[a, 0, _T, l] + wn * kt0
+                            W[a, 1, _TS, l] = W[a, 1, _T, l] + wn * kt1
+                            W[a, 2, _TS, l] = W[a, 2, _T, l] + wn * kt2
+                for l in range(nl):
+                    ka0 = W[n, 0, _ARD, l]
+                    ka1 = W[n, 0, _AR, l]
+                    ka2 = W[n, 0, _AU, l]
+                    W[0, 0, _KA, l] = ka0
+                    W[0, 1, _KA, l] = ka1
+                    W[0, 2, _KA, l] = ka2
+                    W[0, 0, _SA, l] = ka0 if first else W[0, 0, _SA, l] + wt * ka0
+                    W[0, 1, _SA, l] = ka1 if first else W[0, 1, _SA, l] + wt * ka1
+                    W[0, 2, _SA, l] = ka2 if first else W[0, 2, _SA, l] + wt * ka2
+                if s == 0 and first:
+                    for l in range(nl):
+                        b = b0 + l
+                        for a in range(n):
+                            lam_first[b, a] = W[a, 0, _LL, l]
+                            for x in range(3):
+                                u_first[b, a, x] = W[a, x, _UU, l]
+                                uref_first[b, a, x] = W[a, x, _UR, l]
+                    if n_steps == 0:
+                        break
+                if not rk4:
+                    break
+            if n_steps == 0:
+                break
+            # the step; then the next step's stage-0 input (the new state)
+            if rk4:
+                h6 = h / 6.0
+                for a in range(n):
+                    for x in range(3):
+                        for l in range(nl):
+                            qn = W[a, x, _Q, l] + h6 * W[a, x, _SQ, l]
+                            pn = W[a, x, _P, l] + h6 * W[a, x, _SP, l]
+                            tn = W[a, x, _T, l] + h6 * W[a, x, _ST, l]
+                            W[a, x, _Q, l] = qn
+                            W[a, x, _P, l] = pn
+                            W[a, x, _T, l] = tn
+                            W[a, x, _QS, l] = qn
+                            W[a, x, _PS, l] = pn
+                            W[a, x, _TS, l] = tn
+                for x in range(3):
+                    for l in range(nl):
+                        W[0, x, _ACC, l] += h6 * W[0, x, _SA, l]
+            else:  # semi-implicit Euler: momentum first, position with the new momentum
+                for a in range(n):
+                    for x in range(3):
+                        zero_v = planar[a] and x == 2
+                        for l in range(nl):
+                            pn = W[a, x, _P, l] + h * W[a, x, _SP, l]
+                            v_new = pn / W[a, 0, _M, l]
+                            qn = W[a, x, _Q, l] + h * (0.0 if zero_v else v_new)
+                            tn = W[a, x, _T, l] + h * W[a, x, _ST, l]
+                            W[a, x, _Q, l] = qn
+                            W[a, x, _P, l] = pn
+                            W[a, x, _T, l] = tn
+                            W[a, x, _QS, l] = qn
+                            W[a, x, _PS, l] = pn
+                            W[a, x, _TS, l] = tn
+                for x in range(3):
+                    for l in range(nl):
+                        W[0, x, _ACC, l] += h * W[0, x, _KA, l]
+        if n_steps > 0:
+            for l in range(nl):
+                b = b0 + l
+                for a in range(n):
+                    for x in range(3):
+                        q[b, a, x] = W[a, x, _Q, l]
+                        p[b, a, x] = W[a, x, _P, l]
+                        th[b, a, x] = W[a, x, _T, l]
+                for x in range(3):
+                    acc[b, x] = W[0, x, _ACC, l]
+
+
+@_njit
+def row_max_abs(x):
+    """``np.abs(x).max(axis=1)`` of a (B, K) array, K >= 1, with numpy's numbers (NaN when a row
+    holds a NaN) without numpy's per-row reduction overhead on short rows."""
+    nb, nk = x.shape
+    out = np.empty(nb)
+    for b in range(nb):
+        big = 0.0
+        for k in range(nk):
+            v = abs(x[b, k])
+            if v != v:
+                big = np.nan
+                break
+            if v > big:
+                big = v
+        out[b] = big
+    return out
+
+LANES_MIN_BATCH = 4
+"""Batches of at least this many episodes are integrated by :func:`integrate_lanes` (below,
+:func:`integrate_rows`, which is as fast or faster there). Read when a :class:`CompiledLoop` is
+built."""
+LANES_MAX_AGENTS = 128
+"""Formations of more agents are always integrated by :func:`integrate_rows`:
+:func:`integrate_lanes` keeps ~11 kB of scratch per agent, which no longer fits in cache."""
+
 PARALLEL_MIN_BATCH = 256
 """Batches at least this large are split over threads (the kernels release the GIL)."""
 
@@ -443,9 +826,14 @@ class CompiledLoop:
         # the same arrays packed for integrate (see PLANT_VEC, PLANT_SCALAR)
         kind, cm, cg, cc, cRd, creg, gamma, k_v = self.ctrl
         ei, ej, d, K, ell = self.edges
+        # batches from this size on take the vectorised integrator (never, for formations too
+        # large for its scratch to stay in cache)
+        self.lanes_min = (int(LANES_MIN_BATCH) if n <= LANES_MAX_AGENTS
+                          else np.iinfo(np.int64).max)
         self.packed = (self.planar, _own(np.stack([self.g, self.R_d, cg, cc, cRd, gamma, k_v])),
                        _own(np.stack([cm, self.usat])), _own(np.stack([ei, ej])),
-                       _own(np.stack([d, K])), self.damp, kind, creg, ell, self.has_sat)
+                       _own(np.stack([d, K])), self.damp, kind, creg, ell, self.has_sat,
+                       self.lanes_min)
 
     def _zeros(self, nb: int) -> np.ndarray:
         z = self._zero_cache.get(nb)

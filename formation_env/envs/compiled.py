@@ -65,8 +65,8 @@ def control_period(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
                    n_steps, h, method, apply, rot, inv_tau, state_limit, collision_dist,
                    max_steps, score, score_scale,
                    planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat,
-                   o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start, o_edge_idx, o_edge_val,
-                   o_ell, adaptive, coll):
+                   lanes_min, o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start, o_edge_idx,
+                   o_edge_val, o_ell, adaptive, coll):
     """One control period of a batch of episodes (the arguments of
     :func:`~formation_env.core.kernels.integrate`, then those of
     :func:`~formation_env.core.kernels.observe_batch`, in place), then per episode:
@@ -88,7 +88,8 @@ def control_period(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
     acc0 = acc.copy()
     integrate(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first, ulag,
               n_steps, h, method, apply, rot, inv_tau,
-              planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat)
+              planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat,
+              lanes_min)
     observe_batch(q, p, th, c, m, cy, sy, nv, nr, obs, err_out, stats,
                   rot, o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start, o_edge_idx,
                   o_edge_val, o_ell, adaptive, coll)

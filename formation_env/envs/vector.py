@@ -35,6 +35,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from ..core import kernels
 from .actions import ActionCheck, to_real_array
 from .batched import BatchedEpisodes
 from .task import EnvConfig, FormationTask
@@ -149,7 +150,7 @@ class FormationVectorEnv(VectorEnv):
     def _infos(self, tr_reason, summary, mask=None) -> dict:
         mask = np.ones(self.num_envs, dtype=bool) if mask is None else mask
         info = {"reason": tr_reason.astype(np.int64), "_reason": mask.copy(),
-                "max_error": np.abs(summary.err).max(axis=1), "_max_error": mask.copy(),
+                "max_error": _max_abs(summary.err), "_max_error": mask.copy(),
                 "n_clipped": self._n_clipped.copy(), "_n_clipped": mask.copy()}
         return info
 
@@ -226,6 +227,14 @@ class FormationVectorEnv(VectorEnv):
 
     def close_extras(self, **kwargs) -> None:
         self.episodes.batch = None
+
+
+def _max_abs(err: np.ndarray) -> np.ndarray:
+    """max_k |e_k| per formation, (B,): ``np.abs(err).max(axis=1)`` (compiled when numba is
+    there: numpy's reduction over rows of a few edges costs more than the rest of the infos)."""
+    if kernels.available() and err.shape[1] > 0:
+        return kernels.row_max_abs(np.ascontiguousarray(err))
+    return np.abs(err).max(axis=1)
 
 
 def make_vector_env(num_envs: int, scenario="paper_tetrahedron", **kwargs) -> FormationVectorEnv:
