@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 BATCH_SIZES = (1, 32, 1024, 8192)
-SCALING_N = (10, 100, 1000)
+SCALING_N = (10, 100, 1000, 10000)
 
 
 def _median_time(fn, repeats: int) -> tuple[float, float]:
@@ -87,14 +87,55 @@ def vec_env_step(num_envs: int, scenario="paper_tetrahedron", n_steps=None, repe
                    n_steps, num_envs, repeats)
 
 
+def rollout_steps(num_envs: int, scenario="paper_tetrahedron", t_final=30.0, repeats=3,
+                  seed=0, reference="adaptive"):
+    """Env-steps/s of a whole evaluation rollout (:func:`formation_env.evaluation.rollout`):
+    ``num_envs`` episodes of ``t_final`` s in one batch, the compiled analytic controller inside
+    the integrator (residual mode, zero residual), metrics included: what ``formation-env
+    evaluate`` does per policy."""
+    from .evaluation import make_runner, rollout
+
+    runner = make_runner(reference, {})
+    seeds = list(range(seed, seed + num_envs))
+    from .envs.task import EnvConfig
+
+    dt = EnvConfig.make(scenario).dt
+    n_steps = int(round(t_final / dt))
+    t = _median_time(lambda: rollout(runner, scenario, seeds, t_final), repeats)
+    r = _result(f"formation_env evaluation.rollout {scenario}",
+                {"num_envs": num_envs, "reference": reference, "steps": n_steps}, t, 1,
+                num_envs * n_steps, repeats)
+    return r
+
+
 def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
-    """ParallelEnv step time on seeded random rigid formations of N agents."""
+    """ParallelEnv step time and peak traced memory (env build + steps) on seeded random rigid
+    formations of N agents (sparse incidence)."""
+    import tracemalloc
+
     out = []
     for n in ns:
         steps = max(5, 2_000 // n) if quick else max(20, 20_000 // n)
+        tracemalloc.start()
         r = parallel_env_step(f"random_{n}", n_steps=steps, repeats=repeats, seed=seed)
+        r["peak_traced_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
         r["n_agents"] = n
         out.append(r)
+    return out
+
+
+def versions() -> dict:
+    """Versions of the packages that matter for the numbers (peers when installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for dist in ("formation-env", "numpy", "numba", "gymnasium", "pettingzoo", "torch", "vmas",
+                 "mpe2", "jax", "jaxmarl"):
+        try:
+            out[dist] = version(dist)
+        except PackageNotFoundError:
+            pass
     return out
 
 
@@ -115,7 +156,9 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
     n_single = 300 if quick else 3000
     res: dict = {"machine": {"python": platform.python_version(),
                              "cpu": platform.processor() or platform.machine(),
-                             "cores": _cores(), "load_start": _load()}, "notes": []}
+                             "cores": _cores(), "load_start": _load(),
+                             "threads": _threads()},
+                 "versions": versions(), "notes": []}
     res["single"] = {"ours": parallel_env_step(n_steps=n_single, repeats=repeats)}
     if peer_mod is not None:
         mpe, why = _peer(peer_mod.mpe2_simple_spread_parallel, n_steps=n_single, repeats=repeats)
@@ -136,6 +179,20 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
                 if why and not any(why in note for note in res["notes"]):
                     res["notes"].append(f"{key} skipped: {why}")
         res["batched"].append(row)
+    res["rollouts"] = []
+    for b in batch_sizes:
+        row = {"num_envs": b, "ours": rollout_steps(b, t_final=1.0 if quick else 30.0,
+                                                    repeats=repeats)}
+        if peer_mod is not None:
+            n_steps = row["ours"]["settings"]["steps"]
+            r, why = _peer(peer_mod.jaxmarl_simple_spread, num_envs=b, n_steps=n_steps,
+                           repeats=repeats, mode="scan")
+            row["jaxmarl_scan"] = r
+            if why and not any(why in note for note in res["notes"]):
+                res["notes"].append(f"jaxmarl_scan skipped: {why}")
+        res["rollouts"].append(row)
+    if quick:  # random_10000 alone takes seconds to build
+        scaling_ns = [n for n in scaling_ns if n <= 1000]
     res["scaling"] = scaling(scaling_ns, repeats=repeats, quick=quick)
     res["machine"]["load_end"] = _load()
     return res
@@ -156,13 +213,19 @@ def _cores():
     return os.cpu_count()
 
 
+def _threads():
+    from .core import kernels
+
+    return kernels.n_threads()
+
+
 def _fmt(x):
     return "—" if x is None else f"{x:,.0f}"
 
 
 def format_tables(res: dict) -> str:
     """Markdown tables of :func:`run_all`'s results, with the ratios against the peers."""
-    lines = [f"machine: {res['machine']}", ""]
+    lines = [f"machine: {res['machine']}", f"versions: {res.get('versions', {})}", ""]
     s = res["single"]
     ours, mpe = s["ours"], s.get("mpe2")
     lines += ["| single env, one `step` | steps/s (wall) | steps/s (CPU) |", "|---|---:|---:|",
@@ -184,14 +247,29 @@ def format_tables(res: dict) -> str:
         cells = " | ".join(_fmt(p["steps_per_s"]) if p else "—" for p in peers)
         lines.append(f"| {row['num_envs']} | {_fmt(row['ours']['steps_per_s'])} | {cells} | "
                      f"{ratio} |")
-    lines += ["", "(env-steps/s, wall clock)", "", "| N agents | us per ParallelEnv.step |",
-              "|---:|---:|"]
+    lines += ["", "(env-steps/s, wall clock)"]
+    if res.get("rollouts"):
+        lines += ["", "| num_envs | whole rollouts: formation_env evaluation.rollout (adaptive "
+                  "controller compiled) | JaxMARL lax.scan (simple_spread) | ours / JaxMARL |",
+                  "|---:|---:|---:|---:|"]
+        for row in res["rollouts"]:
+            j = row.get("jaxmarl_scan")
+            ratio = f"{row['ours']['steps_per_s'] / j['steps_per_s']:.2f}x" if j else "—"
+            lines.append(f"| {row['num_envs']} | {_fmt(row['ours']['steps_per_s'])} | "
+                         f"{_fmt(j['steps_per_s']) if j else '—'} | {ratio} |")
+        lines += ["", f"(env-steps/s over {res['rollouts'][0]['ours']['settings']['steps']}-step "
+                  "episodes, wall clock)"]
+    lines += ["", "| N agents | us per ParallelEnv.step | peak traced memory (MB) |",
+              "|---:|---:|---:|"]
     sc = res["scaling"]
     for r in sc:
-        lines.append(f"| {r['n_agents']} | {r['median_s_per_call'] * 1e6:,.0f} |")
+        mem = r.get("peak_traced_mb")
+        lines.append(f"| {r['n_agents']} | {r['median_s_per_call'] * 1e6:,.0f} | "
+                     f"{'—' if mem is None else f'{mem:,.1f}'} |")
     by_n = {r["n_agents"]: r["median_s_per_call"] for r in sc}
-    if 100 in by_n and 1000 in by_n:
-        lines.append(f"\nt(1000)/t(100) = {by_n[1000] / by_n[100]:.2f}")
+    for lo, hi in ((10, 100), (100, 1000), (1000, 10000)):
+        if lo in by_n and hi in by_n:
+            lines.append(f"\nt({hi})/t({lo}) = {by_n[hi] / by_n[lo]:.2f}")
     for note in res["notes"]:
         lines.append(f"\nnote: {note}")
     return "\n".join(lines)

@@ -427,7 +427,6 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
     Seed s reproduces ``env.reset(seed=s)`` of the env with ``runner.options`` exactly: its
     initial state and parameters come from ``np_random(s)``, and so does its sensor noise.
     """
-    from .core.simulate import settling_time
     from .envs.batched import BatchedEpisodes
     from .envs.task import EnvConfig, FormationTask
 
@@ -486,7 +485,7 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
 
     reasons = [REASONS[int(r)] for r in reason]
     failed = np.array([r in ("collision", "non_finite") for r in reasons])
-    settle = np.array([settling_time(t, max_err[:, i], 0.02) for i in range(m)])
+    settle = settling_times(t, max_err, 0.02)
     settle = np.where(failed | ~np.isfinite(settle), t[-1], settle)
     metrics = {
         "success": ((max_err[-1] < tol) & ~failed).astype(float),
@@ -498,6 +497,19 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
         "peak_lambda": peak_lam,
     }
     return Episodes(runner.label, seeds, t, max_err, rms_err, q_first, reasons, metrics)
+
+
+def settling_times(t: np.ndarray, signals: np.ndarray, frac: float = 0.01) -> np.ndarray:
+    """:func:`formation_env.core.simulate.settling_time` of every column of ``signals`` (S, M)
+    at once (the same values: the first time after which ``|signal|`` stays below ``frac`` times
+    its maximum; ``inf`` if it never settles)."""
+    s = np.abs(np.asarray(signals, dtype=float)).reshape(len(t), -1)
+    above = s > frac * s.max(axis=0)
+    any_above = above.any(axis=0)
+    last = len(t) - 1 - np.argmax(above[::-1], axis=0)  # last index above the threshold
+    out = np.where(last == len(t) - 1, np.inf, np.asarray(t, dtype=float)[np.minimum(
+        last + 1, len(t) - 1)])
+    return np.where(any_above, out, float(t[0]))
 
 
 # --- statistics, tables ------------------------------------------------------------------------

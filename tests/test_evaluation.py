@@ -139,3 +139,20 @@ def test_heavy_imports_stay_lazy():
             "bad = [m for m in ('torch', 'stable_baselines3', 'matplotlib') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_settling_times_equal_the_scalar_definition():
+    """evaluation.settling_times (all seeds at once) gives core.simulate.settling_time per seed:
+    settled, never settled (last sample above), all-zero and NaN signals."""
+    from formation_env.core.simulate import settling_time
+    from formation_env.evaluation import settling_times
+
+    rng = np.random.default_rng(0)
+    t = np.arange(50) * 0.1
+    for trial in range(100):
+        x = rng.exponential(1, (50, 7)) * np.exp(-rng.uniform(0, 0.5, 7) * np.arange(50)[:, None])
+        x[:, 0] = 0.0
+        x[-1, 1] = 100.0
+        x[:, 2] = np.nan
+        want = np.array([settling_time(t, x[:, i], 0.02) for i in range(7)])
+        np.testing.assert_array_equal(settling_times(t, x, 0.02), want)
