@@ -149,7 +149,7 @@ def test_settling_times_equal_the_scalar_definition():
 
     rng = np.random.default_rng(0)
     t = np.arange(50) * 0.1
-    for trial in range(100):
+    for _ in range(100):
         x = rng.exponential(1, (50, 7)) * np.exp(-rng.uniform(0, 0.5, 7) * np.arange(50)[:, None])
         x[:, 0] = 0.0
         x[-1, 1] = 100.0
