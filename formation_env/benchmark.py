@@ -109,17 +109,27 @@ def rollout_steps(num_envs: int, scenario="paper_tetrahedron", t_final=30.0, rep
 
 
 def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
-    """ParallelEnv step time and peak traced memory (env build + steps) on seeded random rigid
-    formations of N agents (sparse incidence)."""
+    """ParallelEnv step time, and the peak memory traced while building the env and taking three
+    steps (measured apart from the timing), on seeded random rigid formations of N agents
+    (sparse incidence)."""
     import tracemalloc
+
+    import formation_env
 
     out = []
     for n in ns:
         steps = max(5, 2_000 // n) if quick else max(20, 20_000 // n)
-        tracemalloc.start()
         r = parallel_env_step(f"random_{n}", n_steps=steps, repeats=repeats, seed=seed)
+        # memory apart from the timing (tracemalloc slows every allocation down)
+        tracemalloc.start()
+        env = formation_env.parallel_env(f"random_{n}", action_mode="residual")
+        env.reset(seed=seed)
+        zero = {a: np.zeros(env.action_space(a).shape, np.float32) for a in env.possible_agents}
+        for _ in range(3):
+            env.step(zero)
         r["peak_traced_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
         tracemalloc.stop()
+        del env
         r["n_agents"] = n
         out.append(r)
     return out
