@@ -421,11 +421,17 @@ class Episodes:
 
 
 def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0.05,
-            progress: bool = False) -> Episodes:
+            progress: bool = False, compiled: bool | None = None) -> Episodes:
     """Run ``runner`` on every seed (one batch) for ``t_final`` s and compute the metrics.
 
     Seed s reproduces ``env.reset(seed=s)`` of the env with ``runner.options`` exactly: its
     initial state and parameters come from ``np_random(s)``, and so does its sensor noise.
+
+    ``compiled``: run the whole episode in one compiled call
+    (:func:`~formation_env.envs.compiled.rollout_periods`, the same numbers bit for bit) when
+    :func:`compiled_rollout_ok` (a constant zero action on the fused compiled period, nothing on
+    the step that needs Python); ``None`` (default) does so whenever it can, ``False`` always
+    steps the batch from Python, ``True`` raises ``ValueError`` when it cannot.
     """
     from .envs.batched import BatchedEpisodes
     from .envs.task import EnvConfig, FormationTask
@@ -457,8 +463,16 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
     effort = np.zeros(m)
     ep_return = np.zeros(m)
     obs = split(summary.obs)
+    fast = compiled is not False and compiled_rollout_ok(task, runner)
+    if compiled and not fast:
+        raise ValueError(f"rollout(compiled=True): {runner.label!r} on {scenario!r} cannot run "
+                         "as one compiled call (see compiled_rollout_ok)")
     steps = range(n_steps)
-    if progress:
+    if fast:  # the whole loop below in one compiled call, the same numbers
+        max_err, rms_err, q_first, reason, peak_lam, effort, ep_return = _compiled_periods(
+            task, episodes, max_err[0], rms_err[0], q_first[0], n_steps)
+        steps = ()
+    elif progress:
         from tqdm.auto import tqdm
 
         steps = tqdm(steps, desc=runner.label, unit="step", leave=False)
@@ -497,6 +511,60 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
         "peak_lambda": peak_lam,
     }
     return Episodes(runner.label, seeds, t, max_err, rms_err, q_first, reasons, metrics)
+
+
+def compiled_rollout_ok(task, runner: Runner) -> bool:
+    """Whether :func:`rollout` can run ``runner`` on ``task`` as one compiled call: the fused
+    compiled period (:class:`~formation_env.envs.compiled.CompiledPeriod`, which also scores the
+    default reward), a constant zero action (the plain :class:`Runner`: ``zero`` and the
+    privileged analytic controllers) and nothing on the step that needs Python (no sensor
+    randomness, action delay, actuator lag, optional observation blocks, sensing model or
+    sampled reference), at most :data:`~formation_env.envs.compiled.PAIRWISE_BLOCK` agents."""
+    from .envs.compiled import PAIRWISE_BLOCK
+
+    cfg = task.config
+    return bool(
+        getattr(task, "_fused", False) and type(runner).act is Runner.act
+        and runner.kind == "constant" and task._period_call.scored and cfg.reward == "bounded"
+        and not cfg.local_ratio and not cfg.effort_coef and not task.needs_rng
+        and not cfg.act_delay and cfg.actuator_tau == 0 and not task._optional
+        and not task.measured and not task._senses and cfg.reference_input == "true"
+        and task.n_agents <= PAIRWISE_BLOCK and task._n_edges <= PAIRWISE_BLOCK)
+
+
+def _compiled_periods(task, episodes, max_err0, rms_err0, q_first0, n_steps: int):
+    """The loop of :func:`rollout` as one compiled call per batch slice (threads for large
+    batches): ``(max_err, rms_err, q_first, reason, peak_lambda, effort, return)`` with the
+    Python loop's bits (see :func:`~formation_env.envs.compiled.rollout_periods`)."""
+    from .core.kernels import run_batched
+    from .envs.compiled import rollout_periods
+    from .envs.rewards import R_MIN
+
+    b = episodes.batch
+    m, n = b.q.shape[:2]
+    # the action is zero at every period: its force (frames turned) is that of every period
+    u_ext = np.ascontiguousarray(task.action_to_force(np.zeros((m, n, 3)), b))
+    nv, nr, cy, sy = task._kernel_inputs(b, None)
+    max_err = np.empty((m, n_steps + 1))  # episode-major: each slice writes its own rows
+    rms_err = np.empty((m, n_steps + 1))
+    max_err[:, 0], rms_err[:, 0] = max_err0, rms_err0
+    q_first = np.empty((n_steps + 1, n, 3))
+    q_first[0] = q_first0
+    reason = np.zeros(m, dtype=np.int64)
+    peak_lam, effort, ep_return = np.zeros(m), np.zeros(m), np.zeros(m)
+    alive = np.ones(m, dtype=bool)
+    per_episode = (b.q, b.p, b.theta, b.acc, b.steps, u_ext, b.m, b.c, cy, sy, b.u_lag, nv, nr,
+                   max_err, rms_err, peak_lam, effort, ep_return, reason, alive)
+    plan = task._period_call.plan
+
+    def run(sl):
+        args = per_episode if sl is None else [a[sl] for a in per_episode]
+        rollout_periods(*args, q_first, sl is None or sl.start == 0, n_steps, task.obs_total,
+                        R_MIN, *plan)
+
+    run_batched(run, m)
+    return (np.ascontiguousarray(max_err.T), np.ascontiguousarray(rms_err.T), q_first, reason,
+            peak_lam, effort, ep_return)
 
 
 def settling_times(t: np.ndarray, signals: np.ndarray, frac: float = 0.01) -> np.ndarray:

@@ -161,3 +161,112 @@ class CompiledPeriod:
                   (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0, u_lag, nv, nr, obs, err,
                    stats, steps, reason, terminated, truncated, rewards), self.plan)
         return u0, lam0, ur0, (reason, terminated, truncated), rewards if self.scored else None
+
+
+@_njit
+def _max_abs(x, n):
+    """``np.abs(x[:n]).max()`` with numpy's NaN rule (NaN when any entry is NaN)."""
+    big = abs(x[0])
+    nan_seen = big != big
+    for i in range(1, n):
+        v = abs(x[i])
+        if v != v:
+            nan_seen = True
+        elif v > big:
+            big = v
+    return np.nan if nan_seen else big
+
+
+@_njit
+def rollout_periods(q, p, th, acc, steps, uext, m, c, cy, sy, ulag, nv, nr,
+                    max_err, rms_err, peak_lam, effort, ep_return, reason_out, alive,
+                    q_first, first, n_periods, obs_total, r_min,
+                    n_steps, h, method, apply, rot, inv_tau, state_limit, collision_dist,
+                    max_steps, score, score_scale,
+                    planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat,
+                    lanes_min, o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start, o_edge_idx,
+                    o_edge_val, o_ell, adaptive, coll):
+    """``n_periods`` control periods of a batch under a constant input ``uext``, recording what
+    :func:`formation_env.evaluation.rollout` records after every period, in place:
+    ``max_err, rms_err`` (B, S+1) (column 0 filled by the caller: column k+1 after period k),
+    ``peak_lam, effort, ep_return, reason_out, alive`` (B,), and, with ``first`` (row 0 of this
+    batch is the rollout's first seed), ``q_first`` (S+1, N, 3) (row 0 filled by the caller).
+
+    Each period is :func:`control_period` (the arguments after ``r_min`` are its constant ones,
+    :attr:`CompiledPeriod.plan`), then what :meth:`FormationTask.transition
+    <formation_env.envs.task.FormationTask.transition>` adds on the default reward: a put-back
+    (non-finite) episode is observed again at its restored state, a terminated one earns
+    ``r_min``. Values are recorded while an episode is ``alive`` and held after it ended (it keeps
+    stepping, as in the Python loop); once every episode has ended the remaining columns hold
+    the last values. All reductions are numpy's (:func:`block_sum`, at most
+    :data:`PAIRWISE_BLOCK` edges and agents), so the records have the Python loop's bits.
+    """
+    nb, n = q.shape[0], q.shape[1]
+    ne = o_edge_idx.shape[1]
+    obs = np.empty((nb, obs_total), dtype=np.float32)
+    err = np.empty((nb, ne))
+    stats = np.empty((nb, 7))
+    u0 = np.empty_like(q)
+    ur0 = np.empty_like(q)
+    lam0 = np.empty((nb, n))
+    reason = np.empty(nb, dtype=np.int64)
+    terminated = np.empty(nb, dtype=np.bool_)
+    truncated = np.empty(nb, dtype=np.bool_)
+    rewards = np.empty((nb, n))
+    sq = np.empty(ne)
+    row = np.empty(n)
+    n_alive = 0
+    for b in range(nb):
+        if alive[b]:
+            n_alive += 1
+    if n_alive == 0:
+        return
+    for k in range(n_periods):
+        control_period(q, p, th, acc, uext, m, c, cy, sy, u0, ur0, lam0, ulag,
+                       nv, nr, obs, err, stats, steps, reason, terminated, truncated, rewards,
+                       n_steps, h, method, apply, rot, inv_tau, state_limit, collision_dist,
+                       max_steps, score, score_scale,
+                       planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat,
+                       lanes_min, o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start,
+                       o_edge_idx, o_edge_val, o_ell, adaptive, coll)
+        put_back = False
+        for b in range(nb):
+            if reason[b] == 2:
+                put_back = True
+        if put_back:  # summarise the restored state (the others' rows come out unchanged)
+            observe_batch(q, p, th, c, m, cy, sy, nv, nr, obs, err, stats,
+                          rot, o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start, o_edge_idx,
+                          o_edge_val, o_ell, adaptive, coll)
+        if first:
+            if alive[0]:
+                q_first[k + 1] = q[0]
+            else:
+                q_first[k + 1] = q_first[k]
+        for b in range(nb):
+            if not alive[b]:
+                max_err[b, k + 1] = max_err[b, k]
+                rms_err[b, k + 1] = rms_err[b, k]
+                continue
+            max_err[b, k + 1] = _max_abs(err[b], ne)
+            for j in range(ne):
+                sq[j] = err[b, j] * err[b, j]
+            rms_err[b, k + 1] = np.sqrt((0.0 + block_sum(sq, ne)) / ne)
+            lm = _max_abs(lam0[b], n)
+            pk = peak_lam[b]
+            peak_lam[b] = np.nan if (pk != pk or lm != lm) else max(pk, lm)
+            effort[b] = acc[b, 2]
+            for a in range(n):
+                row[a] = r_min if terminated[b] else rewards[b, a]
+            ep_return[b] += (0.0 + block_sum(row, n)) / n
+            reason_out[b] = reason[b]
+            if terminated[b] or truncated[b]:
+                alive[b] = False
+                n_alive -= 1
+        if n_alive == 0:  # every episode has ended: hold the last values
+            for j in range(k + 2, n_periods + 1):
+                for b in range(nb):
+                    max_err[b, j] = max_err[b, k + 1]
+                    rms_err[b, j] = rms_err[b, k + 1]
+                if first:
+                    q_first[j] = q_first[k + 1]
+            return
