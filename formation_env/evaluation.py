@@ -420,6 +420,27 @@ class Episodes:
     metrics: dict = field(default_factory=dict)  # name -> (M,) array
 
 
+_TASKS: dict = {}
+_TASKS_MAX = 32
+
+
+def _task(cfg):
+    """The FormationTask of an EnvConfig, built once per config (building one validates the
+    scenario and sets up its sparse structure: milliseconds, the cost of a whole compiled
+    rollout of one episode). A task holds no episode state (that is in its batches)."""
+    from .envs.task import FormationTask
+
+    try:
+        task = _TASKS.get(cfg)
+    except TypeError:  # an unhashable option value
+        return FormationTask(cfg)
+    if task is None:
+        if len(_TASKS) >= _TASKS_MAX:
+            _TASKS.clear()
+        task = _TASKS[cfg] = FormationTask(cfg)
+    return task
+
+
 def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0.05,
             progress: bool = False, compiled: bool | None = None) -> Episodes:
     """Run ``runner`` on every seed (one batch) for ``t_final`` s and compute the metrics.
@@ -434,14 +455,14 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
     steps the batch from Python, ``True`` raises ``ValueError`` when it cannot.
     """
     from .envs.batched import BatchedEpisodes
-    from .envs.task import EnvConfig, FormationTask
+    from .envs.task import EnvConfig
 
     seeds = np.asarray(list(seeds), dtype=int)
     opts = dict(runner.options)
     dt = float(EnvConfig.make(scenario, **opts).dt)
     n_steps = int(round(t_final / dt))
     opts["max_steps"] = n_steps
-    task = FormationTask(EnvConfig.make(scenario, **opts))
+    task = _task(EnvConfig.make(scenario, **opts))
     m = len(seeds)
     episodes = BatchedEpisodes(task, m)  # the stepper of the vector envs: seed s = reset(seed=s)
     episodes.seed([int(s) for s in seeds])

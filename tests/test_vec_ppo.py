@@ -33,8 +33,11 @@ def test_trainer_smoke_saves_a_policy_that_evaluates_the_same(tmp_path, view, re
                                                                env_kwargs):
     summary = vec_ppo.main(vec_ppo.Args(task="tetrahedron", view=view, residual=residual,
                                         env_kwargs=env_kwargs, runs=str(tmp_path),
+                                        results_dir=str(tmp_path / "results"),
                                         **{**TINY, "max_grad_norm": 0.5}))
     run = Path(summary["run_dir"])
+    table = (tmp_path / "results" / "results.md").read_text()  # what make baselines-quick writes
+    assert "| zero |" in table and (tmp_path / "results" / "results.csv").is_file()
     progress = list(csv.DictReader(open(run / "progress.csv")))
     curve = list(csv.DictReader(open(run / "curve.csv")))
     assert int(curve[0]["env_steps"]) == 0 and int(curve[-1]["env_steps"]) == 1024
