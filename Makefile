@@ -35,7 +35,7 @@ bench: $(STAMP)
 # residual PPO (true-state and measured base) on tetrahedron and digital_tetrahedron, 3 training
 # seeds each (baselines/hyperparams/*.yml), 2 runs at a time; then every trained policy and the
 # analytic controllers on 100 held-out seeds per regime, intervals over training seeds, learning
-# curves and time-to-threshold: results/baselines/ (~85 min on 2 cores).
+# curves and time-to-threshold: results/baselines/ (96 min measured on 2 cores, shared).
 baselines: $(STAMP)
 	$(PY) baselines/suite.py --runs runs/baselines --out-dir $(OUT)/baselines --jobs 2
 
