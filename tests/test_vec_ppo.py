@@ -217,3 +217,32 @@ def test_report_helpers():
     assert report.time_to_threshold(curve) == (20.0, 2.0)
     curve["val_success"] = np.zeros(4)
     assert all(np.isnan(report.time_to_threshold(curve)))
+
+
+def test_mlp_policy_format_errors_name_the_file(tmp_path):
+    """save_mlp_policy checks the networks against the task; a corrupt npz or a model.json that
+    disagrees with its weights is a ValueError naming the file."""
+    from formation_env.saved import save_mlp_policy
+
+    task = FormationTask(EnvConfig.make("tetrahedron"))
+    nets = _random_team_mlp(task, np.random.default_rng(1))
+    path = save_mlp_policy(nets, tmp_path / "ok", task="tetrahedron", algo="ppo",
+                           view="centralized")
+    policy = load_policy(tmp_path / "ok")
+    obs = np.zeros((2, task.obs_total), np.float32)
+    np.testing.assert_array_equal(policy.act(obs), policy.predict(obs))
+    assert policy.act(obs).shape == (2, int(np.sum(task.n_free)))
+    with pytest.raises(ValueError, match="do not fit the grouped view"):
+        save_mlp_policy(nets, tmp_path / "bad", task="tetrahedron", algo="ppo", view="grouped")
+    with pytest.raises(ValueError, match="do not chain"):
+        save_mlp_policy({"team": [nets["team"][1], nets["team"][0]]}, tmp_path / "bad",
+                        task="tetrahedron", algo="ppo", view="centralized")
+    assert not (tmp_path / "bad").exists()
+    path.write_bytes(b"not an npz")
+    with pytest.raises(ValueError, match="policy.npz: cannot load it"):
+        load_policy(tmp_path / "ok").load()
+    meta = json.loads((tmp_path / "ok" / "model.json").read_text())
+    meta["networks"]["team"]["layers"] = 0
+    (tmp_path / "ok" / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="model.json: key 'networks'"):
+        load_policy(tmp_path / "ok")
