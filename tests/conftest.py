@@ -21,6 +21,21 @@ except ImportError:  # pragma: no cover - optional
     FileLock = None
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _sb3_logs_in_the_session_tmpdir(tmp_path_factory):
+    """Stable-Baselines3 logs without a folder to $SB3_LOGDIR, else a new /tmp/SB3-<time> per
+    model: keep them in the session's temporary directory."""
+    import os
+
+    old = os.environ.get("SB3_LOGDIR")
+    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.mktemp("sb3_logs"))
+    yield
+    if old is None:
+        os.environ.pop("SB3_LOGDIR", None)
+    else:
+        os.environ["SB3_LOGDIR"] = old
+
+
 def pytest_configure(config):
     config.addinivalue_line(
         "markers", "slow: several seconds (a 30 s reference solution); deselect with -m 'not slow'"
