@@ -376,6 +376,11 @@ def mlp_act(view: str, networks: dict, task, observations: list) -> np.ndarray:
         return out
     a = np.clip(mlp_forward(networks["team"], np.concatenate(observations, axis=-1))
                 .astype(np.float64), -1.0, 1.0)
+    return _spread(a, task, out)
+
+
+def _spread(a: np.ndarray, task, out: np.ndarray) -> np.ndarray:
+    """Concatenated team actions (B, sum n_i) into ``out`` (B, N, 3), agent by agent."""
     k = 0
     for i in range(task.n_agents):
         nf = int(task.n_free[i])
@@ -746,13 +751,7 @@ class SavedPolicy:
                 nf = int(task.n_free[i])
                 out[:, i, :nf] = a[:, i, :nf]
             return out
-        a = self.predict(np.concatenate(observations, axis=-1))
-        k = 0
-        for i in range(task.n_agents):
-            nf = int(task.n_free[i])
-            out[:, i, :nf] = a[:, k:k + nf]
-            k += nf
-        return out
+        return _spread(self.predict(np.concatenate(observations, axis=-1)), task, out)
 
     def predict(self, obs) -> np.ndarray:
         """Deterministic action(s) for observation(s) of the model's own shape: one observation
@@ -779,13 +778,13 @@ class SavedPolicy:
         return np.clip(np.asarray(a, dtype=np.float32).astype(np.float64), -1.0, 1.0)
 
     def _agents(self):
-        """(names, obs dims, action dims) of the training task's agents."""
+        """(FormationTask, names, obs dims, action dims) of the training task (built once)."""
         if self._layout is None:
             from .envs.task import FormationTask
 
             _, cfg = _resolve(self.task, self.env_options)
             t = FormationTask(cfg)
-            self._layout = (list(t.names), [int(d) for d in t.obs_dims],
+            self._layout = (t, list(t.names), [int(d) for d in t.obs_dims],
                             [int(n) for n in t.n_free])
         return self._layout
 
@@ -800,7 +799,7 @@ class SavedPolicy:
         """
         if not isinstance(observations, dict):
             return self.predict(observations)
-        names, obs_dims, act_dims = self._agents()
+        trained, names, obs_dims, act_dims = self._agents()
         missing = [a for a in names if a not in observations]
         if missing or len(observations) != len(names):
             raise ValueError(f"observations must have one entry per agent {names}; got "
@@ -817,10 +816,7 @@ class SavedPolicy:
         per = [p[None] if single else p for p in per]
         n = per[0].shape[0]
         if self.view == "grouped":
-            from .envs.task import FormationTask
-
-            _, cfg = _resolve(self.task, self.env_options)
-            a = self.act_batch(FormationTask(cfg), per)
+            a = self.act_batch(trained, per)
             out = {nm: a[:, i, : act_dims[i]] for i, nm in enumerate(names)}
         elif self.view == "shared":
             padded = np.zeros((n, len(names), width), dtype=np.float32)
