@@ -109,20 +109,77 @@ def rollout_steps(num_envs: int, scenario="paper_tetrahedron", t_final=30.0, rep
 
 
 def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
-    """ParallelEnv step time, and the peak memory traced while building the env and taking three
-    steps (measured apart from the timing), on seeded random rigid formations of N agents
-    (sparse incidence)."""
+    """``ParallelEnv.step`` alone, ``reset`` apart, and the peak traced memory, on the seeded
+    random rigid formations ``random_<N>`` (sparse incidence), for each N in ``ns``.
+
+    What is timed (``median_s_per_call``, ``steps_per_s``, and the CPU time of this process in
+    ``median_cpu_s_per_call``): ``settings["steps_per_repeat"]`` = max(50, 100000 // N) calls
+    of ``step`` (``quick``: max(5, 2000 // N)) in residual mode with zero residual actions
+    (float32 arrays built once), so the embedded reference controller flies the formation; the
+    median over ``repeats`` repeats, after a warm-up of up to 10 steps. Nothing else is
+    inside the timed region: when an episode reaches its time limit (``max_steps``) or ends
+    early (a collision, counted in ``episodes_ended``), the env is reset outside the timing
+    before the next step.
+
+    Apart from it: ``reset_s``, the median wall time of ``max(3, repeats)`` calls of ``reset()``
+    (a new initial state, its observations and infos), and ``reset_seeded_s``, the same for
+    ``reset(seed=seed)``, which also seeds every agent's action and observation space; and
+    ``peak_traced_mb``, the peak memory traced by ``tracemalloc`` while building the env,
+    resetting it and taking three steps (tracemalloc slows every allocation down).
+    """
     import tracemalloc
 
     import formation_env
 
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
     out = []
     for n in ns:
-        steps = max(5, 2_000 // n) if quick else max(20, 20_000 // n)
-        r = parallel_env_step(f"random_{n}", n_steps=steps, repeats=repeats, seed=seed)
+        steps = max(5, 2_000 // n) if quick else max(50, 100_000 // n)
+        scenario = f"random_{n}"
+        env = formation_env.parallel_env(scenario, action_mode="residual")
+        env.reset(seed=seed)
+        zero = {a: np.zeros(env.action_space(a).shape, np.float32) for a in env.possible_agents}
+        max_steps = env.config.max_steps
+        left, ended, runs = max_steps, 0, []  # steps the time limit allows; early ends
+        for rep in range(repeats + 1):  # the first: a warm-up (compilation, caches)
+            k = min(steps, 10) if rep == 0 else steps
+            wall = cpu = 0.0
+            while k > 0:
+                if not env.agents or left == 0:  # outside the timing
+                    env.reset()
+                    left = max_steps
+                chunk, done = min(k, left), 0
+                c0, t0 = time.process_time(), time.perf_counter()
+                while done < chunk:
+                    env.step(zero)
+                    done += 1
+                    if not env.agents:
+                        break
+                wall += time.perf_counter() - t0
+                cpu += time.process_time() - c0
+                k -= done
+                left -= done
+                if rep > 0 and not env.agents and left > 0:
+                    ended += 1
+            if rep > 0:
+                runs.append((wall, cpu))
+        t = (statistics.median(w for w, _ in runs), statistics.median(c for _, c in runs))
+        r = _result(f"formation_env ParallelEnv {scenario}",
+                    {"action_mode": "residual", "actions": "zero residual",
+                     "steps_per_repeat": steps}, t, steps, 1, repeats)
+        r["episodes_ended"] = ended
+        for key, kwargs in (("reset_s", {}), ("reset_seeded_s", {"seed": seed})):
+            walls = []
+            for _ in range(max(3, repeats)):
+                t0 = time.perf_counter()
+                env.reset(**kwargs)
+                walls.append(time.perf_counter() - t0)
+            r[key] = statistics.median(walls)
+        del env, zero
         # memory apart from the timing (tracemalloc slows every allocation down)
         tracemalloc.start()
-        env = formation_env.parallel_env(f"random_{n}", action_mode="residual")
+        env = formation_env.parallel_env(scenario, action_mode="residual")
         env.reset(seed=seed)
         zero = {a: np.zeros(env.action_space(a).shape, np.float32) for a in env.possible_agents}
         for _ in range(3):
@@ -269,17 +326,27 @@ def format_tables(res: dict) -> str:
                          f"{_fmt(j['steps_per_s']) if j else '—'} | {ratio} |")
         lines += ["", f"(env-steps/s over {res['rollouts'][0]['ours']['settings']['steps']}-step "
                   "episodes, wall clock)"]
-    lines += ["", "| N agents | us per ParallelEnv.step | peak traced memory (MB) |",
-              "|---:|---:|---:|"]
+    lines += ["", "| N agents | us per ParallelEnv.step (zero residual, no reset) | "
+              "ms per reset() | ms per reset(seed) | peak traced memory (MB) |",
+              "|---:|---:|---:|---:|---:|"]
     sc = res["scaling"]
+
+    def cell(x, scale, fmt):
+        return "—" if x is None else f"{x * scale:{fmt}}"
+
     for r in sc:
-        mem = r.get("peak_traced_mb")
         lines.append(f"| {r['n_agents']} | {r['median_s_per_call'] * 1e6:,.0f} | "
-                     f"{'—' if mem is None else f'{mem:,.1f}'} |")
+                     f"{cell(r.get('reset_s'), 1e3, ',.1f')} | "
+                     f"{cell(r.get('reset_seeded_s'), 1e3, ',.1f')} | "
+                     f"{cell(r.get('peak_traced_mb'), 1, ',.1f')} |")
     by_n = {r["n_agents"]: r["median_s_per_call"] for r in sc}
     for lo, hi in ((10, 100), (100, 1000), (1000, 10000)):
         if lo in by_n and hi in by_n:
             lines.append(f"\nt({hi})/t({lo}) = {by_n[hi] / by_n[lo]:.2f}")
+    for r in sc:
+        if r.get("episodes_ended"):
+            lines.append(f"\nnote: N={r['n_agents']}: {r['episodes_ended']} episode(s) ended "
+                         "early during the timed steps (reset outside the timing)")
     for note in res["notes"]:
         lines.append(f"\nnote: {note}")
     return "\n".join(lines)

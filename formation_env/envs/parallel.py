@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import operator
 import warnings
+import weakref
 
 import numpy as np
 from gymnasium import spaces
@@ -26,6 +28,18 @@ def pack_actions(actions, task: FormationTask) -> np.ndarray:
         raise ValueError(f"actions must be a dict {{agent: array}}, got {type(actions).__name__}")
     if actions.keys() != task.name_set:
         _missing_or_unknown(actions, names)
+    if task.n_agents >= _MIN_AGENTS_AT_ONCE:  # with fewer, the loop below is cheaper
+        # checked over all agents at once: every action a plain numeric array of its agent's
+        # shape; then one copy of them all and one scatter (each entry converted to float64 as
+        # by ``out[where] = a`` below)
+        values = list(map(actions.__getitem__, names))
+        if set(map(type, values)) == _NDARRAY and list(map(_SHAPE, values)) == task.action_shapes:
+            dtypes = set(map(_DTYPE, values))
+            if all(dt.kind in "fiu" for dt in dtypes):
+                out = np.zeros((1, task.n_agents, 3))
+                out.reshape(-1)[_flat_action_index(task)] = _joined(values, dtypes)
+                return out
+    # one agent at a time: converts other containers, raises for the first bad agent
     out = np.zeros((1, task.n_agents, 3))
     for name, shape, where in zip(names, task.action_shapes, task.action_index, strict=True):
         a = actions[name]
@@ -38,6 +52,37 @@ def pack_actions(actions, task: FormationTask) -> np.ndarray:
                                  f"got shape {a.shape}")
         out[where] = a
     return out
+
+
+_MIN_AGENTS_AT_ONCE = 16
+_NDARRAY = {np.ndarray}
+_SHAPE = operator.attrgetter("shape")
+_DTYPE = operator.attrgetter("dtype")
+# per task: where the agents' concatenated actions go in a flattened (1, N, 3) array
+_FLAT_ACTION_INDEX: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _flat_action_index(task: FormationTask) -> np.ndarray:
+    try:
+        return _FLAT_ACTION_INDEX[task]
+    except KeyError:
+        pass
+    # the positions that ``out[where] = a`` writes, agent after agent, in the order of a's entries
+    positions = np.arange(3 * task.n_agents).reshape(1, task.n_agents, 3)
+    idx = np.concatenate([positions[where] for where in task.action_index])
+    idx.flags.writeable = False
+    _FLAT_ACTION_INDEX[task] = idx
+    return idx
+
+
+def _joined(values: list[np.ndarray], dtypes: set) -> np.ndarray:
+    """The entries of 1-D numeric arrays, concatenated (not converted when of one dtype)."""
+    if len(dtypes) == 1:
+        try:  # contiguous arrays of one dtype: their bytes, joined (the cheapest copy)
+            return np.frombuffer(b"".join(values), dtype=next(iter(dtypes)))
+        except TypeError:  # one is not contiguous
+            pass
+    return np.concatenate(values, dtype=np.float64)
 
 
 def _missing_or_unknown(actions: dict, names) -> None:
@@ -214,9 +259,9 @@ class FormationParallelEnv(ParallelEnv):
                                   self.config.on_invalid_action)
         self._n_clipped = 0
         self._renderer = None
-        self._obs_start = [int(x) for x in self.task.obs_off]
-        self._obs_end = [int(x + d) for x, d in zip(self.task.obs_off, self.task.obs_dims,
-                                                   strict=True)]
+        self._obs_slices = [slice(int(x), int(x + d)) for x, d in zip(self.task.obs_off,
+                                                                      self.task.obs_dims,
+                                                                      strict=True)]
         # incident edges of each agent, ascending (grouped by a sort: O(E log E), not O(N E))
         edges = self.task.formation.edges
         node = edges.T.ravel()
@@ -287,8 +332,7 @@ class FormationParallelEnv(ParallelEnv):
 
     def _obs_dict(self, summary) -> dict:
         o = summary.obs[0]
-        return {ag: o[s:e] for ag, s, e in zip(self.possible_agents, self._obs_start,
-                                                self._obs_end, strict=True)}
+        return {ag: o[s] for ag, s in zip(self.possible_agents, self._obs_slices, strict=True)}
 
     def _infos(self, summary, u, lam, u_ref, code: int) -> dict:
         b = self._batch
@@ -298,10 +342,13 @@ class FormationParallelEnv(ParallelEnv):
                 "reason": REASONS[code], "reason_code": code, "n_clipped": self._n_clipped}
         err = summary.err[0, self._incident_all]  # each agent's incident edges: a slice
         infos = {}
+        copy = info.copy
+        # every sequence has one entry per agent; not strict: the names run out first, so the
+        # arrays' iterators are never run to their end (which raises and catches an IndexError)
         for ag, inc, lam_i, theta_i, u_ref_i, u_i in zip(
                 self.possible_agents, self._incident_slices, lam.tolist()[0], b.theta[0].copy(),
-                u_ref[0], u[0], strict=True):
-            d = infos[ag] = info.copy()
+                u_ref[0], u[0], strict=False):
+            d = infos[ag] = copy()
             d["edge_errors"] = err[inc]
             d["lambda"] = lam_i
             d["theta"] = theta_i
