@@ -20,7 +20,7 @@ observations only, never the state (and the stepping here draws no noise).
 Throughput is timed on :class:`~formation_env.envs.task.FormationTask` with zero actions (one
 ``transition`` = one env-step, observations and rewards included), for a batch of 1 and of
 ``--batch`` (1024), median of ``--repeats`` (3) after a warm-up. RHS evaluations/s =
-env-steps/s x substeps x stages (4 for rk4, 1 for euler); one RHS evaluation is the closed-loop
+env-steps/s x substeps x stages (4 for rk4, 6 for rk5, 1 for euler); one RHS evaluation is the closed-loop
 right-hand side of one whole formation. ``--threads`` (default 1) sets ``FORMATION_ENV_THREADS``
 for the large batch, so the numbers are per core.
 
@@ -49,19 +49,22 @@ import time
 
 import numpy as np
 
-STAGES = {"rk4": 4, "euler": 1}
+STAGES = {"rk4": 4, "euler": 1, "rk5": 6}
 REFERENCES = ("adaptive", "ida-pbc", "gradient")
-METHODS = ("rk4", "euler")
+METHODS = ("rk4", "euler", "rk5")
 SUBSTEPS = (1, 2, 3, 5, 10)
 
 
 def env_config(task_name: str, reference: str, method: str, substeps: int, dt: float):
-    """The env options of one comparison run (randomisation off, fixed start, residual mode)."""
+    """The env options of one comparison run (randomisation off, fixed start, residual mode,
+    the reference evaluated on the true state inside every stage: a task whose residual base acts
+    on the agents' measurements, ``digital_tetrahedron``, is the sampled loop, not the
+    continuous-time one, so its plant is integrated here under the privileged base)."""
     from formation_env.envs.task import EnvConfig
 
     return EnvConfig.make(task_name, action_mode="residual", reference=reference, method=method,
                           substeps=substeps, dt=dt, init="fixed", mass_range=None,
-                          damping_range=None)
+                          damping_range=None, reference_input="true")
 
 
 def controller_kwargs(task_name: str, reference: str, dt: float) -> dict:

@@ -174,7 +174,8 @@ def add_integrator_args(p: argparse.ArgumentParser, *, t_final: float = 30.0) ->
     g.add_argument("--dt", type=positive_float, default=DEFAULT_DT, metavar="S",
                    help="integrator step, s (default: %(default)g)")
     g.add_argument("--method", choices=METHODS, default="rk4",
-                   help="integrator (default: %(default)s; euler is semi-implicit)")
+                   help="integrator (default: %(default)s; rk5 is Butcher's fifth-order "
+                   "method, euler is semi-implicit)")
     g.add_argument("--backend", choices=BACKENDS, default="auto",
                    help="auto uses the compiled (numba) integrator when available (default: auto)")
 

@@ -40,6 +40,8 @@ CASES = [
                      "mass_range": (0.8, 1.2), "damping_range": (0.5, 2.0)}),
     ("tetrahedron", {"effort_coef": 0.2, "local_ratio": 0.5}),
     ("square", {"reward": "quadratic", "method": "euler", "reference": "ida-pbc"}),
+    ("hexagon", {"action_mode": "residual", "method": "rk5", "substeps": 2, "frame": "local"}),
+    ("paper_tetrahedron", {"action_mode": "residual", "method": "rk4", "substeps": 5}),
     ("triangle", {"u_max": 1e6, "max_steps": 30}),  # drives agents into collisions / blow-ups
 ]
 

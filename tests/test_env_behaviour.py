@@ -126,7 +126,7 @@ def test_adaptive_frame_dependence(gamma):
 
 # -------------------------------------------------------------------------------------------------
 # the planar constraint and its force
-@pytest.mark.parametrize("method", ["rk4", "euler"])
+@pytest.mark.parametrize("method", ["rk4", "euler", "rk5"])
 @pytest.mark.parametrize("frame", ["world", "local"])
 @pytest.mark.parametrize("mode", ["force", "residual"])
 def test_planar_agents_stay_exactly_in_the_plane(mode, frame, method):

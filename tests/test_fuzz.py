@@ -392,7 +392,7 @@ def _pair(lo, hi):
 VALID = {
     "dt": _unit(1e-3, 10.0).filter(lambda x: x > 0),
     "substeps": st.one_of(st.integers(1, 4), st.integers(1, 4).map(np.int64)),
-    "method": st.sampled_from(["rk4", "euler"]),
+    "method": st.sampled_from(["rk4", "euler", "rk5"]),
     "damping": st.sampled_from([None, "paper", "quadratic", "linear", "none"]),
     "damping_range": st.one_of(st.none(), _pair(1e-3, 1e3)),
     "mass_range": st.one_of(st.none(), _pair(1e-3, 1e3)),
@@ -510,7 +510,7 @@ def coincident_scenario() -> Scenario:
 @given(
     scenario=st.sampled_from(["triangle", "paper_tetrahedron", "tetrahedron", "coincident"]),
     dt=st.sampled_from([10.0, 5.0, 1.0, 0.3, 0.05]),
-    method=st.sampled_from(["rk4", "euler"]),
+    method=st.sampled_from(["rk4", "euler", "rk5"]),
     damping=st.sampled_from(["paper", "quadratic", "linear", "none"]),
     action_mode=st.sampled_from(["force", "residual"]),
     reference=st.sampled_from(["adaptive", "ida-pbc", "gradient"]),
@@ -642,7 +642,7 @@ def transition_case(draw):
                 reference=draw(st.sampled_from(["adaptive", "ida-pbc", "gradient"])),
                 action_mode=draw(st.sampled_from(["force", "residual"])),
                 damping=draw(st.sampled_from(["paper", "quadratic", "linear", "none"])),
-                method=draw(st.sampled_from(["rk4", "euler"])),
+                method=draw(st.sampled_from(["rk4", "euler", "rk5"])),
                 u_sat=draw(st.sampled_from([None, 5.0])),
                 dt=draw(st.sampled_from([0.05, 0.5])), substeps=draw(st.sampled_from([1, 3])),
                 obs_theta=draw(st.booleans()), obs_u_ref=draw(st.booleans()),

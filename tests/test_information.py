@@ -115,7 +115,7 @@ def test_neighbours_beyond_the_sense_radius_are_masked_and_flagged(backend):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("method", ["rk4", "euler"])
+@pytest.mark.parametrize("method", ["rk4", "euler", "rk5"])
 def test_actuator_lag_step_response(backend, method):
     """A step command u through a first-order lag of tau: output u (1 - exp(-t/tau)) exactly,
     momentum u (t - tau (1 - exp(-t/tau))) to integrator accuracy (no damping, planar: no
@@ -136,7 +136,7 @@ def test_actuator_lag_step_response(backend, method):
         assert lag == pytest.approx(u_max * (1 - np.exp(-t / tau)), rel=1e-12)
         want = u_max * (t - tau * (1 - np.exp(-t / tau)))
         err.append(abs(env.momenta[0, 0] - p0 - want))
-    tol = 1e-8 if method == "rk4" else 0.1  # semi-implicit Euler: first order in h = 0.01
+    tol = 0.1 if method == "euler" else 1e-8  # semi-implicit Euler: first order in h = 0.01
     assert max(err) < tol, max(err)
 
 

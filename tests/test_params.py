@@ -225,7 +225,7 @@ def test_gradient_rejects(scenario):
     (dict(t_final=0.0), r"t_final must be > 0, got 0\.0"),
     (dict(t_final=np.inf), r"t_final must be > 0, got inf"),
     (dict(backend="cuda"), r"backend must be one of \('auto', 'numba', 'numpy'\), got 'cuda'"),
-    (dict(method="rk45"), r"method must be one of \('rk4', 'euler'\), got 'rk45'"),
+    (dict(method="rk45"), r"method must be one of \('rk4', 'euler', 'rk5'\), got 'rk45'"),
 ])
 def test_simulate_rejects(scenario, kw, match):
     with pytest.raises(ValueError, match=match):
@@ -235,7 +235,7 @@ def test_simulate_rejects(scenario, kw, match):
 def test_step_rejects_unknown_method(scenario):
     ctrl = make_controller("ida-pbc", scenario.formation, scenario.agents)
     state = State(scenario.q0.copy(), scenario.p0.copy(), np.zeros((4, 3)), np.zeros(3))
-    with pytest.raises(ValueError, match=r"method must be one of \('rk4', 'euler'\), got 'midpoint'"):
+    with pytest.raises(ValueError, match=r"method must be one of \('rk4', 'euler', 'rk5'\), got 'midpoint'"):
         step(state, 1e-3, scenario.agents, ctrl, method="midpoint")
 
 

@@ -315,6 +315,23 @@ def test_energy_identity(controller, damping):
         assert np.abs((V_plain - V_plain[0] + tr.dissipated) / tr.V[0]).max() > 1e-3
 
 
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+@pytest.mark.parametrize("controller", ["ida-pbc", "adaptive"])
+def test_energy_identity_rk5(controller, backend):
+    """rk5 at the env's default step (h = 0.025 s: two steps per 0.05 s period), quadratic
+    damping, 30 s: the identity holds to 1e-5 (RK4 at h = 0.01 s: to 1e-5 as well), and halving
+    h shrinks the residual more than 10-fold (fifth order: up to 32)."""
+    sc = paper_tetrahedron("quadratic")
+    t_final = 30.0 if backend == "numba" else 3.0
+    res = []
+    for dt in (0.025, 0.0125):
+        tr = simulate(sc, controller, t_final=t_final, dt=dt, record_dt=0.05, method="rk5",
+                      backend=backend)
+        res.append(np.abs(identity_residual(tr)).max())
+    assert res[0] <= 1e-5, res
+    assert res[0] / res[1] > 10.0, res
+
+
 @pytest.mark.parametrize("damping", ["linear", "quadratic"])
 def test_energy_identity_fails_for_gradient_controller(damping):
     """The identity is specific to the pH controllers: the gradient law does not cancel the
@@ -449,9 +466,10 @@ def observed_orders(controller, method, dts):
 
 @pytest.mark.parametrize("controller", ["ida-pbc", "adaptive"])
 @pytest.mark.parametrize(("method", "dts", "order"), [
-    ("rk4", [1e-2, 5e-3, 2.5e-3], 4.0), ("euler", [2e-3, 1e-3, 5e-4], 1.0)])
+    ("rk4", [1e-2, 5e-3, 2.5e-3], 4.0), ("euler", [2e-3, 1e-3, 5e-4], 1.0),
+    ("rk5", [2e-2, 1e-2, 5e-3], 5.0)])
 def test_convergence_order(controller, method, dts, order):
-    """Halving dt divides the 1 s error by 2^order: Euler (semi-implicit) 1, RK4 4.
+    """Halving dt divides the 1 s error by 2^order: Euler (semi-implicit) 1, RK4 4, rk5 5.
 
     Linear damping keeps the closed loop smooth (|v| in the quadratic model is not, and costs
     RK4 its order for an agent that starts at rest).

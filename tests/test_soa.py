@@ -74,7 +74,7 @@ def test_lanes_kernel_has_the_bits_of_the_rows_kernel(nb):
         n = loop.n_agents
         shared = loop.packed[:-1]  # without lanes_min: the kernels' own arguments
         for _ in range(3):
-            method, rot, apply = int(rng.integers(2)), bool(rng.integers(2)), bool(rng.integers(2))
+            method, rot, apply = int(rng.integers(3)), bool(rng.integers(2)), bool(rng.integers(2))
             inv_tau = float(rng.choice([0.0, 10.0]))
             n_steps = int(rng.choice([0, 1, 3]))
             state, inputs, u_lag = _args(rng, nb, n, rot, blow_up=bool(rng.integers(2)))

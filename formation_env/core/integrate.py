@@ -26,7 +26,20 @@ from .controllers import Controller
 from .dynamics import damping_force, plant_acceleration
 from .params import AgentParams
 
-METHODS = ("rk4", "euler")
+METHODS = ("rk4", "euler", "rk5")
+
+RK5_C = (0.0, 0.25, 0.25, 0.5, 0.75, 1.0)
+"""Stage times (fractions of the step) of :func:`rk5_step`."""
+RK5_A = ((),
+         ((0, 0.25),),
+         ((0, 0.125), (1, 0.125)),
+         ((1, -0.5), (2, 1.0)),
+         ((0, 3.0 / 16.0), (3, 9.0 / 16.0)),
+         ((0, -3.0 / 7.0), (1, 2.0 / 7.0), (2, 12.0 / 7.0), (3, -12.0 / 7.0), (4, 8.0 / 7.0)))
+"""Butcher's six-stage fifth-order tableau, row i: the nonzero ``(j, a_ij)`` of stage i's
+input ``x + h * (a_i0 k_0 + a_i1 k_1 + ...)``, summed left to right."""
+RK5_B = ((0, 7.0), (2, 32.0), (3, 12.0), (4, 32.0), (5, 7.0))
+"""The step's weights times 90: ``x + (h / 90) * (7 k_0 + 32 k_2 + 12 k_3 + 32 k_4 + 7 k_5)``."""
 
 
 class State(NamedTuple):
@@ -138,6 +151,37 @@ def rk4_step(state: State, h: float, agents, controller, u_ext=None, u_sat=None,
     return new, info
 
 
+def _combo(ks: list[State], terms) -> State:
+    """``sum_j a_j k_j`` over ``terms`` ``((j, a_j), ...)``, left to right (the compiled
+    kernels sum in the same order, so the two give the same bits)."""
+    (j0, a0), rest = terms[0], terms[1:]
+    out = [a0 * x for x in ks[j0]]
+    for j, a in rest:
+        out = [o + a * x for o, x in zip(out, ks[j], strict=True)]
+    return State(*out)
+
+
+def rk5_step(state: State, h: float, agents, controller, u_ext=None, u_sat=None, **kw):
+    """One step of Butcher's fifth-order Runge-Kutta method (6 stages: :data:`RK5_C`,
+    :data:`RK5_A`, :data:`RK5_B`); returns ``(new_state, info_at_start)``.
+
+    Per step it costs 1.5 times RK4, and its error falls as h^5: two steps per 0.05 s control
+    period (12 right-hand sides) are more accurate than five RK4 steps (20) on the smooth closed
+    loops of the registered tasks (``docs/accuracy.md``). With ``u_sat`` the right-hand side has
+    a kink and both methods lose their order. ``u_ext`` and ``kw`` as for :func:`rk4_step`.
+    """
+    ks: list[State] = []
+    info = None
+    for i, (c, row) in enumerate(zip(RK5_C, RK5_A, strict=True)):
+        x = state if i == 0 else _axpy(state, h, _combo(ks, row))
+        k, inf = rates(x, agents, controller, _input_at(u_ext, c * h), u_sat, **kw)
+        if i == 0:
+            info = inf
+        ks.append(k)
+    new = State(*(x + (h / 90.0) * s for x, s in zip(state, _combo(ks, RK5_B), strict=True)))
+    return new, info
+
+
 def euler_step(state: State, h: float, agents, controller, u_ext=None, u_sat=None, **kw):
     """Semi-implicit (symplectic) Euler: momentum first, then position with the new momentum."""
     k, info = rates(state, agents, controller, _input_at(u_ext, 0.0), u_sat, **kw)
@@ -149,7 +193,7 @@ def euler_step(state: State, h: float, agents, controller, u_ext=None, u_sat=Non
     return new, info
 
 
-STEPPERS = {"rk4": rk4_step, "euler": euler_step}
+STEPPERS = {"rk4": rk4_step, "euler": euler_step, "rk5": rk5_step}
 
 
 def step(state: State, h: float, agents, controller, u_ext=None, u_sat=None, method: str = "rk4",

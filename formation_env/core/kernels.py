@@ -24,10 +24,23 @@ import os
 import numpy as np
 
 from .controllers import CompiledForm, Controller
+from .integrate import RK5_A, RK5_B, RK5_C
 from .params import AgentParams, Formation
 
 DAMPING_CODE = {"paper": 0, "quadratic": 1, "linear": 2, "none": 3}
-METHOD_CODE = {"rk4": 0, "euler": 1}
+METHOD_CODE = {"rk4": 0, "euler": 1, "rk5": 2}
+
+# the rk5 tableau of formation_env.core.integrate, dense (numba freezes global arrays as
+# constants): row i of _A5 gives stage i's input, _B5 the step (times 90), _C5 the stage times
+_A5 = np.zeros((6, 6))
+for _i, _row in enumerate(RK5_A):
+    for _j, _a in _row:
+        _A5[_i, _j] = _a
+_B5 = np.zeros(6)
+for _j, _b in RK5_B:
+    _B5[_j] = _b
+_C5 = np.array(RK5_C)
+del _i, _row, _j, _a, _b
 
 try:  # pragma: no cover - exercised when numba is installed
     import numba as _nb
@@ -35,12 +48,17 @@ try:  # pragma: no cover - exercised when numba is installed
     # error_model="numpy": a float division by zero gives inf or NaN, as numpy does (the
     # default raises, which costs a branch at every division of the integrator)
     _njit = _nb.njit(cache=True, nogil=True, error_model="numpy")
+    # helpers of the vectorised kernel, inlined into it at numba's level: called, they would see
+    # its scratch arrays with unknown shapes, and their loops would not vectorise
+    _njit_inline = _nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 
     def _njit(f):
         return f
+
+    _njit_inline = _njit
 
 
 def available() -> bool:
@@ -130,6 +148,46 @@ def integrate(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first,
 
 
 @_njit
+def _rk5_sum(k):
+    """``7 k_0 + 32 k_2 + 12 k_3 + 32 k_4 + 7 k_5`` (:data:`~formation_env.core.integrate.RK5_B`)
+    of the 6 stage rates ``k``, left to right."""
+    out = _B5[0] * k[0]
+    for j in range(1, 6):
+        if _B5[j] != 0.0:
+            out += _B5[j] * k[j]
+    return out
+
+
+@_njit
+def _rk5_input_rows(q, p, th, qs, ps, ts, ks, i, h):
+    """Stage ``i``'s input ``x + h * (a_i0 k_0 + ...)`` of one episode (N, 3) from the stage
+    rates ``ks`` (6, 3, N, 3), the sum left to right over the nonzero a_ij."""
+    n = q.shape[0]
+    for a in range(n):
+        for x in range(3):
+            sq = 0.0
+            sp = 0.0
+            st = 0.0
+            started = False
+            for j in range(i):
+                aij = _A5[i, j]
+                if aij == 0.0:
+                    continue
+                if started:
+                    sq += aij * ks[j, 0, a, x]
+                    sp += aij * ks[j, 1, a, x]
+                    st += aij * ks[j, 2, a, x]
+                else:
+                    sq = aij * ks[j, 0, a, x]
+                    sp = aij * ks[j, 1, a, x]
+                    st = aij * ks[j, 2, a, x]
+                    started = True
+            qs[a, x] = q[a, x] + h * sq
+            ps[a, x] = p[a, x] + h * sp
+            ts[a, x] = th[a, x] + h * st
+
+
+@_njit
 def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first, ulag,
                    n_steps, h, method, apply, rot, inv_tau,
                    planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat):
@@ -172,24 +230,34 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
     scr, ka, sa = small[0:4], small[4], small[5]
     ll = np.empty(n)
     rk4 = method == 0
-    n_stages = 4 if rk4 else 1
+    rk5 = method == 2
+    n_stages = 4 if rk4 else (6 if rk5 else 1)
+    # rk5: every stage's rates (q, p, theta; the integrals' rates in ks_acc)
+    ks = np.empty((6 if rk5 else 0, 3, n, 3))
+    ks_acc = np.empty((6 if rk5 else 0, 3))
     total = n_steps if n_steps > 0 else 1
     for b in range(nb):
         for s in range(total):
             for stage in range(n_stages):
-                # stage input: q + w k_prev (RK4), or the state itself
-                w = 0.0 if stage == 0 else (0.5 * h if stage < 3 else h)
+                # stage input: q + w k_prev (RK4), q + h sum_j a_ij k_j (rk5), or the state
+                if rk5:
+                    w = _C5[stage] * h
+                else:
+                    w = 0.0 if stage == 0 else (0.5 * h if stage < 3 else h)
                 lagf = np.exp(-(s * h + w) * inv_tau) if inv_tau > 0.0 else 0.0
-                for a in range(n):
-                    for x in range(3):
-                        if stage == 0:
-                            qs[a, x] = q[b, a, x]
-                            ps[a, x] = p[b, a, x]
-                            ts[a, x] = th[b, a, x]
-                        else:
-                            qs[a, x] = q[b, a, x] + w * kq[a, x]
-                            ps[a, x] = p[b, a, x] + w * kp[a, x]
-                            ts[a, x] = th[b, a, x] + w * kt[a, x]
+                if stage > 0 and rk5:
+                    _rk5_input_rows(q[b], p[b], th[b], qs, ps, ts, ks, stage, h)
+                else:
+                    for a in range(n):
+                        for x in range(3):
+                            if stage == 0:
+                                qs[a, x] = q[b, a, x]
+                                ps[a, x] = p[b, a, x]
+                                ts[a, x] = th[b, a, x]
+                            else:
+                                qs[a, x] = q[b, a, x] + w * kq[a, x]
+                                ps[a, x] = p[b, a, x] + w * kp[a, x]
+                                ts[a, x] = th[b, a, x] + w * kt[a, x]
                 for a in range(n):
                     for x in range(3):
                         grad[a, x] = 0.0
@@ -308,6 +376,15 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
                             uref_first[b, a, x] = ur[a, x]
                     if n_steps == 0:
                         break
+                if rk5:
+                    for a in range(n):
+                        for x in range(3):
+                            ks[stage, 0, a, x] = kq[a, x]
+                            ks[stage, 1, a, x] = kp[a, x]
+                            ks[stage, 2, a, x] = kt[a, x]
+                    for x in range(3):
+                        ks_acc[stage, x] = ka[x]
+                    continue
                 if not rk4:
                     break
                 wt = 1.0 if (stage == 0 or stage == 3) else 2.0
@@ -336,6 +413,15 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
                         th[b, a, x] += (h / 6.0) * st[a, x]
                 for x in range(3):
                     acc[b, x] += (h / 6.0) * sa[x]
+            elif rk5:
+                h90 = h / 90.0
+                for a in range(n):
+                    for x in range(3):
+                        q[b, a, x] += h90 * _rk5_sum(ks[:, 0, a, x])
+                        p[b, a, x] += h90 * _rk5_sum(ks[:, 1, a, x])
+                        th[b, a, x] += h90 * _rk5_sum(ks[:, 2, a, x])
+                for x in range(3):
+                    acc[b, x] += h90 * _rk5_sum(ks_acc[:, x])
             else:  # semi-implicit Euler: momentum first, position with the new momentum
                 for a in range(n):
                     for x in range(3):
@@ -369,6 +455,87 @@ _ARD, _AR, _AU = 22, 23, 24  # the integrals' rates, summed over the agents (axi
 _NS = 25
 
 
+@_njit_inline
+def _rk5_lanes_stage(W, ks, ks_acc, i, h, n, nl):
+    """rk5 in :func:`integrate_lanes`, after stage ``i``'s right-hand side: keep its rates
+    (``W``'s rate rows) in ``ks``/``ks_acc``, then write stage i + 1's input
+    ``x + h * (a_{i+1,0} k_0 + ...)`` into the stage-input rows (the nonzero terms of
+    :data:`~formation_env.core.integrate.RK5_A` summed left to right, as
+    :func:`_rk5_input_rows` sums them)."""
+    a10 = _A5[1, 0]
+    a20, a21 = _A5[2, 0], _A5[2, 1]
+    a31, a32 = _A5[3, 1], _A5[3, 2]
+    a40, a43 = _A5[4, 0], _A5[4, 3]
+    a50, a51, a52, a53, a54 = _A5[5, 0], _A5[5, 1], _A5[5, 2], _A5[5, 3], _A5[5, 4]
+    for x in range(3):
+        for l in range(nl):
+            ks_acc[x, i, l] = W[0, x, _KA, l]
+    for a in range(n):
+        for x in range(3):
+            for c in range(3):
+                src = _SQ + c  # the rate rows _SQ, _SP, _ST, in order
+                dst = _QS + c  # the stage-input rows _QS, _PS, _TS
+                base = _Q + c  # the state rows _Q, _P, _T
+                o = 6 * c
+                for l in range(nl):
+                    ks[a, x, o + i, l] = W[a, x, src, l]
+                if i == 0:
+                    for l in range(nl):
+                        W[a, x, dst, l] = W[a, x, base, l] + h * (a10 * ks[a, x, o, l])
+                elif i == 1:
+                    for l in range(nl):
+                        W[a, x, dst, l] = W[a, x, base, l] + h * (
+                            a20 * ks[a, x, o, l] + a21 * ks[a, x, o + 1, l])
+                elif i == 2:
+                    for l in range(nl):
+                        W[a, x, dst, l] = W[a, x, base, l] + h * (
+                            a31 * ks[a, x, o + 1, l] + a32 * ks[a, x, o + 2, l])
+                elif i == 3:
+                    for l in range(nl):
+                        W[a, x, dst, l] = W[a, x, base, l] + h * (
+                            a40 * ks[a, x, o, l] + a43 * ks[a, x, o + 3, l])
+                elif i == 4:
+                    for l in range(nl):
+                        W[a, x, dst, l] = W[a, x, base, l] + h * (
+                            a50 * ks[a, x, o, l] + a51 * ks[a, x, o + 1, l]
+                            + a52 * ks[a, x, o + 2, l] + a53 * ks[a, x, o + 3, l]
+                            + a54 * ks[a, x, o + 4, l])
+
+
+@_njit_inline
+def _rk5_lanes_step(W, ks, ks_acc, h, n, nl):
+    """rk5's step in :func:`integrate_lanes`: ``x + (h / 90) * (7 k_0 + 32 k_2 + ...)`` (summed
+    as :func:`_rk5_sum` sums), and the next step's stage-0 input (the new state)."""
+    h90 = h / 90.0
+    for a in range(n):
+        for x in range(3):
+            for l in range(nl):
+                sq = _B5[0] * ks[a, x, 0, l]
+                sp = _B5[0] * ks[a, x, 6, l]
+                st = _B5[0] * ks[a, x, 12, l]
+                for j in range(1, 6):
+                    if _B5[j] != 0.0:
+                        sq += _B5[j] * ks[a, x, j, l]
+                        sp += _B5[j] * ks[a, x, 6 + j, l]
+                        st += _B5[j] * ks[a, x, 12 + j, l]
+                qn = W[a, x, _Q, l] + h90 * sq
+                pn = W[a, x, _P, l] + h90 * sp
+                tn = W[a, x, _T, l] + h90 * st
+                W[a, x, _Q, l] = qn
+                W[a, x, _P, l] = pn
+                W[a, x, _T, l] = tn
+                W[a, x, _QS, l] = qn
+                W[a, x, _PS, l] = pn
+                W[a, x, _TS, l] = tn
+    for x in range(3):
+        for l in range(nl):
+            sa = _B5[0] * ks_acc[x, 0, l]
+            for j in range(1, 6):
+                if _B5[j] != 0.0:
+                    sa += _B5[j] * ks_acc[x, j, l]
+            W[0, x, _ACC, l] += h90 * sa
+
+
 @_njit
 def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first, ulag,
                     n_steps, h, method, apply, rot, inv_tau,
@@ -393,7 +560,12 @@ def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_
     ne = ei.shape[0]
     W = np.empty((n + 1, 3, _NS, LANES))
     rk4 = method == 0
-    n_stages = 4 if rk4 else 1
+    rk5 = method == 2
+    n_stages = 4 if rk4 else (6 if rk5 else 1)
+    # rk5: every stage's rates, (agent, axis, 6 q/p/theta + stage, lane), the integrals' (axis,
+    # stage, lane) (constant dimensions after the first, as in W)
+    ks = np.empty((n if rk5 else 0, 3, 18, LANES))
+    ks_acc = np.empty((3, 6, LANES))
     total = n_steps if n_steps > 0 else 1
     k1, k2, k3, on = kind == 1, kind == 2, kind == 3, kind != 0
     lagged = inv_tau > 0.0
@@ -433,7 +605,12 @@ def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_
         for s in range(total):
             for stage in range(n_stages):
                 first = stage == 0
-                w = 0.0 if first else (0.5 * h if stage < 3 else h)
+                # the rates' sums start afresh at every stage of rk5 (they are its rates)
+                fresh = first or rk5
+                if rk5:
+                    w = _C5[stage] * h
+                else:
+                    w = 0.0 if first else (0.5 * h if stage < 3 else h)
                 lagf = np.exp(-(s * h + w) * inv_tau) if lagged else 0.0
                 wt = 1.0 if (stage == 0 or stage == 3) else 2.0
                 # the next stage's input is written here (the stage input of stage 0 by the
@@ -589,15 +766,15 @@ def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_
                         W[a + 1, 0, _AU, l] = s_u
                         # the rates' weighted sums (RK4; Euler's one stage: the rates)
                         # and the next stage's input
-                        W[a, 0, _SQ, l] = v0 if first else W[a, 0, _SQ, l] + wt * v0
-                        W[a, 1, _SQ, l] = v1 if first else W[a, 1, _SQ, l] + wt * v1
-                        W[a, 2, _SQ, l] = v2 if first else W[a, 2, _SQ, l] + wt * v2
-                        W[a, 0, _SP, l] = kp0 if first else W[a, 0, _SP, l] + wt * kp0
-                        W[a, 1, _SP, l] = kp1 if first else W[a, 1, _SP, l] + wt * kp1
-                        W[a, 2, _SP, l] = kp2 if first else W[a, 2, _SP, l] + wt * kp2
-                        W[a, 0, _ST, l] = kt0 if first else W[a, 0, _ST, l] + wt * kt0
-                        W[a, 1, _ST, l] = kt1 if first else W[a, 1, _ST, l] + wt * kt1
-                        W[a, 2, _ST, l] = kt2 if first else W[a, 2, _ST, l] + wt * kt2
+                        W[a, 0, _SQ, l] = v0 if fresh else W[a, 0, _SQ, l] + wt * v0
+                        W[a, 1, _SQ, l] = v1 if fresh else W[a, 1, _SQ, l] + wt * v1
+                        W[a, 2, _SQ, l] = v2 if fresh else W[a, 2, _SQ, l] + wt * v2
+                        W[a, 0, _SP, l] = kp0 if fresh else W[a, 0, _SP, l] + wt * kp0
+                        W[a, 1, _SP, l] = kp1 if fresh else W[a, 1, _SP, l] + wt * kp1
+                        W[a, 2, _SP, l] = kp2 if fresh else W[a, 2, _SP, l] + wt * kp2
+                        W[a, 0, _ST, l] = kt0 if fresh else W[a, 0, _ST, l] + wt * kt0
+                        W[a, 1, _ST, l] = kt1 if fresh else W[a, 1, _ST, l] + wt * kt1
+                        W[a, 2, _ST, l] = kt2 if fresh else W[a, 2, _ST, l] + wt * kt2
                         if nxt:
                             W[a, 0, _QS, l] = W[a, 0, _Q, l] + wn * v0
                             W[a, 1, _QS, l] = W[a, 1, _Q, l] + wn * v1
@@ -615,9 +792,9 @@ def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_
                     W[0, 0, _KA, l] = ka0
                     W[0, 1, _KA, l] = ka1
                     W[0, 2, _KA, l] = ka2
-                    W[0, 0, _SA, l] = ka0 if first else W[0, 0, _SA, l] + wt * ka0
-                    W[0, 1, _SA, l] = ka1 if first else W[0, 1, _SA, l] + wt * ka1
-                    W[0, 2, _SA, l] = ka2 if first else W[0, 2, _SA, l] + wt * ka2
+                    W[0, 0, _SA, l] = ka0 if fresh else W[0, 0, _SA, l] + wt * ka0
+                    W[0, 1, _SA, l] = ka1 if fresh else W[0, 1, _SA, l] + wt * ka1
+                    W[0, 2, _SA, l] = ka2 if fresh else W[0, 2, _SA, l] + wt * ka2
                 if s == 0 and first:
                     for l in range(nl):
                         b = b0 + l
@@ -628,6 +805,9 @@ def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_
                                 uref_first[b, a, x] = W[a, x, _UR, l]
                     if n_steps == 0:
                         break
+                if rk5:
+                    _rk5_lanes_stage(W, ks, ks_acc, stage, h, n, nl)
+                    continue
                 if not rk4:
                     break
             if n_steps == 0:
@@ -650,6 +830,8 @@ def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_
                 for x in range(3):
                     for l in range(nl):
                         W[0, x, _ACC, l] += h6 * W[0, x, _SA, l]
+            elif rk5:
+                _rk5_lanes_step(W, ks, ks_acc, h, n, nl)
             else:  # semi-implicit Euler: momentum first, position with the new momentum
                 for a in range(n):
                     for x in range(3):

@@ -108,7 +108,7 @@ def simulate(
         scenario's own parameters: known damping) or a controller object.
     dt : float
         Integrator step, s. The controller is evaluated inside every stage.
-    method : ``"rk4"`` or ``"euler"`` (semi-implicit).
+    method : ``"rk4"``, ``"rk5"`` (Butcher's fifth order) or ``"euler"`` (semi-implicit).
     record_dt : float or None
         Sampling period of the record (a multiple of ``dt``; None records every step).
     q0, p0 : (..., N, 3), optional

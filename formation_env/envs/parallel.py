@@ -194,7 +194,7 @@ class FormationParallelEnv(ParallelEnv):
     | scenario | "paper_tetrahedron" | preset name, ``tetrahedron``, ``random_<N>`` or a Scenario |
     | dt | 0.05 | control period (s); actions are held over it |
     | substeps | 5 | integrator steps per period (RK4 at 10 ms; <= 4e-5 m off continuous time in 30 s) |
-    | method | "rk4" | or "euler" (semi-implicit) |
+    | method | "rk4" | "rk5" (Butcher, order 5) or "euler" (semi-implicit) |
     | damping | "quadratic" | plant damping model: paper, quadratic, linear, none |
     | damping_range, mass_range | None | (lo, hi) random factors per episode |
     | init | scenario's | "fixed" or "random"; init_noise=1.0 m, init_speed=0.5 m/s |
