@@ -365,3 +365,57 @@ def test_pack_actions_not_a_dict(env100, bad):
     with pytest.raises(ValueError, match=rf"^actions must be a dict \{{agent: array\}}, got "
                                          rf"{type(bad).__name__}$"):
         pack_actions(bad, env100.task)
+
+
+# ------------------------------------------------------------------------------------------
+# the agents' spaces are seeded lazily: the same streams as seeding at once
+@pytest.mark.parametrize("seed", [0, 1, 12345, 2**40])
+def test_lazy_seed_box_has_the_streams_of_an_eager_box(seed):
+    import copy
+    import pickle
+
+    from gymnasium import spaces
+
+    from formation_env.envs.parallel import LazySeedBox
+
+    lazy, eager = LazySeedBox(-1, 1, (3,), np.float32), spaces.Box(-1, 1, (3,), np.float32)
+    assert lazy.seed(seed) == eager.seed(seed) == seed
+    np.testing.assert_array_equal([lazy.sample() for _ in range(4)],
+                                  [eager.sample() for _ in range(4)])
+    # re-seeding before any use: the last seed counts
+    lazy.seed(seed), eager.seed(seed), lazy.seed(seed + 1), eager.seed(seed + 1)
+    np.testing.assert_array_equal(lazy.sample(), eager.sample())
+    # copies carry the pending seed, or the generator once it is in use
+    lazy.seed(seed), eager.seed(seed)
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(lazy)).sample(),
+                                  copy.deepcopy(eager).sample())
+    assert lazy == eager and isinstance(lazy, spaces.Box)
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, "x"])
+def test_lazy_seed_box_rejects_what_box_rejects(bad):
+    from gymnasium import spaces
+
+    from formation_env.envs.parallel import LazySeedBox
+
+    errors = []
+    for cls in (LazySeedBox, spaces.Box):
+        with pytest.raises(Exception) as info:
+            cls(-1, 1, (3,), np.float32).seed(bad)
+        errors.append((type(info.value), str(info.value)))
+    assert errors[0] == errors[1]
+
+
+def test_seeded_reset_seeds_every_agent_space_as_before():
+    """After ``reset(seed=s)`` agent i's action space samples the stream of seed
+    s + 7919 (i + 1), its observation space that of s + 104729 (i + 1)."""
+    from gymnasium import spaces
+
+    env = formation_env.parallel_env("random_20", action_mode="residual")
+    for s in (3, 4):
+        env.reset(seed=s)
+        for i, ag in enumerate(env.possible_agents):
+            for space, k in ((env.action_space(ag), 7919), (env.observation_space(ag), 104729)):
+                ref = spaces.Box(space.low, space.high, space.shape, space.dtype)
+                ref.seed(s + k * (i + 1))
+                np.testing.assert_array_equal(space.sample(), ref.sample())

@@ -85,6 +85,30 @@ def _joined(values: list[np.ndarray], dtypes: set) -> np.ndarray:
     return np.concatenate(values, dtype=np.float64)
 
 
+class LazySeedBox(spaces.Box):
+    """A :class:`gymnasium.spaces.Box` whose ``seed(s)`` takes effect at the first use of its
+    generator: the same stream as seeding at once, without building a generator per agent and
+    reset (``reset(seed=...)`` seeds 2 N spaces; ~10 us each, most of a seeded reset at 10,000
+    agents). ``seed(None)`` and invalid seeds behave as in ``Box`` (at once)."""
+
+    _pending_seed: int | None = None
+
+    def seed(self, seed: int | None = None):
+        if type(seed) is int and seed >= 0:
+            self._pending_seed = seed
+            self._np_random = None
+            return seed
+        self._pending_seed = None
+        return super().seed(seed)
+
+    @property
+    def np_random(self) -> np.random.Generator:
+        if self._pending_seed is not None:
+            seed, self._pending_seed = self._pending_seed, None
+            super().seed(seed)
+        return super().np_random
+
+
 def _missing_or_unknown(actions: dict, names) -> None:
     unknown = [k for k in actions if k not in names]
     if unknown:
@@ -245,11 +269,11 @@ class FormationParallelEnv(ParallelEnv):
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         self.state_space = spaces.Box(-np.inf, np.inf, (9 * self.task.n_agents,), np.float64)
         self.observation_spaces = {
-            ag: spaces.Box(-np.inf, np.inf, (int(self.task.obs_dims[i]),), np.float32)
+            ag: LazySeedBox(-np.inf, np.inf, (int(self.task.obs_dims[i]),), np.float32)
             for i, ag in enumerate(self.possible_agents)
         }
         self.action_spaces = {
-            ag: spaces.Box(-1.0, 1.0, (int(self.task.n_free[i]),), np.float32)
+            ag: LazySeedBox(-1.0, 1.0, (int(self.task.n_free[i]),), np.float32)
             for i, ag in enumerate(self.possible_agents)
         }
         self.np_random, _ = seeding.np_random(None)
