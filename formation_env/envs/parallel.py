@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import operator
 import warnings
-import weakref
 
 import numpy as np
 from gymnasium import spaces
@@ -37,7 +36,7 @@ def pack_actions(actions, task: FormationTask) -> np.ndarray:
             dtypes = set(map(_DTYPE, values))
             if all(dt.kind in "fiu" for dt in dtypes):
                 out = np.zeros((1, task.n_agents, 3))
-                out.reshape(-1)[_flat_action_index(task)] = _joined(values, dtypes)
+                out.reshape(-1)[task.action_flat_index] = _joined(values, dtypes)
                 return out
     # one agent at a time: converts other containers, raises for the first bad agent
     out = np.zeros((1, task.n_agents, 3))
@@ -58,21 +57,6 @@ _MIN_AGENTS_AT_ONCE = 16
 _NDARRAY = {np.ndarray}
 _SHAPE = operator.attrgetter("shape")
 _DTYPE = operator.attrgetter("dtype")
-# per task: where the agents' concatenated actions go in a flattened (1, N, 3) array
-_FLAT_ACTION_INDEX: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-def _flat_action_index(task: FormationTask) -> np.ndarray:
-    try:
-        return _FLAT_ACTION_INDEX[task]
-    except KeyError:
-        pass
-    # the positions that ``out[where] = a`` writes, agent after agent, in the order of a's entries
-    positions = np.arange(3 * task.n_agents).reshape(1, task.n_agents, 3)
-    idx = np.concatenate([positions[where] for where in task.action_index])
-    idx.flags.writeable = False
-    _FLAT_ACTION_INDEX[task] = idx
-    return idx
 
 
 def _joined(values: list[np.ndarray], dtypes: set) -> np.ndarray:

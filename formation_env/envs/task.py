@@ -341,6 +341,11 @@ class FormationTask:
         self.action_shapes = [(int(k),) for k in self.n_free]
         self.action_index = [(0, i, slice(0, int(k))) for i, k in enumerate(self.n_free)]
         """Where agent i's action goes in a packed (1, N, 3) array."""
+        self.action_flat_index = np.concatenate([3 * i + np.arange(int(k))
+                                                 for i, k in enumerate(self.n_free)])
+        """The same for all agents' actions concatenated in agent order, into the flattened
+        (1, N, 3) array."""
+        self.action_flat_index.flags.writeable = False
         self.name_set = frozenset(self.names)
         self._n_edges = f.n_edges
         # force per unit action on each free coordinate, 0 on the others: a * (scale * mask)
