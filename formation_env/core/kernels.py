@@ -566,6 +566,25 @@ def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_
     # stage, lane) (constant dimensions after the first, as in W)
     ks = np.empty((n if rk5 else 0, 3, 18, LANES))
     ks_acc = np.empty((3, 6, LANES))
+    # the springs' forces per edge, and each agent's incident edges in edge order (i's entry
+    # before j's): the second pass of the edge loop below
+    F = np.empty((ne, 3, LANES))
+    inc_start = np.zeros(n + 1, dtype=np.int64)
+    for k in range(ne):
+        inc_start[ei[k] + 1] += 1
+        inc_start[ej[k] + 1] += 1
+    for a in range(n):
+        inc_start[a + 1] += inc_start[a]
+    inc_edge = np.empty(2 * ne, dtype=np.int64)
+    inc_plus = np.empty(2 * ne, dtype=np.bool_)
+    fill = inc_start[:n].copy()
+    for k in range(ne):
+        inc_edge[fill[ei[k]]] = k
+        inc_plus[fill[ei[k]]] = True
+        fill[ei[k]] += 1
+        inc_edge[fill[ej[k]]] = k
+        inc_plus[fill[ej[k]]] = False
+        fill[ej[k]] += 1
     total = n_steps if n_steps > 0 else 1
     k1, k2, k3, on = kind == 1, kind == 2, kind == 3, kind != 0
     lagged = inv_tau > 0.0
@@ -618,6 +637,11 @@ def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_
                 nxt = rk4 and stage < 3
                 wn = 0.5 * h if stage < 2 else h
                 if on:
+                    # the springs in two passes, so that every row is written by one loop and
+                    # the lane loops vectorise without aliasing checks: each edge's force
+                    # coef * z into F, then every agent's gradient as the sum of its incident
+                    # edges' forces in edge order, i's + before j's - (the order of a single
+                    # pass over the edges, so the same sums bit for bit)
                     for k in range(ne):
                         i = ei[k]
                         j = ej[k]
@@ -630,12 +654,9 @@ def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_
                                 z2 = W[i, 2, _QS, l] - W[j, 2, _QS, l]
                                 r2 = z0 * z0 + z1 * z1 + z2 * z2
                                 coef = Kk * (r2 - dk * dk)
-                                W[i, 0, _GRAD, l] += coef * z0
-                                W[i, 1, _GRAD, l] += coef * z1
-                                W[i, 2, _GRAD, l] += coef * z2
-                                W[j, 0, _GRAD, l] -= coef * z0
-                                W[j, 1, _GRAD, l] -= coef * z1
-                                W[j, 2, _GRAD, l] -= coef * z2
+                                F[k, 0, l] = coef * z0
+                                F[k, 1, l] = coef * z1
+                                F[k, 2, l] = coef * z2
                         else:
                             for l in range(nl):
                                 z0 = W[i, 0, _QS, l] - W[j, 0, _QS, l]
@@ -647,12 +668,20 @@ def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_
                                     coef = Kk * (r**fe - dk ** fe) * r ** (fe - 2.0)
                                 else:
                                     coef = 0.0  # ell = 1 at coincident agents: no direction
-                                W[i, 0, _GRAD, l] += coef * z0
-                                W[i, 1, _GRAD, l] += coef * z1
-                                W[i, 2, _GRAD, l] += coef * z2
-                                W[j, 0, _GRAD, l] -= coef * z0
-                                W[j, 1, _GRAD, l] -= coef * z1
-                                W[j, 2, _GRAD, l] -= coef * z2
+                                F[k, 0, l] = coef * z0
+                                F[k, 1, l] = coef * z1
+                                F[k, 2, l] = coef * z2
+                    for a in range(n):
+                        for t in range(inc_start[a], inc_start[a + 1]):
+                            k = inc_edge[t]
+                            if inc_plus[t]:
+                                for x in range(3):
+                                    for l in range(nl):
+                                        W[a, x, _GRAD, l] += F[k, x, l]
+                            else:
+                                for x in range(3):
+                                    for l in range(nl):
+                                        W[a, x, _GRAD, l] -= F[k, x, l]
                 for a in range(n):
                     pl = planar[a]
                     ua = usat[a]
