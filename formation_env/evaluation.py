@@ -558,7 +558,6 @@ def _compiled_periods(task, episodes, max_err0, rms_err0, q_first0, n_steps: int
     batches): ``(max_err, rms_err, q_first, reason, peak_lambda, effort, return)`` with the
     Python loop's bits (see :func:`~formation_env.envs.compiled.rollout_periods`)."""
     from .core.kernels import run_batched
-    from .envs.compiled import rollout_periods
     from .envs.rewards import R_MIN
 
     b = episodes.batch
@@ -577,6 +576,7 @@ def _compiled_periods(task, episodes, max_err0, rms_err0, q_first0, n_steps: int
     per_episode = (b.q, b.p, b.theta, b.acc, b.steps, u_ext, b.m, b.c, cy, sy, b.u_lag, nv, nr,
                    max_err, rms_err, peak_lam, effort, ep_return, reason, alive)
     plan = task._period_call.plan
+    rollout_periods = task._period_call.kernels_for(m)[1]
 
     def run(sl):
         args = per_episode if sl is None else [a[sl] for a in per_episode]

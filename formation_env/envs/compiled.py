@@ -143,6 +143,20 @@ class CompiledPeriod:
                      bool(rot), 1.0 / tau if tau > 0 else 0.0, float(state_limit),
                      float(collision_dist), int(max_steps), self.scored, scale, *loop.packed,
                      *observer.packed)
+        self._specialised = None  # the module of core.specialise, loaded at the first large batch
+
+    def kernels_for(self, nb: int):
+        """``(control_period, rollout_periods)`` for a batch of ``nb`` episodes: from
+        :mod:`formation_env.core.specialise` (the same numbers, specialised to this task) for
+        batches of at least :data:`~formation_env.core.specialise.MIN_BATCH` episodes unless
+        ``FORMATION_ENV_SPECIALISE=0``; else this module's."""
+        from ..core import specialise
+
+        if nb < specialise.MIN_BATCH or not specialise.enabled():
+            return control_period, rollout_periods
+        if self._specialised is None:
+            self._specialised = specialise.load(specialise.structure(self.plan))
+        return self._specialised.control_period, self._specialised.rollout_periods
 
     def __call__(self, q, p, theta, acc, steps, u_ext, m, c, cy, sy, u_lag, nv, nr, obs, err,
                  stats):
@@ -157,7 +171,7 @@ class CompiledPeriod:
         terminated = np.empty(nb, dtype=np.bool_)
         truncated = np.empty(nb, dtype=np.bool_)
         rewards = np.empty((nb, n))
-        run_split(control_period,
+        run_split(self.kernels_for(nb)[0],
                   (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0, u_lag, nv, nr, obs, err,
                    stats, steps, reason, terminated, truncated, rewards), self.plan)
         return u0, lam0, ur0, (reason, terminated, truncated), rewards if self.scored else None

@@ -1,0 +1,235 @@
+"""The compiled control period specialised to one task's structure, for large batches.
+
+:func:`~formation_env.core.kernels.integrate_lanes` serves every task: the controller's law, the
+regressors, the frames, saturation, the actuator lag and the integrator are arguments, so inside
+its vectorised episode loops each of them is a select (both sides computed), and the springs run
+over edge indices known only at run time. For one task they are all fixed. This module writes a
+copy of the kernel with them fixed, derived from the generic kernel's own source (so the
+arithmetic is the same, operation for operation, and the numbers the same bit for bit):
+
+- the flags become constants (LLVM then drops the branches not taken);
+- the agent loop is split into runs of planar and free agents (agents in index order, so every
+  sum over agents keeps its order), each with its planarity a constant;
+- for formations of at most :data:`MAX_AGENTS` agents, the springs are written out edge by edge
+  in one loop over the episodes, positions and gradients held in registers (each agent's
+  gradient summed in edge order, as the generic kernel sums it).
+
+The copy, with :func:`~formation_env.core.kernels.integrate`,
+:func:`~formation_env.envs.compiled.control_period` and
+:func:`~formation_env.envs.compiled.rollout_periods` calling it, is written as a module into
+:func:`cache_dir` and compiled by numba with its disk cache, like the package's own kernels: the
+first use of a structure compiles it (10 to 30 s), later processes load it. The file name is a
+hash of the generated source and of the sources it imports, so an edit of the kernels gives a new
+module. ``FORMATION_ENV_SPECIALISE=0`` turns the specialised path off.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import inspect
+import os
+import sys
+import threading
+from pathlib import Path
+from typing import NamedTuple
+
+MAX_AGENTS = 8
+"""Formations of up to this many agents get the springs written out edge by edge (3 positions
+and 3 gradient components per agent live in registers); larger ones keep the generic loop."""
+
+MIN_BATCH = 256
+"""Batches of at least this many episodes use the specialised kernel (below, the generic
+kernel's cost is mostly per call, and a compilation would not pay)."""
+
+ENV_VAR = "FORMATION_ENV_SPECIALISE"
+CACHE_VAR = "FORMATION_ENV_CACHE"
+
+_LOCK = threading.Lock()
+_LOADED: dict[str, object] = {}  # by the hash of the generated source
+
+
+def enabled() -> bool:
+    """False when ``FORMATION_ENV_SPECIALISE`` is ``0``, ``false``, ``no`` or ``off``."""
+    return os.environ.get(ENV_VAR, "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def cache_dir() -> Path:
+    """Where the generated modules go: ``FORMATION_ENV_CACHE``, else
+    ``$XDG_CACHE_HOME/formation_env`` (``~/.cache/formation_env``)."""
+    root = os.environ.get(CACHE_VAR)
+    if root:
+        return Path(root)
+    xdg = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(xdg) / "formation_env"
+
+
+class Structure(NamedTuple):
+    """What a specialised kernel fixes (the numbers, masses, gains, lengths, stay arguments)."""
+
+    planar: tuple[bool, ...]
+    ei: tuple[int, ...]  # the formation's edges, in order
+    ej: tuple[int, ...]
+    ell: int
+    kind: int  # CompiledForm codes: the controller's law, its regressor, the plant's damping
+    creg: int
+    damp: int
+    rot: bool
+    apply: bool
+    lagged: bool
+    has_sat: bool
+    method: int
+
+
+def structure(plan) -> Structure:
+    """The :class:`Structure` of a :attr:`~formation_env.envs.compiled.CompiledPeriod.plan`."""
+    _, _, method, apply, rot, inv_tau = plan[:6]
+    planar, _, _, edge_idx, _, damp, kind, creg, ell, has_sat = plan[11:21]
+    return Structure(tuple(bool(x) for x in planar), tuple(int(x) for x in edge_idx[0]),
+                     tuple(int(x) for x in edge_idx[1]), int(ell), int(kind), int(creg),
+                     int(damp), bool(rot), bool(apply), bool(inv_tau > 0.0), bool(has_sat),
+                     int(method))
+
+
+# -- source transformations of integrate_lanes ----------------------------------------------------
+
+_EDGES_START = "                if on:\n                    # the springs in two passes"
+_AGENTS_START = "                for a in range(n):\n                    pl = planar[a]\n"
+_AGENTS_END = "                for l in range(nl):\n                    ka0 = W[n, 0, _ARD, l]"
+_BODY_START = ("    g, R_d, cg, cc, cRd, gamma, k_v = vec[0], vec[1], vec[2], vec[3], vec[4], vec[5], "
+               "vec[6]\n")
+_LAGGED = "    lagged = inv_tau > 0.0\n"
+
+
+def _once(src: str, old: str, new: str) -> str:
+    if src.count(old) != 1:
+        raise RuntimeError(f"formation_env.core.specialise: the generic kernel changed; "
+                           f"{old.strip()[:60]!r} occurs {src.count(old)} times, expected once")
+    return src.replace(old, new)
+
+
+def _runs(planar) -> list[tuple[int, int, bool]]:
+    """Maximal runs ``(start, stop, planar)`` of agents of one kind, in index order."""
+    out: list[tuple[int, int, bool]] = []
+    for a, pl in enumerate(planar):
+        if out and out[-1][2] == pl:
+            out[-1] = (out[-1][0], a + 1, pl)
+        else:
+            out.append((a, a + 1, pl))
+    return out
+
+
+def _edges_source(ei, ej, ell: int) -> str:
+    """The springs, written out: one loop over the episodes, every agent's position and
+    gradient in locals, each gradient summed in edge order (i's + before j's -)."""
+    agents = sorted(set(ei) | set(ej))
+    pad = " " * 20
+    lines = [f"                dd{k} = d[{k}]\n                KK{k} = K[{k}]\n"
+             for k in range(len(ei))]
+    lines.append("                for l in range(nl):\n")
+    for a in agents:
+        for x in range(3):
+            lines.append(f"{pad}q{a}_{x} = W[{a}, {x}, _QS, l]\n{pad}g{a}_{x} = 0.0\n")
+    for k, (i, j) in enumerate(zip(ei, ej, strict=True)):
+        lines.append(f"{pad}z0 = q{i}_0 - q{j}_0\n{pad}z1 = q{i}_1 - q{j}_1\n"
+                     f"{pad}z2 = q{i}_2 - q{j}_2\n{pad}r2 = z0 * z0 + z1 * z1 + z2 * z2\n")
+        if ell == 2:
+            lines.append(f"{pad}coef = KK{k} * (r2 - dd{k} * dd{k})\n")
+        else:
+            lines.append(f"{pad}if r2 > 0.0:\n{pad}    r = np.sqrt(r2)\n"
+                         f"{pad}    coef = KK{k} * (r**fe - dd{k} ** fe) * r ** (fe - 2.0)\n"
+                         f"{pad}else:\n{pad}    coef = 0.0\n")
+        for x in range(3):
+            lines.append(f"{pad}g{i}_{x} += coef * z{x}\n")
+        for x in range(3):
+            lines.append(f"{pad}g{j}_{x} -= coef * z{x}\n")
+    for a in agents:
+        for x in range(3):
+            lines.append(f"{pad}W[{a}, {x}, _GRAD, l] = g{a}_{x}\n")
+    return "".join(lines)
+
+
+def lanes_source(st: Structure) -> str:
+    """The source of ``integrate_lanes`` specialised to ``st``."""
+    from . import kernels
+
+    planar, ei, ej, ell, kind, creg, damp, rot, apply, lagged, has_sat, method = st
+    ei, ej = list(ei), list(ej)
+    src = inspect.getsource(kernels.integrate_lanes.py_func)
+    # the flags: constants from the first line on (the arguments keep their names and types).
+    # An exponent other than 2 stays an argument: a constant one would let LLVM rewrite
+    # r ** -1.0 as 1 / r, which need not round as pow does.
+    consts = (f"    kind, creg, damp = {kind}, {creg}, {damp}\n"
+              f"    rot, apply, has_sat, method = {rot}, {apply}, {has_sat}, {method}\n"
+              + ("    ell = 2\n" if ell == 2 else ""))
+    src = _once(src, _BODY_START, consts + _BODY_START)
+    src = _once(src, _LAGGED, f"    lagged = {lagged}\n")
+    # the springs (before the agent loop is rewritten: it ends their region): written out for
+    # small formations, none without a controller
+    e0, e1 = src.index(_EDGES_START), src.index(_AGENTS_START)
+    if kind == 0:
+        edges = ""
+    elif len(planar) <= MAX_AGENTS:
+        edges = _edges_source(ei, ej, ell)
+    else:
+        edges = src[e0:e1]
+    src = src[:e0] + edges + src[e1:]
+    # the agent loop: one copy per run of planar / free agents
+    i0, i1 = src.index(_AGENTS_START), src.index(_AGENTS_END)
+    body = src[i0 + len(_AGENTS_START):i1]
+    agents = "".join(f"                for a in range({a0}, {a1}):\n"
+                   f"                    pl = {pl}\n" + body for a0, a1, pl in _runs(planar))
+    src = src[:i0] + agents + src[i1:]
+    return src
+
+
+def _imported_sources() -> str:
+    from ..envs import compiled
+    from . import kernels
+
+    return inspect.getsource(kernels) + inspect.getsource(compiled)
+
+
+def module_source(st: Structure) -> str:
+    """The whole generated module: the specialised ``integrate_lanes`` and the package's
+    ``integrate``, ``control_period`` and ``rollout_periods`` calling it."""
+    from ..envs import compiled
+    from . import kernels
+
+    parts = [
+        '"""Generated by formation_env.core.specialise for the structure\n'
+        f"{st!r}\n(do not edit: a change of the package's kernels writes a new module).\"\"\"\n",
+        "import numpy as np\n",
+        "from formation_env.core import kernels as _kernels\n",
+        "from formation_env.envs import compiled as _compiled\n",
+        "globals().update({k: v for k, v in vars(_kernels).items() if not k.startswith('__')})\n",
+        "globals().update({k: v for k, v in vars(_compiled).items() if not k.startswith('__')})\n",
+        "\n\n" + lanes_source(st),
+        "\n\n" + inspect.getsource(kernels.integrate.py_func),
+        "\n\n" + inspect.getsource(compiled.control_period.py_func),
+        "\n\n" + inspect.getsource(compiled.rollout_periods.py_func),
+    ]
+    return "".join(parts)
+
+
+def load(st: Structure):
+    """The generated module of ``st`` (written and imported on first use, then kept)."""
+    src = module_source(st)
+    digest = hashlib.sha256((src + _imported_sources()).encode()).hexdigest()[:20]
+    with _LOCK:
+        mod = _LOADED.get(digest)
+        if mod is None:
+            name = f"formation_env_specialised_{digest}"
+            directory = cache_dir()
+            directory.mkdir(parents=True, exist_ok=True)
+            path = directory / f"{name}.py"
+            if not path.exists() or path.read_text() != src:
+                tmp = path.with_suffix(f".{os.getpid()}.tmp")
+                tmp.write_text(src)
+                os.replace(tmp, path)  # atomic: another process may import it meanwhile
+            spec = importlib.util.spec_from_file_location(name, path)
+            mod = importlib.util.module_from_spec(spec)
+            sys.modules[name] = mod
+            spec.loader.exec_module(mod)
+            _LOADED[digest] = mod
+        return mod

@@ -1,0 +1,165 @@
+"""The kernels specialised to one task's structure (``core.specialise``) have the generic kernels'
+bits, kernel against kernel and through the batched env and the evaluation harness; the switch
+and the cache behave as documented.
+
+Each structure compiles once (10 to 30 s on a new machine, then numba's disk cache), so the kernel
+cases are few and chosen to cover every transformation: each controller law and none, the three
+exponent paths, saturation, frames, the actuator lag, the three integrators, planar, free and
+mixed agents, and the generic edge loop kept for large formations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from test_soa import _args, assert_same_bits
+
+from formation_env.core import kernels, specialise
+from formation_env.core.controllers import make_controller
+from formation_env.core.presets import make_scenario
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+
+# (scenario, damping, controller, ell, u_sat, method, rot, apply, lagged, max_agents)
+KERNEL_CASES = {
+    "tetrahedron_adaptive_rk4": ("paper_tetrahedron", "quadratic", "adaptive", 2, None, 0, False,
+                                 True, False, None),
+    "triangle_idapbc_rk5_frames_lag_sat": ("triangle", "paper", "ida-pbc", 1, 15.0, 2, True,
+                                           False, True, None),
+    "octahedron_gradient_euler_ell3": ("octahedron", "linear", "gradient", 3, None, 1, True, True,
+                                       False, None),
+    "triangle_no_controller": ("triangle", "none", None, 2, 15.0, 0, False, True, False, None),
+    "octahedron_generic_edges": ("octahedron", "paper", "adaptive", 2, None, 0, False, True,
+                                 False, 0),
+}
+
+
+def _plan_like(loop, method, rot, apply, lagged):
+    """The head of a CompiledPeriod plan (what :func:`specialise.structure` reads)."""
+    return (1, 0.01, method, apply, rot, 10.0 if lagged else 0.0, 0, 0, 0, False, None,
+            *loop.packed)
+
+
+@pytest.mark.parametrize("case", list(KERNEL_CASES))
+def test_specialised_lanes_kernel_has_the_generic_bits(case, monkeypatch):
+    scen, damping, ctrl, ell, u_sat, method, rot, apply, lagged, max_agents = KERNEL_CASES[case]
+    if max_agents is not None:
+        monkeypatch.setattr(specialise, "MAX_AGENTS", max_agents)
+    sc = make_scenario(scen, damping=damping)
+    f = dataclasses.replace(sc.formation, ell=ell)
+    c = None if ctrl is None else make_controller(ctrl, f, sc.agents)
+    loop = kernels.CompiledLoop(sc.agents, f, c, u_sat)
+    st = specialise.structure(_plan_like(loop, method, rot, apply, lagged))
+    src = specialise.lanes_source(st)
+    if ctrl is None:
+        assert "_GRAD, l] +=" not in src and "= g0_0" not in src
+    elif max_agents == 0:
+        assert "F[k, 0, l] = coef * z0" in src
+    else:
+        assert "W[0, 0, _GRAD, l] = g0_0" in src and "F[k, 0, l]" not in src
+    mod = specialise.load(st)
+    n = loop.n_agents
+    nb = 2 * kernels.LANES + 7  # a partial chunk of episodes too
+    rng = np.random.default_rng(7)
+    inv_tau = 10.0 if lagged else 0.0
+    for trial in range(4):
+        n_steps = (0, 1, 3, 2)[trial]
+        state, inputs, u_lag = _args(rng, nb, n, rot, blow_up=trial % 2 == 1)
+        out = []
+        for kernel in (kernels.integrate_lanes, mod.integrate_lanes):
+            x = [a.copy() for a in state]
+            first = (np.empty((nb, n, 3)), np.empty((nb, n, 3)), np.empty((nb, n)))
+            kernel(*x, *inputs, *first, u_lag, n_steps, 0.01, method, apply, rot, inv_tau,
+                   *loop.packed[:-1])
+            out.append(x + list(first))
+        for a, b in zip(*out, strict=True):
+            assert_same_bits(a, b)
+
+
+def _vec_run(monkeypatch, on: str):
+    from formation_env.envs.vector import FormationVectorEnv
+
+    monkeypatch.setenv(specialise.ENV_VAR, on)
+    B = specialise.MIN_BATCH + kernels.LANES + 5
+    env = FormationVectorEnv(B, "tetrahedron", action_mode="residual", max_steps=15, u_sat=50.0,
+                             obs_noise=0.01)
+    fns = env.task._period_call.kernels_for(B)
+    out = [env.reset(seed=3)[0]]
+    rng = np.random.default_rng(0)
+    for _ in range(25):  # resets included (max_steps=15)
+        obs, r, term, trunc, info = env.step(
+            rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        out += [obs, r, term, trunc, info["max_error"], env.state()]
+    return fns, out
+
+
+def test_batched_env_steps_the_same_specialised(monkeypatch):
+    from formation_env.envs import compiled
+
+    fns_on, on = _vec_run(monkeypatch, "1")
+    fns_off, off = _vec_run(monkeypatch, "0")
+    assert fns_off == (compiled.control_period, compiled.rollout_periods)
+    assert fns_on[0] is not compiled.control_period
+    for x, y in zip(on, off, strict=True):
+        if np.asarray(x).dtype.kind == "f":
+            assert_same_bits(x, y)
+        else:
+            np.testing.assert_array_equal(x, y)
+
+
+def test_evaluation_rollout_the_same_specialised(monkeypatch):
+    from formation_env.evaluation import make_runner, rollout
+
+    runner = make_runner("adaptive", {})
+    seeds = list(range(specialise.MIN_BATCH + 3))
+    res = {}
+    for on in ("1", "0"):
+        monkeypatch.setenv(specialise.ENV_VAR, on)
+        res[on] = rollout(runner, "paper_tetrahedron", seeds, 1.0)
+    a, b = res["1"], res["0"]
+    for x, y in ((a.max_err, b.max_err), (a.rms_err, b.rms_err), (a.q_first, b.q_first),
+                 *((a.metrics[k], b.metrics[k]) for k in a.metrics)):
+        assert_same_bits(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+    assert a.reason == b.reason and sorted(a.metrics) == sorted(b.metrics)
+
+
+@pytest.mark.parametrize("value, expected", [("0", False), ("off", False), (" No ", False),
+                                             ("false", False), ("1", True), ("yes", True)])
+def test_switch(value, expected, monkeypatch):
+    monkeypatch.setenv(specialise.ENV_VAR, value)
+    assert specialise.enabled() is expected
+
+
+def test_small_batches_keep_the_generic_kernels(monkeypatch):
+    from formation_env.envs import compiled
+    from formation_env.envs.task import EnvConfig, FormationTask
+
+    monkeypatch.setenv(specialise.ENV_VAR, "1")
+    task = FormationTask(EnvConfig.make("triangle"))
+    assert task._period_call.kernels_for(specialise.MIN_BATCH - 1) == (
+        compiled.control_period, compiled.rollout_periods)
+    assert task._period_call._specialised is None  # nothing generated
+
+
+def test_modules_are_written_to_the_cache_dir_by_content(tmp_path, monkeypatch):
+    monkeypatch.setenv(specialise.CACHE_VAR, str(tmp_path))
+    assert specialise.cache_dir() == tmp_path
+    sc = make_scenario("triangle", damping="quadratic")
+    loop = kernels.CompiledLoop(sc.agents, sc.formation,
+                                make_controller("adaptive", sc.formation, sc.agents), None)
+    st = specialise.structure(_plan_like(loop, 0, False, True, False))
+    mod = specialise.load(st)  # imported, not compiled (numba compiles at the first call)
+    assert specialise.load(st) is mod
+    files = sorted(tmp_path.glob("formation_env_specialised_*.py"))
+    assert len(files) == 1 and files[0].read_text() == specialise.module_source(st)
+    assert repr(st) in files[0].read_text()
+    other = specialise.structure(_plan_like(loop, 2, False, True, False))
+    specialise.load(other)
+    assert len(list(tmp_path.glob("formation_env_specialised_*.py"))) == 2
+
+
+def test_a_changed_generic_kernel_is_named():
+    with pytest.raises(RuntimeError, match="the generic kernel changed.*expected once"):
+        specialise._once("    x = 1\n", "    lagged = inv_tau > 0.0\n", "")
