@@ -2,7 +2,7 @@
 bits, kernel against kernel and through the batched env and the evaluation harness; the switch
 and the cache behave as documented.
 
-Each structure compiles once (10 to 30 s on a new machine, then numba's disk cache), so the kernel
+Each structure compiles once (12 to 17 s on a new machine, then numba's disk cache), so the kernel
 cases are few and chosen to cover every transformation: each controller law and none, the three
 exponent paths, saturation, frames, the actuator lag, the three integrators, planar, free and
 mixed agents, and the generic edge loop kept for large formations.
@@ -99,6 +99,7 @@ def test_batched_env_steps_the_same_specialised(monkeypatch):
     from formation_env.envs import compiled
 
     fns_on, on = _vec_run(monkeypatch, "1")
+    assert fns_on[0].signatures  # the specialised period did run
     fns_off, off = _vec_run(monkeypatch, "0")
     assert fns_off == (compiled.control_period, compiled.rollout_periods)
     assert fns_on[0] is not compiled.control_period
@@ -110,14 +111,19 @@ def test_batched_env_steps_the_same_specialised(monkeypatch):
 
 
 def test_evaluation_rollout_the_same_specialised(monkeypatch):
-    from formation_env.evaluation import make_runner, rollout
+    from formation_env.envs.task import EnvConfig
+    from formation_env.evaluation import _task, make_runner, rollout
 
     runner = make_runner("adaptive", {})
     seeds = list(range(specialise.MIN_BATCH + 3))
     res = {}
     for on in ("1", "0"):
         monkeypatch.setenv(specialise.ENV_VAR, on)
-        res[on] = rollout(runner, "paper_tetrahedron", seeds, 1.0)
+        res[on] = rollout(runner, "paper_tetrahedron", seeds, 1.0, compiled=True)
+    dt = EnvConfig.make("paper_tetrahedron", **runner.options).dt
+    cfg = EnvConfig.make("paper_tetrahedron", **runner.options, max_steps=round(1.0 / dt))
+    period = _task(cfg)._period_call  # the task rollout() used
+    assert period._specialised.rollout_periods.signatures  # the specialised rollout did run
     a, b = res["1"], res["0"]
     for x, y in ((a.max_err, b.max_err), (a.rms_err, b.rms_err), (a.q_first, b.q_first),
                  *((a.metrics[k], b.metrics[k]) for k in a.metrics)):
@@ -126,10 +132,41 @@ def test_evaluation_rollout_the_same_specialised(monkeypatch):
 
 
 @pytest.mark.parametrize("value, expected", [("0", False), ("off", False), (" No ", False),
-                                             ("false", False), ("1", True), ("yes", True)])
-def test_switch(value, expected, monkeypatch):
+                                             ("false", False), ("1", True), ("yes", True),
+                                             ("ON", True)])
+def test_switch(value, expected, monkeypatch, recwarn):
     monkeypatch.setenv(specialise.ENV_VAR, value)
     assert specialise.enabled() is expected
+    assert not recwarn.list
+
+
+def test_a_bad_switch_value_is_named_once(monkeypatch):
+    monkeypatch.setenv(specialise.ENV_VAR, "flase")
+    monkeypatch.setattr(specialise, "_warned", set())
+    with pytest.warns(RuntimeWarning, match=r"FORMATION_ENV_SPECIALISE must be one of .*'flase'"):
+        assert specialise.enabled() is True
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert specialise.enabled() is True  # once
+
+
+def test_an_unwritable_cache_dir_falls_back_with_a_warning(tmp_path, monkeypatch):
+    from formation_env.envs import compiled
+    from formation_env.envs.task import EnvConfig, FormationTask
+
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv(specialise.CACHE_VAR, str(blocker / "sub"))
+    monkeypatch.setenv(specialise.ENV_VAR, "1")
+    monkeypatch.setattr(specialise, "_LOADED", {})  # nothing loaded before
+    task = FormationTask(EnvConfig.make("square", frame="local"))  # a structure loaded nowhere
+    with pytest.warns(RuntimeWarning, match=r"no specialised kernel.*NotADirectoryError.*"
+                                            "FORMATION_ENV_CACHE to a writable directory"):
+        fns = task._period_call.kernels_for(specialise.MIN_BATCH)
+    assert fns == (compiled.control_period, compiled.rollout_periods)
+    assert task._period_call._specialised is False
 
 
 def test_small_batches_keep_the_generic_kernels(monkeypatch):
@@ -163,3 +200,43 @@ def test_modules_are_written_to_the_cache_dir_by_content(tmp_path, monkeypatch):
 def test_a_changed_generic_kernel_is_named():
     with pytest.raises(RuntimeError, match="the generic kernel changed.*expected once"):
         specialise._once("    x = 1\n", "    lagged = inv_tau > 0.0\n", "")
+
+
+def test_alternating_kinds_keep_one_agent_loop():
+    sc = make_scenario("triangle", damping="quadratic")
+    loop = kernels.CompiledLoop(sc.agents, sc.formation,
+                                make_controller("adaptive", sc.formation, sc.agents), None)
+    st = specialise.structure(_plan_like(loop, 0, False, True, False))
+    alternating = st._replace(planar=(True, False) * (specialise.MAX_RUNS // 2 + 1))
+    assert "pl = planar[a]" in specialise.lanes_source(alternating)
+    assert "pl = planar[a]" not in specialise.lanes_source(st)  # one run: split
+
+
+def test_formations_off_the_lanes_kernel_are_not_specialised(monkeypatch):
+    from formation_env.envs import compiled
+    from formation_env.envs.task import EnvConfig, FormationTask
+
+    monkeypatch.setenv(specialise.ENV_VAR, "1")
+    task = FormationTask(EnvConfig.make(f"random_{kernels.LANES_MAX_AGENTS + 2}"))
+    assert task.loop.lanes_min > 10**6
+    assert task._period_call.kernels_for(10**4) == (compiled.control_period,
+                                                     compiled.rollout_periods)
+    assert task._period_call._specialised is None
+
+
+def test_a_large_batch_env_still_pickles(monkeypatch):
+    import pickle
+
+    from formation_env.envs.vector import FormationVectorEnv
+
+    monkeypatch.setenv(specialise.ENV_VAR, "1")
+    B = specialise.MIN_BATCH + 1
+    env = FormationVectorEnv(B, "tetrahedron", action_mode="residual", max_steps=15, u_sat=50.0,
+                             obs_noise=0.01)  # the structure of the env test above
+    env.reset(seed=1)
+    a = np.zeros(env.action_space.shape, np.float32)
+    env.step(a)
+    assert env.task._period_call._specialised  # loaded
+    copy = pickle.loads(pickle.dumps(env))
+    assert copy.task._period_call._specialised is None
+    np.testing.assert_array_equal(copy.step(a)[0], env.step(a)[0])

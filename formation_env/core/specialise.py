@@ -18,7 +18,8 @@ The copy, with :func:`~formation_env.core.kernels.integrate`,
 :func:`~formation_env.envs.compiled.control_period` and
 :func:`~formation_env.envs.compiled.rollout_periods` calling it, is written as a module into
 :func:`cache_dir` and compiled by numba with its disk cache, like the package's own kernels: the
-first use of a structure compiles it (10 to 30 s), later processes load it. The file name is a
+first use of a structure compiles it (12 to 17 s measured for the registered tasks), later
+processes load it. The file name is a
 hash of the generated source and of the sources it imports, so an edit of the kernels gives a new
 module. ``FORMATION_ENV_SPECIALISE=0`` turns the specialised path off.
 """
@@ -38,6 +39,10 @@ MAX_AGENTS = 8
 """Formations of up to this many agents get the springs written out edge by edge (3 positions
 and 3 gradient components per agent live in registers); larger ones keep the generic loop."""
 
+MAX_RUNS = 4
+"""The agent loop is split into at most this many runs of planar and free agents (each a copy of
+its body); a formation whose kinds alternate more often keeps one loop."""
+
 MIN_BATCH = 256
 """Batches of at least this many episodes use the specialised kernel (below, the generic
 kernel's cost is mostly per call, and a compilation would not pay)."""
@@ -49,9 +54,27 @@ _LOCK = threading.Lock()
 _LOADED: dict[str, object] = {}  # by the hash of the generated source
 
 
+_ON, _OFF = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+_warned: set[str] = set()
+
+
 def enabled() -> bool:
-    """False when ``FORMATION_ENV_SPECIALISE`` is ``0``, ``false``, ``no`` or ``off``."""
-    return os.environ.get(ENV_VAR, "1").strip().lower() not in ("0", "false", "no", "off")
+    """``FORMATION_ENV_SPECIALISE``: unset or ``1``/``true``/``yes``/``on`` (any case): True;
+    ``0``/``false``/``no``/``off``: False. Another value is ignored with one warning naming the
+    variable (the default, True, holds). Read at every call."""
+    raw = os.environ.get(ENV_VAR)
+    if raw is None:
+        return True
+    v = raw.strip().lower()
+    if v in _OFF:
+        return False
+    if v not in _ON and raw not in _warned:
+        import warnings
+
+        _warned.add(raw)
+        warnings.warn(f"{ENV_VAR} must be one of {', '.join(_ON + _OFF)}, got {raw!r}; "
+                      "specialised kernels stay on", RuntimeWarning, stacklevel=2)
+    return True
 
 
 def cache_dir() -> Path:
@@ -59,7 +82,7 @@ def cache_dir() -> Path:
     ``$XDG_CACHE_HOME/formation_env`` (``~/.cache/formation_env``)."""
     root = os.environ.get(CACHE_VAR)
     if root:
-        return Path(root)
+        return Path(root).absolute()
     xdg = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(xdg) / "formation_env"
 
@@ -101,10 +124,21 @@ _BODY_START = ("    g, R_d, cg, cc, cRd, gamma, k_v = vec[0], vec[1], vec[2], ve
 _LAGGED = "    lagged = inv_tau > 0.0\n"
 
 
+class GenerationError(RuntimeError):
+    """The generic kernel's source no longer has a place the rewrite expects."""
+
+
+def _find(src: str, anchor: str) -> int:
+    """The index of ``anchor`` in ``src``, which must hold it exactly once."""
+    if src.count(anchor) != 1:
+        raise GenerationError(f"formation_env.core.specialise: the generic kernel changed; "
+                              f"{anchor.strip()[:60]!r} occurs {src.count(anchor)} times, "
+                              "expected once")
+    return src.index(anchor)
+
+
 def _once(src: str, old: str, new: str) -> str:
-    if src.count(old) != 1:
-        raise RuntimeError(f"formation_env.core.specialise: the generic kernel changed; "
-                           f"{old.strip()[:60]!r} occurs {src.count(old)} times, expected once")
+    _find(src, old)
     return src.replace(old, new)
 
 
@@ -166,28 +200,39 @@ def lanes_source(st: Structure) -> str:
     src = _once(src, _LAGGED, f"    lagged = {lagged}\n")
     # the springs (before the agent loop is rewritten: it ends their region): written out for
     # small formations, none without a controller
-    e0, e1 = src.index(_EDGES_START), src.index(_AGENTS_START)
-    if kind == 0:
+    e0, e1 = _find(src, _EDGES_START), _find(src, _AGENTS_START)
+    if kind == 0 or not ei:
         edges = ""
     elif len(planar) <= MAX_AGENTS:
         edges = _edges_source(ei, ej, ell)
+        # they overwrite the gradient rows of every agent on an edge (the others stay 0.0 from
+        # the chunk's start): the agent loop's zeroing for the next stage is not needed
+        for x in range(3):
+            src = _once(src, f"                        W[a, {x}, _GRAD, l] = 0.0"
+                        + ("  # for the next stage\n" if x == 0 else "\n"), "")
+        e1 = _find(src, _AGENTS_START)
     else:
         edges = src[e0:e1]
     src = src[:e0] + edges + src[e1:]
-    # the agent loop: one copy per run of planar / free agents
-    i0, i1 = src.index(_AGENTS_START), src.index(_AGENTS_END)
-    body = src[i0 + len(_AGENTS_START):i1]
-    agents = "".join(f"                for a in range({a0}, {a1}):\n"
-                   f"                    pl = {pl}\n" + body for a0, a1, pl in _runs(planar))
-    src = src[:i0] + agents + src[i1:]
+    # the agent loop: one copy per run of planar / free agents (up to MAX_RUNS of them; more
+    # runs keep the per-agent select)
+    i0, i1 = _find(src, _AGENTS_START), _find(src, _AGENTS_END)
+    runs = _runs(planar)
+    if len(runs) <= MAX_RUNS:
+        body = src[i0 + len(_AGENTS_START):i1]
+        agents = "".join(f"                for a in range({a0}, {a1}):\n"
+                         f"                    pl = {pl}\n" + body for a0, a1, pl in runs)
+        src = src[:i0] + agents + src[i1:]
     return src
 
 
 def _imported_sources() -> str:
+    """The sources the generated module's compiled code depends on (its callees and the
+    constants frozen into it)."""
     from ..envs import compiled
-    from . import kernels
+    from . import integrate, kernels
 
-    return inspect.getsource(kernels) + inspect.getsource(compiled)
+    return inspect.getsource(kernels) + inspect.getsource(compiled) + inspect.getsource(integrate)
 
 
 def module_source(st: Structure) -> str:
@@ -225,8 +270,11 @@ def load(st: Structure):
             path = directory / f"{name}.py"
             if not path.exists() or path.read_text() != src:
                 tmp = path.with_suffix(f".{os.getpid()}.tmp")
-                tmp.write_text(src)
-                os.replace(tmp, path)  # atomic: another process may import it meanwhile
+                try:
+                    tmp.write_text(src)
+                    os.replace(tmp, path)  # atomic: another process may import it meanwhile
+                finally:
+                    tmp.unlink(missing_ok=True)
             spec = importlib.util.spec_from_file_location(name, path)
             mod = importlib.util.module_from_spec(spec)
             sys.modules[name] = mod

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core import specialise
 from ..core.kernels import (
     METHOD_CODE,
     CompiledLoop,
@@ -143,20 +144,42 @@ class CompiledPeriod:
                      bool(rot), 1.0 / tau if tau > 0 else 0.0, float(state_limit),
                      float(collision_dist), int(max_steps), self.scored, scale, *loop.packed,
                      *observer.packed)
-        self._specialised = None  # the module of core.specialise, loaded at the first large batch
+        # the module of core.specialise, loaded at the first large batch (False: it could not be)
+        self._specialised = None
 
     def kernels_for(self, nb: int):
         """``(control_period, rollout_periods)`` for a batch of ``nb`` episodes: from
         :mod:`formation_env.core.specialise` (the same numbers, specialised to this task) for
-        batches of at least :data:`~formation_env.core.specialise.MIN_BATCH` episodes unless
-        ``FORMATION_ENV_SPECIALISE=0``; else this module's."""
-        from ..core import specialise
-
-        if nb < specialise.MIN_BATCH or not specialise.enabled():
+        batches of at least :data:`~formation_env.core.specialise.MIN_BATCH` episodes that run on
+        the vectorised integrator, unless ``FORMATION_ENV_SPECIALISE=0``; else this module's.
+        If the specialised module cannot be made (e.g. its cache directory cannot be written),
+        one warning says why and this task keeps the generic kernels."""
+        lanes_min = self.plan[21]  # CompiledLoop.lanes_min: formations too large for the lanes
+        if (nb < max(specialise.MIN_BATCH, lanes_min) or self._specialised is False
+                or not specialise.enabled()):
             return control_period, rollout_periods
         if self._specialised is None:
-            self._specialised = specialise.load(specialise.structure(self.plan))
+            try:
+                self._specialised = specialise.load(specialise.structure(self.plan))
+            except (OSError, SyntaxError, specialise.GenerationError) as err:
+                import warnings
+
+                warnings.warn(f"formation_env: no specialised kernel for this task "
+                              f"({type(err).__name__}: {err}); using the generic kernels (the "
+                              "same numbers, slower at large batches). If the cache directory "
+                              f"{specialise.cache_dir()} cannot be written, set "
+                              f"{specialise.CACHE_VAR} to a writable directory",
+                              RuntimeWarning, stacklevel=3)
+                self._specialised = False
+                return control_period, rollout_periods
         return self._specialised.control_period, self._specialised.rollout_periods
+
+    def __getstate__(self):
+        # a module does not pickle: a copy loads it again (from the cache) when it needs it
+        state = self.__dict__.copy()
+        if state.get("_specialised") is not False:
+            state["_specialised"] = None
+        return state
 
     def __call__(self, q, p, theta, acc, steps, u_ext, m, c, cy, sy, u_lag, nv, nr, obs, err,
                  stats):
@@ -171,7 +194,8 @@ class CompiledPeriod:
         terminated = np.empty(nb, dtype=np.bool_)
         truncated = np.empty(nb, dtype=np.bool_)
         rewards = np.empty((nb, n))
-        run_split(self.kernels_for(nb)[0],
+        period = control_period if nb < specialise.MIN_BATCH else self.kernels_for(nb)[0]
+        run_split(period,
                   (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0, u_lag, nv, nr, obs, err,
                    stats, steps, reason, terminated, truncated, rewards), self.plan)
         return u0, lam0, ur0, (reason, terminated, truncated), rewards if self.scored else None
