@@ -224,7 +224,7 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
     res: dict = {"machine": {"python": platform.python_version(),
                              "cpu": platform.processor() or platform.machine(),
                              "cores": _cores(), "load_start": _load(),
-                             "threads": _threads()},
+                             "threads": _threads(), "specialised": _specialised()},
                  "versions": versions(), "notes": []}
     res["single"] = {"ours": parallel_env_step(n_steps=n_single, repeats=repeats)}
     if peer_mod is not None:
@@ -278,6 +278,14 @@ def _cores():
     import os
 
     return os.cpu_count()
+
+
+def _specialised() -> bool:
+    """Whether batches of >= 256 episodes run the kernels of :mod:`formation_env.core.specialise`
+    (``FORMATION_ENV_SPECIALISE``)."""
+    from .core import specialise
+
+    return specialise.enabled()
 
 
 def _threads():
