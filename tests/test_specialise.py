@@ -240,3 +240,32 @@ def test_a_large_batch_env_still_pickles(monkeypatch):
     copy = pickle.loads(pickle.dumps(env))
     assert copy.task._period_call._specialised is None
     np.testing.assert_array_equal(copy.step(a)[0], env.step(a)[0])
+
+
+def _kernels_script():
+    import runpy
+    from pathlib import Path
+
+    return runpy.run_path(str(Path(__file__).parents[1] / "benchmarks" / "kernels.py"),
+                          run_name="kernels_benchmark")
+
+
+def test_kernels_benchmark_runs_and_finds_the_same_bits(capsys):
+    main = _kernels_script()["main"]
+    assert main(["--batch", str(specialise.MIN_BATCH), "--rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    rows = [ln for ln in out.splitlines() if ln.startswith("| rk")]
+    assert len(rows) == 2 and all(ln.endswith("| yes |") for ln in rows), out
+    assert "FormationVectorEnv.step" in out
+
+
+@pytest.mark.parametrize("argv, name", [(["--batch", "10"], "--batch"),
+                                        (["--rounds", "0"], "--rounds"),
+                                        (["--task", "nope"], "--task")])
+def test_kernels_benchmark_names_a_bad_argument(argv, name, capsys):
+    main = _kernels_script()["main"]
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert name in err and "got" in err
