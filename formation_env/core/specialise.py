@@ -19,9 +19,9 @@ The copy, with :func:`~formation_env.core.kernels.integrate`,
 :func:`~formation_env.envs.compiled.rollout_periods` calling it, is written as a module into
 :func:`cache_dir` and compiled by numba with its disk cache, like the package's own kernels: the
 first use of a structure compiles it (12 to 17 s measured for the registered tasks), later
-processes load it. The file name is a
-hash of the generated source and of the sources it imports, so an edit of the kernels gives a new
-module. ``FORMATION_ENV_SPECIALISE=0`` turns the specialised path off.
+processes load it. The file name is a hash of the generated source and of the sources it
+depends on, so an edit of the kernels gives a new module. ``FORMATION_ENV_SPECIALISE=0`` turns
+the specialised path off.
 """
 
 from __future__ import annotations
