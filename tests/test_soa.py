@@ -67,6 +67,22 @@ def _args(rng, nb, n, rot, blow_up):
     return (q, p, th, acc), (u, m, c, cy, sy), u_lag
 
 
+def assert_kernels_agree(kernel_fns, state, inputs, u_lag, n_steps, method, apply, rot, inv_tau,
+                         shared):
+    """Run each integrator kernel on copies of ``state`` (h = 0.01) and hold every output
+    (the state, then the first step's input, reference force and constraint force) to the
+    first kernel's bits."""
+    nb, n = state[0].shape[:2]
+    out = []
+    for kernel in kernel_fns:
+        st = [x.copy() for x in state]
+        first = (np.empty((nb, n, 3)), np.empty((nb, n, 3)), np.empty((nb, n)))
+        kernel(*st, *inputs, *first, u_lag, n_steps, 0.01, method, apply, rot, inv_tau, *shared)
+        out.append(st + list(first))
+    for x, y in zip(*out, strict=True):
+        assert_same_bits(x, y)
+
+
 @pytest.mark.parametrize("nb", [1, 5, kernels.LANES, kernels.LANES + 1, 2 * kernels.LANES + 7])
 def test_lanes_kernel_has_the_bits_of_the_rows_kernel(nb):
     rng = np.random.default_rng(nb)
@@ -78,15 +94,8 @@ def test_lanes_kernel_has_the_bits_of_the_rows_kernel(nb):
             inv_tau = float(rng.choice([0.0, 10.0]))
             n_steps = int(rng.choice([0, 1, 3]))
             state, inputs, u_lag = _args(rng, nb, n, rot, blow_up=bool(rng.integers(2)))
-            out = []
-            for kernel in (kernels.integrate_rows, kernels.integrate_lanes):
-                st = [x.copy() for x in state]
-                first = (np.empty((nb, n, 3)), np.empty((nb, n, 3)), np.empty((nb, n)))
-                kernel(*st, *inputs, *first, u_lag, n_steps, 0.01, method, apply, rot, inv_tau,
-                       *shared)
-                out.append(st + list(first))
-            for x, y in zip(*out, strict=True):
-                assert_same_bits(x, y)
+            assert_kernels_agree((kernels.integrate_rows, kernels.integrate_lanes), state,
+                                 inputs, u_lag, n_steps, method, apply, rot, inv_tau, shared)
 
 
 def test_dispatch_by_batch_size():

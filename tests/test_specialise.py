@@ -14,7 +14,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from test_soa import _args, assert_same_bits
+from test_soa import _args, assert_kernels_agree, assert_same_bits
 
 from formation_env.core import kernels, specialise
 from formation_env.core.controllers import make_controller
@@ -67,15 +67,8 @@ def test_specialised_lanes_kernel_has_the_generic_bits(case, monkeypatch):
     for trial in range(4):
         n_steps = (0, 1, 3, 2)[trial]
         state, inputs, u_lag = _args(rng, nb, n, rot, blow_up=trial % 2 == 1)
-        out = []
-        for kernel in (kernels.integrate_lanes, mod.integrate_lanes):
-            x = [a.copy() for a in state]
-            first = (np.empty((nb, n, 3)), np.empty((nb, n, 3)), np.empty((nb, n)))
-            kernel(*x, *inputs, *first, u_lag, n_steps, 0.01, method, apply, rot, inv_tau,
-                   *loop.packed[:-1])
-            out.append(x + list(first))
-        for a, b in zip(*out, strict=True):
-            assert_same_bits(a, b)
+        assert_kernels_agree((kernels.integrate_lanes, mod.integrate_lanes), state, inputs,
+                             u_lag, n_steps, method, apply, rot, inv_tau, loop.packed[:-1])
 
 
 def _vec_run(monkeypatch, on: str):

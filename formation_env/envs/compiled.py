@@ -144,6 +144,7 @@ class CompiledPeriod:
                      bool(rot), 1.0 / tau if tau > 0 else 0.0, float(state_limit),
                      float(collision_dist), int(max_steps), self.scored, scale, *loop.packed,
                      *observer.packed)
+        self.lanes_min = loop.lanes_min  # smaller batches (or larger formations) run rows
         # the module of core.specialise, loaded at the first large batch (False: it could not be)
         self._specialised = None
 
@@ -154,8 +155,7 @@ class CompiledPeriod:
         the vectorised integrator, unless ``FORMATION_ENV_SPECIALISE=0``; else this module's.
         If the specialised module cannot be made (e.g. its cache directory cannot be written),
         one warning says why and this task keeps the generic kernels."""
-        lanes_min = self.plan[21]  # CompiledLoop.lanes_min: formations too large for the lanes
-        if (nb < max(specialise.MIN_BATCH, lanes_min) or self._specialised is False
+        if (nb < max(specialise.MIN_BATCH, self.lanes_min) or self._specialised is False
                 or not specialise.enabled()):
             return control_period, rollout_periods
         if self._specialised is None:
