@@ -262,3 +262,85 @@ def test_kernels_benchmark_names_a_bad_argument(argv, name, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert name in err and "got" in err
+
+
+# (scenario, options, ell): the observation pass written out, against observe_batch
+OBSERVE_CASES = {
+    "tetrahedron_adaptive": ("paper_tetrahedron", {}, None),
+    "triangle_frames_noise_idapbc": ("triangle", {"frame": "local", "obs_noise": 0.01,
+                                                  "reference": "ida-pbc"}, None),
+    "octahedron_ell3_sensing": ("octahedron", {"sense_radius": 3.0, "dropout": 0.2}, 3),
+    "hexagon_ell1_gradient": ("hexagon", {"reference": "gradient"}, 1),
+}
+
+
+def _observe_fns(scenario, options, ell):
+    """The task's generic ``observe_batch`` arguments and the generated pass, compiled alone."""
+    import numba
+
+    from formation_env.envs.task import EnvConfig, FormationTask
+
+    sc = make_scenario(scenario)
+    if ell is not None:
+        sc = dataclasses.replace(sc, formation=dataclasses.replace(sc.formation, ell=ell))
+    task = FormationTask(EnvConfig.make(sc, action_mode="residual", **options))
+    plan = task._period_call.plan
+    st = specialise.structure(plan)
+    assert st.obs is not None and st.obs.ell == sc.formation.ell
+    src = specialise.observe_source(st)
+    assert "pair_start[" not in src and "v_col[" not in src  # the layout is literal
+    ns = {k: v for k, v in vars(kernels).items() if not k.startswith("__")}
+    ns["_njit"] = numba.njit  # no disk cache for an exec'd source
+    exec(compile(src, "<observe_source>", "exec"), ns)
+    return task, plan, ns["observe_batch"]
+
+
+@pytest.mark.parametrize("case", list(OBSERVE_CASES))
+def test_written_out_observation_pass_has_the_generic_bits(case):
+    task, plan, written = _observe_fns(*OBSERVE_CASES[case])
+    n, n_pairs, rot = task.n_agents, task.pair_i.size, plan[4]
+    nb = 37
+    rng = np.random.default_rng(11)
+    # the constants too: gravity, gains, lengths and weights that round differently
+    consts = list(plan[22:32])
+    for k in (1, 3, 6):  # agent_vec (g, gamma), pair_d, edge_val (d, K)
+        consts[k] = rng.uniform(0.3, 3.0, consts[k].shape)
+    for trial in range(3):
+        (q, p, th, _), (_, m, c, cy, sy), _ = _args(rng, nb, n, rot, blow_up=trial > 0)
+        if trial == 2:
+            q[5] = np.nan  # every distance NaN: the smallest is NaN
+            q[6, 0, 2] = -np.inf
+        nv = rng.standard_normal((nb, n, 3)) * (trial != 1)  # zeros (and -0.0 entries) once
+        nr = rng.standard_normal((nb, n_pairs, 3)) * (trial != 1)
+        if trial == 1:
+            p[7] = -0.0
+        outs = []
+        for fn in (kernels.observe_batch, written):
+            out = (np.full((nb, task.obs_total), 7.0, np.float32), np.empty((nb, task._n_edges)),
+                   np.empty((nb, 7)))
+            fn(q, p, th, c, m, cy, sy, nv, nr, *out, rot, *consts)
+            outs.append(out)
+        for x, y in zip(*outs, strict=True):
+            assert_same_bits(x, y)
+
+
+def test_observation_transcription_is_checked_against_the_generic_source(monkeypatch):
+    task, plan, _ = _observe_fns("triangle", {}, None)
+    st = specialise.structure(plan)
+    monkeypatch.setattr(specialise, "OBSERVE_SHA", "0" * 16)
+    with pytest.raises(specialise.GenerationError, match="observe_batch changed"):
+        specialise.observe_source(st)
+    with pytest.raises(specialise.GenerationError):
+        specialise.module_source(st)
+
+
+def test_large_formations_keep_the_generic_observation_pass():
+    from formation_env.envs.task import EnvConfig, FormationTask
+
+    task = FormationTask(EnvConfig.make("random_12", action_mode="residual"))
+    st = specialise.structure(task._period_call.plan)
+    assert len(st.planar) > specialise.MAX_AGENTS
+    assert "def observe_batch" not in specialise.module_source(st)
+    small = specialise.structure(FormationTask(EnvConfig.make(
+        "triangle", action_mode="residual"))._period_call.plan)
+    assert "def observe_batch" in specialise.module_source(small)

@@ -14,6 +14,14 @@ arithmetic is the same, operation for operation, and the numbers the same bit fo
   in one loop over the episodes, positions and gradients held in registers (each agent's
   gradient summed in edge order, as the generic kernel sums it).
 
+For formations of at most :data:`MAX_AGENTS` agents the observation pass that follows the
+integration (:func:`~formation_env.core.kernels.observe_batch`) is written out too
+(:func:`observe_source`): every layout column and index a literal, one episode straight-line
+code. It is a transcription, not a rewrite of the source, so it carries the hash of the source it
+was checked against (:data:`OBSERVE_SHA`); an edit of ``observe_batch`` raises
+:class:`GenerationError` (the task then keeps the generic kernels, with a warning) until the
+transcription is checked again.
+
 The copy, with :func:`~formation_env.core.kernels.integrate`,
 :func:`~formation_env.envs.compiled.control_period` and
 :func:`~formation_env.envs.compiled.rollout_periods` calling it, is written as a module into
@@ -87,6 +95,26 @@ def cache_dir() -> Path:
     return Path(xdg) / "formation_env"
 
 
+class ObsStructure(NamedTuple):
+    """What a specialised observation pass fixes: the layout's columns and index arrays (the
+    packed constants of :class:`~formation_env.core.kernels.Observer`; gains, lengths and
+    gravity stay arguments)."""
+
+    planar: tuple[bool, ...]
+    n_free: tuple[int, ...]
+    v_col: tuple[int, ...]
+    pair_i: tuple[int, ...]
+    pair_j: tuple[int, ...]
+    nbr_col: tuple[int, ...]
+    pair_start: tuple[int, ...]
+    ei: tuple[int, ...]
+    ej: tuple[int, ...]
+    ell: int
+    adaptive: bool
+    pi: tuple[int, ...]  # the collision pairs
+    pj: tuple[int, ...]
+
+
 class Structure(NamedTuple):
     """What a specialised kernel fixes (the numbers, masses, gains, lengths, stay arguments)."""
 
@@ -102,16 +130,28 @@ class Structure(NamedTuple):
     lagged: bool
     has_sat: bool
     method: int
+    obs: ObsStructure | None = None  # None: the generic observation pass
+
+
+def _ints(x) -> tuple[int, ...]:
+    return tuple(int(v) for v in x)
 
 
 def structure(plan) -> Structure:
-    """The :class:`Structure` of a :attr:`~formation_env.envs.compiled.CompiledPeriod.plan`."""
+    """The :class:`Structure` of a :attr:`~formation_env.envs.compiled.CompiledPeriod.plan`
+    (``obs`` from its observer's part, when the plan has one)."""
     _, _, method, apply, rot, inv_tau = plan[:6]
     planar, _, _, edge_idx, _, damp, kind, creg, ell, has_sat = plan[11:21]
-    return Structure(tuple(bool(x) for x in planar), tuple(int(x) for x in edge_idx[0]),
-                     tuple(int(x) for x in edge_idx[1]), int(ell), int(kind), int(creg),
-                     int(damp), bool(rot), bool(apply), bool(inv_tau > 0.0), bool(has_sat),
-                     int(method))
+    obs = None
+    if len(plan) > 22:
+        agent, _, pair, _, pair_start, o_edge_idx, _, o_ell, adaptive, coll = plan[22:32]
+        obs = ObsStructure(tuple(bool(x) for x in agent[0]), _ints(agent[1]), _ints(agent[2]),
+                           _ints(pair[0]), _ints(pair[1]), _ints(pair[2]), _ints(pair_start),
+                           _ints(o_edge_idx[0]), _ints(o_edge_idx[1]), int(o_ell),
+                           bool(adaptive), _ints(coll[0]), _ints(coll[1]))
+    return Structure(tuple(bool(x) for x in planar), _ints(edge_idx[0]), _ints(edge_idx[1]),
+                     int(ell), int(kind), int(creg), int(damp), bool(rot), bool(apply),
+                     bool(inv_tau > 0.0), bool(has_sat), int(method), obs)
 
 
 # -- source transformations of integrate_lanes ----------------------------------------------------
@@ -187,7 +227,7 @@ def lanes_source(st: Structure) -> str:
     """The source of ``integrate_lanes`` specialised to ``st``."""
     from . import kernels
 
-    planar, ei, ej, ell, kind, creg, damp, rot, apply, lagged, has_sat, method = st
+    planar, ei, ej, ell, kind, creg, damp, rot, apply, lagged, has_sat, method = st[:12]
     ei, ej = list(ei), list(ej)
     src = inspect.getsource(kernels.integrate_lanes.py_func)
     # the flags: constants from the first line on (the arguments keep their names and types).
@@ -226,6 +266,108 @@ def lanes_source(st: Structure) -> str:
     return src
 
 
+# -- the observation pass, written out ------------------------------------------------------------
+
+OBSERVE_SHA = "e28dbdfaacd91fc4"
+"""sha256 (first 16 hex digits) of the source of
+:func:`~formation_env.core.kernels.observe_batch` that :func:`observe_source` transcribes. When
+that source changes, :func:`observe_source` raises :class:`GenerationError` until the
+transcription is checked against it and this hash updated."""
+
+
+def observe_source(st: Structure) -> str:
+    """``observe_batch`` written out for ``st.obs`` (at most :data:`MAX_AGENTS` agents): the
+    generic pass's operations in its order, with every layout column and index a literal, so one
+    episode is straight-line code. The frames (``rot``), the estimate term (``adaptive``) and an
+    exponent of 2 are constants; the masses, noise, gains, lengths and gravity stay arguments."""
+    from . import kernels
+
+    sha = hashlib.sha256(inspect.getsource(kernels.observe_batch.py_func).encode()).hexdigest()
+    if sha[:16] != OBSERVE_SHA:
+        raise GenerationError("formation_env.core.specialise: kernels.observe_batch changed "
+                              f"(sha {sha[:16]}, transcribed {OBSERVE_SHA}); check "
+                              "observe_source against it, then update OBSERVE_SHA")
+    o, rot = st.obs, st.rot
+    n, ne = len(o.planar), len(o.ei)
+    p4, p8 = " " * 4, " " * 8
+    out = [
+        "@_njit\ndef observe_batch(q, p, theta, c, m, cy, sy, nv, nr, obs, err_out, stats,\n"
+        "                  rot, agent, agent_vec, pair, pair_d, pair_start, edge_idx, edge_val,"
+        " ell,\n                  adaptive, coll):\n",
+        f"{p4}g, gamma = agent_vec[0], agent_vec[1]\n",
+        f"{p4}d, K = edge_val[0], edge_val[1]\n",
+        f"{p4}nb = q.shape[0]\n",
+    ]
+    if o.ell != 2:
+        out.append(f"{p4}fe = float(ell)\n")
+    out.append(f"{p4}for b in range(nb):\n{p8}kin = 0.0\n{p8}pot = 0.0\n{p8}est = 0.0\n")
+    for a in range(n):
+        base = o.v_col[a]
+        out.append(f"{p8}vx = p[b, {a}, 0] / m[b, {a}] + nv[b, {a}, 0]\n"
+                   f"{p8}vy = p[b, {a}, 1] / m[b, {a}] + nv[b, {a}, 1]\n")
+        out.append(f"{p8}vz = 0.0\n" if o.planar[a] else
+                   f"{p8}vz = p[b, {a}, 2] / m[b, {a}] + nv[b, {a}, 2]\n")
+        if rot:
+            out.append(f"{p8}ox = cy[b, {a}] * vx + sy[b, {a}] * vy\n"
+                       f"{p8}oy = -sy[b, {a}] * vx + cy[b, {a}] * vy\n")
+        else:
+            out.append(f"{p8}ox = vx\n{p8}oy = vy\n")
+        out.append(f"{p8}obs[b, {base}] = ox\n{p8}obs[b, {base + 1}] = oy\n")
+        if o.n_free[a] == 3:
+            out.append(f"{p8}obs[b, {base + 2}] = vz\n")
+        for k in range(o.pair_start[a], o.pair_start[a + 1]):
+            off, i, j = o.nbr_col[k], o.pair_i[k], o.pair_j[k]
+            for x, r in enumerate(("rx", "ry", "rz")):
+                out.append(f"{p8}{r} = q[b, {j}, {x}] - q[b, {i}, {x}] + nr[b, {k}, {x}]\n")
+            if rot:
+                out.append(f"{p8}tx = cy[b, {i}] * rx + sy[b, {i}] * ry\n"
+                           f"{p8}ty = -sy[b, {i}] * rx + cy[b, {i}] * ry\n"
+                           f"{p8}rx = tx\n{p8}ry = ty\n")
+            out.append(f"{p8}obs[b, {off}] = rx\n{p8}obs[b, {off + 1}] = ry\n"
+                       f"{p8}obs[b, {off + 2}] = rz\n"
+                       f"{p8}obs[b, {off + 3}] = np.sqrt(rx * rx + ry * ry + rz * rz)"
+                       f" - pair_d[{k}]\n")
+        for x in range(3):
+            out.append(f"{p8}kin += 0.5 * p[b, {a}, {x}] * p[b, {a}, {x}] / m[b, {a}]\n"
+                       f"{p8}pot += m[b, {a}] * g[{a}, {x}] * q[b, {a}, {x}]\n")
+            if o.adaptive:
+                out.append(f"{p8}dth = theta[b, {a}, {x}] - c[b, {a}, {x}]\n"
+                           f"{p8}est += dth * dth / (2.0 * gamma[{a}, {x}])\n")
+    out.append(f"{p8}big = 0.0\n{p8}nan_seen = False\n")
+    for a in range(n):
+        for x in range(3):
+            out.append(f"{p8}qx = q[b, {a}, {x}]\n{p8}px = p[b, {a}, {x}]\n"
+                       f"{p8}tx = theta[b, {a}, {x}]\n"
+                       f"{p8}if qx != qx or px != px or tx != tx:\n{p8}    nan_seen = True\n"
+                       f"{p8}av = max(abs(qx), abs(px), abs(tx))\n"
+                       f"{p8}if av > big:\n{p8}    big = av\n")
+    out.append(f"{p8}if nan_seen:\n{p8}    big = np.nan\n{p8}hs = 0.0\n{p8}sq_err = 0.0\n")
+    for k in range(ne):
+        i, j = o.ei[k], o.ej[k]
+        for x in range(3):
+            out.append(f"{p8}z{x} = q[b, {i}, {x}] - q[b, {j}, {x}]\n")
+        out.append(f"{p8}r = np.sqrt(z0 * z0 + z1 * z1 + z2 * z2)\n"
+                   f"{p8}err_out[b, {k}] = r - d[{k}]\n"
+                   f"{p8}sq_err += (r - d[{k}]) * (r - d[{k}])\n")
+        out.append(f"{p8}e = z0 * z0 + z1 * z1 + z2 * z2 - d[{k}] * d[{k}]\n" if o.ell == 2
+                   else f"{p8}e = r**fe - d[{k}] ** fe\n")
+        out.append(f"{p8}hs += K[{k}] * e * e\n")
+    # the smallest distance: once it is NaN the generic loop stops, so later pairs are skipped
+    out.append(f"{p8}dmin = np.inf\n")
+    for k, (i, j) in enumerate(zip(o.pi, o.pj, strict=True)):
+        for x in range(3):
+            out.append(f"{p8}z{x} = q[b, {i}, {x}] - q[b, {j}, {x}]\n")
+        out.append(f"{p8}r2 = z0 * z0 + z1 * z1 + z2 * z2\n")
+        cond = "r2 < dmin or r2 != r2" if k == 0 else "r2 < dmin or (r2 != r2 and dmin == dmin)"
+        out.append(f"{p8}if {cond}:\n{p8}    dmin = r2\n")
+    ell = "2" if o.ell == 2 else "ell"
+    out.append(f"{p8}stats[b, 0] = kin\n{p8}stats[b, 1] = hs / (2.0 * {ell})\n"
+               f"{p8}stats[b, 2] = est\n{p8}stats[b, 3] = pot\n"
+               f"{p8}stats[b, 4] = np.sqrt(dmin)\n{p8}stats[b, 5] = big\n"
+               f"{p8}stats[b, 6] = -sq_err / {ne}\n")
+    return "".join(out)
+
+
 def _imported_sources() -> str:
     """The sources the generated module's compiled code depends on (its callees and the
     constants frozen into it)."""
@@ -235,9 +377,14 @@ def _imported_sources() -> str:
     return inspect.getsource(kernels) + inspect.getsource(compiled) + inspect.getsource(integrate)
 
 
+def _observe_written_out(st: Structure) -> bool:
+    return st.obs is not None and 0 < len(st.obs.ei) and len(st.obs.planar) <= MAX_AGENTS
+
+
 def module_source(st: Structure) -> str:
-    """The whole generated module: the specialised ``integrate_lanes`` and the package's
-    ``integrate``, ``control_period`` and ``rollout_periods`` calling it."""
+    """The whole generated module: the specialised ``integrate_lanes`` (and ``observe_batch``,
+    for small formations) and the package's ``integrate``, ``control_period`` and
+    ``rollout_periods`` calling them."""
     from ..envs import compiled
     from . import kernels
 
@@ -250,6 +397,7 @@ def module_source(st: Structure) -> str:
         "globals().update({k: v for k, v in vars(_kernels).items() if not k.startswith('__')})\n",
         "globals().update({k: v for k, v in vars(_compiled).items() if not k.startswith('__')})\n",
         "\n\n" + lanes_source(st),
+        "\n\n" + observe_source(st) if _observe_written_out(st) else "",
         "\n\n" + inspect.getsource(kernels.integrate.py_func),
         "\n\n" + inspect.getsource(compiled.control_period.py_func),
         "\n\n" + inspect.getsource(compiled.rollout_periods.py_func),
