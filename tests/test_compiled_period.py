@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_soa import assert_same_bits
 
 import formation_env
 from formation_env.core import kernels
@@ -128,3 +129,38 @@ def test_compiled_period_puts_a_blown_up_episode_back():
     np.testing.assert_array_equal(b1.q, b2.q)
     np.testing.assert_array_equal(b1.p, b2.p)
     np.testing.assert_array_equal(b1.steps, b2.steps)
+
+
+def test_row_mean_has_numpys_bits():
+    from formation_env.envs.compiled import PAIRWISE_BLOCK, mean_rows, row_mean
+
+    rng = np.random.default_rng(3)
+    for k in (1, 2, 3, 4, 7, 8, 9, 15, 16, 17, 63, 100, PAIRWISE_BLOCK):
+        x = rng.standard_normal((41, k)) * 10.0 ** rng.integers(-3, 4, (41, k))
+        x[0] = -0.0
+        x[1, 0] = np.nan
+        x[2, -1] = np.inf
+        x[3, :] = -np.inf if k == 1 else [np.inf, -np.inf] + [0.0] * (k - 2)
+        with np.errstate(invalid="ignore"):  # inf - inf
+            want = x.mean(axis=1)
+        assert_same_bits(row_mean(x), want)
+        assert_same_bits(mean_rows(x), want)
+    wide = rng.standard_normal((5, PAIRWISE_BLOCK + 1))
+    assert_same_bits(mean_rows(wide), wide.mean(axis=1))  # numpy's own path
+
+
+def test_unpack_columns_is_the_fancy_index():
+    from formation_env.envs.compiled import unpack_columns
+
+    rng = np.random.default_rng(0)
+    agent = np.array([0, 0, 1, 1, 2, 2, 2, 4])
+    axis = np.array([0, 1, 0, 1, 0, 1, 2, 1])
+    for dtype in (np.float32, np.float64):
+        a = rng.uniform(-2, 2, (37, agent.size)).astype(dtype)
+        a[0, 0], a[1, 1] = -0.0, np.nan
+        want = np.zeros((37, 5, 3))
+        want[:, agent, axis] = a
+        got = unpack_columns(a, 3 * agent + axis, 5)
+        assert got.shape == want.shape and got.dtype == want.dtype
+        assert_same_bits(got, want)
+

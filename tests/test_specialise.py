@@ -344,3 +344,71 @@ def test_large_formations_keep_the_generic_observation_pass():
     small = specialise.structure(FormationTask(EnvConfig.make(
         "triangle", action_mode="residual"))._period_call.plan)
     assert "def observe_batch" in specialise.module_source(small)
+
+
+
+# (scenario, options, ell): the fused period (integration, observation from the lanes, put-back)
+PERIOD_CASES = {
+    "paper_tetrahedron": ("paper_tetrahedron", {}, None),
+    "tetrahedron_sat_noise": ("tetrahedron", {"u_sat": 50.0, "obs_noise": 0.01}, None),
+    "octahedron_frames_ell3_idapbc": ("octahedron", {"frame": "local", "reference": "ida-pbc",
+                                                     "obs_noise": 0.02}, 3),
+}
+
+
+def _period_inputs(task, b, rng):
+    """Every argument of ``control_period`` before the plan, for batch ``b`` (fresh outputs)."""
+    nb, n = b.q.shape[:2]
+    nv, nr, cy, sy = task._kernel_inputs(b, [rng] * nb if task.needs_rng else None)
+    obs, err, stats = task._summary_arrays(nb)
+    u = rng.uniform(-30, 30, (nb, n, 3))
+    return [b.q.copy(), b.p.copy(), b.theta.copy(), b.acc.copy(), u, b.m, b.c, cy, sy,
+            np.empty((nb, n, 3)), np.empty((nb, n, 3)), np.empty((nb, n)), b.u_lag, nv, nr,
+            obs, err, stats, b.steps.copy(), np.empty(nb, np.int64), np.empty(nb, bool),
+            np.empty(nb, bool), np.empty((nb, n))]
+
+
+@pytest.mark.parametrize("case", list(PERIOD_CASES))
+def test_fused_period_has_the_generic_bits(case):
+    """The specialised control period (observation from the integrator's lanes, the state of a
+    blown-up episode never written back) against the generic one, on a batch with a partial
+    chunk, non-finite and too large states, and a batch below ``lanes_min`` (the generic path)."""
+    from formation_env.envs import compiled
+    from formation_env.envs.task import EnvConfig, FormationTask
+
+    scenario, options, ell = PERIOD_CASES[case]
+    sc = scenario  # a task's name, or a preset with another exponent
+    if ell is not None:
+        sc = make_scenario(scenario)
+        sc = dataclasses.replace(sc, formation=dataclasses.replace(sc.formation, ell=ell))
+    task = FormationTask(EnvConfig.make(sc, action_mode="residual", **options))
+    plan = task._period_call.plan
+    st = specialise.structure(plan)
+    mod = specialise.load(st)
+    assert "period_lanes(" in specialise.module_source(st)
+    rng = np.random.default_rng(5)
+    for nb in (3 * kernels.LANES + 5, 2):
+        b = task.sample(rng, nb)
+        b.q[...] += rng.standard_normal(b.q.shape) * 0.3
+        b.p[...] = rng.standard_normal(b.p.shape)
+        if nb > 3:
+            b.p[1, 0, 0] = np.nan
+            b.q[2, 1, 1] = np.inf
+            b.theta[3, 2, 0] = 10 * plan[6]  # beyond state_limit: put back
+            b.q[4, 0] = b.q[4, 1]  # a collision
+        b.steps[:] = rng.integers(0, task.config.max_steps, nb)
+        args = _period_inputs(task, b, rng)
+        outs = []
+        for fn in (compiled.control_period, mod.control_period):
+            a = [x.copy() if isinstance(x, np.ndarray) else x for x in args]
+            fn(*a, *plan)
+            outs.append(a)
+        for x, y in zip(*outs, strict=True):
+            if np.asarray(x).dtype.kind == "f":
+                assert_same_bits(x, y)
+            else:
+                np.testing.assert_array_equal(x, y)
+        if nb > 3:
+            reason = outs[1][19]
+            assert reason[1] == 2 and reason[2] == 2 and reason[3] == 2
+            np.testing.assert_array_equal(outs[1][0][1], b.q[1])  # put back

@@ -77,6 +77,36 @@ def test_disabled_autoreset_resets_by_mask():
         env.reset(options={"reset_mask": [1, 0, 0]})
 
 
+@pytest.mark.parametrize("mode", [*MODES, AutoresetMode.DISABLED], ids=lambda m: m.value)
+def test_returned_arrays_are_never_written_again(mode):
+    """A step's observations are handed out without a copy: later steps and resets (autoreset,
+    reset by mask, episodes of a partial step) must leave every array returned before as it was."""
+    env = FormationVectorEnv(4, "triangle", autoreset_mode=mode, max_steps=3, init="random")
+    held, kept = [], []
+
+    def hold(*arrays):
+        for x in arrays:
+            if x is not None:
+                held.append(x)
+                kept.append(x.copy())  # as it was when returned
+
+    hold(env.reset(seed=1)[0])
+    rng = np.random.default_rng(0)
+    for k in range(12):
+        out = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        hold(out[0], *out[4].get("final_obs", []))
+        if mode == AutoresetMode.DISABLED and (out[2] | out[3]).any():
+            hold(env.reset(options={"reset_mask": out[2] | out[3]})[0])
+        if k == 5:
+            hold(env.reset(options={"reset_mask": np.array([True, False] * 2)})[0])
+    assert len(held) > 13
+    for x, y in zip(held, kept, strict=True):
+        np.testing.assert_array_equal(x, y)
+    # two steps never share their arrays
+    a, b = held[-2], held[-1]
+    assert not np.shares_memory(a, b)
+
+
 def test_grouped_view_groups_agents_by_kind():
     env = FormationVectorEnv(2, "paper_tetrahedron", view="grouped")
     obs, _ = env.reset(seed=0)

@@ -275,11 +275,7 @@ that source changes, :func:`observe_source` raises :class:`GenerationError` unti
 transcription is checked against it and this hash updated."""
 
 
-def observe_source(st: Structure) -> str:
-    """``observe_batch`` written out for ``st.obs`` (at most :data:`MAX_AGENTS` agents): the
-    generic pass's operations in its order, with every layout column and index a literal, so one
-    episode is straight-line code. The frames (``rot``), the estimate term (``adaptive``) and an
-    exponent of 2 are constants; the masses, noise, gains, lengths and gravity stay arguments."""
+def _check_observe_transcription() -> None:
     from . import kernels
 
     sha = hashlib.sha256(inspect.getsource(kernels.observe_batch.py_func).encode()).hexdigest()
@@ -287,10 +283,108 @@ def observe_source(st: Structure) -> str:
         raise GenerationError("formation_env.core.specialise: kernels.observe_batch changed "
                               f"(sha {sha[:16]}, transcribed {OBSERVE_SHA}); check "
                               "observe_source against it, then update OBSERVE_SHA")
+
+
+# where the written-out pass reads an episode's values: from the batch's arrays (episode b) or
+# from the lanes of integrate_lanes (lane l of the chunk, episode b = b0 + l)
+_ROWS = {"q": "q[b, {a}, {x}]", "p": "p[b, {a}, {x}]", "th": "theta[b, {a}, {x}]",
+         "c": "c[b, {a}, {x}]", "m": "m[b, {a}]", "cy": "cy[b, {a}]", "sy": "sy[b, {a}]",
+         "obs": "obs[b, {a}]", "err": "err_out[b, {a}]", "stats": "stats[b, {a}]"}
+_LANES = {"q": "W[{a}, {x}, _Q, l]", "p": "W[{a}, {x}, _P, l]", "th": "W[{a}, {x}, _T, l]",
+          "c": "W[{a}, {x}, _C, l]", "m": "W[{a}, 0, _M, l]", "cy": "W[{a}, 0, _CY, l]",
+          "sy": "W[{a}, 0, _SY, l]",
+          "obs": "obs[b, {a}]", "err": "err_out[b, {a}]", "stats": "stats[b, {a}]"}
+
+
+def _observe_body(st: Structure, pad: str, at: dict, names: dict) -> str:
+    """One episode of ``observe_batch`` written out (episode ``b``), each line indented by
+    ``pad``; values read as ``at`` says, the constant arrays under ``names`` (``g``, ``gamma``,
+    ``d``, ``K``, ``pair_d``, ``ell``, ``fe``)."""
     o, rot = st.obs, st.rot
     n, ne = len(o.planar), len(o.ei)
-    p4, p8 = " " * 4, " " * 8
-    out = [
+    g, gamma, d, K, pair_d = (names[k] for k in ("g", "gamma", "d", "K", "pair_d"))
+    fe = names["fe"]
+
+    def v(name, a, x=0):
+        return at[name].format(a=a, x=x)
+
+    out = [f"{pad}kin = 0.0\n{pad}pot = 0.0\n{pad}est = 0.0\n"]
+    for a in range(n):
+        base = o.v_col[a]
+        out.append(f"{pad}vx = {v('p', a, 0)} / {v('m', a)} + nv[b, {a}, 0]\n"
+                   f"{pad}vy = {v('p', a, 1)} / {v('m', a)} + nv[b, {a}, 1]\n")
+        out.append(f"{pad}vz = 0.0\n" if o.planar[a] else
+                   f"{pad}vz = {v('p', a, 2)} / {v('m', a)} + nv[b, {a}, 2]\n")
+        if rot:
+            out.append(f"{pad}ox = {v('cy', a)} * vx + {v('sy', a)} * vy\n"
+                       f"{pad}oy = -{v('sy', a)} * vx + {v('cy', a)} * vy\n")
+        else:
+            out.append(f"{pad}ox = vx\n{pad}oy = vy\n")
+        out.append(f"{pad}{v('obs', base)} = ox\n{pad}{v('obs', base + 1)} = oy\n")
+        if o.n_free[a] == 3:
+            out.append(f"{pad}{v('obs', base + 2)} = vz\n")
+        for k in range(o.pair_start[a], o.pair_start[a + 1]):
+            off, i, j = o.nbr_col[k], o.pair_i[k], o.pair_j[k]
+            for x, r in enumerate(("rx", "ry", "rz")):
+                out.append(f"{pad}{r} = {v('q', j, x)} - {v('q', i, x)} + nr[b, {k}, {x}]\n")
+            if rot:
+                out.append(f"{pad}tx = {v('cy', i)} * rx + {v('sy', i)} * ry\n"
+                           f"{pad}ty = -{v('sy', i)} * rx + {v('cy', i)} * ry\n"
+                           f"{pad}rx = tx\n{pad}ry = ty\n")
+            out.append(f"{pad}{v('obs', off)} = rx\n{pad}{v('obs', off + 1)} = ry\n"
+                       f"{pad}{v('obs', off + 2)} = rz\n"
+                       f"{pad}{v('obs', off + 3)} = np.sqrt(rx * rx + ry * ry + rz * rz)"
+                       f" - {pair_d}[{k}]\n")
+        for x in range(3):
+            out.append(f"{pad}kin += 0.5 * {v('p', a, x)} * {v('p', a, x)} / {v('m', a)}\n"
+                       f"{pad}pot += {v('m', a)} * {g}[{a}, {x}] * {v('q', a, x)}\n")
+            if o.adaptive:
+                out.append(f"{pad}dth = {v('th', a, x)} - {v('c', a, x)}\n"
+                           f"{pad}est += dth * dth / (2.0 * {gamma}[{a}, {x}])\n")
+    out.append(f"{pad}big = 0.0\n{pad}nan_seen = False\n")
+    for a in range(n):
+        for x in range(3):
+            out.append(f"{pad}qx = {v('q', a, x)}\n{pad}px = {v('p', a, x)}\n"
+                       f"{pad}tx = {v('th', a, x)}\n"
+                       f"{pad}if qx != qx or px != px or tx != tx:\n{pad}    nan_seen = True\n"
+                       f"{pad}av = max(abs(qx), abs(px), abs(tx))\n"
+                       f"{pad}if av > big:\n{pad}    big = av\n")
+    out.append(f"{pad}if nan_seen:\n{pad}    big = np.nan\n{pad}hs = 0.0\n{pad}sq_err = 0.0\n")
+    for k in range(ne):
+        i, j = o.ei[k], o.ej[k]
+        for x in range(3):
+            out.append(f"{pad}z{x} = {v('q', i, x)} - {v('q', j, x)}\n")
+        out.append(f"{pad}r = np.sqrt(z0 * z0 + z1 * z1 + z2 * z2)\n"
+                   f"{pad}{v('err', k)} = r - {d}[{k}]\n"
+                   f"{pad}sq_err += (r - {d}[{k}]) * (r - {d}[{k}])\n")
+        out.append(f"{pad}e = z0 * z0 + z1 * z1 + z2 * z2 - {d}[{k}] * {d}[{k}]\n"
+                   if o.ell == 2 else f"{pad}e = r**{fe} - {d}[{k}] ** {fe}\n")
+        out.append(f"{pad}hs += {K}[{k}] * e * e\n")
+    # the smallest distance: once it is NaN the generic loop stops, so later pairs are skipped
+    out.append(f"{pad}dmin = np.inf\n")
+    for k, (i, j) in enumerate(zip(o.pi, o.pj, strict=True)):
+        for x in range(3):
+            out.append(f"{pad}z{x} = {v('q', i, x)} - {v('q', j, x)}\n")
+        out.append(f"{pad}r2 = z0 * z0 + z1 * z1 + z2 * z2\n")
+        cond = "r2 < dmin or r2 != r2" if k == 0 else "r2 < dmin or (r2 != r2 and dmin == dmin)"
+        out.append(f"{pad}if {cond}:\n{pad}    dmin = r2\n")
+    ell = "2" if o.ell == 2 else names["ell"]
+    vals = ("kin", f"hs / (2.0 * {ell})", "est", "pot", "np.sqrt(dmin)", "big",
+            f"-sq_err / {ne}")
+    out += [f"{pad}{v('stats', i)} = {val}\n" for i, val in enumerate(vals)]
+    return "".join(out)
+
+
+def observe_source(st: Structure) -> str:
+    """``observe_batch`` written out for ``st.obs`` (at most :data:`MAX_AGENTS` agents): the
+    generic pass's operations in its order, with every layout column and index a literal, so one
+    episode is straight-line code. The frames (``rot``), the estimate term (``adaptive``) and an
+    exponent of 2 are constants; the masses, noise, gains, lengths and gravity stay arguments."""
+    _check_observe_transcription()
+    p4 = " " * 4
+    names = {"g": "g", "gamma": "gamma", "d": "d", "K": "K", "pair_d": "pair_d", "ell": "ell",
+             "fe": "fe"}
+    head = [
         "@_njit\ndef observe_batch(q, p, theta, c, m, cy, sy, nv, nr, obs, err_out, stats,\n"
         "                  rot, agent, agent_vec, pair, pair_d, pair_start, edge_idx, edge_val,"
         " ell,\n                  adaptive, coll):\n",
@@ -298,74 +392,81 @@ def observe_source(st: Structure) -> str:
         f"{p4}d, K = edge_val[0], edge_val[1]\n",
         f"{p4}nb = q.shape[0]\n",
     ]
-    if o.ell != 2:
-        out.append(f"{p4}fe = float(ell)\n")
-    out.append(f"{p4}for b in range(nb):\n{p8}kin = 0.0\n{p8}pot = 0.0\n{p8}est = 0.0\n")
-    for a in range(n):
-        base = o.v_col[a]
-        out.append(f"{p8}vx = p[b, {a}, 0] / m[b, {a}] + nv[b, {a}, 0]\n"
-                   f"{p8}vy = p[b, {a}, 1] / m[b, {a}] + nv[b, {a}, 1]\n")
-        out.append(f"{p8}vz = 0.0\n" if o.planar[a] else
-                   f"{p8}vz = p[b, {a}, 2] / m[b, {a}] + nv[b, {a}, 2]\n")
-        if rot:
-            out.append(f"{p8}ox = cy[b, {a}] * vx + sy[b, {a}] * vy\n"
-                       f"{p8}oy = -sy[b, {a}] * vx + cy[b, {a}] * vy\n")
-        else:
-            out.append(f"{p8}ox = vx\n{p8}oy = vy\n")
-        out.append(f"{p8}obs[b, {base}] = ox\n{p8}obs[b, {base + 1}] = oy\n")
-        if o.n_free[a] == 3:
-            out.append(f"{p8}obs[b, {base + 2}] = vz\n")
-        for k in range(o.pair_start[a], o.pair_start[a + 1]):
-            off, i, j = o.nbr_col[k], o.pair_i[k], o.pair_j[k]
-            for x, r in enumerate(("rx", "ry", "rz")):
-                out.append(f"{p8}{r} = q[b, {j}, {x}] - q[b, {i}, {x}] + nr[b, {k}, {x}]\n")
-            if rot:
-                out.append(f"{p8}tx = cy[b, {i}] * rx + sy[b, {i}] * ry\n"
-                           f"{p8}ty = -sy[b, {i}] * rx + cy[b, {i}] * ry\n"
-                           f"{p8}rx = tx\n{p8}ry = ty\n")
-            out.append(f"{p8}obs[b, {off}] = rx\n{p8}obs[b, {off + 1}] = ry\n"
-                       f"{p8}obs[b, {off + 2}] = rz\n"
-                       f"{p8}obs[b, {off + 3}] = np.sqrt(rx * rx + ry * ry + rz * rz)"
-                       f" - pair_d[{k}]\n")
-        for x in range(3):
-            out.append(f"{p8}kin += 0.5 * p[b, {a}, {x}] * p[b, {a}, {x}] / m[b, {a}]\n"
-                       f"{p8}pot += m[b, {a}] * g[{a}, {x}] * q[b, {a}, {x}]\n")
-            if o.adaptive:
-                out.append(f"{p8}dth = theta[b, {a}, {x}] - c[b, {a}, {x}]\n"
-                           f"{p8}est += dth * dth / (2.0 * gamma[{a}, {x}])\n")
-    out.append(f"{p8}big = 0.0\n{p8}nan_seen = False\n")
-    for a in range(n):
-        for x in range(3):
-            out.append(f"{p8}qx = q[b, {a}, {x}]\n{p8}px = p[b, {a}, {x}]\n"
-                       f"{p8}tx = theta[b, {a}, {x}]\n"
-                       f"{p8}if qx != qx or px != px or tx != tx:\n{p8}    nan_seen = True\n"
-                       f"{p8}av = max(abs(qx), abs(px), abs(tx))\n"
-                       f"{p8}if av > big:\n{p8}    big = av\n")
-    out.append(f"{p8}if nan_seen:\n{p8}    big = np.nan\n{p8}hs = 0.0\n{p8}sq_err = 0.0\n")
-    for k in range(ne):
-        i, j = o.ei[k], o.ej[k]
-        for x in range(3):
-            out.append(f"{p8}z{x} = q[b, {i}, {x}] - q[b, {j}, {x}]\n")
-        out.append(f"{p8}r = np.sqrt(z0 * z0 + z1 * z1 + z2 * z2)\n"
-                   f"{p8}err_out[b, {k}] = r - d[{k}]\n"
-                   f"{p8}sq_err += (r - d[{k}]) * (r - d[{k}])\n")
-        out.append(f"{p8}e = z0 * z0 + z1 * z1 + z2 * z2 - d[{k}] * d[{k}]\n" if o.ell == 2
-                   else f"{p8}e = r**fe - d[{k}] ** fe\n")
-        out.append(f"{p8}hs += K[{k}] * e * e\n")
-    # the smallest distance: once it is NaN the generic loop stops, so later pairs are skipped
-    out.append(f"{p8}dmin = np.inf\n")
-    for k, (i, j) in enumerate(zip(o.pi, o.pj, strict=True)):
-        for x in range(3):
-            out.append(f"{p8}z{x} = q[b, {i}, {x}] - q[b, {j}, {x}]\n")
-        out.append(f"{p8}r2 = z0 * z0 + z1 * z1 + z2 * z2\n")
-        cond = "r2 < dmin or r2 != r2" if k == 0 else "r2 < dmin or (r2 != r2 and dmin == dmin)"
-        out.append(f"{p8}if {cond}:\n{p8}    dmin = r2\n")
-    ell = "2" if o.ell == 2 else "ell"
-    out.append(f"{p8}stats[b, 0] = kin\n{p8}stats[b, 1] = hs / (2.0 * {ell})\n"
-               f"{p8}stats[b, 2] = est\n{p8}stats[b, 3] = pot\n"
-               f"{p8}stats[b, 4] = np.sqrt(dmin)\n{p8}stats[b, 5] = big\n"
-               f"{p8}stats[b, 6] = -sq_err / {ne}\n")
-    return "".join(out)
+    if st.obs.ell != 2:
+        head.append(f"{p4}fe = float(ell)\n")
+    head.append(f"{p4}for b in range(nb):\n")
+    return "".join(head) + _observe_body(st, " " * 8, _ROWS, names)
+
+
+_LANES_DEF = "def integrate_lanes("
+_LANES_SIGNATURE_END = "damp, kind, creg, ell, has_sat):\n"
+_WRITE_BACK = ("        if n_steps > 0:\n            for l in range(nl):\n                b = b0 + l\n"
+               "                for a in range(n):\n")
+_WRITE_BACK_END = "                    acc[b, x] = W[0, x, _ACC, l]\n"
+
+
+def period_lanes_source(st: Structure) -> str:
+    """``period_lanes``: the specialised ``integrate_lanes`` that also observes each episode from
+    its lanes at the end of its chunk (the written-out pass of :func:`observe_source`, reading the
+    state where the integrator holds it) and writes an episode's new state back only when it is
+    finite by :func:`~formation_env.envs.compiled.control_period`'s test (the largest \\|entry\\|
+    below ``state_limit``): otherwise the arrays keep the state at the start of the period, which
+    is what that function's put-back restores. Its arguments: ``integrate_lanes``' and then
+    ``nv, nr, obs, err_out, stats``, the observer's ``agent_vec, pair_d, edge_val, ell`` and
+    ``state_limit``."""
+    _check_observe_transcription()
+    src = lanes_source(st)
+    src = _once(src, _LANES_DEF, "def period_lanes(")
+    src = _once(src, _LANES_SIGNATURE_END,
+                "damp, kind, creg, ell, has_sat,\n                 nv, nr, obs, err_out, stats, "
+                "o_agent_vec, o_pair_d, o_edge_val, o_ell,\n                 state_limit):\n")
+    heads = ("    og, ogamma = o_agent_vec[0], o_agent_vec[1]\n"
+             "    od, oK = o_edge_val[0], o_edge_val[1]\n"
+             + ("" if st.obs.ell == 2 else "    ofe = float(o_ell)\n"))
+    src = _once(src, _BODY_START, heads + _BODY_START)
+    names = {"g": "og", "gamma": "ogamma", "d": "od", "K": "oK", "pair_d": "o_pair_d",
+             "ell": "o_ell", "fe": "ofe"}
+    i0 = _find(src, _WRITE_BACK)
+    i1 = _find(src, _WRITE_BACK_END) + len(_WRITE_BACK_END)
+    p12, p16 = " " * 12, " " * 16
+    # one loop over the lanes: observe, then write the state back (LLVM vectorises what it can;
+    # observing into scratch lanes first and storing in a second loop was slower)
+    tail = (f"{p12}if n_steps > 0 and big < state_limit:  # else the start's state stays\n"
+            f"{p16}for a in range(n):\n{p16}    for x in range(3):\n"
+            f"{p16}        q[b, a, x] = W[a, x, _Q, l]\n{p16}        p[b, a, x] = W[a, x, _P, l]\n"
+            f"{p16}        th[b, a, x] = W[a, x, _T, l]\n"
+            f"{p16}for x in range(3):\n{p16}    acc[b, x] = W[0, x, _ACC, l]\n")
+    body = (f"        for l in range(nl):\n{p12}b = b0 + l\n"
+            + _observe_body(st, p12, _LANES, names) + tail)
+    return src[:i0] + body + src[i1:]
+
+
+_PERIOD_COPIES = "    q0 = q.copy()\n    p0 = p.copy()\n    th0 = th.copy()\n    acc0 = acc.copy()\n"
+_PERIOD_OBSERVED = "o_edge_val, o_ell, adaptive, coll)\n    ne = err_out.shape[1]\n"
+_PERIOD_PUT_BACK = ("            q[b] = q0[b]\n            p[b] = p0[b]\n            th[b] = th0[b]\n"
+                    "            acc[b] = acc0[b]\n")
+
+
+def period_source(st: Structure) -> str:
+    """``control_period`` on :func:`period_lanes_source`: the package's function with its copies
+    of the state, the integration, the observation pass and the put-back replaced by one call of
+    ``period_lanes`` (a batch smaller than ``lanes_min``, which the rows kernel integrates, goes
+    to the package's ``control_period``)."""
+    from ..envs import compiled
+
+    src = inspect.getsource(compiled.control_period.py_func)
+    params = ", ".join(inspect.signature(compiled.control_period.py_func).parameters)
+    i0 = _find(src, _PERIOD_COPIES)
+    i1 = _find(src, _PERIOD_OBSERVED) + len(_PERIOD_OBSERVED)
+    fused = ("    if q.shape[0] < lanes_min:  # the rows kernel: the generic period\n"
+             f"        _generic_control_period({params})\n        return\n"
+             "    period_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first, "
+             "ulag,\n                 n_steps, h, method, apply, rot, inv_tau,\n"
+             "                 planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, "
+             "has_sat,\n                 nv, nr, obs, err_out, stats, o_agent_vec, o_pair_d, "
+             "o_edge_val, o_ell,\n                 state_limit)\n    ne = err_out.shape[1]\n")
+    src = src[:i0] + fused + src[i1:]
+    return _once(src, _PERIOD_PUT_BACK, "            pass  # period_lanes kept its state\n")
 
 
 def _imported_sources() -> str:
@@ -397,11 +498,15 @@ def module_source(st: Structure) -> str:
         "globals().update({k: v for k, v in vars(_kernels).items() if not k.startswith('__')})\n",
         "globals().update({k: v for k, v in vars(_compiled).items() if not k.startswith('__')})\n",
         "\n\n" + lanes_source(st),
-        "\n\n" + observe_source(st) if _observe_written_out(st) else "",
         "\n\n" + inspect.getsource(kernels.integrate.py_func),
-        "\n\n" + inspect.getsource(compiled.control_period.py_func),
-        "\n\n" + inspect.getsource(compiled.rollout_periods.py_func),
     ]
+    if _observe_written_out(st):
+        parts += ["\n\n" + observe_source(st), "\n\n" + period_lanes_source(st),
+                  "\n\n_generic_control_period = _compiled.control_period\n",
+                  "\n\n" + period_source(st)]
+    else:
+        parts.append("\n\n" + inspect.getsource(compiled.control_period.py_func))
+    parts.append("\n\n" + inspect.getsource(compiled.rollout_periods.py_func))
     return "".join(parts)
 
 

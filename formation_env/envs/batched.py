@@ -56,8 +56,9 @@ class BatchedEpisodes:
     def reset(self, mask=None) -> Summary:
         """Start new episodes: all of them (``mask=None``) or those where ``mask`` (B,) is True.
 
-        Returns the summary of the whole batch, with fresh rows for the reset episodes written
-        in place (into the summary of the last :meth:`step`: read its final rows before).
+        Returns the summary of the whole batch: a new one, with fresh rows for the reset
+        episodes (arrays this stepper returned before are never written to, so a caller may hand
+        them out without copying).
         """
         task = self.task
         if mask is None or self.batch is None:
@@ -69,7 +70,7 @@ class BatchedEpisodes:
             fresh_batch = Batch.concat([task.sample(self.rngs[b], 1) for b in idx])
             fresh = task.reset_observation(fresh_batch, self.noise_rngs(idx))
             self.batch.put(idx, fresh_batch)
-            s = self.summary
+            s = self.summary = _copy(self.summary)
             s.obs[idx], s.err[idx], s.stats[idx] = fresh.obs, fresh.err, fresh.stats
         return self.summary
 
@@ -81,7 +82,7 @@ class BatchedEpisodes:
         task = self.task
         if active is None or active.all():
             tr = task.transition(self.batch, actions, self.noise_rngs())
-            self.summary = tr.summary  # reset(mask) updates it in place: take final rows first
+            self.summary = tr.summary
             return tr
         idx = np.flatnonzero(active)
         nb, n = self.num_envs, task.n_agents
@@ -93,10 +94,10 @@ class BatchedEpisodes:
         sub = self.batch.take(idx)
         part = task.transition(sub, actions[idx], self.noise_rngs(idx))
         self.batch.put(idx, sub)
-        s = self.summary
+        s = self.summary = _copy(self.summary)
         s.obs[idx], s.err[idx], s.stats[idx] = part.summary.obs, part.summary.err, \
             part.summary.stats
-        return _expand(part, idx, nb, _copy(s))
+        return _expand(part, idx, nb, s)
 
 
 def _copy(s: Summary) -> Summary:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import specialise
+from ..core import kernels, specialise
 from ..core.kernels import (
     METHOD_CODE,
     CompiledLoop,
@@ -58,6 +58,46 @@ def block_sum(x, n):
         res += x[i]
         i += 1
     return res
+
+
+@_njit
+def row_mean(x):
+    """``x.mean(axis=1)`` of a C-contiguous (B, K) float64 array, 1 <= K <= :data:`PAIRWISE_BLOCK`,
+    with numpy's bits (``np.add.reduce`` of each row, :func:`block_sum`, divided by K) without
+    numpy's per-row reduction overhead on short rows."""
+    nb, nk = x.shape
+    out = np.empty(nb)
+    if nk < 8:  # block_sum's plain loop, written here (a call per row costs more than the sum)
+        for b in range(nb):
+            res = -0.0
+            for k in range(nk):
+                res += x[b, k]
+            out[b] = (0.0 + res) / nk
+        return out
+    for b in range(nb):
+        out[b] = (0.0 + block_sum(x[b], nk)) / nk
+    return out
+
+
+@_njit
+def unpack_columns(a, flat, n):
+    """``out = zeros((B, n, 3)); out.reshape(B, -1)[:, flat] = a`` for a (B, K) numeric array
+    (the vector env's centralized actions, each entry converted to float64 as numpy does)."""
+    nb, nc = a.shape
+    out = np.zeros((nb, n * 3))
+    for b in range(nb):
+        for k in range(nc):
+            out[b, flat[k]] = a[b, k]
+    return out.reshape(nb, n, 3)
+
+
+def mean_rows(x: np.ndarray) -> np.ndarray:
+    """``x.mean(axis=1)`` of a (B, K) float64 array, by :func:`row_mean` where it applies (numba,
+    1 <= K <= :data:`PAIRWISE_BLOCK`), else numpy: the same numbers either way."""
+    if (kernels.available() and x.dtype == np.float64 and x.ndim == 2
+            and 1 <= x.shape[1] <= PAIRWISE_BLOCK):
+        return row_mean(np.ascontiguousarray(x))
+    return x.mean(axis=1)
 
 
 @_njit

@@ -25,6 +25,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from .actions import ActionCheck, to_real_array
 from .batched import BatchedEpisodes
+from .compiled import mean_rows
 from .task import REASONS, EnvConfig, FormationTask
 
 VIEWS = ("centralized", "shared")
@@ -123,7 +124,7 @@ class FormationVecEnv(VecEnv):
         tr = ep.step(self._actions)
         done = tr.terminated | tr.truncated
         if self.view == "centralized":
-            rew = tr.rewards.mean(axis=1).astype(np.float32)
+            rew = mean_rows(tr.rewards).astype(np.float32)
             dones = done
         else:
             rew = tr.rewards.reshape(-1).astype(np.float32)

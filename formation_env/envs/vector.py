@@ -38,10 +38,12 @@ from gymnasium.vector.utils import batch_space
 from ..core import kernels
 from .actions import ActionCheck, to_real_array
 from .batched import BatchedEpisodes
+from .compiled import mean_rows, unpack_columns
 from .task import EnvConfig, FormationTask
 
 VIEWS = ("centralized", "grouped")
 KINDS = ("planar", "free")
+_UNPACKED = (np.dtype(np.float32), np.dtype(np.float64))  # compiled unpacking of actions
 
 
 class FormationVectorEnv(VectorEnv):
@@ -96,6 +98,7 @@ class FormationVectorEnv(VectorEnv):
             self.single_action_space = spaces.Box(-1.0, 1.0, (int(n_free.sum()),), np.float32)
             self._act_agent = np.concatenate([np.full(int(k), i) for i, k in enumerate(n_free)])
             self._act_axis = np.concatenate([np.arange(int(k)) for k in n_free])
+            self._act_flat = 3 * self._act_agent + self._act_axis
         else:
             self.groups = {k: np.flatnonzero(task.agents.planar == (k == "planar"))
                            for k in KINDS}
@@ -111,9 +114,12 @@ class FormationVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
 
     # -- conversions ---------------------------------------------------------------------------
-    def _obs(self, obs_flat: np.ndarray):
+    def _obs(self, obs_flat: np.ndarray, copy: bool = True):
+        """The observations of the view from the flat ones; ``copy=False`` hands ``obs_flat``
+        itself out in the centralized view (for the arrays of a step, which the stepper never
+        writes to again)."""
         if self.view == "centralized":
-            return obs_flat.copy()
+            return obs_flat.copy() if copy else obs_flat
         task, out = self.task, {}
         for k, idx in self.groups.items():
             o = np.zeros((obs_flat.shape[0], idx.size, self._width[k]), np.float32)
@@ -125,14 +131,18 @@ class FormationVectorEnv(VectorEnv):
 
     def _actions(self, actions) -> np.ndarray:
         task, nb = self.task, self.num_envs
-        out = np.zeros((nb, task.n_agents, 3))
         if self.view == "centralized":
             a = to_real_array(actions, "actions")
             shape = (nb, self._act_agent.size)
             if a.shape != shape:
                 raise ValueError(f"actions must have shape {shape}, got {a.shape}")
-            out[:, self._act_agent, self._act_axis] = a
+            if kernels.available() and a.dtype in _UNPACKED:
+                out = unpack_columns(np.ascontiguousarray(a), self._act_flat, task.n_agents)
+            else:
+                out = np.zeros((nb, task.n_agents, 3))
+                out[:, self._act_agent, self._act_axis] = a
         else:
+            out = np.zeros((nb, task.n_agents, 3))
             if not isinstance(actions, dict) or set(actions) != set(self.groups):
                 raise ValueError(f"actions must be a dict with keys {sorted(self.groups)}, got "
                                  f"{type(actions).__name__}"
@@ -197,12 +207,14 @@ class FormationVectorEnv(VectorEnv):
             infos["agent_rewards"] = {k: rewards[:, idx].astype(np.float32)
                                       for k, idx in self.groups.items()}
             infos["_agent_rewards"] = np.ones(self.num_envs, dtype=bool)
-        reward = rewards.mean(axis=1)
+        reward = mean_rows(rewards)
+        # the step's observations are new arrays that the stepper never writes to again (a reset
+        # writes into a copy): handed out as they are
         if mode == AutoresetMode.NEXT_STEP:
             self._prev_done = done.copy()
-            obs = self._obs(tr.summary.obs)
+            obs = self._obs(tr.summary.obs, copy=False)
         elif mode == AutoresetMode.SAME_STEP and done.any():
-            final = self._obs(tr.summary.obs)
+            final = self._obs(tr.summary.obs, copy=False)
             final_obs = np.full(self.num_envs, None, dtype=object)
             for b in np.flatnonzero(done):
                 final_obs[b] = (final[b] if self.view == "centralized"
@@ -214,9 +226,9 @@ class FormationVectorEnv(VectorEnv):
             infos["_final_info"] = done.copy()
             ep.reset(done)
             self._n_clipped[done] = 0
-            obs = self._obs(ep.summary.obs)
+            obs = self._obs(ep.summary.obs, copy=False)
         else:
-            obs = self._obs(tr.summary.obs)
+            obs = self._obs(tr.summary.obs, copy=False)
         return obs, reward, tr.terminated.copy(), tr.truncated.copy(), infos
 
     def state(self) -> np.ndarray:
