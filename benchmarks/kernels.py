@@ -9,7 +9,7 @@ called directly, one thread, on copies of the same batch's arrays, the generic
 medians over ``--rounds`` rounds, each the fastest of 3 calls. The outputs of the two are
 compared bit for bit. Then the whole env step (``FormationVectorEnv.step``, the thread pool of
 ``FORMATION_ENV_THREADS``) with ``FORMATION_ENV_SPECIALISE`` on and off, alternating. The first
-run on a machine compiles the specialised module (12 to 17 s per setting), outside the timings.
+run on a machine compiles the specialised module (about 25 s per setting), outside the timings.
 """
 
 from __future__ import annotations

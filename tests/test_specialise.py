@@ -2,7 +2,7 @@
 bits, kernel against kernel and through the batched env and the evaluation harness; the switch
 and the cache behave as documented.
 
-Each structure compiles once (12 to 17 s on a new machine, then numba's disk cache), so the kernel
+Each structure compiles once (about 25 s on a new machine, then numba's disk cache), so the kernel
 cases are few and chosen to cover every transformation: each controller law and none, the three
 exponent paths, saturation, frames, the actuator lag, the three integrators, planar, free and
 mixed agents, and the generic edge loop kept for large formations.

@@ -20,13 +20,16 @@ integration (:func:`~formation_env.core.kernels.observe_batch`) is written out t
 code. It is a transcription, not a rewrite of the source, so it carries the hash of the source it
 was checked against (:data:`OBSERVE_SHA`); an edit of ``observe_batch`` raises
 :class:`GenerationError` (the task then keeps the generic kernels, with a warning) until the
-transcription is checked again.
+transcription is checked again. The control period is then fused (:func:`period_lanes_source`,
+:func:`period_source`): each episode is observed from the integrator's lanes at the end of its
+chunk, and its new state written back only when it is finite, so the period needs neither copies
+of the state nor a put-back.
 
 The copy, with :func:`~formation_env.core.kernels.integrate`,
 :func:`~formation_env.envs.compiled.control_period` and
 :func:`~formation_env.envs.compiled.rollout_periods` calling it, is written as a module into
 :func:`cache_dir` and compiled by numba with its disk cache, like the package's own kernels: the
-first use of a structure compiles it (12 to 17 s measured for the registered tasks), later
+first use of a structure compiles it (about 25 s measured for the registered tasks), later
 processes load it. The file name is a hash of the generated source and of the sources it
 depends on, so an edit of the kernels gives a new module. ``FORMATION_ENV_SPECIALISE=0`` turns
 the specialised path off.

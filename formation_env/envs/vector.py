@@ -24,6 +24,9 @@ Infos (arrays over the batch, Gymnasium's ``"_key"`` masks beside them): ``reaso
 :data:`~formation_env.envs.task.REASONS`: 0 running, 1 collision, 2 non-finite, 3 time limit),
 ``max_error`` (max_k \\|e_k\\|, m) and ``n_clipped`` (clipped agent actions of the episode).
 
+Every ``step`` returns new arrays, which the env never writes to afterwards (they are handed out
+without a copy; a reset writes into a copy of the stepper's summary).
+
 The Stable-Baselines3 ``VecEnv`` is :class:`formation_env.envs.sb3.FormationVecEnv` (also
 importable from here; SB3 is imported only when it is used).
 """
