@@ -10,6 +10,7 @@ input, among many valid agents given as arrays or as other containers.
 from __future__ import annotations
 
 import re
+import sys
 import warnings
 
 import numpy as np
@@ -419,3 +420,19 @@ def test_seeded_reset_seeds_every_agent_space_as_before():
                 ref = spaces.Box(space.low, space.high, space.shape, space.dtype)
                 ref.seed(s + k * (i + 1))
                 np.testing.assert_array_equal(space.sample(), ref.sample())
+
+
+@pytest.mark.skipif(sys.implementation.name != "cpython", reason="CPython's split-table dicts")
+def test_info_dicts_share_one_key_table():
+    """The per-agent info dicts are copies of one split-table template: plain dicts with the
+    documented keys in order, each smaller than an ordinary dict of the same items."""
+    env = formation_env.parallel_env("random_30", action_mode="residual")
+    _, infos = env.reset(seed=0)
+    zero = {a: np.zeros(env.action_space(a).shape, np.float32) for a in env.possible_agents}
+    for out in (infos, env.step(zero)[4]):
+        for info in out.values():
+            assert type(info) is dict
+            assert list(info) == ["edge_errors", "lambda", "theta", "u_ref", "u", "V", "H",
+                                  "dissipated", "damping_work", "effort", "reason",
+                                  "reason_code", "n_clipped"]
+            assert sys.getsizeof(info) < sys.getsizeof(dict(info))

@@ -344,10 +344,16 @@ class FormationParallelEnv(ParallelEnv):
 
     def _infos(self, summary, u, lam, u_ref, code: int) -> dict:
         b = self._batch
-        # every agent's dict: its own entries, then the shared ones (one template, copied)
-        info = {"edge_errors": None, "lambda": None, "theta": None, "u_ref": None, "u": None,
-                **self.task.episode_energies(summary.stats.tolist()[0], b.acc.tolist()[0]),
-                "reason": REASONS[code], "reason_code": code, "n_clipped": self._n_clipped}
+        # every agent's dict: its own entries, then the shared ones (one template, copied). The
+        # template is an instance's __dict__, which CPython keeps as a split table: its copies
+        # share one table of keys, ~290 bytes per agent instead of ~460 (ordinary dicts still)
+        info = vars(_InfoTemplate())
+        for key in _OWN_INFO:  # (an update() of the empty dict would copy a combined table)
+            info[key] = None
+        info.update(self.task.episode_energies(summary.stats.tolist()[0], b.acc.tolist()[0]))
+        info["reason"] = REASONS[code]
+        info["reason_code"] = code
+        info["n_clipped"] = self._n_clipped
         err = summary.err[0, self._incident_all]  # each agent's incident edges: a slice
         infos = {}
         copy = info.copy
@@ -413,6 +419,13 @@ class FormationParallelEnv(ParallelEnv):
         d = self.__dict__.copy()
         d["_renderer"] = None
         return d
+
+
+class _InfoTemplate:
+    """Holder of the per-step info template (see ``FormationParallelEnv._infos``)."""
+
+
+_OWN_INFO = ("edge_errors", "lambda", "theta", "u_ref", "u")
 
 
 def parallel_env(scenario="paper_tetrahedron", **options) -> FormationParallelEnv:
