@@ -356,11 +356,19 @@ def test_ell1_at_coincident_agents_gives_a_finite_reference(backend):
 @pytest.mark.slow
 def test_random_10000_builds_in_bounded_memory():
     """The dense (N, E) incidence of the local reward took 1.8 GB (3.8 GB peak RSS, 20 s) for
-    random_10000; sparse it is ~0.3 GB and ~7 s. Measured in a fresh interpreter."""
+    random_10000; sparse it is ~0.2 GB and ~6 s. Measured in a fresh interpreter, by its own
+    peak: on Linux ``ru_maxrss`` keeps the forking process's across ``exec`` (here the test
+    worker's, with everything it compiled), ``VmHWM`` is the new process's alone."""
     code = textwrap.dedent("""
-        import resource, formation_env
+        import resource, sys, formation_env
         env = formation_env.parallel_env("random_10000")
-        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+        try:
+            with open("/proc/self/status") as f:
+                kb = next(int(line.split()[1]) for line in f if line.startswith("VmHWM:"))
+        except (OSError, StopIteration):
+            kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+            kb //= 1024 if sys.platform == "darwin" else 1  # bytes there
+        print(kb // 1024)
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, check=True)
