@@ -25,7 +25,8 @@ Infos (arrays over the batch, Gymnasium's ``"_key"`` masks beside them): ``reaso
 ``max_error`` (max_k \\|e_k\\|, m) and ``n_clipped`` (clipped agent actions of the episode).
 
 Every ``step`` returns new arrays, which the env never writes to afterwards (they are handed out
-without a copy; a reset writes into a copy of the stepper's summary).
+without a copy; a reset writes into a copy of the stepper's summary). A ``reset`` by mask
+returns the other formations' rows as they are in the last step's observations.
 
 The Stable-Baselines3 ``VecEnv`` is :class:`formation_env.envs.sb3.FormationVecEnv` (also
 importable from here; SB3 is imported only when it is used).
