@@ -334,6 +334,16 @@ def test_observation_transcription_is_checked_against_the_generic_source(monkeyp
         specialise.module_source(st)
 
 
+def test_fused_period_checks_the_generic_periods_test(monkeypatch):
+    """period_lanes repeats control_period's finiteness test: a change of it stops the fusion."""
+    _, plan, _ = _observe_fns("triangle", {}, None)
+    st = specialise.structure(plan)
+    assert "period_lanes(" in specialise.period_source(st)
+    monkeypatch.setattr(specialise, "_PERIOD_TEST", "        if not stats[b, 5] <= state_limit:")
+    with pytest.raises(specialise.GenerationError, match="occurs 0 times"):
+        specialise.period_source(st)
+
+
 def test_large_formations_keep_the_generic_observation_pass():
     from formation_env.envs.task import EnvConfig, FormationTask
 

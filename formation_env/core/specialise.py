@@ -446,6 +446,7 @@ def period_lanes_source(st: Structure) -> str:
 
 _PERIOD_COPIES = "    q0 = q.copy()\n    p0 = p.copy()\n    th0 = th.copy()\n    acc0 = acc.copy()\n"
 _PERIOD_OBSERVED = "o_edge_val, o_ell, adaptive, coll)\n    ne = err_out.shape[1]\n"
+_PERIOD_TEST = "        if not stats[b, 5] < state_limit:"  # the test period_lanes repeats
 _PERIOD_PUT_BACK = ("            q[b] = q0[b]\n            p[b] = p0[b]\n            th[b] = th0[b]\n"
                     "            acc[b] = acc0[b]\n")
 
@@ -459,6 +460,7 @@ def period_source(st: Structure) -> str:
 
     src = inspect.getsource(compiled.control_period.py_func)
     params = ", ".join(inspect.signature(compiled.control_period.py_func).parameters)
+    _find(src, _PERIOD_TEST)  # period_lanes writes back exactly the states this test keeps
     i0 = _find(src, _PERIOD_COPIES)
     i1 = _find(src, _PERIOD_OBSERVED) + len(_PERIOD_OBSERVED)
     fused = ("    if q.shape[0] < lanes_min:  # the rows kernel: the generic period\n"
