@@ -6,6 +6,8 @@ median of ``repeats`` timed repeats after a warm-up; the peer benchmarks are
 skipped (with a note) when missing. Only the core dependencies are needed (the batched env is the
 Gymnasium-native :class:`~formation_env.envs.vector.FormationVectorEnv`, no SB3). The machine is
 shared: read the ratios, which are measured side by side, rather than the absolute numbers.
+Batches that our env splits over threads (from ``kernels.PARALLEL_MIN_BATCH`` formations) are
+also measured on one thread, beside VMAS's one thread: the per-core comparison.
 """
 
 from __future__ import annotations
@@ -236,6 +238,10 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
     for b in batch_sizes:
         n_steps = 5 if quick else max(10, min(1000, 100_000 // b))
         row = {"num_envs": b, "ours": vec_env_step(b, repeats=repeats, n_steps=n_steps)}
+        if _threads() > 1 and b >= _parallel_min_batch():
+            # per core: the same step on one thread (what VMAS runs on), beside the threaded one
+            with _one_thread():
+                row["ours_1thread"] = vec_env_step(b, repeats=repeats, n_steps=n_steps)
         if peer_mod is not None:
             for key, fn, kw in (("vmas", peer_mod.vmas_navigation, {}),
                                 ("jaxmarl", peer_mod.jaxmarl_simple_spread, {"mode": "step"}),
@@ -294,6 +300,34 @@ def _threads():
     return kernels.n_threads()
 
 
+def _parallel_min_batch() -> int:
+    from .core import kernels
+
+    return kernels.PARALLEL_MIN_BATCH
+
+
+class _one_thread:
+    """``FORMATION_ENV_THREADS=1`` inside the block (the thread count is read at every step)."""
+
+    def __enter__(self):
+        import os
+
+        from .core import kernels
+
+        self._old = os.environ.get(kernels.THREADS_VAR)
+        os.environ[kernels.THREADS_VAR] = "1"
+
+    def __exit__(self, *exc):
+        import os
+
+        from .core import kernels
+
+        if self._old is None:
+            os.environ.pop(kernels.THREADS_VAR, None)
+        else:
+            os.environ[kernels.THREADS_VAR] = self._old
+
+
 def _fmt(x):
     return "—" if x is None else f"{x:,.0f}"
 
@@ -323,6 +357,15 @@ def format_tables(res: dict) -> str:
         lines.append(f"| {row['num_envs']} | {_fmt(row['ours']['steps_per_s'])} | {cells} | "
                      f"{ratio} |")
     lines += ["", "(env-steps/s, wall clock)"]
+    per_core = [row for row in res["batched"] if row.get("ours_1thread") and row.get("vmas")]
+    if per_core:
+        lines += ["", "| num_envs | formation_env, 1 thread | VMAS navigation (1 thread) | "
+                  "ours (1 thread) / VMAS |", "|---:|---:|---:|---:|"]
+        for row in per_core:
+            one, vm = row["ours_1thread"]["steps_per_s"], row["vmas"]["steps_per_s"]
+            lines.append(f"| {row['num_envs']} | {_fmt(one)} | {_fmt(vm)} | {one / vm:.2f}x |")
+        lines += ["", f"(per core: the batched rows above use {res['machine']['threads']} "
+                  "threads from 256 formations; VMAS runs on one)"]
     if res.get("rollouts"):
         lines += ["", "| num_envs | whole rollouts: formation_env evaluation.rollout (adaptive "
                   "controller compiled) | JaxMARL lax.scan (simple_spread) | ours / JaxMARL |",

@@ -341,6 +341,33 @@ def test_benchmark_repeats_must_be_positive(capsys):
     usage_error(code, err, "--repeats", ">= 1", "0")
 
 
+def test_benchmark_reports_the_batched_env_per_core(monkeypatch):
+    """From PARALLEL_MIN_BATCH formations the batched env also runs on one thread, beside VMAS's
+    one thread; FORMATION_ENV_THREADS is restored afterwards."""
+    from formation_env import benchmark
+    from formation_env.core import kernels
+
+    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    seen = []
+    real = benchmark.vec_env_step
+
+    def spy(b, **kw):
+        seen.append((b, kernels.n_threads()))
+        return real(b, **kw)
+
+    monkeypatch.setattr(benchmark, "vec_env_step", spy)
+    res = benchmark.run_all(batch_sizes=(4, kernels.PARALLEL_MIN_BATCH), scaling_ns=(4,),
+                            repeats=1, quick=True, peers=False)
+    assert seen == [(4, 2), (kernels.PARALLEL_MIN_BATCH, 2), (kernels.PARALLEL_MIN_BATCH, 1)]
+    assert kernels.n_threads() == 2
+    assert "ours_1thread" not in res["batched"][0] and "ours_1thread" in res["batched"][1]
+    assert "formation_env, 1 thread" not in benchmark.format_tables(res)  # no VMAS: no ratio
+    res["batched"][1]["vmas"] = {"steps_per_s": 1000.0}
+    one = res["batched"][1]["ours_1thread"]["steps_per_s"]
+    assert f"| {kernels.PARALLEL_MIN_BATCH} | {one:,.0f} | 1,000 | {one / 1000:.2f}x |" in \
+        benchmark.format_tables(res)
+
+
 @pytest.fixture
 def not_a_dir(tmp_path):
     """A regular file: nothing can be created under it."""
