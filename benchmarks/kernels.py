@@ -18,6 +18,7 @@ import argparse
 import os
 import sys
 import time
+from unittest import mock
 
 import numpy as np
 
@@ -94,9 +95,8 @@ def env_step(batch: int, task_name: str, rounds: int) -> dict:
     env.reset(seed=0)
     zero = np.zeros(env.action_space.shape, np.float32)
     n = max(5, 50_000 // batch)
-    old = os.environ.get(specialise.ENV_VAR)
     times: dict[str, list[float]] = {"1": [], "0": []}
-    try:
+    with mock.patch.dict(os.environ):  # the switch is restored afterwards
         for on in times:  # warm-up both (compilation)
             os.environ[specialise.ENV_VAR] = on
             env.step(zero)
@@ -107,11 +107,6 @@ def env_step(batch: int, task_name: str, rounds: int) -> dict:
                 for _ in range(n):
                     env.step(zero)
                 times[on].append((time.perf_counter() - t0) / n)
-    finally:
-        if old is None:
-            os.environ.pop(specialise.ENV_VAR, None)
-        else:
-            os.environ[specialise.ENV_VAR] = old
     med = {k: float(np.median(v)) for k, v in times.items()}
     return {"generic_steps_per_s": batch / med["0"], "specialised_steps_per_s": batch / med["1"],
             "ratio": med["0"] / med["1"]}

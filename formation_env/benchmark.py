@@ -240,7 +240,7 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
         row = {"num_envs": b, "ours": vec_env_step(b, repeats=repeats, n_steps=n_steps)}
         if _threads() > 1 and b >= _parallel_min_batch():
             # per core: the same step on one thread (what VMAS runs on), beside the threaded one
-            with _one_thread():
+            with _one_thread():  # the thread count is read at every step
                 row["ours_1thread"] = vec_env_step(b, repeats=repeats, n_steps=n_steps)
         if peer_mod is not None:
             for key, fn, kw in (("vmas", peer_mod.vmas_navigation, {}),
@@ -306,26 +306,14 @@ def _parallel_min_batch() -> int:
     return kernels.PARALLEL_MIN_BATCH
 
 
-class _one_thread:
-    """``FORMATION_ENV_THREADS=1`` inside the block (the thread count is read at every step)."""
+def _one_thread():
+    """``FORMATION_ENV_THREADS=1`` inside a ``with`` block (restored after it)."""
+    import os
+    from unittest import mock
 
-    def __enter__(self):
-        import os
+    from .core import kernels
 
-        from .core import kernels
-
-        self._old = os.environ.get(kernels.THREADS_VAR)
-        os.environ[kernels.THREADS_VAR] = "1"
-
-    def __exit__(self, *exc):
-        import os
-
-        from .core import kernels
-
-        if self._old is None:
-            os.environ.pop(kernels.THREADS_VAR, None)
-        else:
-            os.environ[kernels.THREADS_VAR] = self._old
+    return mock.patch.dict(os.environ, {kernels.THREADS_VAR: "1"})
 
 
 def _fmt(x):

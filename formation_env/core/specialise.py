@@ -289,14 +289,15 @@ def _check_observe_transcription() -> None:
 
 
 # where the written-out pass reads an episode's values: from the batch's arrays (episode b) or
-# from the lanes of integrate_lanes (lane l of the chunk, episode b = b0 + l)
+# from the lanes of integrate_lanes (lane l of the chunk, episode b = b0 + l); the outputs go to
+# episode b's rows either way ({a}: the column)
+_OUTPUTS = {"obs": "obs[b, {a}]", "err": "err_out[b, {a}]", "stats": "stats[b, {a}]"}
 _ROWS = {"q": "q[b, {a}, {x}]", "p": "p[b, {a}, {x}]", "th": "theta[b, {a}, {x}]",
          "c": "c[b, {a}, {x}]", "m": "m[b, {a}]", "cy": "cy[b, {a}]", "sy": "sy[b, {a}]",
-         "obs": "obs[b, {a}]", "err": "err_out[b, {a}]", "stats": "stats[b, {a}]"}
+         **_OUTPUTS}
 _LANES = {"q": "W[{a}, {x}, _Q, l]", "p": "W[{a}, {x}, _P, l]", "th": "W[{a}, {x}, _T, l]",
           "c": "W[{a}, {x}, _C, l]", "m": "W[{a}, 0, _M, l]", "cy": "W[{a}, 0, _CY, l]",
-          "sy": "W[{a}, 0, _SY, l]",
-          "obs": "obs[b, {a}]", "err": "err_out[b, {a}]", "stats": "stats[b, {a}]"}
+          "sy": "W[{a}, 0, _SY, l]", **_OUTPUTS}
 
 
 def _observe_body(st: Structure, pad: str, at: dict, names: dict) -> str:
