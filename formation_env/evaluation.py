@@ -554,10 +554,11 @@ def compiled_rollout_ok(task, runner: Runner) -> bool:
 
 
 def _compiled_periods(task, episodes, max_err0, rms_err0, q_first0, n_steps: int):
-    """The loop of :func:`rollout` as one compiled call per batch slice (threads for large
-    batches): ``(max_err, rms_err, q_first, reason, peak_lambda, effort, return)`` with the
+    """The loop of :func:`rollout` as one compiled call (threads claiming chunks of episodes for
+    large batches): ``(max_err, rms_err, q_first, reason, peak_lambda, effort, return)`` with the
     Python loop's bits (see :func:`~formation_env.envs.compiled.rollout_periods`)."""
-    from .core.kernels import run_batched
+    from .core.kernels import PARALLEL_MIN_BATCH, n_threads, run_claimed
+    from .envs.compiled import CLAIM_CHUNK
     from .envs.rewards import R_MIN
 
     b = episodes.batch
@@ -575,15 +576,13 @@ def _compiled_periods(task, episodes, max_err0, rms_err0, q_first0, n_steps: int
     alive = np.ones(m, dtype=bool)
     per_episode = (b.q, b.p, b.theta, b.acc, b.steps, u_ext, b.m, b.c, cy, sy, b.u_lag, nv, nr,
                    max_err, rms_err, peak_lam, effort, ep_return, reason, alive)
-    plan = task._period_call.plan
-    rollout_periods = task._period_call.kernels_for(m)[1]
-
-    def run(sl):
-        args = per_episode if sl is None else [a[sl] for a in per_episode]
-        rollout_periods(*args, q_first, sl is None or sl.start == 0, n_steps, task.obs_total,
-                        R_MIN, *plan)
-
-    run_batched(run, m)
+    call = task._period_call
+    if m < PARALLEL_MIN_BATCH or n_threads() <= 1:
+        call.kernels_for(m)[1](*per_episode, q_first, True, n_steps, task.obs_total, R_MIN,
+                               *call.plan)
+    else:  # the threads claim chunks of episodes until none is left
+        run_claimed(call.claimed_for(m)[1], CLAIM_CHUNK,
+                    (*per_episode, q_first, n_steps, task.obs_total, R_MIN, *call.plan))
     return (np.ascontiguousarray(max_err.T), np.ascontiguousarray(rms_err.T), q_first, reason,
             peak_lam, effort, ep_return)
 

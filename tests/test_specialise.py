@@ -78,7 +78,8 @@ def _vec_run(monkeypatch, on: str):
     B = specialise.MIN_BATCH + kernels.LANES + 5
     env = FormationVectorEnv(B, "tetrahedron", action_mode="residual", max_steps=15, u_sat=50.0,
                              obs_noise=0.01)
-    fns = env.task._period_call.kernels_for(B)
+    call = env.task._period_call
+    fns = (*call.kernels_for(B), *call.claimed_for(B))
     out = [env.reset(seed=3)[0]]
     rng = np.random.default_rng(0)
     for _ in range(25):  # resets included (max_steps=15)
@@ -92,9 +93,11 @@ def test_batched_env_steps_the_same_specialised(monkeypatch):
     from formation_env.envs import compiled
 
     fns_on, on = _vec_run(monkeypatch, "1")
-    assert fns_on[0].signatures  # the specialised period did run
+    # the specialised period did run: called, or on threads through its claimed driver
+    assert fns_on[0].signatures or fns_on[2].signatures
     fns_off, off = _vec_run(monkeypatch, "0")
-    assert fns_off == (compiled.control_period, compiled.rollout_periods)
+    assert fns_off == (compiled.control_period, compiled.rollout_periods,
+                       compiled.control_period_claimed, compiled.rollout_periods_claimed)
     assert fns_on[0] is not compiled.control_period
     for x, y in zip(on, off, strict=True):
         if np.asarray(x).dtype.kind == "f":
@@ -116,7 +119,8 @@ def test_evaluation_rollout_the_same_specialised(monkeypatch):
     dt = EnvConfig.make("paper_tetrahedron", **runner.options).dt
     cfg = EnvConfig.make("paper_tetrahedron", **runner.options, max_steps=round(1.0 / dt))
     period = _task(cfg)._period_call  # the task rollout() used
-    assert period._specialised.rollout_periods.signatures  # the specialised rollout did run
+    mod = period._specialised  # the specialised rollout did run (called, or on threads)
+    assert mod.rollout_periods.signatures or mod.rollout_periods_claimed.signatures
     a, b = res["1"], res["0"]
     for x, y in ((a.max_err, b.max_err), (a.rms_err, b.rms_err), (a.q_first, b.q_first),
                  *((a.metrics[k], b.metrics[k]) for k in a.metrics)):

@@ -52,11 +52,43 @@ try:  # pragma: no cover - exercised when numba is installed
     # its scratch arrays with unknown shapes, and their loops would not vectorise
     _njit_inline = _nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
     HAVE_NUMBA = True
+
+    from numba.core import cgutils as _cgutils
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def _fetch_add(typingctx, counter, inc):
+        """``counter[0] += inc`` as one atomic operation (LLVM's ``atomicrmw add``, sequentially
+        consistent); returns the value before. ``counter``: a 1-D C-contiguous int64 array."""
+        i64 = _nb.types.int64
+        if not (isinstance(counter, _nb.types.Array) and counter.dtype == i64
+                and counter.ndim == 1 and counter.layout == "C" and isinstance(inc, _nb.types.Integer)):
+            return None
+
+        def codegen(context, builder, signature, args):
+            aty = signature.args[0]
+            ary = context.make_array(aty)(context, builder, args[0])
+            ptr = _cgutils.get_item_pointer(context, builder, aty, ary,
+                                            [context.get_constant(_nb.types.intp, 0)])
+            val = context.cast(builder, args[1], signature.args[1], i64)
+            return builder.atomic_rmw("add", ptr, val, "seq_cst")
+
+        return i64(counter, inc), codegen
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 
     def _njit(f):
         return f
+
+    import threading as _threading
+
+    _FETCH_LOCK = _threading.Lock()
+
+    def _fetch_add(counter, inc):
+        with _FETCH_LOCK:
+            old = int(counter[0])
+            counter[0] = old + inc
+        return old
 
     _njit_inline = _njit
 
@@ -954,11 +986,20 @@ def n_threads() -> int:
     return k
 
 
+def _pool(k: int):
+    """The package's thread pool, of ``k`` threads (made anew when ``k`` changes)."""
+    global _POOL
+    if _POOL is None or _POOL._max_workers != k:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=k, thread_name_prefix="formation_env")
+    return _POOL
+
+
 def run_batched(fn, nb: int) -> None:
     """Call ``fn(sl)`` over the batch: once with ``sl=None`` (the whole batch), or with
     contiguous slices on a thread pool for large batches (the thread count is read only for
     those)."""
-    global _POOL
     if nb < PARALLEL_MIN_BATCH:
         fn(None)
         return
@@ -966,15 +1007,39 @@ def run_batched(fn, nb: int) -> None:
     if k <= 1:
         fn(None)
         return
-    if _POOL is None or _POOL._max_workers != k:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _POOL = ThreadPoolExecutor(max_workers=k, thread_name_prefix="formation_env")
+    pool = _pool(k)
     bounds = np.linspace(0, nb, k + 1).astype(int)
-    futures = [_POOL.submit(fn, slice(int(a), int(b))) for a, b in zip(bounds[:-1], bounds[1:],
+    futures = [pool.submit(fn, slice(int(a), int(b))) for a, b in zip(bounds[:-1], bounds[1:],
                                                                       strict=True)]
     for f in futures:
         f.result()
+
+
+@_njit
+def claim(counter) -> int:
+    """The next unclaimed chunk's index from ``counter`` (int64, (1,)), shared by the threads
+    that run one batch (:func:`run_claimed`): each index is handed out once."""
+    return _fetch_add(counter, 1)
+
+
+def run_claimed(driver, chunk: int, args: tuple) -> None:
+    """``driver(counter, chunk, *args)`` on every thread of the pool at once, for a batch whose
+    chunks of ``chunk`` episodes the driver claims one at a time (:func:`claim`) until none is
+    left: a thread slowed by other work on its core takes fewer chunks (contiguous halves would
+    make the batch wait for the slower one). Below :data:`PARALLEL_MIN_BATCH` episodes, or on
+    one thread, one call runs every chunk."""
+    counter = np.zeros(1, dtype=np.int64)
+    k = n_threads() if args[0].shape[0] >= PARALLEL_MIN_BATCH else 1
+    if k <= 1:
+        driver(counter, chunk, *args)
+        return
+    pool = _pool(k)
+    futures = [pool.submit(driver, counter, chunk, *args) for _ in range(k - 1)]
+    try:
+        driver(counter, chunk, *args)  # the calling thread claims chunks too, from the start
+    finally:
+        for f in futures:
+            f.result()
 
 
 def run_split(kernel, per_episode: tuple, shared: tuple) -> None:

@@ -512,7 +512,9 @@ def module_source(st: Structure) -> str:
                   "\n\n" + period_source(st)]
     else:
         parts.append("\n\n" + inspect.getsource(compiled.control_period.py_func))
+    parts.append("\n\n" + inspect.getsource(compiled.control_period_claimed.py_func))
     parts.append("\n\n" + inspect.getsource(compiled.rollout_periods.py_func))
+    parts.append("\n\n" + inspect.getsource(compiled.rollout_periods_claimed.py_func))
     return "".join(parts)
 
 

@@ -20,14 +20,21 @@ from ..core.kernels import (
     CompiledLoop,
     Observer,
     _njit,
+    claim,
     integrate,
     observe_batch,
-    run_split,
+    run_claimed,
 )
 
 PAIRWISE_BLOCK = 128
 """Up to this many terms numpy sums a contiguous axis without splitting it (the compiled period
 scores the reward of formations with at most this many edges)."""
+
+CLAIM_CHUNK = 128
+"""Episodes per chunk that a thread claims at a time when a large batch's period runs on several
+threads (:func:`control_period_claimed`): a multiple of the integrator's
+:data:`~formation_env.core.kernels.LANES`, and small enough that the threads finish together
+when one of them is slowed (~80 us of work each on this package's reference machine)."""
 
 
 @_njit
@@ -162,6 +169,66 @@ def control_period(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
                 rewards[b, a] = r
 
 
+@_njit
+def control_period_claimed(counter, chunk, q, p, th, acc, uext, m, c, cy, sy, u_first,
+                           uref_first, lam_first, ulag, nv, nr, obs, err_out, stats, steps,
+                           reason, terminated, truncated, rewards,
+                           n_steps, h, method, apply, rot, inv_tau, state_limit, collision_dist,
+                           max_steps, score, score_scale,
+                           planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat,
+                           lanes_min, o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start,
+                           o_edge_idx, o_edge_val, o_ell, adaptive, coll):
+    """:func:`control_period` over the batch's chunks of ``chunk`` episodes, claimed one at a
+    time from ``counter`` (:func:`~formation_env.core.kernels.claim`) until none is left; threads
+    that call it at once with the same arguments share the batch. Every episode is computed
+    alone, so the numbers do not depend on the chunks or on which thread ran them."""
+    nb = q.shape[0]
+    while True:
+        lo = claim(counter) * chunk
+        if lo >= nb:
+            return
+        hi = min(nb, lo + chunk)
+        control_period(q[lo:hi], p[lo:hi], th[lo:hi], acc[lo:hi], uext[lo:hi], m[lo:hi],
+                       c[lo:hi], cy[lo:hi], sy[lo:hi], u_first[lo:hi], uref_first[lo:hi],
+                       lam_first[lo:hi], ulag[lo:hi], nv[lo:hi], nr[lo:hi], obs[lo:hi],
+                       err_out[lo:hi], stats[lo:hi], steps[lo:hi], reason[lo:hi],
+                       terminated[lo:hi], truncated[lo:hi], rewards[lo:hi],
+                       n_steps, h, method, apply, rot, inv_tau, state_limit, collision_dist,
+                       max_steps, score, score_scale,
+                       planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat,
+                       lanes_min, o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start,
+                       o_edge_idx, o_edge_val, o_ell, adaptive, coll)
+
+
+@_njit
+def rollout_periods_claimed(counter, chunk, q, p, th, acc, steps, uext, m, c, cy, sy, ulag, nv,
+                            nr, max_err, rms_err, peak_lam, effort, ep_return, reason_out, alive,
+                            q_first, n_periods, obs_total, r_min,
+                            n_steps, h, method, apply, rot, inv_tau, state_limit,
+                            collision_dist, max_steps, score, score_scale,
+                            planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell,
+                            has_sat, lanes_min, o_agent, o_agent_vec, o_pair, o_pair_d,
+                            o_pair_start, o_edge_idx, o_edge_val, o_ell, adaptive, coll):
+    """:func:`rollout_periods` over the batch's chunks of ``chunk`` episodes, claimed as in
+    :func:`control_period_claimed` (the chunk holding row 0 records ``q_first``)."""
+    nb = q.shape[0]
+    while True:
+        lo = claim(counter) * chunk
+        if lo >= nb:
+            return
+        hi = min(nb, lo + chunk)
+        rollout_periods(q[lo:hi], p[lo:hi], th[lo:hi], acc[lo:hi], steps[lo:hi], uext[lo:hi],
+                        m[lo:hi], c[lo:hi], cy[lo:hi], sy[lo:hi], ulag[lo:hi], nv[lo:hi],
+                        nr[lo:hi], max_err[lo:hi], rms_err[lo:hi], peak_lam[lo:hi],
+                        effort[lo:hi], ep_return[lo:hi], reason_out[lo:hi], alive[lo:hi],
+                        q_first, lo == 0, n_periods, obs_total, r_min,
+                        n_steps, h, method, apply, rot, inv_tau, state_limit, collision_dist,
+                        max_steps, score, score_scale,
+                        planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat,
+                        lanes_min, o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start,
+                        o_edge_idx, o_edge_val, o_ell, adaptive, coll)
+
+
 class CompiledPeriod:
     """:func:`control_period` for one task: its constant arguments, built once, and the call.
 
@@ -214,6 +281,14 @@ class CompiledPeriod:
                 return control_period, rollout_periods
         return self._specialised.control_period, self._specialised.rollout_periods
 
+    def claimed_for(self, nb: int):
+        """``(control_period_claimed, rollout_periods_claimed)`` of the module
+        :meth:`kernels_for` picks for ``nb``: the drivers that share a batch between threads."""
+        if self.kernels_for(nb)[0] is control_period:
+            return control_period_claimed, rollout_periods_claimed
+        mod = self._specialised
+        return mod.control_period_claimed, mod.rollout_periods_claimed
+
     def __getstate__(self):
         # a module does not pickle: a copy loads it again (from the cache) when it needs it
         state = self.__dict__.copy()
@@ -234,10 +309,12 @@ class CompiledPeriod:
         terminated = np.empty(nb, dtype=np.bool_)
         truncated = np.empty(nb, dtype=np.bool_)
         rewards = np.empty((nb, n))
-        period = control_period if nb < specialise.MIN_BATCH else self.kernels_for(nb)[0]
-        run_split(period,
-                  (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0, u_lag, nv, nr, obs, err,
-                   stats, steps, reason, terminated, truncated, rewards), self.plan)
+        args = (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0, u_lag, nv, nr, obs, err,
+                stats, steps, reason, terminated, truncated, rewards, *self.plan)
+        if nb < kernels.PARALLEL_MIN_BATCH or kernels.n_threads() <= 1:
+            (control_period if nb < specialise.MIN_BATCH else self.kernels_for(nb)[0])(*args)
+        else:
+            run_claimed(self.claimed_for(nb)[0], CLAIM_CHUNK, args)
         return u0, lam0, ur0, (reason, terminated, truncated), rewards if self.scored else None
 
 

@@ -1,0 +1,177 @@
+"""Large batches on several threads: the threads claim chunks of episodes from one shared counter
+(``kernels.claim``, an atomic add) until none is left, so that a thread slowed by other work on
+its core takes fewer chunks. Every index is handed out once, and the numbers are those of one call
+over the whole batch, bit for bit, for every chunk size and thread count, generic and specialised.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+from test_soa import assert_same_bits
+from test_specialise import PERIOD_CASES, _period_inputs
+
+from formation_env.core import kernels, specialise
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+
+
+def _grab_fn():
+    import numba
+
+    @numba.njit(nogil=True)
+    def grab(counter, seen, n):
+        """Claim indices until ``n``; count each in ``seen``; return how many this thread got."""
+        got = 0
+        while True:
+            k = kernels.claim(counter)
+            if k >= n:
+                return got
+            seen[k] += 1
+            got += 1
+
+    return grab
+
+
+def test_claim_hands_out_every_index_once_across_threads():
+    grab = _grab_fn()
+    n, k = 400_000, 4
+    grab(np.zeros(1, np.int64), np.zeros(1, np.int64), 1)  # compiled outside the race
+    counter, seen = np.zeros(1, np.int64), np.zeros(n, np.int64)
+    with ThreadPoolExecutor(k) as pool:
+        got = [f.result() for f in [pool.submit(grab, counter, seen, n) for _ in range(k)]]
+    assert sum(got) == n
+    np.testing.assert_array_equal(seen, 1)  # a lost update would show as a 0 and a 2
+    assert counter[0] == n + k  # each thread's last claim found nothing left
+
+
+def test_claim_rejects_a_counter_of_another_type():
+    import numba
+
+    for bad in (np.zeros(1, np.int32), np.zeros(1), np.zeros((1, 1), np.int64)):
+        with pytest.raises(numba.core.errors.TypingError):
+            kernels.claim(bad)
+
+
+def _task(case):
+    import dataclasses
+
+    from formation_env.core.presets import make_scenario
+    from formation_env.envs.task import EnvConfig, FormationTask
+
+    scenario, options, ell = PERIOD_CASES[case]
+    sc = scenario
+    if ell is not None:
+        sc = make_scenario(scenario)
+        sc = dataclasses.replace(sc, formation=dataclasses.replace(sc.formation, ell=ell))
+    return FormationTask(EnvConfig.make(sc, action_mode="residual", **options))
+
+
+def _assert_same(xs, ys):
+    for x, y in zip(xs, ys, strict=True):
+        if np.asarray(x).dtype.kind == "f":
+            assert_same_bits(x, y)
+        else:
+            np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("case", list(PERIOD_CASES))
+def test_claimed_period_has_the_bits_of_one_call(case, monkeypatch):
+    """The generic and the specialised driver, chunks of 1 episode (every chunk below
+    ``lanes_min``: the generic rows), a partial LANES chunk, the default chunk and one larger
+    than the batch, on 1 to 3 threads; blown-up, put-back and colliding episodes included."""
+    from formation_env.envs import compiled
+
+    task = _task(case)
+    plan = task._period_call.plan
+    mod = specialise.load(specialise.structure(plan))
+    rng = np.random.default_rng(11)
+    nb = kernels.PARALLEL_MIN_BATCH + 2 * kernels.LANES + 5
+    b = task.sample(rng, nb)
+    b.q[...] += rng.standard_normal(b.q.shape) * 0.3
+    b.p[...] = rng.standard_normal(b.p.shape)
+    b.p[1, 0, 0] = np.nan
+    b.q[200, 1, 1] = np.inf
+    b.theta[3, 2, 0] = 10 * plan[6]  # beyond state_limit: put back
+    b.q[290, 0] = b.q[290, 1]  # a collision
+    b.steps[:] = rng.integers(0, task.config.max_steps, nb)
+    args = _period_inputs(task, b, rng)
+
+    def run(fn, *head, threads=None):
+        a = [x.copy() if isinstance(x, np.ndarray) else x for x in args]
+        if threads is None:
+            fn(*head, *a, *plan)
+        else:
+            monkeypatch.setenv(kernels.THREADS_VAR, str(threads))
+            kernels.run_claimed(fn, head[0], (*a, *plan))
+        return a
+
+    ref = run(compiled.control_period)
+    for driver in (compiled.control_period_claimed, mod.control_period_claimed):
+        for chunk in (1, kernels.LANES + 3, compiled.CLAIM_CHUNK, 10 * nb):
+            _assert_same(ref, run(driver, np.zeros(1, np.int64), chunk))
+        for threads in (1, 2, 3):
+            _assert_same(ref, run(driver, compiled.CLAIM_CHUNK, threads=threads))
+
+
+def test_period_call_uses_the_claimed_driver_of_its_module(monkeypatch):
+    from formation_env.envs import compiled
+    from formation_env.envs.vector import FormationVectorEnv
+
+    env = FormationVectorEnv(kernels.PARALLEL_MIN_BATCH, "tetrahedron", action_mode="residual")
+    call = env.task._period_call
+    generic = (compiled.control_period_claimed, compiled.rollout_periods_claimed)
+    spec = call.claimed_for(kernels.PARALLEL_MIN_BATCH)  # loads the specialised module
+    mod = call._specialised
+    assert spec == (mod.control_period_claimed, mod.rollout_periods_claimed)
+    assert spec[0] is not generic[0] and spec[1] is not generic[1]
+    assert call.claimed_for(specialise.MIN_BATCH - 1) == generic
+    monkeypatch.setenv(specialise.ENV_VAR, "0")
+    assert call.claimed_for(kernels.PARALLEL_MIN_BATCH) == generic
+
+
+def _vector_hash(monkeypatch, threads: str, nb: int) -> str:
+    from formation_env.envs.vector import FormationVectorEnv
+
+    monkeypatch.setenv(kernels.THREADS_VAR, threads)
+    env = FormationVectorEnv(nb, "tetrahedron", action_mode="residual", max_steps=12,
+                             u_sat=50.0, obs_noise=0.01)
+    h = hashlib.sha256(env.reset(seed=4)[0].tobytes())
+    rng = np.random.default_rng(1)
+    for _ in range(20):  # autoresets included (max_steps=12)
+        obs, r, term, trunc, info = env.step(
+            rng.uniform(-1.2, 1.2, env.action_space.shape).astype(np.float32))
+        for x in (obs, r, term, trunc, info["reason"], info["n_clipped"], env.state()):
+            h.update(np.ascontiguousarray(x).tobytes())
+    return h.hexdigest()
+
+
+@pytest.mark.filterwarnings("ignore:actions outside")
+def test_vector_env_is_the_same_on_any_thread_count(monkeypatch):
+    nb = kernels.PARALLEL_MIN_BATCH + 3 * 128 + 17  # chunks of the default size and a tail
+    hashes = {t: _vector_hash(monkeypatch, t, nb) for t in ("1", "2", "3")}
+    assert len(set(hashes.values())) == 1, hashes
+
+
+@pytest.mark.parametrize("chunk", [1, kernels.LANES + 3, None])
+def test_claimed_rollouts_have_the_python_loops_bits(chunk, monkeypatch):
+    """``evaluation.rollout`` of a batch large enough for threads: chunks of 1 episode (below
+    ``lanes_min``), a partial LANES chunk and the default, on 1 to 3 threads, against the Python
+    loop (episodes that blow up and hit the time limit included)."""
+    from test_compiled_rollout import assert_same
+
+    from formation_env.envs import compiled
+    from formation_env.evaluation import make_runner, rollout
+
+    if chunk is not None:
+        monkeypatch.setattr(compiled, "CLAIM_CHUNK", chunk)
+    seeds = range(kernels.PARALLEL_MIN_BATCH + 21)
+    slow = rollout(make_runner("ida-pbc", {}), "tetrahedron", seeds, 3.0, compiled=False)
+    assert "non_finite" in slow.reason and "time_limit" in slow.reason
+    for threads in ("1", "2", "3"):
+        monkeypatch.setenv(kernels.THREADS_VAR, threads)
+        assert_same(rollout(make_runner("ida-pbc", {}), "tetrahedron", seeds, 3.0,
+                            compiled=True), slow)
