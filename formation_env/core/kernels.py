@@ -62,8 +62,9 @@ try:  # pragma: no cover - exercised when numba is installed
         consistent); returns the value before. ``counter``: a 1-D C-contiguous int64 array."""
         i64 = _nb.types.int64
         if not (isinstance(counter, _nb.types.Array) and counter.dtype == i64
-                and counter.ndim == 1 and counter.layout == "C" and isinstance(inc, _nb.types.Integer)):
-            return None
+                and counter.ndim == 1 and counter.layout == "C"
+                and isinstance(inc, _nb.types.Integer)):
+            return None  # numba then reports the call as a typing error
 
         def codegen(context, builder, signature, args):
             aty = signature.args[0]
@@ -1023,11 +1024,12 @@ def claim(counter) -> int:
 
 
 def run_claimed(driver, chunk: int, args: tuple) -> None:
-    """``driver(counter, chunk, *args)`` on every thread of the pool at once, for a batch whose
-    chunks of ``chunk`` episodes the driver claims one at a time (:func:`claim`) until none is
-    left: a thread slowed by other work on its core takes fewer chunks (contiguous halves would
-    make the batch wait for the slower one). Below :data:`PARALLEL_MIN_BATCH` episodes, or on
-    one thread, one call runs every chunk."""
+    """``driver(counter, chunk, *args)`` on :func:`n_threads` threads at once (the calling
+    thread and pool threads), for a batch (the leading axis of ``args[0]``) whose chunks of
+    ``chunk`` episodes the driver claims one at a time (:func:`claim`) until none is left: a
+    thread slowed by other work on its core takes fewer chunks (fixed slices would make the batch
+    wait for the slowest). Below :data:`PARALLEL_MIN_BATCH` episodes, or on one thread, one call
+    runs every chunk."""
     counter = np.zeros(1, dtype=np.int64)
     k = n_threads() if args[0].shape[0] >= PARALLEL_MIN_BATCH else 1
     if k <= 1:
