@@ -89,24 +89,40 @@ def vec_env_step(num_envs: int, scenario="paper_tetrahedron", n_steps=None, repe
                    n_steps, num_envs, repeats)
 
 
+def rollouts_per_repeat(num_envs: int) -> int:
+    """Rollouts in one timed repeat of a batch of ``num_envs`` episodes: ``max(1, 64 //
+    num_envs)``, so that a repeat of small batches lasts long enough (a 600-step episode alone
+    takes a few ms) for a burst of other work on the machine not to decide the median. The
+    peer's ``lax.scan`` rollouts are timed with the same count."""
+    return max(1, 64 // num_envs)
+
+
 def rollout_steps(num_envs: int, scenario="paper_tetrahedron", t_final=30.0, repeats=3,
-                  seed=0, reference="adaptive"):
+                  seed=0, reference="adaptive", calls=None):
     """Env-steps/s of a whole evaluation rollout (:func:`formation_env.evaluation.rollout`):
     ``num_envs`` episodes of ``t_final`` s in one batch, the compiled analytic controller inside
     the integrator (residual mode, zero residual), metrics included: what ``formation-env
-    evaluate`` does per policy."""
+    evaluate`` does per policy. Each repeat runs ``calls`` rollouts (default
+    :func:`rollouts_per_repeat`)."""
+    from .envs.task import EnvConfig
     from .evaluation import make_runner, rollout
 
     runner = make_runner(reference, {})
     seeds = list(range(seed, seed + num_envs))
-    from .envs.task import EnvConfig
-
+    calls = rollouts_per_repeat(num_envs) if calls is None else int(calls)
+    if calls < 1:
+        raise ValueError(f"calls must be >= 1, got {calls}")
     dt = EnvConfig.make(scenario).dt
     n_steps = int(round(t_final / dt))
-    t = _median_time(lambda: rollout(runner, scenario, seeds, t_final), repeats)
+
+    def run():
+        for _ in range(calls):
+            rollout(runner, scenario, seeds, t_final)
+
+    t = _median_time(run, repeats)
     r = _result(f"formation_env evaluation.rollout {scenario}",
-                {"num_envs": num_envs, "reference": reference, "steps": n_steps}, t, 1,
-                num_envs * n_steps, repeats)
+                {"num_envs": num_envs, "reference": reference, "steps": n_steps,
+                 "rollouts_per_repeat": calls}, t, calls, num_envs * n_steps, repeats)
     return r
 
 
@@ -258,8 +274,9 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
                                                     repeats=repeats)}
         if peer_mod is not None:
             n_steps = row["ours"]["settings"]["steps"]
-            r, why = _peer(peer_mod.jaxmarl_simple_spread, num_envs=b, n_steps=n_steps,
-                           repeats=repeats, mode="scan")
+            k = row["ours"]["settings"]["rollouts_per_repeat"]  # the same count of rollouts
+            r, why = _peer(peer_mod.jaxmarl_simple_spread, num_envs=b, n_steps=k * n_steps,
+                           repeats=repeats, mode="scan", scan_length=n_steps)
             row["jaxmarl_scan"] = r
             if why and not any(why in note for note in res["notes"]):
                 res["notes"].append(f"jaxmarl_scan skipped: {why}")
@@ -364,7 +381,8 @@ def format_tables(res: dict) -> str:
             lines.append(f"| {row['num_envs']} | {_fmt(row['ours']['steps_per_s'])} | "
                          f"{_fmt(j['steps_per_s']) if j else '—'} | {ratio} |")
         lines += ["", f"(env-steps/s over {res['rollouts'][0]['ours']['settings']['steps']}-step "
-                  "episodes, wall clock)"]
+                  "episodes, wall clock; a timed repeat runs max(1, 64 // num_envs) rollouts on "
+                  "both sides)"]
     lines += ["", "| N agents | us per ParallelEnv.step (zero residual, no reset) | "
               "ms per reset() | ms per reset(seed) | peak traced memory (MB) |",
               "|---:|---:|---:|---:|---:|"]

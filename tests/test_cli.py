@@ -368,6 +368,46 @@ def test_benchmark_reports_the_batched_env_per_core(monkeypatch):
         benchmark.format_tables(res)
 
 
+def test_benchmark_rollouts_time_the_same_count_on_both_sides(monkeypatch):
+    """A timed repeat of a small batch runs several rollouts (max(1, 64 // B)), and the peer's
+    lax.scan is asked for the same number of rollouts of the same length."""
+    import types
+
+    from formation_env import benchmark
+
+    assert [benchmark.rollouts_per_repeat(b) for b in (1, 2, 32, 64, 1024)] == [64, 32, 2, 1, 1]
+    calls = []
+    from formation_env import evaluation
+
+    real = evaluation.rollout
+    monkeypatch.setattr(evaluation, "rollout", lambda *a, **k: calls.append(a[3]) or real(*a, **k))
+    r = benchmark.rollout_steps(2, t_final=0.1, repeats=2)
+    assert r["settings"]["rollouts_per_repeat"] == 32
+    assert len(calls) == 32 * 3  # warm-up and two repeats
+    with pytest.raises(ValueError, match="calls must be >= 1, got 0"):
+        benchmark.rollout_steps(2, t_final=0.1, calls=0)
+    asked = []
+
+    def jaxmarl(**kw):
+        asked.append(kw)
+        return {"steps_per_s": 1.0}
+
+    fake = types.SimpleNamespace(jaxmarl_simple_spread=jaxmarl, mpe2_simple_spread_parallel=None,
+                                 vmas_navigation=None)
+    import formation_env
+
+    monkeypatch.setitem(sys.modules, "formation_env.peers", fake)
+    monkeypatch.setattr(formation_env, "peers", fake, raising=False)
+    monkeypatch.setattr(benchmark, "parallel_env_step", lambda **k: {"steps_per_s": 1.0})
+    monkeypatch.setattr(benchmark, "_peer", lambda fn, *a, **k: (fn(*a, **k), None)
+                        if fn is jaxmarl and k.get("scan_length") else (None, "skipped"))
+    monkeypatch.setattr(benchmark, "scaling", lambda *a, **k: [])
+    res = benchmark.run_all(batch_sizes=(2,), repeats=1, quick=True)
+    steps = res["rollouts"][0]["ours"]["settings"]["steps"]
+    assert asked == [{"num_envs": 2, "n_steps": 32 * steps, "repeats": 1, "mode": "scan",
+                      "scan_length": steps}]
+
+
 @pytest.fixture
 def not_a_dir(tmp_path):
     """A regular file: nothing can be created under it."""
