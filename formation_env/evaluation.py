@@ -566,7 +566,7 @@ def _compiled_periods(task, episodes, max_err0, rms_err0, q_first0, n_steps: int
     # the action is zero at every period: its force (frames turned) is that of every period
     u_ext = np.ascontiguousarray(task.action_to_force(np.zeros((m, n, 3)), b))
     nv, nr, cy, sy = task._kernel_inputs(b, None)
-    max_err = np.empty((m, n_steps + 1))  # episode-major: each slice writes its own rows
+    max_err = np.empty((m, n_steps + 1))  # episode-major: each chunk writes its own rows
     rms_err = np.empty((m, n_steps + 1))
     max_err[:, 0], rms_err[:, 0] = max_err0, rms_err0
     q_first = np.empty((n_steps + 1, n, 3))

@@ -7,6 +7,8 @@ over the whole batch, bit for bit, for every chunk size and thread count, generi
 from __future__ import annotations
 
 import hashlib
+import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -175,3 +177,91 @@ def test_claimed_rollouts_have_the_python_loops_bits(chunk, monkeypatch):
         monkeypatch.setenv(kernels.THREADS_VAR, threads)
         assert_same(rollout(make_runner("ida-pbc", {}), "tetrahedron", seeds, 3.0,
                             compiled=True), slow)
+
+
+# run_claimed's threads, with Python drivers (what the compiled ones do, observable)
+def _batch(nb):
+    return (np.zeros((nb, 1)),)
+
+
+def test_run_claimed_shrinks_chunks_for_mid_size_batches(monkeypatch):
+    """At least two chunks per thread, in multiples of LANES; never above the given chunk."""
+    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    seen = []
+
+    def driver(counter, chunk, arr):
+        seen.append(chunk)
+
+    for nb, expected in ((256, 64), (300, 80), (1024, 128), (8192, 128)):
+        seen.clear()
+        kernels.run_claimed(driver, 128, _batch(nb))
+        assert set(seen) == {expected}, (nb, seen)
+    seen.clear()
+    kernels.run_claimed(driver, 128, _batch(kernels.PARALLEL_MIN_BATCH - 1))  # one call
+    assert seen == [128]
+    for bad in (0, -3):
+        with pytest.raises(ValueError, match=f"chunk must be >= 1 episode, got {bad}"):
+            kernels.run_claimed(driver, bad, _batch(300))
+
+
+def test_run_claimed_waits_for_every_started_thread_before_raising(monkeypatch):
+    monkeypatch.setenv(kernels.THREADS_VAR, "3")
+    main = threading.get_ident()
+    finished, entered = [], []
+    both = threading.Barrier(2, timeout=5)
+
+    def pool_fails(counter, chunk, arr):
+        if threading.get_ident() == main:
+            return  # the caller is done at once
+        both.wait()  # both pool threads are running
+        entered.append(threading.get_ident())
+        if len(entered) == 1:
+            raise RuntimeError("pool thread failed")
+        time.sleep(0.3)
+        finished.append("pool")
+
+    with pytest.raises(RuntimeError, match="pool thread failed"):
+        kernels.run_claimed(pool_fails, 128, _batch(1024))
+    assert finished == ["pool"]  # the other pool thread was not left running
+
+    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    started = threading.Event()
+
+    def caller_fails(counter, chunk, arr):
+        if threading.get_ident() == main:
+            started.wait(5)  # the pool thread is running: it is waited for, not cancelled
+            raise ValueError("caller failed")
+        started.set()
+        time.sleep(0.2)
+        finished.append("pool")
+
+    finished.clear()
+    with pytest.raises(ValueError, match="caller failed"):  # the caller's error comes first
+        kernels.run_claimed(caller_fails, 128, _batch(1024))
+    assert finished == ["pool"]
+
+
+def test_run_claimed_cancels_pool_work_that_never_started(monkeypatch):
+    """With the pool's threads busy elsewhere, the calling thread claims every chunk and returns
+    without waiting for them (a call from a pool thread cannot deadlock on itself)."""
+    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    release = threading.Event()
+    pool = kernels._pool(2)
+    blockers = [pool.submit(release.wait, 10) for _ in range(2)]
+    try:
+        ran = []
+        counted = []
+
+        def driver(counter, chunk, arr):
+            ran.append(threading.get_ident())
+            while kernels.claim(counter) * chunk < arr.shape[0]:
+                counted.append(1)
+
+        t0 = time.perf_counter()
+        kernels.run_claimed(driver, 128, _batch(1024))
+        assert time.perf_counter() - t0 < 5
+        assert ran == [threading.get_ident()] and len(counted) == 8
+    finally:
+        release.set()
+        for f in blockers:
+            f.result()

@@ -72,9 +72,15 @@ def test_specialised_lanes_kernel_has_the_generic_bits(case, monkeypatch):
 
 
 def _vec_run(monkeypatch, on: str):
+    from formation_env.envs import compiled
     from formation_env.envs.vector import FormationVectorEnv
 
     monkeypatch.setenv(specialise.ENV_VAR, on)
+    monkeypatch.setenv(kernels.THREADS_VAR, "2")  # the period's driver is seen by the spy
+    drivers = []
+    real = compiled.run_claimed
+    monkeypatch.setattr(compiled, "run_claimed",
+                        lambda driver, *a: drivers.append(driver) or real(driver, *a))
     B = specialise.MIN_BATCH + kernels.LANES + 5
     env = FormationVectorEnv(B, "tetrahedron", action_mode="residual", max_steps=15, u_sat=50.0,
                              obs_noise=0.01)
@@ -86,6 +92,7 @@ def _vec_run(monkeypatch, on: str):
         obs, r, term, trunc, info = env.step(
             rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
         out += [obs, r, term, trunc, info["max_error"], env.state()]
+    assert set(drivers) == {fns[2]}  # every step ran the driver of the module picked
     return fns, out
 
 
@@ -93,8 +100,6 @@ def test_batched_env_steps_the_same_specialised(monkeypatch):
     from formation_env.envs import compiled
 
     fns_on, on = _vec_run(monkeypatch, "1")
-    # the specialised period did run: called, or on threads through its claimed driver
-    assert fns_on[0].signatures or fns_on[2].signatures
     fns_off, off = _vec_run(monkeypatch, "0")
     assert fns_off == (compiled.control_period, compiled.rollout_periods,
                        compiled.control_period_claimed, compiled.rollout_periods_claimed)
@@ -113,14 +118,22 @@ def test_evaluation_rollout_the_same_specialised(monkeypatch):
     runner = make_runner("adaptive", {})
     seeds = list(range(specialise.MIN_BATCH + 3))
     res = {}
+    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    drivers = []
+    real = kernels.run_claimed
+    monkeypatch.setattr(kernels, "run_claimed",
+                        lambda driver, *a: drivers.append(driver) or real(driver, *a))
     for on in ("1", "0"):
         monkeypatch.setenv(specialise.ENV_VAR, on)
         res[on] = rollout(runner, "paper_tetrahedron", seeds, 1.0, compiled=True)
     dt = EnvConfig.make("paper_tetrahedron", **runner.options).dt
     cfg = EnvConfig.make("paper_tetrahedron", **runner.options, max_steps=round(1.0 / dt))
     period = _task(cfg)._period_call  # the task rollout() used
-    mod = period._specialised  # the specialised rollout did run (called, or on threads)
-    assert mod.rollout_periods.signatures or mod.rollout_periods_claimed.signatures
+    from formation_env.envs import compiled
+
+    # the specialised rollout ran with the switch on, the generic one with it off
+    assert drivers == [period._specialised.rollout_periods_claimed,
+                       compiled.rollout_periods_claimed]
     a, b = res["1"], res["0"]
     for x, y in ((a.max_err, b.max_err), (a.rms_err, b.rms_err), (a.q_first, b.q_first),
                  *((a.metrics[k], b.metrics[k]) for k in a.metrics)):

@@ -59,10 +59,11 @@ try:  # pragma: no cover - exercised when numba is installed
     @_intrinsic
     def _fetch_add(typingctx, counter, inc):
         """``counter[0] += inc`` as one atomic operation (LLVM's ``atomicrmw add``, sequentially
-        consistent); returns the value before. ``counter``: a 1-D C-contiguous int64 array."""
+        consistent); returns the value before. ``counter``: a writable, non-empty, 1-D
+        C-contiguous int64 array (its emptiness is not checked: the callers make it)."""
         i64 = _nb.types.int64
         if not (isinstance(counter, _nb.types.Array) and counter.dtype == i64
-                and counter.ndim == 1 and counter.layout == "C"
+                and counter.ndim == 1 and counter.layout == "C" and counter.mutable
                 and isinstance(inc, _nb.types.Integer)):
             return None  # numba then reports the call as a typing error
 
@@ -134,7 +135,7 @@ def use_compiled(backend: str, controller: Controller | None, option: str = "con
 # ~60 arrays of a control period, more than its arithmetic for a small formation), so the kernels
 # take their constant arrays stacked by the index they run over, built once (CompiledLoop.packed,
 # Observer.packed), and name the rows first thing. Per-episode arrays come first (run_split
-# slices them for the thread pool).
+# slices them for the thread pool; the claimed drivers of envs/compiled.py take chunks of them).
 
 PLANT_VEC = ("g", "R_d", "cg", "cc", "cRd", "gamma", "k_v")
 """Rows of CompiledLoop's (7, N, 3) pack: the plant's gravity and damping injection, then the
@@ -1012,6 +1013,17 @@ def run_batched(fn, nb: int) -> None:
     bounds = np.linspace(0, nb, k + 1).astype(int)
     futures = [pool.submit(fn, slice(int(a), int(b))) for a, b in zip(bounds[:-1], bounds[1:],
                                                                       strict=True)]
+    _wait_all(futures)
+
+
+def _wait_all(futures, first_error=None) -> None:
+    """Wait for every future, then raise ``first_error`` if given, else the first future's
+    error: no thread is still writing into the caller's arrays when this returns or raises."""
+    from concurrent.futures import wait
+
+    wait(futures)
+    if first_error is not None:
+        raise first_error
     for f in futures:
         f.result()
 
@@ -1024,24 +1036,36 @@ def claim(counter) -> int:
 
 
 def run_claimed(driver, chunk: int, args: tuple) -> None:
-    """``driver(counter, chunk, *args)`` on :func:`n_threads` threads at once (the calling
-    thread and pool threads), for a batch (the leading axis of ``args[0]``) whose chunks of
-    ``chunk`` episodes the driver claims one at a time (:func:`claim`) until none is left: a
-    thread slowed by other work on its core takes fewer chunks (fixed slices would make the batch
-    wait for the slowest). Below :data:`PARALLEL_MIN_BATCH` episodes, or on one thread, one call
-    runs every chunk."""
+    """``driver(counter, chunk, *args)`` on the calling thread and on :func:`n_threads` - 1 pool
+    threads, for a batch (the leading axis of ``args[0]``) whose chunks the driver claims one at
+    a time (:func:`claim`) until none is left: a thread slowed by other work on its core takes
+    fewer chunks (fixed slices would make the batch wait for the slowest).
+
+    ``chunk`` is the largest chunk, in episodes (>= 1); a batch too small for two chunks per
+    thread gets smaller ones (multiples of :data:`LANES`). Below :data:`PARALLEL_MIN_BATCH`
+    episodes, or on one thread, one call runs every chunk. A pool thread that has not started
+    when the calling thread runs out of chunks is cancelled (it would find none left: so two
+    callers sharing the pool, or a call from a pool thread, do not wait for each other's queued
+    work). Every started thread has finished when this returns or raises (the calling thread's
+    error first, else the first pool thread's)."""
+    chunk = int(chunk)
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1 episode, got {chunk}")
+    nb = args[0].shape[0]
     counter = np.zeros(1, dtype=np.int64)
-    k = n_threads() if args[0].shape[0] >= PARALLEL_MIN_BATCH else 1
+    k = n_threads() if nb >= PARALLEL_MIN_BATCH else 1
     if k <= 1:
         driver(counter, chunk, *args)
         return
+    chunk = min(chunk, LANES * -(-nb // (2 * k * LANES)))  # at least two chunks per thread
     pool = _pool(k)
     futures = [pool.submit(driver, counter, chunk, *args) for _ in range(k - 1)]
+    error = None
     try:
         driver(counter, chunk, *args)  # the calling thread claims chunks too, from the start
-    finally:
-        for f in futures:
-            f.result()
+    except BaseException as exc:  # re-raised once every started thread has finished
+        error = exc
+    _wait_all([f for f in futures if not f.cancel()], error)
 
 
 def run_split(kernel, per_episode: tuple, shared: tuple) -> None:

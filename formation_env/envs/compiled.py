@@ -31,10 +31,11 @@ PAIRWISE_BLOCK = 128
 scores the reward of formations with at most this many edges)."""
 
 CLAIM_CHUNK = 128
-"""Episodes per chunk that a thread claims at a time when a large batch's period runs on several
-threads (:func:`control_period_claimed`): a multiple of the integrator's
-:data:`~formation_env.core.kernels.LANES`, and small enough that the threads finish together
-when one of them is slowed (~80 us of work each on this package's reference machine)."""
+"""The largest chunk of episodes that a thread claims at a time when a large batch's period runs
+on several threads (:func:`control_period_claimed`; smaller batches get smaller chunks, see
+:func:`~formation_env.core.kernels.run_claimed`): a multiple of the integrator's
+:data:`~formation_env.core.kernels.LANES`, and small enough that the threads finish close
+together when one of them is slowed (~80 us of work each on this package's reference machine)."""
 
 
 @_njit
