@@ -173,16 +173,12 @@ def control_period(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
 @_njit
 def control_period_claimed(counter, chunk, q, p, th, acc, uext, m, c, cy, sy, u_first,
                            uref_first, lam_first, ulag, nv, nr, obs, err_out, stats, steps,
-                           reason, terminated, truncated, rewards,
-                           n_steps, h, method, apply, rot, inv_tau, state_limit, collision_dist,
-                           max_steps, score, score_scale,
-                           planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat,
-                           lanes_min, o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start,
-                           o_edge_idx, o_edge_val, o_ell, adaptive, coll):
+                           reason, terminated, truncated, rewards, *plan):
     """:func:`control_period` over the batch's chunks of ``chunk`` episodes, claimed one at a
     time from ``counter`` (:func:`~formation_env.core.kernels.claim`) until none is left; threads
-    that call it at once with the same arguments share the batch. Every episode is computed
-    alone, so the numbers do not depend on the chunks or on which thread ran them."""
+    that call it at once with the same arguments share the batch. ``plan``: the period's constant
+    arguments (:attr:`CompiledPeriod.plan`). Every episode is computed alone, so the numbers do
+    not depend on the chunks or on which thread ran them."""
     nb = q.shape[0]
     while True:
         lo = claim(counter) * chunk
@@ -193,23 +189,13 @@ def control_period_claimed(counter, chunk, q, p, th, acc, uext, m, c, cy, sy, u_
                        c[lo:hi], cy[lo:hi], sy[lo:hi], u_first[lo:hi], uref_first[lo:hi],
                        lam_first[lo:hi], ulag[lo:hi], nv[lo:hi], nr[lo:hi], obs[lo:hi],
                        err_out[lo:hi], stats[lo:hi], steps[lo:hi], reason[lo:hi],
-                       terminated[lo:hi], truncated[lo:hi], rewards[lo:hi],
-                       n_steps, h, method, apply, rot, inv_tau, state_limit, collision_dist,
-                       max_steps, score, score_scale,
-                       planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat,
-                       lanes_min, o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start,
-                       o_edge_idx, o_edge_val, o_ell, adaptive, coll)
+                       terminated[lo:hi], truncated[lo:hi], rewards[lo:hi], *plan)
 
 
 @_njit
 def rollout_periods_claimed(counter, chunk, q, p, th, acc, steps, uext, m, c, cy, sy, ulag, nv,
                             nr, max_err, rms_err, peak_lam, effort, ep_return, reason_out, alive,
-                            q_first, n_periods, obs_total, r_min,
-                            n_steps, h, method, apply, rot, inv_tau, state_limit,
-                            collision_dist, max_steps, score, score_scale,
-                            planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell,
-                            has_sat, lanes_min, o_agent, o_agent_vec, o_pair, o_pair_d,
-                            o_pair_start, o_edge_idx, o_edge_val, o_ell, adaptive, coll):
+                            q_first, n_periods, obs_total, r_min, *plan):
     """:func:`rollout_periods` over the batch's chunks of ``chunk`` episodes, claimed as in
     :func:`control_period_claimed` (the chunk holding row 0 records ``q_first``)."""
     nb = q.shape[0]
@@ -222,12 +208,7 @@ def rollout_periods_claimed(counter, chunk, q, p, th, acc, steps, uext, m, c, cy
                         m[lo:hi], c[lo:hi], cy[lo:hi], sy[lo:hi], ulag[lo:hi], nv[lo:hi],
                         nr[lo:hi], max_err[lo:hi], rms_err[lo:hi], peak_lam[lo:hi],
                         effort[lo:hi], ep_return[lo:hi], reason_out[lo:hi], alive[lo:hi],
-                        q_first, lo == 0, n_periods, obs_total, r_min,
-                        n_steps, h, method, apply, rot, inv_tau, state_limit, collision_dist,
-                        max_steps, score, score_scale,
-                        planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, has_sat,
-                        lanes_min, o_agent, o_agent_vec, o_pair, o_pair_d, o_pair_start,
-                        o_edge_idx, o_edge_val, o_ell, adaptive, coll)
+                        q_first, lo == 0, n_periods, obs_total, r_min, *plan)
 
 
 class CompiledPeriod:
