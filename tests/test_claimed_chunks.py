@@ -14,7 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 from test_soa import assert_same_bits
-from test_specialise import PERIOD_CASES, _period_inputs
+from test_specialise import PERIOD_CASES, _period_inputs, period_task, troubled_batch
 
 from formation_env.core import kernels, specialise
 
@@ -58,20 +58,6 @@ def test_claim_rejects_a_counter_of_another_type():
             kernels.claim(bad)
 
 
-def _task(case):
-    import dataclasses
-
-    from formation_env.core.presets import make_scenario
-    from formation_env.envs.task import EnvConfig, FormationTask
-
-    scenario, options, ell = PERIOD_CASES[case]
-    sc = scenario
-    if ell is not None:
-        sc = make_scenario(scenario)
-        sc = dataclasses.replace(sc, formation=dataclasses.replace(sc.formation, ell=ell))
-    return FormationTask(EnvConfig.make(sc, action_mode="residual", **options))
-
-
 def _assert_same(xs, ys):
     for x, y in zip(xs, ys, strict=True):
         if np.asarray(x).dtype.kind == "f":
@@ -87,19 +73,12 @@ def test_claimed_period_has_the_bits_of_one_call(case, monkeypatch):
     than the batch, on 1 to 3 threads; blown-up, put-back and colliding episodes included."""
     from formation_env.envs import compiled
 
-    task = _task(case)
+    task = period_task(case)
     plan = task._period_call.plan
     mod = specialise.load(specialise.structure(plan))
     rng = np.random.default_rng(11)
     nb = kernels.PARALLEL_MIN_BATCH + 2 * kernels.LANES + 5
-    b = task.sample(rng, nb)
-    b.q[...] += rng.standard_normal(b.q.shape) * 0.3
-    b.p[...] = rng.standard_normal(b.p.shape)
-    b.p[1, 0, 0] = np.nan
-    b.q[200, 1, 1] = np.inf
-    b.theta[3, 2, 0] = 10 * plan[6]  # beyond state_limit: put back
-    b.q[290, 0] = b.q[290, 1]  # a collision
-    b.steps[:] = rng.integers(0, task.config.max_steps, nb)
+    b = troubled_batch(task, rng, nb, (1, 200, 3, 290))
     args = _period_inputs(task, b, rng)
 
     def run(fn, *head, threads=None):

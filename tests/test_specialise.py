@@ -395,12 +395,8 @@ def _period_inputs(task, b, rng):
             np.empty(nb, bool), np.empty((nb, n))]
 
 
-@pytest.mark.parametrize("case", list(PERIOD_CASES))
-def test_fused_period_has_the_generic_bits(case):
-    """The specialised control period (observation from the integrator's lanes, the state of a
-    blown-up episode never written back) against the generic one, on a batch with a partial
-    chunk, non-finite and too large states, and a batch below ``lanes_min`` (the generic path)."""
-    from formation_env.envs import compiled
+def period_task(case):
+    """The task of ``PERIOD_CASES[case]``."""
     from formation_env.envs.task import EnvConfig, FormationTask
 
     scenario, options, ell = PERIOD_CASES[case]
@@ -408,22 +404,41 @@ def test_fused_period_has_the_generic_bits(case):
     if ell is not None:
         sc = make_scenario(scenario)
         sc = dataclasses.replace(sc, formation=dataclasses.replace(sc.formation, ell=ell))
-    task = FormationTask(EnvConfig.make(sc, action_mode="residual", **options))
+    return FormationTask(EnvConfig.make(sc, action_mode="residual", **options))
+
+
+def troubled_batch(task, rng, nb, rows=None):
+    """``nb`` sampled episodes moved off their start, at random step counts; with ``rows`` =
+    (i, j, k, l): a NaN momentum in episode i, an inf position in j, an estimate beyond the state
+    limit in k (put back) and two agents at one point in l (a collision)."""
+    b = task.sample(rng, nb)
+    b.q[...] += rng.standard_normal(b.q.shape) * 0.3
+    b.p[...] = rng.standard_normal(b.p.shape)
+    if rows is not None:
+        i, j, k, l = rows
+        b.p[i, 0, 0] = np.nan
+        b.q[j, 1, 1] = np.inf
+        b.theta[k, 2, 0] = 10 * task._period_call.plan[6]  # beyond state_limit: put back
+        b.q[l, 0] = b.q[l, 1]  # a collision
+    b.steps[:] = rng.integers(0, task.config.max_steps, nb)
+    return b
+
+
+@pytest.mark.parametrize("case", list(PERIOD_CASES))
+def test_fused_period_has_the_generic_bits(case):
+    """The specialised control period (observation from the integrator's lanes, the state of a
+    blown-up episode never written back) against the generic one, on a batch with a partial
+    chunk, non-finite and too large states, and a batch below ``lanes_min`` (the generic path)."""
+    from formation_env.envs import compiled
+
+    task = period_task(case)
     plan = task._period_call.plan
     st = specialise.structure(plan)
     mod = specialise.load(st)
     assert "period_lanes(" in specialise.module_source(st)
     rng = np.random.default_rng(5)
     for nb in (3 * kernels.LANES + 5, 2):
-        b = task.sample(rng, nb)
-        b.q[...] += rng.standard_normal(b.q.shape) * 0.3
-        b.p[...] = rng.standard_normal(b.p.shape)
-        if nb > 3:
-            b.p[1, 0, 0] = np.nan
-            b.q[2, 1, 1] = np.inf
-            b.theta[3, 2, 0] = 10 * plan[6]  # beyond state_limit: put back
-            b.q[4, 0] = b.q[4, 1]  # a collision
-        b.steps[:] = rng.integers(0, task.config.max_steps, nb)
+        b = troubled_batch(task, rng, nb, (1, 2, 3, 4) if nb > 3 else None)
         args = _period_inputs(task, b, rng)
         outs = []
         for fn in (compiled.control_period, mod.control_period):
