@@ -254,15 +254,18 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
     nb = q.shape[0]
     n = q.shape[1]
     ne = ei.shape[0]
-    # scratch, in two allocations (one per array costs more than a step of a small formation)
-    work = np.empty((12, n, 3))
-    grad, qs, ps, ts = work[0], work[1], work[2], work[3]
-    kq, kp, kt = work[4], work[5], work[6]  # stage rates
-    sq, sp, st = work[7], work[8], work[9]  # weighted sums of the rates
-    uu, ur = work[10], work[11]
-    small = np.empty((6, 3))
-    scr, ka, sa = small[0:4], small[4], small[5]
-    ll = np.empty(n)
+    # scratch, in two allocations (one per array costs more than a step of a small formation).
+    # The next stage's input, the weighted sums of the rates and the state update are formed
+    # agent by agent right after the agent's rates (one pass over the agents per stage: a
+    # large formation's arrays outgrow the caches); only rk5 keeps every stage's rates.
+    work = np.empty((7, n, 3))
+    grad, qs, ps, ts = work[0], work[1], work[2], work[3]  # spring gradient, stage input
+    sq, sp, st = work[4], work[5], work[6]  # weighted sums of the rates
+    small = np.empty((10, 3))
+    v, vb, ub, rb = small[0], small[1], small[2], small[3]
+    uu, ur = small[4], small[5]  # the agent's input and reference force at the stage
+    kq, kp, kt = small[6], small[7], small[8]  # the agent's stage rates
+    ka, sa = small[9], np.empty(3)
     rk4 = method == 0
     rk5 = method == 2
     n_stages = 4 if rk4 else (6 if rk5 else 1)
@@ -271,30 +274,25 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
     ks_acc = np.empty((6 if rk5 else 0, 3))
     total = n_steps if n_steps > 0 else 1
     for b in range(nb):
+        for a in range(n):
+            for x in range(3):
+                qs[a, x] = q[b, a, x]
+                ps[a, x] = p[b, a, x]
+                ts[a, x] = th[b, a, x]
+                grad[a, x] = 0.0
         for s in range(total):
             for stage in range(n_stages):
-                # stage input: q + w k_prev (RK4), q + h sum_j a_ij k_j (rk5), or the state
+                # stage input: the state (stage 0), q + w k_prev (RK4, formed by the stage
+                # before), q + h sum_j a_ij k_j (rk5)
                 if rk5:
                     w = _C5[stage] * h
                 else:
                     w = 0.0 if stage == 0 else (0.5 * h if stage < 3 else h)
+                # RK4: the weight of the next stage's input
+                w_next = 0.5 * h if stage < 2 else h
                 lagf = np.exp(-(s * h + w) * inv_tau) if inv_tau > 0.0 else 0.0
                 if stage > 0 and rk5:
                     _rk5_input_rows(q[b], p[b], th[b], qs, ps, ts, ks, stage, h)
-                else:
-                    for a in range(n):
-                        for x in range(3):
-                            if stage == 0:
-                                qs[a, x] = q[b, a, x]
-                                ps[a, x] = p[b, a, x]
-                                ts[a, x] = th[b, a, x]
-                            else:
-                                qs[a, x] = q[b, a, x] + w * kq[a, x]
-                                ps[a, x] = p[b, a, x] + w * kp[a, x]
-                                ts[a, x] = th[b, a, x] + w * kt[a, x]
-                for a in range(n):
-                    for x in range(3):
-                        grad[a, x] = 0.0
                 if kind != 0:
                     for k in range(ne):
                         i = ei[k]
@@ -321,10 +319,7 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
                 a_rd = 0.0
                 a_r = 0.0
                 a_u = 0.0
-                v = scr[0]
-                vb = scr[1]
-                ub = scr[2]
-                rb = scr[3]
+                first = s == 0 and stage == 0
                 for a in range(n):
                     nfree = 2 if planar[a] else 3
                     for x in range(3):
@@ -342,17 +337,17 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
                     for x in range(3):
                         if kind == 1:
                             ub[x] = (cc[a, x] * _xi(vb[x], creg) - cRd[a, x]) * vb[x]
-                            kt[a, x] = 0.0
+                            kt[x] = 0.0
                         elif kind == 2:
                             xv = _xi(vb[x], creg)
                             ub[x] = (ts[a, x] * xv - cRd[a, x]) * vb[x]
-                            kt[a, x] = -gamma[a, x] * xv * vb[x] * vb[x]
+                            kt[x] = -gamma[a, x] * xv * vb[x] * vb[x]
                         elif kind == 3:
                             ub[x] = -k_v[a, x] * vb[x]
-                            kt[a, x] = 0.0
+                            kt[x] = 0.0
                         else:
                             ub[x] = 0.0
-                            kt[a, x] = 0.0
+                            kt[x] = 0.0
                         rb[x] = c[b, a, x] * _xi(vb[x], damp) * vb[x]
                     if rot:
                         u0 = cy[b, a] * ub[0] - sy[b, a] * ub[1]
@@ -365,109 +360,121 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
                         rb[1] = r1
                     for x in range(3):
                         if kind != 0:
-                            ur[a, x] = cm[a] * cg[a, x] + ub[x] - grad[a, x]
+                            ur[x] = cm[a] * cg[a, x] + ub[x] - grad[a, x]
                         else:
-                            ur[a, x] = 0.0
+                            ur[x] = 0.0
                         ue = uext[b, a, x]
                         if inv_tau > 0.0:
                             ue = ue + (ulag[b, a, x] - ue) * lagf
                         if apply:
-                            uu[a, x] = ur[a, x] + ue
+                            uu[x] = ur[x] + ue
                         else:
-                            uu[a, x] = ue
+                            uu[x] = ue
                     if has_sat:
                         nrm2 = 0.0
                         for x in range(nfree):
-                            nrm2 += uu[a, x] * uu[a, x]
+                            nrm2 += uu[x] * uu[x]
                         nrm = np.sqrt(nrm2)
                         if nrm > usat[a]:
                             scale = usat[a] / nrm
                             for x in range(nfree):
-                                uu[a, x] *= scale
+                                uu[x] *= scale
                     # plant
+                    lam = 0.0
                     for x in range(3):
-                        f = uu[a, x] - m[b, a] * g[a, x] - rb[x]
+                        f = uu[x] - m[b, a] * g[a, x] - rb[x]
                         if planar[a] and x == 2:
-                            ll[a] = -f
+                            lam = -f
                             f = 0.0
-                        kq[a, x] = v[x]
-                        kp[a, x] = f
+                        kq[x] = v[x]
+                        kp[x] = f
                         a_rd += v[x] * R_d[a, x] * v[x]
                         a_r += v[x] * rb[x]
                         if x < nfree:
-                            a_u += uu[a, x] * uu[a, x]
-                    if not planar[a]:
-                        ll[a] = 0.0
+                            a_u += uu[x] * uu[x]
+                    if first:
+                        lam_first[b, a] = lam
+                        for x in range(3):
+                            u_first[b, a, x] = uu[x]
+                            uref_first[b, a, x] = ur[x]
+                    if n_steps == 0:
+                        continue
+                    # the agent's part of the step: its rates are all the rest needs
+                    for x in range(3):
+                        grad[a, x] = 0.0  # for the next stage
+                    if rk5:
+                        for x in range(3):
+                            ks[stage, 0, a, x] = kq[x]
+                            ks[stage, 1, a, x] = kp[x]
+                            ks[stage, 2, a, x] = kt[x]
+                        if stage == 5:  # the step, then the next step's stage-0 input
+                            h90 = h / 90.0
+                            for x in range(3):
+                                q[b, a, x] += h90 * _rk5_sum(ks[:, 0, a, x])
+                                p[b, a, x] += h90 * _rk5_sum(ks[:, 1, a, x])
+                                th[b, a, x] += h90 * _rk5_sum(ks[:, 2, a, x])
+                                qs[a, x] = q[b, a, x]
+                                ps[a, x] = p[b, a, x]
+                                ts[a, x] = th[b, a, x]
+                    elif rk4:
+                        wt = 1.0 if (stage == 0 or stage == 3) else 2.0
+                        for x in range(3):
+                            if stage == 0:
+                                sq[a, x] = kq[x]
+                                sp[a, x] = kp[x]
+                                st[a, x] = kt[x]
+                            else:
+                                sq[a, x] += wt * kq[x]
+                                sp[a, x] += wt * kp[x]
+                                st[a, x] += wt * kt[x]
+                            if stage < 3:  # the next stage's input
+                                qs[a, x] = q[b, a, x] + w_next * kq[x]
+                                ps[a, x] = p[b, a, x] + w_next * kp[x]
+                                ts[a, x] = th[b, a, x] + w_next * kt[x]
+                            else:  # the step, then the next step's stage-0 input
+                                q[b, a, x] += (h / 6.0) * sq[a, x]
+                                p[b, a, x] += (h / 6.0) * sp[a, x]
+                                th[b, a, x] += (h / 6.0) * st[a, x]
+                                qs[a, x] = q[b, a, x]
+                                ps[a, x] = p[b, a, x]
+                                ts[a, x] = th[b, a, x]
+                    else:  # semi-implicit Euler: momentum first, position with the new momentum
+                        for x in range(3):
+                            p[b, a, x] += h * kp[x]
+                            v_new = p[b, a, x] / m[b, a]
+                            if planar[a] and x == 2:
+                                v_new = 0.0
+                            q[b, a, x] += h * v_new
+                            th[b, a, x] += h * kt[x]
+                            qs[a, x] = q[b, a, x]
+                            ps[a, x] = p[b, a, x]
+                            ts[a, x] = th[b, a, x]
+                if n_steps == 0:
+                    break
                 ka[0] = a_rd
                 ka[1] = a_r
                 ka[2] = a_u
-
-                if s == 0 and stage == 0:
-                    for a in range(n):
-                        lam_first[b, a] = ll[a]
-                        for x in range(3):
-                            u_first[b, a, x] = uu[a, x]
-                            uref_first[b, a, x] = ur[a, x]
-                    if n_steps == 0:
-                        break
                 if rk5:
-                    for a in range(n):
-                        for x in range(3):
-                            ks[stage, 0, a, x] = kq[a, x]
-                            ks[stage, 1, a, x] = kp[a, x]
-                            ks[stage, 2, a, x] = kt[a, x]
                     for x in range(3):
                         ks_acc[stage, x] = ka[x]
-                    continue
-                if not rk4:
-                    break
-                wt = 1.0 if (stage == 0 or stage == 3) else 2.0
-                for a in range(n):
+                    if stage == 5:
+                        for x in range(3):
+                            acc[b, x] += (h / 90.0) * _rk5_sum(ks_acc[:, x])
+                elif rk4:
+                    wt = 1.0 if (stage == 0 or stage == 3) else 2.0
                     for x in range(3):
                         if stage == 0:
-                            sq[a, x] = kq[a, x]
-                            sp[a, x] = kp[a, x]
-                            st[a, x] = kt[a, x]
+                            sa[x] = ka[x]
                         else:
-                            sq[a, x] += wt * kq[a, x]
-                            sp[a, x] += wt * kp[a, x]
-                            st[a, x] += wt * kt[a, x]
-                for x in range(3):
-                    if stage == 0:
-                        sa[x] = ka[x]
-                    else:
-                        sa[x] += wt * ka[x]
+                            sa[x] += wt * ka[x]
+                    if stage == 3:
+                        for x in range(3):
+                            acc[b, x] += (h / 6.0) * sa[x]
+                else:
+                    for x in range(3):
+                        acc[b, x] += h * ka[x]
             if n_steps == 0:
                 break
-            if rk4:
-                for a in range(n):
-                    for x in range(3):
-                        q[b, a, x] += (h / 6.0) * sq[a, x]
-                        p[b, a, x] += (h / 6.0) * sp[a, x]
-                        th[b, a, x] += (h / 6.0) * st[a, x]
-                for x in range(3):
-                    acc[b, x] += (h / 6.0) * sa[x]
-            elif rk5:
-                h90 = h / 90.0
-                for a in range(n):
-                    for x in range(3):
-                        q[b, a, x] += h90 * _rk5_sum(ks[:, 0, a, x])
-                        p[b, a, x] += h90 * _rk5_sum(ks[:, 1, a, x])
-                        th[b, a, x] += h90 * _rk5_sum(ks[:, 2, a, x])
-                for x in range(3):
-                    acc[b, x] += h90 * _rk5_sum(ks_acc[:, x])
-            else:  # semi-implicit Euler: momentum first, position with the new momentum
-                for a in range(n):
-                    for x in range(3):
-                        p[b, a, x] += h * kp[a, x]
-                        v_new = p[b, a, x] / m[b, a]
-                        if planar[a] and x == 2:
-                            v_new = 0.0
-                        q[b, a, x] += h * v_new
-                        th[b, a, x] += h * kt[a, x]
-                for x in range(3):
-                    acc[b, x] += h * ka[x]
-
 
 LANES = 16
 """Episodes per chunk of :func:`integrate_lanes`: its episode loops run over up to LANES
