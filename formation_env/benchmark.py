@@ -126,6 +126,31 @@ def rollout_steps(num_envs: int, scenario="paper_tetrahedron", t_final=30.0, rep
     return r
 
 
+def _scaling_run(env, zero, k: int, clock: dict) -> tuple[float, float, int]:
+    """``k`` calls of ``env.step(zero)``, resets outside the timing (``clock``: the steps the
+    time limit still allows, ``left``); returns the wall and CPU seconds and the early ends."""
+    wall = cpu = 0.0
+    ended = 0
+    while k > 0:
+        if not env.agents or clock["left"] == 0:  # outside the timing
+            env.reset()
+            clock["left"] = env.config.max_steps
+        chunk, done = min(k, clock["left"]), 0
+        c0, t0 = time.process_time(), time.perf_counter()
+        while done < chunk:
+            env.step(zero)
+            done += 1
+            if not env.agents:
+                break
+        wall += time.perf_counter() - t0
+        cpu += time.process_time() - c0
+        k -= done
+        clock["left"] -= done
+        if not env.agents and clock["left"] > 0:
+            ended += 1
+    return wall, cpu, ended
+
+
 def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
     """``ParallelEnv.step`` alone, ``reset`` apart, and the peak traced memory, on the seeded
     random rigid formations ``random_<N>`` (sparse incidence), for each N in ``ns``.
@@ -134,10 +159,13 @@ def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
     ``median_cpu_s_per_call``): ``settings["steps_per_repeat"]`` = max(50, 100000 // N) calls
     of ``step`` (``quick``: max(5, 2000 // N)) in residual mode with zero residual actions
     (float32 arrays built once), so the embedded reference controller flies the formation; the
-    median over ``repeats`` repeats, after a warm-up of up to 10 steps. Nothing else is
-    inside the timed region: when an episode reaches its time limit (``max_steps``) or ends
-    early (a collision, counted in ``episodes_ended``), the env is reset outside the timing
-    before the next step.
+    median over ``repeats`` rounds, after a warm-up round of up to 10 steps. The sizes are
+    interleaved: every env is built first, and each round times every size once, in an order
+    that alternates between rounds, so that a ratio of two sizes compares times taken at the
+    same moments of a shared machine (``round_s_per_call``: each round's seconds per call).
+    Nothing else is inside the timed region: when an episode reaches its time limit
+    (``max_steps``) or ends early (a collision, counted in ``episodes_ended``), the env is
+    reset outside the timing before the next step.
 
     Apart from it: ``reset_s``, the median wall time of ``max(3, repeats)`` calls of ``reset()``
     (a new initial state, its observations and infos), and ``reset_seeded_s``, the same for
@@ -151,42 +179,33 @@ def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
 
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
-    out = []
+    runs = {}
     for n in ns:
-        steps = max(5, 2_000 // n) if quick else max(50, 100_000 // n)
-        scenario = f"random_{n}"
-        env = formation_env.parallel_env(scenario, action_mode="residual")
+        env = formation_env.parallel_env(f"random_{n}", action_mode="residual")
         env.reset(seed=seed)
         zero = {a: np.zeros(env.action_space(a).shape, np.float32) for a in env.possible_agents}
-        max_steps = env.config.max_steps
-        left, ended, runs = max_steps, 0, []  # steps the time limit allows; early ends
-        for rep in range(repeats + 1):  # the first: a warm-up (compilation, caches)
-            k = min(steps, 10) if rep == 0 else steps
-            wall = cpu = 0.0
-            while k > 0:
-                if not env.agents or left == 0:  # outside the timing
-                    env.reset()
-                    left = max_steps
-                chunk, done = min(k, left), 0
-                c0, t0 = time.process_time(), time.perf_counter()
-                while done < chunk:
-                    env.step(zero)
-                    done += 1
-                    if not env.agents:
-                        break
-                wall += time.perf_counter() - t0
-                cpu += time.process_time() - c0
-                k -= done
-                left -= done
-                if rep > 0 and not env.agents and left > 0:
-                    ended += 1
+        steps = max(5, 2_000 // n) if quick else max(50, 100_000 // n)
+        runs[n] = {"env": env, "zero": zero, "steps": steps, "clock": {"left": env.config.max_steps},
+                   "ended": 0, "times": []}
+    for rep in range(repeats + 1):  # the first: a warm-up (compilation, caches)
+        for n in (ns if rep % 2 else list(ns)[::-1]):
+            r = runs[n]
+            k = min(r["steps"], 10) if rep == 0 else r["steps"]
+            wall, cpu, ended = _scaling_run(r["env"], r["zero"], k, r["clock"])
             if rep > 0:
-                runs.append((wall, cpu))
-        t = (statistics.median(w for w, _ in runs), statistics.median(c for _, c in runs))
-        r = _result(f"formation_env ParallelEnv {scenario}",
+                r["times"].append((wall, cpu))
+                r["ended"] += ended
+    out = []
+    for n in ns:
+        run = runs.pop(n)
+        env, steps = run["env"], run["steps"]
+        t = (statistics.median(w for w, _ in run["times"]),
+             statistics.median(c for _, c in run["times"]))
+        r = _result(f"formation_env ParallelEnv random_{n}",
                     {"action_mode": "residual", "actions": "zero residual",
                      "steps_per_repeat": steps}, t, steps, 1, repeats)
-        r["episodes_ended"] = ended
+        r["round_s_per_call"] = [w / steps for w, _ in run["times"]]
+        r["episodes_ended"] = run["ended"]
         for key, kwargs in (("reset_s", {}), ("reset_seeded_s", {"seed": seed})):
             walls = []
             for _ in range(max(3, repeats)):
@@ -194,19 +213,36 @@ def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
                 env.reset(**kwargs)
                 walls.append(time.perf_counter() - t0)
             r[key] = statistics.median(walls)
-        del env, zero
+        del env, run
         # memory apart from the timing (tracemalloc slows every allocation down)
         tracemalloc.start()
-        env = formation_env.parallel_env(scenario, action_mode="residual")
+        env = formation_env.parallel_env(f"random_{n}", action_mode="residual")
         env.reset(seed=seed)
         zero = {a: np.zeros(env.action_space(a).shape, np.float32) for a in env.possible_agents}
         for _ in range(3):
             env.step(zero)
         r["peak_traced_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
         tracemalloc.stop()
-        del env
+        del env, zero
         r["n_agents"] = n
         out.append(r)
+    return out
+
+
+def scaling_ratio(sc: list, lo: int, hi: int) -> dict | None:
+    """``t(hi)/t(lo)`` of :func:`scaling`'s results: the ratio of the medians, and the median
+    and range of the ratios round by round (interleaved rounds: the same moments); None when
+    either size is missing."""
+    by_n = {r["n_agents"]: r for r in sc}
+    if lo not in by_n or hi not in by_n:
+        return None
+    a, b = by_n[lo], by_n[hi]
+    out = {"of_medians": b["median_s_per_call"] / a["median_s_per_call"]}
+    rounds = [y / x for x, y in zip(a.get("round_s_per_call", ()), b.get("round_s_per_call", ()),
+                                    strict=False)]
+    if rounds:
+        out.update(round_median=statistics.median(rounds), round_min=min(rounds),
+                   round_max=max(rounds))
     return out
 
 
@@ -396,10 +432,14 @@ def format_tables(res: dict) -> str:
                      f"{cell(r.get('reset_s'), 1e3, ',.1f')} | "
                      f"{cell(r.get('reset_seeded_s'), 1e3, ',.1f')} | "
                      f"{cell(r.get('peak_traced_mb'), 1, ',.1f')} |")
-    by_n = {r["n_agents"]: r["median_s_per_call"] for r in sc}
     for lo, hi in ((10, 100), (100, 1000), (1000, 10000)):
-        if lo in by_n and hi in by_n:
-            lines.append(f"\nt({hi})/t({lo}) = {by_n[hi] / by_n[lo]:.2f}")
+        ratio = scaling_ratio(sc, lo, hi)
+        if ratio is not None:
+            line = f"\nt({hi})/t({lo}) = {ratio['of_medians']:.2f}"
+            if "round_median" in ratio:
+                line += (f" (round by round: median {ratio['round_median']:.2f}, "
+                         f"{ratio['round_min']:.2f} to {ratio['round_max']:.2f})")
+            lines.append(line)
     for r in sc:
         if r.get("episodes_ended"):
             lines.append(f"\nnote: N={r['n_agents']}: {r['episodes_ended']} episode(s) ended "

@@ -468,3 +468,34 @@ def test_bugs_are_not_swallowed(monkeypatch, tmp_path):
     monkeypatch.setattr(cli, "_check_simulate", check)
     with pytest.raises(RuntimeError, match="a bug"):
         main(["simulate", "--out", str(tmp_path / "x.npz")])
+
+
+def test_benchmark_scaling_interleaves_the_sizes(monkeypatch):
+    """Every env is built before the first timed step; each round steps every size once, in
+    an order that alternates between rounds; the ratios are reported of the medians and round
+    by round."""
+    from formation_env import benchmark
+
+    order = []
+    real = benchmark._scaling_run
+
+    def spy(env, zero, k, clock):
+        order.append(env.task.n_agents)
+        return real(env, zero, k, clock)
+
+    monkeypatch.setattr(benchmark, "_scaling_run", spy)
+    sc = benchmark.scaling((3, 5), repeats=3, quick=True)
+    assert order == [5, 3, 3, 5, 5, 3, 3, 5]  # warm-up round, then three timed ones
+    assert [r["n_agents"] for r in sc] == [3, 5]
+    for r in sc:
+        assert len(r["round_s_per_call"]) == 3
+        assert r["median_s_per_call"] == sorted(r["round_s_per_call"])[1]
+    ratio = benchmark.scaling_ratio(sc, 3, 5)
+    rounds = [b / a for a, b in zip(sc[0]["round_s_per_call"], sc[1]["round_s_per_call"],
+                                    strict=True)]
+    assert ratio == {"of_medians": sc[1]["median_s_per_call"] / sc[0]["median_s_per_call"],
+                     "round_median": sorted(rounds)[1], "round_min": min(rounds),
+                     "round_max": max(rounds)}
+    assert benchmark.scaling_ratio(sc, 3, 7) is None
+    with pytest.raises(ValueError, match="repeats must be >= 1, got 0"):
+        benchmark.scaling((3,), repeats=0)
