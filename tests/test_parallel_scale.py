@@ -293,6 +293,13 @@ def _bad_cases(names):
         "shape_2d": ({FREE: np.zeros((1, 3))},
                      rf"^agent '{FREE}': action must have shape \(3,\) \(free agent\), "
                      r"got shape \(1, 3\)$"),
+        # its length is the agent's action size: only the number of dimensions tells
+        "shape_len_matches": ({FREE: np.zeros((3, 1))},
+                              rf"^agent '{FREE}': action must have shape \(3,\) \(free agent\), "
+                              r"got shape \(3, 1\)$"),
+        "zero_d_array": ({PLANAR: np.array(0.5)},
+                         rf"^agent '{PLANAR}': action must have shape \(2,\) \(planar agent\), "
+                         r"got shape \(\)$"),
         "shape_list": ({PLANAR: [0.0, 0.0, 0.0]},
                        rf"^agent '{PLANAR}': action must have shape \(2,\) \(planar agent\), "
                        r"got shape \(3,\)$"),

@@ -31,8 +31,10 @@ def pack_actions(actions, task: FormationTask) -> np.ndarray:
         # checked over all agents at once: every action a plain numeric array of its agent's
         # shape; then one copy of them all and one scatter (each entry converted to float64 as
         # by ``out[where] = a`` below)
+        # (the shapes from ndim and len: .shape builds a tuple per array)
         values = list(map(actions.__getitem__, names))
-        if set(map(type, values)) == _NDARRAY and list(map(_SHAPE, values)) == task.action_shapes:
+        if (set(map(type, values)) == _NDARRAY and set(map(_NDIM, values)) == _ONE
+                and list(map(len, values)) == task.action_sizes):
             dtypes = set(map(_DTYPE, values))
             if all(dt.kind in "fiu" for dt in dtypes):
                 out = np.zeros((1, task.n_agents, 3))
@@ -55,7 +57,8 @@ def pack_actions(actions, task: FormationTask) -> np.ndarray:
 
 _MIN_AGENTS_AT_ONCE = 16
 _NDARRAY = {np.ndarray}
-_SHAPE = operator.attrgetter("shape")
+_NDIM = operator.attrgetter("ndim")
+_ONE = {1}
 _DTYPE = operator.attrgetter("dtype")
 
 

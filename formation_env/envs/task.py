@@ -339,6 +339,8 @@ class FormationTask:
                        else np.ones((n, 3)))
         self.n_free = np.ascontiguousarray(self.n_free, dtype=np.int64)
         self.action_shapes = [(int(k),) for k in self.n_free]
+        self.action_sizes = [int(k) for k in self.n_free]
+        """Each agent's action length (its shape is ``(size,)``)."""
         self.action_index = [(0, i, slice(0, int(k))) for i, k in enumerate(self.n_free)]
         """Where agent i's action goes in a packed (1, N, 3) array."""
         self.action_flat_index = np.concatenate([3 * i + np.arange(int(k))
