@@ -199,6 +199,52 @@ def test_random_100_residual_matches_the_reference():
     assert ends >= 1  # an episode ended (a collision), then the env was reset
 
 
+def test_per_agent_rewards_match_the_reference():
+    """A reward that differs between agents (a local term) goes through the agent-by-agent
+    path, a shared one through the one-value path: the same dicts either way."""
+    def uniform(e, rng):
+        return {a: rng.uniform(-1, 1, e.action_space(a).shape).astype(np.float32)
+                for a in e.possible_agents}
+
+    plan = [("reset", 0)] + [("step", uniform)] * 4
+    for options in ({"local_ratio": 0.5}, {"reward": "quadratic"}, {}):
+        run_twins("random_100", plan, action_mode="residual", **options)
+
+
+def test_reward_dict_keeps_every_bit():
+    """One value for all keys only when every reward has the same bits (not for 0.0 and -0.0,
+    which compare equal)."""
+    env = formation_env.parallel_env("random_100")
+    n = env.task.n_agents
+    for r in (np.full(n, 0.25), np.zeros(n), np.linspace(0, 1, n)):
+        assert_same(env._reward_dict(r), dict(zip(env.possible_agents, r.tolist(), strict=True)))
+    r = np.zeros(n)
+    r[7] = -0.0
+    got = env._reward_dict(r)
+    assert np.signbit(got[env.possible_agents[7]]) and not np.signbit(got[env.possible_agents[0]])
+
+
+def test_step_dicts_are_new_every_step():
+    """Writing into one step's dicts changes neither the next step's nor the env."""
+    env = formation_env.parallel_env("random_100", action_mode="residual", max_steps=3)
+    twin = formation_env.parallel_env("random_100", action_mode="residual", max_steps=3)
+    zero = {a: np.zeros(env.action_space(a).shape, np.float32) for a in env.possible_agents}
+    for e in (env, twin):
+        e.reset(seed=4)
+    kept = []  # every step's dicts alive, so that no id is reused
+    for _ in range(3):
+        out = env.step(zero)
+        assert_same(out, twin.step(zero))
+        kept.append(out)
+        for d in out[1:]:
+            assert all(d is not other for step in kept[:-1] for other in step[1:])
+            for k in list(d)[:5]:
+                d[k] = "changed"
+            d["extra"] = None
+    assert not env.agents  # the time limit: every truncation True, after the writes
+    assert env.reset(seed=4)[1].keys() == set(env.possible_agents)
+
+
 def test_paper_tetrahedron_matches_the_reference():
     def small(e, rng):
         return mixed_actions(e, rng, scale=0.3)

@@ -254,6 +254,11 @@ class FormationParallelEnv(ParallelEnv):
         self.possible_agents = list(self.task.names)
         self.agents = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        # every agent's entry False / True, and None (copied per step: a dict's copy takes a
+        # fraction of building one key by key, ~28 against ~380 us at 10,000 agents)
+        self._flag_dicts = (dict.fromkeys(self.possible_agents, False),
+                            dict.fromkeys(self.possible_agents, True))
+        self._none_dict = dict.fromkeys(self.possible_agents)
         self.state_space = spaces.Box(-np.inf, np.inf, (9 * self.task.n_agents,), np.float64)
         self.observation_spaces = {
             ag: LazySeedBox(-np.inf, np.inf, (int(self.task.obs_dims[i]),), np.float32)
@@ -328,18 +333,25 @@ class FormationParallelEnv(ParallelEnv):
         self._summary = tr.summary
         terminated, truncated = bool(tr.terminated[0]), bool(tr.truncated[0])
         code = int(tr.reason[0])
-        names = self.possible_agents
-        rew = tr.rewards.tolist()[0]
         obs = self._obs_dict(tr.summary)
         infos = self._infos(tr.summary, tr.u, tr.lam, tr.u_ref, code)
-        rewards = dict(zip(names, rew, strict=True))
-        terms = dict.fromkeys(names, terminated)
-        truncs = dict.fromkeys(names, truncated)
+        rewards = self._reward_dict(tr.rewards[0])
+        terms = self._flag_dicts[terminated].copy()
+        truncs = self._flag_dicts[truncated].copy()
         if terminated or truncated:
             self.agents = []
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terms, truncs, infos
+
+    def _reward_dict(self, r: np.ndarray) -> dict:
+        """``{agent: float}`` of one episode's rewards (N,). A reward shared by every agent
+        (the default one: the same bits everywhere) is entered once for all keys."""
+        if len(r) >= _MIN_AGENTS_AT_ONCE and r.dtype == np.float64 and r.flags.c_contiguous:
+            bits = r.view(np.int64)
+            if (bits == bits[0]).all():
+                return dict.fromkeys(self._index, float(r[0]))
+        return dict(zip(self.possible_agents, r.tolist(), strict=True))
 
     def _obs_dict(self, summary) -> dict:
         o = summary.obs[0]
@@ -358,7 +370,7 @@ class FormationParallelEnv(ParallelEnv):
         info["reason_code"] = code
         info["n_clipped"] = self._n_clipped
         err = summary.err[0, self._incident_all]  # each agent's incident edges: a slice
-        infos = {}
+        infos = self._none_dict.copy()  # every key in place: the loop below only replaces
         copy = info.copy
         # every sequence has one entry per agent; not strict: the names run out first, so the
         # arrays' iterators are never run to their end (which raises and catches an IndexError)
