@@ -260,6 +260,16 @@ def versions() -> dict:
     return out
 
 
+def median_round(rounds: list) -> dict:
+    """The result of the round with the median wall-clock rate (the lower middle one of an even
+    count), with every round's rate in ``round_steps_per_s`` and their count in ``repeats``."""
+    if not rounds:
+        raise ValueError("median_round needs at least one round")
+    rates = [r["steps_per_s"] for r in rounds]
+    middle = sorted(range(len(rounds)), key=rates.__getitem__)[(len(rounds) - 1) // 2]
+    return {**rounds[middle], "repeats": len(rounds), "round_steps_per_s": rates}
+
+
 def _peer(fn, *args, **kwargs):
     try:
         return fn(*args, **kwargs), None
@@ -280,10 +290,18 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
                              "cores": _cores(), "load_start": _load(),
                              "threads": _threads(), "specialised": _specialised()},
                  "versions": versions(), "notes": []}
-    res["single"] = {"ours": parallel_env_step(n_steps=n_single, repeats=repeats)}
+    # ours and MPE2 alternating, one timed repeat each per round, so that a slow moment of
+    # the shared machine falls on both (each call builds its env and warms it up first)
+    ours_rounds, mpe_rounds, why = [], [], None
+    for _ in range(repeats):
+        ours_rounds.append(parallel_env_step(n_steps=n_single, repeats=1))
+        if peer_mod is not None and why is None:
+            mpe, why = _peer(peer_mod.mpe2_simple_spread_parallel, n_steps=n_single, repeats=1)
+            if mpe is not None:
+                mpe_rounds.append(mpe)
+    res["single"] = {"ours": median_round(ours_rounds)}
     if peer_mod is not None:
-        mpe, why = _peer(peer_mod.mpe2_simple_spread_parallel, n_steps=n_single, repeats=repeats)
-        res["single"]["mpe2"] = mpe
+        res["single"]["mpe2"] = median_round(mpe_rounds) if len(mpe_rounds) == repeats else None
         if why:
             res["notes"].append(f"MPE2 skipped: {why}")
     res["batched"] = []
@@ -387,7 +405,13 @@ def format_tables(res: dict) -> str:
         r_wall = ours["steps_per_s"] / mpe["steps_per_s"]
         r_cpu = ours["cpu_steps_per_s"] / mpe["cpu_steps_per_s"] if mpe.get("cpu_steps_per_s") \
             else float("nan")
-        lines.append(f"\nformation_env / MPE2: {r_wall:.1f}x (wall), {r_cpu:.1f}x (CPU)")
+        line = f"\nformation_env / MPE2: {r_wall:.1f}x (wall), {r_cpu:.1f}x (CPU)"
+        a, b = ours.get("round_steps_per_s"), mpe.get("round_steps_per_s")
+        if a and b and len(a) == len(b):
+            rounds = [x / y for x, y in zip(a, b, strict=True)]
+            line += (f"; round by round (the two alternating): median "
+                     f"{statistics.median(rounds):.1f}x, {min(rounds):.1f}x to {max(rounds):.1f}x")
+        lines.append(line)
     lines += ["", "| num_envs | formation_env | VMAS navigation | JaxMARL jit(vmap(step)) | "
               "JaxMARL lax.scan | ours / best peer |", "|---:|---:|---:|---:|---:|---:|"]
     for row in res["batched"]:

@@ -499,3 +499,47 @@ def test_benchmark_scaling_interleaves_the_sizes(monkeypatch):
     assert benchmark.scaling_ratio(sc, 3, 7) is None
     with pytest.raises(ValueError, match="repeats must be >= 1, got 0"):
         benchmark.scaling((3,), repeats=0)
+
+
+def test_benchmark_single_env_alternates_with_mpe2(monkeypatch):
+    """The single-env rows: ours and MPE2 one timed repeat each, alternating, each reported by
+    its median round, and the ratio round by round."""
+    import types
+
+    import formation_env
+    from formation_env import benchmark
+
+    calls = []
+    rates = iter([30.0, 2.0, 10.0, 4.0, 20.0, 1.0])
+
+    def ours(**kw):
+        calls.append(("ours", kw["repeats"]))
+        r = next(rates)
+        return {"steps_per_s": r, "cpu_steps_per_s": r}
+
+    def mpe(**kw):
+        calls.append(("mpe2", kw["repeats"]))
+        r = next(rates)
+        return {"steps_per_s": r, "cpu_steps_per_s": r}
+
+    fake = types.SimpleNamespace(mpe2_simple_spread_parallel=mpe, vmas_navigation=None,
+                                 jaxmarl_simple_spread=None)
+    monkeypatch.setitem(sys.modules, "formation_env.peers", fake)
+    monkeypatch.setattr(formation_env, "peers", fake, raising=False)
+    monkeypatch.setattr(benchmark, "parallel_env_step", ours)
+    monkeypatch.setattr(benchmark, "_peer", lambda fn, *a, **k: (fn(*a, **k), None)
+                        if fn is mpe else (None, "skipped"))
+    monkeypatch.setattr(benchmark, "scaling", lambda *a, **k: [])
+    res = benchmark.run_all(batch_sizes=(), repeats=3, quick=True)
+    assert calls == [("ours", 1), ("mpe2", 1)] * 3
+    assert res["single"]["ours"]["steps_per_s"] == 20.0  # the median of 30, 10, 20
+    assert res["single"]["ours"]["round_steps_per_s"] == [30.0, 10.0, 20.0]
+    assert res["single"]["mpe2"]["steps_per_s"] == 2.0  # of 2, 4, 1
+    assert res["single"]["ours"]["repeats"] == res["single"]["mpe2"]["repeats"] == 3
+    text = benchmark.format_tables(res)
+    assert "formation_env / MPE2: 10.0x (wall), 10.0x (CPU); round by round (the two " \
+           "alternating): median 15.0x, 2.5x to 20.0x" in text
+    assert benchmark.median_round([{"steps_per_s": 2.0}, {"steps_per_s": 1.0}])["steps_per_s"] \
+        == 1.0  # the lower middle of an even count
+    with pytest.raises(ValueError, match="at least one round"):
+        benchmark.median_round([])
