@@ -261,11 +261,11 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
     work = np.empty((7, n, 3))
     grad, qs, ps, ts = work[0], work[1], work[2], work[3]  # spring gradient, stage input
     sq, sp, st = work[4], work[5], work[6]  # weighted sums of the rates
-    small = np.empty((10, 3))
+    small = np.empty((11, 3))
     v, vb, ub, rb = small[0], small[1], small[2], small[3]
     uu, ur = small[4], small[5]  # the agent's input and reference force at the stage
     kq, kp, kt = small[6], small[7], small[8]  # the agent's stage rates
-    ka, sa = small[9], np.empty(3)
+    ka, sa = small[9], small[10]  # the integrals' rates and their weighted sums
     rk4 = method == 0
     rk5 = method == 2
     n_stages = 4 if rk4 else (6 if rk5 else 1)
@@ -407,15 +407,12 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
                             ks[stage, 0, a, x] = kq[x]
                             ks[stage, 1, a, x] = kp[x]
                             ks[stage, 2, a, x] = kt[x]
-                        if stage == 5:  # the step, then the next step's stage-0 input
+                        if stage == 5:  # the step
                             h90 = h / 90.0
                             for x in range(3):
                                 q[b, a, x] += h90 * _rk5_sum(ks[:, 0, a, x])
                                 p[b, a, x] += h90 * _rk5_sum(ks[:, 1, a, x])
                                 th[b, a, x] += h90 * _rk5_sum(ks[:, 2, a, x])
-                                qs[a, x] = q[b, a, x]
-                                ps[a, x] = p[b, a, x]
-                                ts[a, x] = th[b, a, x]
                     elif rk4:
                         wt = 1.0 if (stage == 0 or stage == 3) else 2.0
                         for x in range(3):
@@ -431,13 +428,10 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
                                 qs[a, x] = q[b, a, x] + w_next * kq[x]
                                 ps[a, x] = p[b, a, x] + w_next * kp[x]
                                 ts[a, x] = th[b, a, x] + w_next * kt[x]
-                            else:  # the step, then the next step's stage-0 input
+                            else:  # the step
                                 q[b, a, x] += (h / 6.0) * sq[a, x]
                                 p[b, a, x] += (h / 6.0) * sp[a, x]
                                 th[b, a, x] += (h / 6.0) * st[a, x]
-                                qs[a, x] = q[b, a, x]
-                                ps[a, x] = p[b, a, x]
-                                ts[a, x] = th[b, a, x]
                     else:  # semi-implicit Euler: momentum first, position with the new momentum
                         for x in range(3):
                             p[b, a, x] += h * kp[x]
@@ -446,6 +440,8 @@ def integrate_rows(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
                                 v_new = 0.0
                             q[b, a, x] += h * v_new
                             th[b, a, x] += h * kt[x]
+                    if stage == n_stages - 1:  # the step is made: the next step's stage-0 input
+                        for x in range(3):
                             qs[a, x] = q[b, a, x]
                             ps[a, x] = p[b, a, x]
                             ts[a, x] = th[b, a, x]
