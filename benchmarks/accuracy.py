@@ -120,6 +120,57 @@ def env_run(task_name: str, reference: str, method: str, substeps: int, dt: floa
     return np.array(q), first, diverged
 
 
+def random_start_config(task_name: str, reference: str, method: str, substeps: int, dt: float):
+    """The env options of a random-start run: the task's own start distribution and per-episode
+    parameters (``init``, ``mass_range``, ``damping_range``), the privileged base."""
+    from formation_env.envs.task import EnvConfig
+
+    return EnvConfig.make(task_name, action_mode="residual", reference=reference, method=method,
+                          substeps=substeps, dt=dt, reference_input="true")
+
+
+def random_start_reference(task_name: str, reference: str, seed: int, t_final: float, dt: float,
+                           ref_dt: float, ref_method: str = "rk4"):
+    """One episode of the task's own distribution (``FormationTask.sample`` from
+    ``default_rng(seed)``: its start, masses and damping coefficients) and ``simulate`` of it:
+    the plant with the episode's masses and damping, the controller with the nominal ones (as
+    the env's reference has), at ``ref_dt``. Returns ``(batch, trajectory)``."""
+    import dataclasses
+
+    from formation_env.core import simulate
+    from formation_env.core.controllers import make_controller
+    from formation_env.envs.task import FormationTask
+
+    task = FormationTask(random_start_config(task_name, reference, "rk4", 1, dt))
+    b = task.sample(np.random.default_rng(seed), 1)
+    nominal = task.scenario
+    plant = dataclasses.replace(
+        nominal, agents=dataclasses.replace(nominal.agents, m=b.m[0].copy(), c=b.c[0].copy()))
+    ctrl = make_controller(reference, nominal.formation, nominal.agents,
+                           **controller_kwargs(task_name, reference, dt))
+    traj = simulate(plant, ctrl, t_final=t_final, dt=ref_dt, method=ref_method, record_dt=dt,
+                    q0=b.q[0], p0=b.p[0], u_sat=task.config.u_sat)
+    return b, traj
+
+
+def random_start_run(task_name: str, reference: str, method: str, substeps: int, dt: float,
+                     n_steps: int, seed: int):
+    """Positions (n_steps + 1, N, 3) of the zero-residual episode of
+    :func:`random_start_reference` (the same sample), and whether it diverged."""
+    from formation_env.envs.task import REASONS, FormationTask
+
+    task = FormationTask(random_start_config(task_name, reference, method, substeps, dt))
+    b = task.sample(np.random.default_rng(seed), 1)
+    zero = np.zeros((1, task.n_agents, 3))
+    q = [b.q[0].copy()]
+    diverged = False
+    for _ in range(n_steps):
+        tr = task.transition(b, zero)
+        q.append(b.q[0].copy())
+        diverged = diverged or (tr.terminated[0] and REASONS[int(tr.reason[0])] == "non_finite")
+    return np.array(q), diverged
+
+
 def steps_per_s(task_name: str, reference: str, method: str, substeps: int, dt: float,
                 batch: int, target_s: float, repeats: int) -> float:
     """Median env-steps/s of ``FormationTask.transition`` with zero actions; each repeat runs
@@ -179,10 +230,17 @@ def main(argv=None) -> int:
                     help="skip the checks: reference at 2 x ref-dt, env vs simulate at equal h")
     ap.add_argument("--identity-substeps", type=int, default=5,
                     help="substeps of the env-vs-simulate identity check (%(default)s)")
+    ap.add_argument("--random-starts", type=int, default=0, metavar="K",
+                    help="also K episodes of each task's own distribution (seeds 0..K-1: its "
+                         "random start, masses and damping; the plant with the episode's "
+                         "parameters, the controller with the nominal ones); a row's error is "
+                         "then the worst of the fixed start and these (%(default)s)")
     ap.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     args = ap.parse_args(argv)
     if args.threads < 1 or args.repeats < 1:
         ap.error("--threads and --repeats must be >= 1")
+    if args.random_starts < 0:
+        ap.error(f"--random-starts must be >= 0, got {args.random_starts}")
     os.environ["FORMATION_ENV_THREADS"] = str(args.threads)
 
     n_steps = int(round(args.t_final / args.dt))
@@ -229,20 +287,51 @@ def main(argv=None) -> int:
                     identity.append({"task": task_name, "reference": ref, "method": method,
                                      "substeps": sub,
                                      "max_diff_m": float(np.abs(same.q - q_env).max())})
+            randoms = []  # (seed, q_ref) of the random starts
+            for seed in range(args.random_starts):
+                try:
+                    b, rtraj = random_start_reference(task_name, ref, seed, args.t_final, args.dt,
+                                                      args.ref_dt)
+                except Exception as exc:
+                    print(f"# {task_name}/{ref}: random start {seed}: reference failed: {exc}")
+                    continue
+                randoms.append((seed, rtraj.q))
+                if not args.no_ref_check and seed == 0:  # the same plant and controller
+                    for method in args.methods:
+                        sub = args.identity_substeps
+                        _, same = random_start_reference(task_name, ref, seed, args.t_final,
+                                                         args.dt, args.dt / sub, method)
+                        q_env, _ = random_start_run(task_name, ref, method, sub, args.dt,
+                                                    n_steps, seed)
+                        identity.append({"task": task_name, "reference": ref, "method": method,
+                                         "substeps": sub, "random_start": seed,
+                                         "max_diff_m": float(np.abs(same.q - q_env).max())})
             for method, sub in settings:
                 q_env, first, diverged = env_run(task_name, ref, method, sub, args.dt, n_steps,
                                                  scenario)
                 assert q_env.shape == q_ref.shape, (q_env.shape, q_ref.shape)
                 e_t = np.linalg.norm(q_env - q_ref, axis=-1).max(axis=-1)  # (T,)
                 err = float("inf") if diverged else float(e_t.max())
+                err_random = None
+                for seed, rq in randoms:
+                    q_r, div_r = random_start_run(task_name, ref, method, sub, args.dt, n_steps,
+                                                  seed)
+                    e_r = float("inf") if div_r else \
+                        float(np.linalg.norm(q_r - rq, axis=-1).max())
+                    err_random = e_r if err_random is None else max(err_random, e_r)
                 end_k = first[0] if first else n_steps
                 err_end = float("inf") if first and first[1] == "non_finite" else \
                     float(e_t[:end_k + 1].max())
                 row = {"task": task_name, "reference": ref, "method": method, "substeps": sub,
-                       "rhs_per_step": sub * STAGES[method], "u_sat": u_sat, "max_err_m": err,
+                       "rhs_per_step": sub * STAGES[method], "u_sat": u_sat,
+                       "max_err_m": err if err_random is None else max(err, err_random),
+                       "max_err_fixed_m": err, "max_err_random_m": err_random,
+                       "random_starts": len(randoms),
                        "first_end": None if first is None else
                        {"t_s": first[0] * args.dt, "reason": first[1]},
-                       "max_err_until_end_m": err_end,
+                       # the random starts count whole (their terminations are not tracked)
+                       "max_err_until_end_m": err_end if err_random is None else
+                       max(err_end, err_random),
                        "steps_per_s_b1": None, "steps_per_s_batch": None}
                 if not args.no_timing:
                     row["steps_per_s_b1"] = steps_per_s(task_name, ref, method, sub, args.dt, 1,
@@ -266,6 +355,9 @@ def main(argv=None) -> int:
             note = f" ({fe['reason']} at {fe['t_s']:.2f} s"
             note += ")" if fe["reason"] == "non_finite" else \
                 f"; {_fmt_err(r['max_err_until_end_m'])} until then)"
+        if r["random_starts"]:
+            note += (f" [fixed start {_fmt_err(r['max_err_fixed_m'])}, {r['random_starts']} "
+                     f"random starts {_fmt_err(r['max_err_random_m'])}]")
         print(f"| {r['task']} | {r['reference']} | {r['method']} | {r['substeps']} | "
               f"{_fmt_err(r['max_err_m'])}{note} | {_fmt_rate(b1)} | {_fmt_rate(bb)} | "
               f"{_fmt_rate(None if b1 is None else b1 * k)} | "
