@@ -44,8 +44,16 @@ class TaskSpec:
     doc : str
         One paragraph: what the task is and why it exists.
     gym_name : str or None
-        CamelCase name of the Gymnasium ids ``formation_env/<gym_name>-v0`` and
-        ``formation_env/<gym_name>Residual-v0``; ``None``: not registered with Gymnasium.
+        CamelCase name of the Gymnasium ids ``formation_env/<gym_name>-v2`` and
+        ``formation_env/<gym_name>Residual-v2`` (and the older versions of :data:`VERSIONS`);
+        ``None``: not registered with Gymnasium.
+    substeps : mapping
+        RK4 substeps per control period by reference controller (``adaptive``, ``ida-pbc``,
+        ``gradient``): the fewest of those measured whose zero-residual closed loop stays within
+        :data:`ACCURACY_BOUND` of the continuous-time loop over 30 s (``benchmarks/accuracy.py``,
+        docs/accuracy.md). :meth:`EnvConfig.make <formation_env.envs.task.EnvConfig.make>` uses
+        it when the caller gives no ``substeps`` and the method is RK4; otherwise, and for a
+        reference not listed, ``EnvConfig``'s default (5) holds.
     """
 
     name: str
@@ -53,9 +61,14 @@ class TaskSpec:
     options: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
     doc: str = ""
     gym_name: str | None = None
+    substeps: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
+        object.__setattr__(self, "substeps", MappingProxyType(dict(self.substeps)))
+        if "substeps" in self.options:
+            raise ValueError(f"task {self.name!r}: give the integrator's substeps in "
+                             "TaskSpec.substeps (by reference), not in options")
 
     def make_scenario(self, damping: str | None = None, **kwargs) -> Scenario:
         """The task's scenario (geometry and agents) with an optional damping model."""
@@ -72,13 +85,27 @@ class TaskSpec:
 
 
 VERSIONS: dict[str, dict] = {
-    "v1": {},
-    "v0": {"reward": "quadratic"},
+    "v2": {},
+    "v1": {"substeps": 5},
+    "v0": {"reward": "quadratic", "substeps": 5},
 }
 """Versions of the Gymnasium ids, newest first: the options that turn today's defaults into that
-version's. v1: the bounded reward in [0, 1] where a termination earns nothing (and the sensing
-and actuation options, off by default). v0: the first release (reward -mean e^2, collision
-penalty 100), kept by name for comparison."""
+version's. v2: each task's integrator substeps from :attr:`TaskSpec.substeps` (the fewest RK4
+substeps within :data:`ACCURACY_BOUND` of the continuous-time loop; 2 to 8 by task and
+reference). v1: the bounded reward in [0, 1] where a termination earns nothing (and the sensing
+and actuation options, off by default), 5 RK4 substeps on every task. v0: the first release
+(reward -mean e^2, collision penalty 100), kept by name for comparison."""
+
+ACCURACY_BOUND = 1e-4
+"""m: the largest distance between an agent of a task's zero-residual closed loop, at its default
+integrator setting, and the same agent of the continuous-time loop over 30 s: from the fixed
+start, and for the tasks with random starts on 64 episodes of the task's own distribution
+(``benchmarks/accuracy.py --random-starts``). Not met at any setting up to 10 substeps, so left
+at 5: ``tetrahedron``/``digital_tetrahedron`` with ``ida-pbc`` (a few episodes pass near
+collisions that magnify any error) and ``hard_tetrahedron`` (the actuator saturation costs RK4
+its order). docs/accuracy.md has the numbers."""
+
+_RANDOM_TETRA_SUBSTEPS = {"adaptive": 8, "ida-pbc": 5, "gradient": 4}
 
 _HARD = dict(u_sat=50.0, mass_range=(0.8, 1.2), damping_range=(0.5, 2.0), obs_noise=0.01)
 _DIGITAL = dict(obs_noise=0.01, obs_delay=1, reference_input="measured")
@@ -87,18 +114,21 @@ TASKS: dict[str, TaskSpec] = {t.name: t for t in [
     TaskSpec("paper_tetrahedron", "paper_tetrahedron", {},
              "Section V of the paper: three planar agents and one free agent under gravity on a "
              "regular tetrahedron of side 5 m, Table I's initial condition, nominal parameters "
-             "(quadratic damping unless ``damping`` says otherwise).", "PaperTetrahedron"),
+             "(quadratic damping unless ``damping`` says otherwise).", "PaperTetrahedron",
+             {"adaptive": 3, "ida-pbc": 5, "gradient": 3}),
     TaskSpec("tetrahedron", "paper_tetrahedron",
              dict(init="random", damping_range=(0.5, 2.0), mass_range=(0.9, 1.1)),
              "The paper's tetrahedron from random starts (random yaw, shift and perturbation, "
              "random velocities), damping coefficients x U(0.5, 2) and masses x U(0.9, 1.1) per "
-             "episode: the controllers keep the nominal values.", "Tetrahedron"),
+             "episode: the controllers keep the nominal values.", "Tetrahedron",
+             _RANDOM_TETRA_SUBSTEPS),
     TaskSpec("hard_tetrahedron", "paper_tetrahedron",
              dict(init="random", **_HARD),
              "Where the analytic guarantees break: ``tetrahedron`` with actuator saturation "
              "(|u_i| <= 50 N; the free agent needs m g ~ 39 N to hover), masses x U(0.8, 1.2) "
              "(gravity is compensated with the nominal mass), damping x U(0.5, 2) and 1 cm "
-             "sensor noise.", "HardTetrahedron"),
+             "sensor noise.", "HardTetrahedron",
+             {"adaptive": 5, "ida-pbc": 5, "gradient": 5}),
     TaskSpec("digital_tetrahedron", "paper_tetrahedron",
              dict(init="random", damping_range=(0.5, 2.0), mass_range=(0.9, 1.1), **_DIGITAL),
              "The equal-information digital regime: ``tetrahedron`` as a sampled-data loop sees "
@@ -110,18 +140,19 @@ TASKS: dict[str, TaskSpec] = {t.name: t for t in [
              "breaks'); with the noise and the delay all three are at 0% (sampled adaptive and "
              "IDA-PBC collide on every seed), while the privileged continuous-time adaptive "
              "controller stays at 100%.",
-             "DigitalTetrahedron"),
+             "DigitalTetrahedron", _RANDOM_TETRA_SUBSTEPS),
     TaskSpec("triangle", "triangle", {},
-             "Three planar agents on an equilateral triangle of side 5 m.", "Triangle"),
+             "Three planar agents on an equilateral triangle of side 5 m.", "Triangle",
+             {"adaptive": 2, "ida-pbc": 2, "gradient": 2}),
     TaskSpec("square", "square", {},
              "Four planar agents on a square of side 5 m with one diagonal (minimally rigid).",
-             "Square"),
+             "Square", {"adaptive": 3, "ida-pbc": 3, "gradient": 3}),
     TaskSpec("hexagon", "hexagon", {},
              "Six planar agents on a regular hexagon of radius 5 m, ring plus three chords.",
-             "Hexagon"),
+             "Hexagon", {"adaptive": 3, "ida-pbc": 4, "gradient": 3}),
     TaskSpec("octahedron", "octahedron", {},
              "Six free agents under gravity on a regular octahedron (12 edges), 5 m up.",
-             "Octahedron"),
+             "Octahedron", {"adaptive": 3, "ida-pbc": 3, "gradient": 3}),
 ]}
 """Every named task; ``random_<N>`` tasks are made on demand by :func:`get_task`."""
 
@@ -160,4 +191,5 @@ def describe(name: str) -> dict:
     return {"name": spec.name, "agents": sc.agents.n_agents, "planar": planar,
             "free": sc.agents.n_agents - planar, "dims": int(sc.agents.n_free.sum()),
             "edges": sc.formation.n_edges, "options": dict(spec.options),
+            "substeps": dict(spec.substeps),
             "gym_ids": spec.gym_ids, "doc": spec.doc}

@@ -222,7 +222,7 @@ def test_trainer_env_defaults_are_the_tasks(module):
         args = tyro.cli(module.Args, args=["--env", env_id])
         assert common.trainer_env(args, module.DEFAULT_TASK) == (
             name, id_options, id_options.get("action_mode") == "residual")
-    args = tyro.cli(module.Args, args=["--env", "formation_env/TriangleResidual-v1", "--residual",
+    args = tyro.cli(module.Args, args=["--env", "formation_env/TriangleResidual-v2", "--residual",
                                        "--obs-u-ref", "--no-obs-theta", "--max-steps", "300",
                                        "--reference", "gradient", "--residual-scale", "5"])
     assert common.trainer_env(args, module.DEFAULT_TASK) == (

@@ -274,7 +274,8 @@ def test_the_v0_reward_can_be_gamed_by_crashing():
     """Why the default changed: under reward="quadratic" crashing the tetrahedron beats
     surviving with zero force (the free agent falls and its distance errors grow without
     bound)."""
-    env = formation_env.parallel_env("tetrahedron", max_steps=300, reward="quadratic")
+    env = formation_env.parallel_env("tetrahedron", max_steps=300, reward="quadratic",
+                                     substeps=5)  # v0 as it was released
     crash, steps, reason = _crash_then(env)
     survive, steps2, reason2 = _crash_then(env, prefix_steps=steps - 1)
     assert reason == "collision" and reason2 == "time_limit"

@@ -11,7 +11,7 @@ from formation_env import cli
 from formation_env.envs.task import EnvConfig
 from formation_env.evaluation import scenario_options
 from formation_env.registration import ENTRY_POINT, ENV_IDS, register_envs
-from formation_env.task_registry import TASKS, describe, get_task, task_names
+from formation_env.task_registry import TASKS, TaskSpec, describe, get_task, task_names
 
 
 @pytest.mark.parametrize("name", [*TASKS, "random_5"])
@@ -82,11 +82,46 @@ def test_evaluation_and_cli_resolve_names_through_the_registry(tmp_path, capsys)
     assert "formation_env/HardTetrahedron-v1" in capsys.readouterr().out
 
 
-def test_versions_keep_the_old_reward_reachable():
-    """v1 (bounded reward) is the current meaning of an id; v0 keeps the first release's."""
-    v1 = gymnasium.make("formation_env/Tetrahedron-v1").unwrapped.task.config
-    v0 = gymnasium.make("formation_env/Tetrahedron-v0").unwrapped.task.config
-    assert (v1.reward, v0.reward) == ("bounded", "quadratic")
-    assert v1 == EnvConfig.make("tetrahedron", max_steps=600)
-    assert gymnasium.make("formation_env/TetrahedronResidual-v1").unwrapped.task.config \
-        .action_mode == "residual"
+def test_versions_keep_the_old_settings_reachable():
+    """v2 is the current meaning of an id (the task's own substeps); v1 keeps 5 RK4 substeps,
+    v0 also the first release's reward."""
+    cfg = {v: gymnasium.make(f"formation_env/Tetrahedron-{v}").unwrapped.task.config
+           for v in ("v2", "v1", "v0")}
+    assert {v: (c.reward, c.method, c.substeps) for v, c in cfg.items()} == {
+        "v2": ("bounded", "rk4", 8), "v1": ("bounded", "rk4", 5), "v0": ("quadratic", "rk4", 5)}
+    assert cfg["v2"] == EnvConfig.make("tetrahedron", max_steps=600)
+    assert cfg["v1"] == EnvConfig.make("tetrahedron", max_steps=600, substeps=5)
+    residual = gymnasium.make("formation_env/TetrahedronResidual-v2").unwrapped.task.config
+    assert (residual.action_mode, residual.substeps) == ("residual", 8)
+    # the id's own substeps give way to the caller's
+    assert gymnasium.make("formation_env/Tetrahedron-v1", substeps=7).unwrapped.task.config \
+        .substeps == 7
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_default_substeps_follow_the_reference(name):
+    """Without substeps, RK4 takes the task's entry for the reference; given substeps, another
+    method or a Scenario take what they say or EnvConfig's default."""
+    spec = TASKS[name]
+    assert set(spec.substeps) == {"adaptive", "ida-pbc", "gradient"}
+    for ref, sub in spec.substeps.items():
+        assert EnvConfig.make(name, reference=ref).substeps == sub
+        assert EnvConfig.make(name, reference=ref, method="rk4").substeps == sub
+        assert EnvConfig.make(name, reference=ref, substeps=9).substeps == 9
+        assert EnvConfig.make(name, reference=ref, method="rk5").substeps == 5
+    assert EnvConfig.make(spec.make_scenario()).substeps == 5
+    assert EnvConfig.make("random_12").substeps == 5
+
+
+def test_substeps_belong_in_the_spec_not_the_options():
+    with pytest.raises(ValueError, match="TaskSpec.substeps"):
+        TaskSpec("x", "triangle", {"substeps": 3})
+
+
+def test_bad_reference_or_method_is_named_not_looked_up():
+    with pytest.raises(ValueError, match="reference"):
+        EnvConfig.make("tetrahedron", reference="nope")
+    with pytest.raises(ValueError, match="method"):
+        EnvConfig.make("tetrahedron", method=["rk4"])
+    with pytest.raises(ValueError, match="reference"):
+        EnvConfig.make("tetrahedron", reference=["adaptive"])

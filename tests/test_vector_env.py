@@ -14,7 +14,7 @@ MODES = [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP]
 
 
 def test_make_vec_returns_the_native_vector_env():
-    env = gymnasium.make_vec("formation_env/Tetrahedron-v1", num_envs=64,
+    env = gymnasium.make_vec("formation_env/Tetrahedron-v2", num_envs=64,
                              vectorization_mode="vector_entry_point")
     assert isinstance(env.unwrapped, FormationVectorEnv) and env.num_envs == 64
     assert env.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
@@ -25,7 +25,7 @@ def test_make_vec_returns_the_native_vector_env():
     assert obs.shape == (64, 57) and r.shape == term.shape == trunc.shape == (64,)
     assert env.observation_space.contains(obs)
     # make_vec without a mode also picks the vector entry point
-    default = gymnasium.make_vec("formation_env/Triangle-v1", num_envs=2)
+    default = gymnasium.make_vec("formation_env/Triangle-v2", num_envs=2)
     assert isinstance(default.unwrapped, FormationVectorEnv)
 
 
@@ -36,7 +36,7 @@ def test_equals_gymnasium_sync_vector_env(mode, opts):
     """Bit for bit Gymnasium's own SyncVectorEnv over single envs, through autoresets."""
     B, kw = 4, dict(max_steps=20, **opts)
     ours = FormationVectorEnv(B, "tetrahedron", autoreset_mode=mode, **kw)
-    ref = gymnasium.make_vec("formation_env/Tetrahedron-v1", num_envs=B, vectorization_mode="sync",
+    ref = gymnasium.make_vec("formation_env/Tetrahedron-v2", num_envs=B, vectorization_mode="sync",
                              vector_kwargs={"autoreset_mode": mode}, max_episode_steps=20, **kw)
     o1, _ = ours.reset(seed=3)
     o2, _ = ref.reset(seed=3)

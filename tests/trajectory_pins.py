@@ -72,8 +72,9 @@ def _feed(h, x) -> None:
         h.update(repr(x).encode())
 
 
-PINNED_DEFAULTS = {"reward": "quadratic"}
-"""Options whose default changed after the pins were taken (v1): the pins hold their v0 value."""
+PINNED_DEFAULTS = {"reward": "quadratic", "substeps": 5}
+"""Options whose default changed after the pins were taken (the reward in v1, the substeps in
+v2): the pins hold their v0 values."""
 
 
 def rollout_hash(scenario: str, options: dict, backend: str, steps: int = STEPS,

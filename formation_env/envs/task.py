@@ -149,13 +149,27 @@ class EnvConfig:
     @classmethod
     def make(cls, scenario="paper_tetrahedron", **options) -> EnvConfig:
         """Config for a task of :mod:`formation_env.task_registry` (its default options, then
-        ``options``) or for a :class:`~formation_env.core.params.Scenario`."""
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(options) - known)
+        ``options``) or for a :class:`~formation_env.core.params.Scenario`.
+
+        Without ``substeps``, an RK4 task takes its substeps for the chosen reference from
+        :attr:`TaskSpec.substeps <formation_env.task_registry.TaskSpec.substeps>` (the fewest
+        within 1e-4 m of the continuous-time loop); a Scenario, another method or a task without
+        an entry takes the field's default (5)."""
+        fields = cls.__dataclass_fields__
+        unknown = sorted(set(options) - set(fields))
         if unknown:
-            raise ValueError(f"unknown option(s) {unknown}; valid options are {sorted(known)}")
+            raise ValueError(f"unknown option(s) {unknown}; valid options are {sorted(fields)}")
         if isinstance(scenario, str):
-            options = {**get_task(scenario).options, **options}
+            spec = get_task(scenario)
+            options = {**spec.options, **options}
+            method = options.get("method", fields["method"].default)
+            ref = options.get("reference", fields["reference"].default)
+            # a bad method or reference is left to the checks, which name it
+            if ("substeps" not in options and isinstance(method, str) and method == "rk4"
+                    and isinstance(ref, str)):
+                sub = spec.substeps.get(ref)
+                if sub is not None:
+                    options["substeps"] = sub
         return cls(scenario=scenario, **options)
 
 
