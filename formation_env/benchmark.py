@@ -277,6 +277,17 @@ def _peer(fn, *args, **kwargs):
         return None, str(exc)
 
 
+def integrator(scenario="paper_tetrahedron") -> dict:
+    """The integrator setting the rows run with: the task's default for its adaptive reference
+    (``TaskSpec.substeps``); ``random_<N>`` (the scaling rows) has none and takes 5."""
+    from .envs.task import EnvConfig
+
+    cfg = EnvConfig.make(scenario, action_mode="residual")
+    scaling = EnvConfig.make(f"random_{SCALING_N[0]}", action_mode="residual")
+    return {"scenario": scenario, "method": cfg.method, "substeps": cfg.substeps,
+            "scaling_substeps": scaling.substeps}
+
+
 def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=False,
             peers=True) -> dict:
     """Measure everything, ours and the peers side by side (peers missing: noted and skipped)."""
@@ -289,7 +300,7 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
                              "cpu": platform.processor() or platform.machine(),
                              "cores": _cores(), "load_start": _load(),
                              "threads": _threads(), "specialised": _specialised()},
-                 "versions": versions(), "notes": []}
+                 "versions": versions(), "notes": [], "integrator": integrator()}
     # ours and MPE2 alternating, one timed repeat each per round, so that a slow moment of
     # the shared machine falls on both (each call builds its env and warms it up first)
     ours_rounds, mpe_rounds, why = [], [], None
@@ -396,11 +407,16 @@ def format_tables(res: dict) -> str:
     lines = [f"machine: {res['machine']}", f"versions: {res.get('versions', {})}", ""]
     s = res["single"]
     ours, mpe = s["ours"], s.get("mpe2")
+    it = res.get("integrator") or integrator()
+    lines += [f"integrator: {it['scenario']} {it['method'].upper()} x{it['substeps']} (its "
+              f"default), random_<N> x{it['scaling_substeps']}", ""]
     lines += ["| single env, one `step` | steps/s (wall) | steps/s (CPU) |", "|---|---:|---:|",
-              f"| formation_env ParallelEnv, paper_tetrahedron (RK4, 5 substeps, controller "
-              f"inside) | {_fmt(ours['steps_per_s'])} | {_fmt(ours['cpu_steps_per_s'])} |"]
+              f"| formation_env ParallelEnv, {it['scenario']} ({it['method'].upper()}, "
+              f"{it['substeps']} substeps, controller inside) | {_fmt(ours['steps_per_s'])} | "
+              f"{_fmt(ours['cpu_steps_per_s'])} |"]
     if mpe:
-        lines.append(f"| MPE2 simple_spread N=4, parallel, continuous | "
+        env_name = mpe.get("settings", {}).get("env", "simple_spread").split(".")[0]
+        lines.append(f"| MPE2 {env_name} N=4, parallel, continuous | "
                      f"{_fmt(mpe['steps_per_s'])} | {_fmt(mpe.get('cpu_steps_per_s'))} |")
         r_wall = ours["steps_per_s"] / mpe["steps_per_s"]
         r_cpu = ours["cpu_steps_per_s"] / mpe["cpu_steps_per_s"] if mpe.get("cpu_steps_per_s") \

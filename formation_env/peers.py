@@ -93,7 +93,9 @@ def _result(name: str, settings: dict[str, Any],
 def mpe2_simple_spread_parallel(n_steps: int = 2000, repeats: int = 3,
                                 seed: int = 0, N: int = 4,
                                 warmup: int = 200) -> dict[str, Any]:
-    """Time ``env.step`` of mpe2 ``simple_spread_v3.parallel_env``.
+    """Time ``env.step`` of mpe2 ``simple_spread_v3.parallel_env`` (``simple_spread_v4`` where
+    only that is installed: mpe2 1.2 renamed it; the ``peers`` extra keeps mpe2 below 1.2, so
+    that the peer is the env the README's numbers were measured against).
 
     N agents/landmarks, ``continuous_actions=True`` (Box(0, 1, (5,))),
     default ``max_cycles=25``.  Actions are sampled before timing with a
@@ -102,15 +104,20 @@ def mpe2_simple_spread_parallel(n_steps: int = 2000, repeats: int = 3,
     """
     try:
         import numpy as np
+        name = "simple_spread_v3"
         try:
             from mpe2 import simple_spread_v3
             package = "mpe2"
-        except ImportError as err_mpe2:  # older home of the same env
-            try:
-                from pettingzoo.mpe import simple_spread_v3  # type: ignore
+        except ImportError as err_mpe2:
+            try:  # mpe2 >= 1.2
+                from mpe2 import simple_spread_v4 as simple_spread_v3
+                package, name = "mpe2", "simple_spread_v4"
             except ImportError:
-                raise err_mpe2 from None
-            package = "pettingzoo.mpe"
+                try:  # older home of the same env
+                    from pettingzoo.mpe import simple_spread_v3  # type: ignore
+                except ImportError:
+                    raise err_mpe2 from None
+                package = "pettingzoo.mpe"
     except ImportError as err:
         raise _missing("mpe2_simple_spread_parallel", "mpe2", err) from err
 
@@ -149,7 +156,7 @@ def mpe2_simple_spread_parallel(n_steps: int = 2000, repeats: int = 3,
     timings = [run(n_steps, counter) for _ in range(repeats)]
     version = _version(package.split(".")[0])
     settings = {
-        "package": f"{package} {version}", "env": "simple_spread_v3.parallel_env",
+        "package": f"{package} {version}", "env": f"{name}.parallel_env",
         "N": N, "continuous_actions": True, "max_cycles": 25, "batch": 1,
         "n_steps": n_steps, "seed": seed,
         "timed": "env.step only (reset on done, untimed)",
