@@ -296,6 +296,7 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
     else:
         peer_mod = None
     n_single = 300 if quick else 3000
+    ticks0 = cpu_ticks()
     res: dict = {"machine": {"python": platform.python_version(),
                              "cpu": platform.processor() or platform.machine(),
                              "cores": _cores(), "load_start": _load(),
@@ -350,7 +351,31 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
         scaling_ns = [n for n in scaling_ns if n <= 1000]
     res["scaling"] = scaling(scaling_ns, repeats=repeats, quick=quick)
     res["machine"]["load_end"] = _load()
+    res["machine"]["cpu_steal_pct"] = (None if (st := steal_percent(ticks0, cpu_ticks())) is None
+                                       else round(st, 1))
     return res
+
+
+def cpu_ticks(path="/proc/stat") -> tuple[int, int] | None:
+    """(steal, total) jiffies of all CPUs from Linux's ``/proc/stat``; None elsewhere. Steal is
+    the time a virtual machine's CPUs were ready but the host ran something else."""
+    try:
+        with open(path) as fh:
+            fields = fh.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu" or len(fields) < 9:
+        return None
+    ticks = [int(x) for x in fields[1:]]
+    # guest time is already counted in user (and guest_nice in nice): not added twice
+    return ticks[7], sum(ticks[:8])
+
+
+def steal_percent(start, end) -> float | None:
+    """Per cent of the CPU time between two :func:`cpu_ticks` readings that was stolen."""
+    if start is None or end is None or end[1] <= start[1]:
+        return None
+    return 100.0 * (end[0] - start[0]) / (end[1] - start[1])
 
 
 def _load() -> str:

@@ -543,3 +543,19 @@ def test_benchmark_single_env_alternates_with_mpe2(monkeypatch):
         == 1.0  # the lower middle of an even count
     with pytest.raises(ValueError, match="at least one round"):
         benchmark.median_round([])
+
+
+def test_benchmark_reports_cpu_steal(tmp_path):
+    """The machine line carries the share of CPU time a virtual machine's host took away
+    (/proc/stat's steal column), which explains a run slower than its neighbours."""
+    from formation_env import benchmark
+
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  100 0 50 800 10 0 5 35 0 0\ncpu0 1 2 3 4 5 6 7 8 9 10\n")
+    assert benchmark.cpu_ticks(str(stat)) == (35, 1000)
+    assert benchmark.steal_percent((35, 1000), (85, 2000)) == 5.0
+    assert benchmark.steal_percent(None, (85, 2000)) is None
+    assert benchmark.steal_percent((35, 1000), (35, 1000)) is None
+    assert benchmark.cpu_ticks(str(tmp_path / "missing")) is None
+    stat.write_text("intr 1 2 3\n")
+    assert benchmark.cpu_ticks(str(stat)) is None
