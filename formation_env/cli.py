@@ -645,19 +645,25 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     def opts(r):
         return ", ".join(f"{k}={v}" for k, v in r["options"].items()) or "-"
 
+    def subs(r):  # RK4 substeps by reference: adaptive/ida-pbc/gradient
+        return "/".join(str(r["substeps"].get(k, "-")) for k in ("adaptive", "ida-pbc", "gradient"))
+
     if args.markdown:
-        print("| task | agents (planar+free) | action dims | edges | default options | "
-              "Gymnasium ids | description |")
-        print("|---|---|---|---|---|---|---|")
+        print("| task | agents (planar+free) | action dims | edges | RK4 substeps (adaptive/"
+              "ida-pbc/gradient) | default options | Gymnasium ids | description |")
+        print("|---|---|---|---|---|---|---|---|")
         for r in rows:
             print(f"| `{r['name']}` | {r['agents']} ({r['planar']}+{r['free']}) | {r['dims']} | "
-                  f"{r['edges']} | {opts(r)} | {', '.join(f'`{i}`' for i in r['gym_ids'])} | "
-                  f"{r['doc']} |")
+                  f"{r['edges']} | {subs(r)} | {opts(r)} | "
+                  f"{', '.join(f'`{i}`' for i in r['gym_ids'])} | {r['doc']} |")
     else:
-        print(f"{'task':<18} {'agents':>9} {'dims':>4} {'edges':>5}  options")
+        print(f"{'task':<18} {'agents':>9} {'dims':>4} {'edges':>5} {'substeps':>8}  options")
         for r in rows:
             agents = f"{r['planar']}+{r['free']}"
-            print(f"{r['name']:<18} {agents:>9} {r['dims']:>4} {r['edges']:>5}  {opts(r)}")
+            print(f"{r['name']:<18} {agents:>9} {r['dims']:>4} {r['edges']:>5} {subs(r):>8}  "
+                  f"{opts(r)}")
+    print("substeps: RK4 substeps per control period with the adaptive/ida-pbc/gradient "
+          "reference (ids -v2; -v1 and -v0: 5)")
     print("random_<N>: a seeded random minimally rigid framework of N agents (N >= 2)")
     return 0
 
