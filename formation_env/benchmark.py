@@ -270,6 +270,14 @@ def median_round(rounds: list) -> dict:
     return {**rounds[middle], "repeats": len(rounds), "round_steps_per_s": rates}
 
 
+def _round_ratios(ours: dict, peer: dict) -> list[float]:
+    """Ours over the peer, round by round, where both hold the same count of rounds."""
+    a, b = ours.get("round_steps_per_s"), peer.get("round_steps_per_s")
+    if not a or not b or len(a) != len(b):
+        return []
+    return [x / y for x, y in zip(a, b, strict=True)]
+
+
 def _peer(fn, *args, **kwargs):
     try:
         return fn(*args, **kwargs), None
@@ -319,14 +327,29 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
     res["batched"] = []
     for b in batch_sizes:
         n_steps = 5 if quick else max(10, min(1000, 100_000 // b))
-        row = {"num_envs": b, "ours": vec_env_step(b, repeats=repeats, n_steps=n_steps)}
-        if _threads() > 1 and b >= _parallel_min_batch():
-            # per core: the same step on one thread (what VMAS runs on), beside the threaded one
-            with _one_thread():  # the thread count is read at every step
-                row["ours_1thread"] = vec_env_step(b, repeats=repeats, n_steps=n_steps)
+        # ours (threaded, then on one thread: what VMAS runs on) and VMAS alternating, one timed
+        # repeat each per round (each call builds and warms up its env), so that a slow moment
+        # of the shared machine falls on both; each reported by its median round
+        per_core = _threads() > 1 and b >= _parallel_min_batch()
+        rounds: dict[str, list] = {"ours": [], "ours_1thread": [], "vmas": []}
+        why = None
+        for _ in range(repeats):
+            rounds["ours"].append(vec_env_step(b, repeats=1, n_steps=n_steps))
+            if per_core:
+                with _one_thread():  # the thread count is read at every step
+                    rounds["ours_1thread"].append(vec_env_step(b, repeats=1, n_steps=n_steps))
+            if peer_mod is not None and why is None:
+                r, why = _peer(peer_mod.vmas_navigation, num_envs=b, n_steps=n_steps, repeats=1)
+                if r is not None:
+                    rounds["vmas"].append(r)
+        row = {"num_envs": b, "ours": median_round(rounds["ours"])}
+        if per_core:
+            row["ours_1thread"] = median_round(rounds["ours_1thread"])
         if peer_mod is not None:
-            for key, fn, kw in (("vmas", peer_mod.vmas_navigation, {}),
-                                ("jaxmarl", peer_mod.jaxmarl_simple_spread, {"mode": "step"}),
+            row["vmas"] = median_round(rounds["vmas"]) if len(rounds["vmas"]) == repeats else None
+            if why and not any(why in note for note in res["notes"]):
+                res["notes"].append(f"vmas skipped: {why}")
+            for key, fn, kw in (("jaxmarl", peer_mod.jaxmarl_simple_spread, {"mode": "step"}),
                                 ("jaxmarl_scan", peer_mod.jaxmarl_simple_spread,
                                  {"mode": "scan"})):
                 r, why = _peer(fn, num_envs=b, n_steps=n_steps, repeats=repeats, **kw)
@@ -447,9 +470,8 @@ def format_tables(res: dict) -> str:
         r_cpu = ours["cpu_steps_per_s"] / mpe["cpu_steps_per_s"] if mpe.get("cpu_steps_per_s") \
             else float("nan")
         line = f"\nformation_env / MPE2: {r_wall:.1f}x (wall), {r_cpu:.1f}x (CPU)"
-        a, b = ours.get("round_steps_per_s"), mpe.get("round_steps_per_s")
-        if a and b and len(a) == len(b):
-            rounds = [x / y for x, y in zip(a, b, strict=True)]
+        rounds = _round_ratios(ours, mpe)
+        if rounds:
             line += (f"; round by round (the two alternating): median "
                      f"{statistics.median(rounds):.1f}x, {min(rounds):.1f}x to {max(rounds):.1f}x")
         lines.append(line)
@@ -463,6 +485,12 @@ def format_tables(res: dict) -> str:
         lines.append(f"| {row['num_envs']} | {_fmt(row['ours']['steps_per_s'])} | {cells} | "
                      f"{ratio} |")
     lines += ["", "(env-steps/s, wall clock)"]
+    vs_vmas = [(row["num_envs"], _round_ratios(row["ours"], row["vmas"]))
+               for row in res["batched"] if row.get("vmas")]
+    if any(r for _, r in vs_vmas):
+        lines += ["", "ours / VMAS round by round (the two alternating): " + "; ".join(
+            f"B = {b}: median {statistics.median(r):.2f}x, {min(r):.2f}x to {max(r):.2f}x"
+            for b, r in vs_vmas if r)]
     per_core = [row for row in res["batched"] if row.get("ours_1thread") and row.get("vmas")]
     if per_core:
         lines += ["", "| num_envs | formation_env, 1 thread | VMAS navigation (1 thread) | "

@@ -559,3 +559,47 @@ def test_benchmark_reports_cpu_steal(tmp_path):
     assert benchmark.cpu_ticks(str(tmp_path / "missing")) is None
     stat.write_text("intr 1 2 3\n")
     assert benchmark.cpu_ticks(str(stat)) is None
+
+
+def test_benchmark_batched_rows_alternate_with_vmas(monkeypatch):
+    """Each batched row: ours (threaded, then one thread from PARALLEL_MIN_BATCH) and VMAS one
+    timed repeat each per round, each reported by its median round, the ratio round by round."""
+    import types
+
+    import formation_env
+    from formation_env import benchmark
+    from formation_env.core import kernels
+
+    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    calls = []
+    rates = iter([8.0, 4.0, 2.0, 6.0, 3.0, 4.0, 10.0, 5.0, 1.0])
+
+    def ours(b, **kw):
+        calls.append(("ours", kernels.n_threads(), kw["repeats"]))
+        return {"steps_per_s": next(rates)}
+
+    def vmas(**kw):
+        calls.append(("vmas", kw["repeats"]))
+        return {"steps_per_s": next(rates)}
+
+    fake = types.SimpleNamespace(mpe2_simple_spread_parallel=None, vmas_navigation=vmas,
+                                 jaxmarl_simple_spread=None)
+    monkeypatch.setitem(sys.modules, "formation_env.peers", fake)
+    monkeypatch.setattr(formation_env, "peers", fake, raising=False)
+    monkeypatch.setattr(benchmark, "vec_env_step", ours)
+    monkeypatch.setattr(benchmark, "parallel_env_step",
+                        lambda **k: {"steps_per_s": 1.0, "cpu_steps_per_s": 1.0})
+    monkeypatch.setattr(benchmark, "_peer", lambda fn, *a, **k: (fn(*a, **k), None)
+                        if fn is vmas else (None, "skipped"))
+    monkeypatch.setattr(benchmark, "rollout_steps", lambda *a, **k: {
+        "steps_per_s": 1.0, "settings": {"steps": 20, "rollouts_per_repeat": 1}})
+    monkeypatch.setattr(benchmark, "scaling", lambda *a, **k: [])
+    b = kernels.PARALLEL_MIN_BATCH
+    res = benchmark.run_all(batch_sizes=(b,), repeats=3, quick=True)
+    assert calls == [("ours", 2, 1), ("ours", 1, 1), ("vmas", 1)] * 3
+    row = res["batched"][0]
+    assert row["ours"]["round_steps_per_s"] == [8.0, 6.0, 10.0]
+    assert row["ours"]["steps_per_s"] == 8.0 and row["ours_1thread"]["steps_per_s"] == 4.0
+    assert row["vmas"]["steps_per_s"] == 2.0 and row["vmas"]["repeats"] == 3
+    assert f"ours / VMAS round by round (the two alternating): B = {b}: median 4.00x, 1.50x " \
+           "to 10.00x" in benchmark.format_tables(res)
