@@ -326,7 +326,7 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
             res["notes"].append(f"MPE2 skipped: {why}")
     res["batched"] = []
     for b in batch_sizes:
-        n_steps = 5 if quick else max(10, min(1000, 100_000 // b))
+        n_steps = 5 if quick else max(10, min(1000, 400_000 // b))  # >= ~0.1 s a repeat
         # ours (threaded, then on one thread: what VMAS runs on) and VMAS alternating, one timed
         # repeat each per round (each call builds and warms up its env), so that a slow moment
         # of the shared machine falls on both; each reported by its median round
