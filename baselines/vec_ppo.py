@@ -371,7 +371,7 @@ def main(args: Args) -> dict:
     from formation_env.envs.vector import FormationVectorEnv
     from formation_env.evaluation import rollout
     from formation_env.registration import ENV_IDS
-    from formation_env.task_registry import get_task
+    from formation_env.task_registry import VERSIONS, get_task
 
     task, options = resolve_task(args.env, args.task, DEFAULT_TASK)
     if args.residual:
@@ -379,8 +379,9 @@ def main(args: Args) -> dict:
     residual = EnvConfig.make(task, **options).action_mode == "residual"
     algo = algo_name(args.view, residual)
     spec = get_task(task)
-    env_id = args.env or (f"formation_env/{spec.gym_name}{'Residual' if residual else ''}-v1"
-                          if spec.gym_name else None)
+    newest = next(iter(VERSIONS))  # a task name means the task's current defaults
+    env_id = args.env or (f"formation_env/{spec.gym_name}{'Residual' if residual else ''}-"
+                          f"{newest}" if spec.gym_name else None)
     hp, yaml_env_kwargs, hp_source = hyperparameters(args, env_id, algo_name(args.view, False))
     options.update(yaml_env_kwargs)
     options.update({k: _env_value(v) for k, v in args.env_kwargs.items()})

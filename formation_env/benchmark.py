@@ -455,7 +455,8 @@ def format_tables(res: dict) -> str:
     lines = [f"machine: {res['machine']}", f"versions: {res.get('versions', {})}", ""]
     s = res["single"]
     ours, mpe = s["ours"], s.get("mpe2")
-    it = res.get("integrator") or integrator()
+    it = res.get("integrator") or {"scenario": "paper_tetrahedron", "method": "?",
+                                    "substeps": "?", "scaling_substeps": "?"}  # not recorded
     lines += [f"integrator: {it['scenario']} {it['method'].upper()} x{it['substeps']} (its "
               f"default), random_<N> x{it['scaling_substeps']}", ""]
     lines += ["| single env, one `step` | steps/s (wall) | steps/s (CPU) |", "|---|---:|---:|",

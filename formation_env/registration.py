@@ -1,8 +1,9 @@
 """Gymnasium ids, generated from the task registry (:mod:`formation_env.task_registry`).
 
-Every task with a ``gym_name`` gets ``formation_env/<Name>-v1`` (force mode) and
-``formation_env/<Name>Residual-v1`` (residual mode), in the ``formation_env`` namespace only, and
-the same with ``-v0`` for the first release's reward (:data:`~formation_env.task_registry.VERSIONS`).
+Every task with a ``gym_name`` gets ``formation_env/<Name>-v2`` (force mode) and
+``formation_env/<Name>Residual-v2`` (residual mode), in the ``formation_env`` namespace only, and
+the same with ``-v1`` (5 RK4 substeps on every task) and ``-v0`` (also the first release's
+reward) (:data:`~formation_env.task_registry.VERSIONS`).
 ``gymnasium.make_vec(id, num_envs, vectorization_mode="vector_entry_point")`` gives the native
 batched :class:`~formation_env.envs.vector.FormationVectorEnv`.
 Without importing the package first: ``gymnasium.make("formation_env:formation_env/<Name>-v0")``

@@ -485,8 +485,8 @@ def read_meta(meta_path) -> dict:
         trained = meta["env_options"]
         check_options("env_options", trained, INTERFACE_OPTIONS)
         task = meta.get("env_scenario") or meta.get("scenario") or "paper_tetrahedron"
-        try:
-            task, cfg = _resolve(task, _tupled(trained))
+        try:  # saved before the v2 ids, whose defaults were 5 substeps on every task
+            task, cfg = _resolve(task, _tupled({"substeps": 5, **trained}))
         except (ValueError, TypeError) as exc:
             raise ValueError(f"{where}: key 'env_options': {exc}") from None
         resolved = {k: v for k, v in asdict(cfg).items() if k not in _NOT_RECORDED}

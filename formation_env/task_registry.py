@@ -9,8 +9,9 @@ simulate | evaluate | reproduce | benchmark`` and the trainers.
 
 ``random_<N>`` (N >= 2) is a family: a seeded random minimally rigid framework of N agents.
 
-Adding a task: one :class:`TaskSpec` entry in :data:`TASKS` (plus its test); a new geometry also
-needs its preset function in :mod:`formation_env.core.presets`.
+Adding a task: one :class:`TaskSpec` entry in :data:`TASKS` (plus its test), its ``substeps``
+measured with ``benchmarks/accuracy.py`` (``--random-starts 64`` if it starts at random); a new
+geometry also needs its preset function in :mod:`formation_env.core.presets`.
 """
 
 from __future__ import annotations
@@ -91,7 +92,7 @@ VERSIONS: dict[str, dict] = {
 }
 """Versions of the Gymnasium ids, newest first: the options that turn today's defaults into that
 version's. v2: each task's integrator substeps from :attr:`TaskSpec.substeps` (the fewest RK4
-substeps within :data:`ACCURACY_BOUND` of the continuous-time loop; 2 to 8 by task and
+substeps within :data:`ACCURACY_BOUND` of the continuous-time loop; 2 to 7 by task and
 reference). v1: the bounded reward in [0, 1] where a termination earns nothing (and the sensing
 and actuation options, off by default), 5 RK4 substeps on every task. v0: the first release
 (reward -mean e^2, collision penalty 100), kept by name for comparison."""
@@ -105,7 +106,7 @@ at 5: ``tetrahedron``/``digital_tetrahedron`` with ``ida-pbc`` (a few episodes p
 collisions that magnify any error) and ``hard_tetrahedron`` (the actuator saturation costs RK4
 its order). docs/accuracy.md has the numbers."""
 
-_RANDOM_TETRA_SUBSTEPS = {"adaptive": 8, "ida-pbc": 5, "gradient": 4}
+_RANDOM_TETRA_SUBSTEPS = {"adaptive": 7, "ida-pbc": 5, "gradient": 4}
 
 _HARD = dict(u_sat=50.0, mass_range=(0.8, 1.2), damping_range=(0.5, 2.0), obs_noise=0.01)
 _DIGITAL = dict(obs_noise=0.01, obs_delay=1, reference_input="measured")

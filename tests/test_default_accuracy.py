@@ -3,14 +3,15 @@
 Each task's RK4 substeps for a reference (``TaskSpec.substeps``) are the fewest whose
 zero-residual loop stays within ``ACCURACY_BOUND`` of ``simulate`` at h = 5e-5 s over 30 s
 (docs/accuracy.md). Here: every fixed-start task and reference at its entry (the fixed start is
-the whole start distribution of those tasks), one substep fewer missing it where the entry is
-above 2 (so the entry is the fewest, not only enough), and the worst measured episodes of
-``tetrahedron``'s random starts. The comparison runs through ``benchmarks/accuracy.py``'s own
+the whole start distribution of those tasks) and one substep fewer missing it (so the entry is
+the fewest, not only enough), and the worst measured episodes of ``tetrahedron``'s random
+starts, with one substep fewer missing it on the worst one. The comparison runs through ``benchmarks/accuracy.py``'s own
 functions, so the test and the published table measure the same thing.
 """
 
 from __future__ import annotations
 
+import functools
 import runpy
 from pathlib import Path
 
@@ -26,8 +27,13 @@ N = int(round(T / DT))
 FIXED = [t for t in TASKS if TASKS[t].options.get("init", "fixed") == "fixed"]
 
 
+@functools.cache
+def _reference(task: str, ref: str):
+    return ACC["reference_run"](task, ref, T, DT, REF_DT)
+
+
 def _fixed_error(task: str, ref: str, substeps: int) -> float:
-    scenario, traj = ACC["reference_run"](task, ref, T, DT, REF_DT)
+    scenario, traj = _reference(task, ref)
     q, _, diverged = ACC["env_run"](task, ref, "rk4", substeps, DT, N, scenario)
     assert not diverged
     return float(np.linalg.norm(q - traj.q, axis=-1).max())
@@ -39,20 +45,28 @@ def test_fixed_start_tasks_meet_the_bound_with_the_fewest_substeps(task, ref):
     sub = EnvConfig.make(task, reference=ref).substeps
     assert sub == TASKS[task].substeps[ref]
     assert _fixed_error(task, ref, sub) <= ACCURACY_BOUND
-    if sub > 2:
-        assert _fixed_error(task, ref, sub - 1) > ACCURACY_BOUND
+    assert _fixed_error(task, ref, sub - 1) > ACCURACY_BOUND
 
 
 @pytest.mark.parametrize(("ref", "seeds"), [("adaptive", (0, 7)), ("gradient", (41, 60))])
 def test_random_start_tetrahedron_meets_the_bound(ref, seeds):
-    """The episodes of the 64 measured that came closest to the bound (seed 0: 4.4e-5 m at 8
-    substeps for the adaptive reference, 3.2e-4 m at 5; seeds 41 and 60: gradient at 4 and 3)."""
+    """The episodes of the 64 measured that came closest to the bound (seed 0 with the adaptive
+    reference: 7.7e-5 m at 7 substeps, 1.5e-4 m at 6, 3.2e-4 m at v1's 5; seed 41 with the
+    gradient one: 8.1e-5 m at 4, seed 60: 2.5e-4 m at 3). The first seed also misses the bound
+    with one substep fewer."""
     sub = EnvConfig.make("tetrahedron", reference=ref).substeps
-    for seed in seeds:
-        _, traj = ACC["random_start_reference"]("tetrahedron", ref, seed, T, DT, REF_DT)
-        q, diverged = ACC["random_start_run"]("tetrahedron", ref, "rk4", sub, DT, N, seed)
+    worst = {"adaptive": 0, "gradient": 60}[ref]
+
+    def error(seed, substeps):
+        q, diverged = ACC["random_start_run"]("tetrahedron", ref, "rk4", substeps, DT, N, seed)
         assert not diverged
-        assert float(np.linalg.norm(q - traj.q, axis=-1).max()) <= ACCURACY_BOUND, seed
+        return float(np.linalg.norm(q - refs[seed].q, axis=-1).max())
+
+    refs = {seed: ACC["random_start_reference"]("tetrahedron", ref, seed, T, DT, REF_DT)[1]
+            for seed in {*seeds, worst}}
+    for seed in seeds:
+        assert error(seed, sub) <= ACCURACY_BOUND, seed
+    assert error(worst, sub - 1) > ACCURACY_BOUND
 
 
 def test_the_random_start_reference_is_the_env_s_plant():

@@ -165,7 +165,10 @@ def test_legacy_model_json_is_read_as_format_0(centralized, tmp_path):
         "total_timesteps": 0}))
     old, new = load_policy(run_dir), load_policy(centralized)
     assert old.meta["format_version"] == 0 and old.view == "centralized"
-    assert old.env_options == new.env_options and old.interface == new.interface
+    # format 0 predates the v2 ids: its defaults are those of v1 (5 substeps on every task)
+    assert new.env_options["substeps"] == 7
+    assert old.env_options == {**new.env_options, "substeps": 5}
+    assert old.interface == {**new.interface, "substeps": 5}
     obs = np.random.default_rng(0).normal(size=(4, *new.observation_shape)).astype(np.float32)
     np.testing.assert_array_equal(old.act(obs), new.act(obs))
 

@@ -88,11 +88,11 @@ def test_versions_keep_the_old_settings_reachable():
     cfg = {v: gymnasium.make(f"formation_env/Tetrahedron-{v}").unwrapped.task.config
            for v in ("v2", "v1", "v0")}
     assert {v: (c.reward, c.method, c.substeps) for v, c in cfg.items()} == {
-        "v2": ("bounded", "rk4", 8), "v1": ("bounded", "rk4", 5), "v0": ("quadratic", "rk4", 5)}
+        "v2": ("bounded", "rk4", 7), "v1": ("bounded", "rk4", 5), "v0": ("quadratic", "rk4", 5)}
     assert cfg["v2"] == EnvConfig.make("tetrahedron", max_steps=600)
     assert cfg["v1"] == EnvConfig.make("tetrahedron", max_steps=600, substeps=5)
     residual = gymnasium.make("formation_env/TetrahedronResidual-v2").unwrapped.task.config
-    assert (residual.action_mode, residual.substeps) == ("residual", 8)
+    assert (residual.action_mode, residual.substeps) == ("residual", 7)
     # the id's own substeps give way to the caller's
     assert gymnasium.make("formation_env/Tetrahedron-v1", substeps=7).unwrapped.task.config \
         .substeps == 7
@@ -125,3 +125,17 @@ def test_bad_reference_or_method_is_named_not_looked_up():
         EnvConfig.make("tetrahedron", method=["rk4"])
     with pytest.raises(ValueError, match="reference"):
         EnvConfig.make("tetrahedron", reference=["adaptive"])
+
+
+def test_tasks_command_shows_the_substeps(capsys):
+    """`formation-env tasks` prints each task's RK4 substeps by reference (plain and markdown)."""
+    assert cli.main(["tasks"]) == 0
+    out = capsys.readouterr().out
+    for name, spec in TASKS.items():
+        subs = "/".join(str(spec.substeps[k]) for k in ("adaptive", "ida-pbc", "gradient"))
+        line = next(ln for ln in out.splitlines() if ln.startswith(name + " "))
+        assert f" {subs} " in line, line
+    assert cli.main(["tasks", "--markdown"]) == 0
+    out = capsys.readouterr().out
+    assert "| RK4 substeps (adaptive/ida-pbc/gradient) |" in out
+    assert "| `tetrahedron` | 4 (3+1) | 9 | 6 | 7/5/4 |" in out

@@ -139,6 +139,12 @@ def test_hyperparameter_files(tmp_path):
         assert used.endswith(f"{algo}.yml:formation_env/Tetrahedron-v1")
         assert hp["lr_schedule"] == "linear" and hp["total_timesteps"] >= 10**6
         assert isinstance(hp["net_arch"], tuple) and env_kwargs == {}
+        # the v2 ids (each task's own substeps) take the hyperparameters found on v1
+        for name in ("Tetrahedron", "DigitalTetrahedron", "TetrahedronResidual",
+                     "DigitalTetrahedronResidual"):
+            v1 = vec_ppo.hyperparameters(vec_ppo.Args(), f"formation_env/{name}-v1", algo)
+            v2 = vec_ppo.hyperparameters(vec_ppo.Args(), f"formation_env/{name}-v2", algo)
+            assert v2[:2] == v1[:2] and (v1[2] is None) == (v2[2] is None)
     hp, env_kwargs, _ = vec_ppo.hyperparameters(
         vec_ppo.Args(num_envs=8, learning_rate=1e-3), "formation_env/TetrahedronResidual-v1",
         "ippo")

@@ -18,7 +18,7 @@ formation_env/Tetrahedron-v1: &scratch
   max_grad_norm: 0.5
   policy_kwargs: "dict(net_arch=[128, 128], log_std_init=-1.0)"
 
-formation_env/DigitalTetrahedron-v1:
+formation_env/DigitalTetrahedron-v1: &v1_digitaltetrahedron
   <<: *scratch
 
 # Residual PPO on the adaptive controller (zero-initialised mean: the untrained policy is its
@@ -32,5 +32,16 @@ formation_env/TetrahedronResidual-v1: &residual
   env_kwargs:
     residual_scale: 100.0
 
-formation_env/DigitalTetrahedronResidual-v1:
+formation_env/DigitalTetrahedronResidual-v1: &v1_digitaltetrahedronresidual
   <<: *residual
+
+# v2 ids (each task's own RK4 substeps, docs/accuracy.md): the hyperparameters found on v1,
+# unchanged
+formation_env/Tetrahedron-v2:
+  <<: *scratch
+formation_env/DigitalTetrahedron-v2:
+  <<: *v1_digitaltetrahedron
+formation_env/TetrahedronResidual-v2:
+  <<: *residual
+formation_env/DigitalTetrahedronResidual-v2:
+  <<: *v1_digitaltetrahedronresidual

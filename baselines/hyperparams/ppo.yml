@@ -17,5 +17,12 @@ formation_env/Tetrahedron-v1: &scratch
   max_grad_norm: 0.5
   policy_kwargs: "dict(net_arch=[256, 256], log_std_init=-1.0)"
 
-formation_env/DigitalTetrahedron-v1:
+formation_env/DigitalTetrahedron-v1: &v1_digitaltetrahedron
   <<: *scratch
+
+# v2 ids (each task's own RK4 substeps, docs/accuracy.md): the hyperparameters found on v1,
+# unchanged
+formation_env/Tetrahedron-v2:
+  <<: *scratch
+formation_env/DigitalTetrahedron-v2:
+  <<: *v1_digitaltetrahedron

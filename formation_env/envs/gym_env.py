@@ -22,6 +22,7 @@ class FormationGymEnv(gym.Env):
     ``lambda`` (N,), ``theta``, ``u_ref``, ``u`` (N, 3).
 
     ## Version History
+    - v2: each task's own RK4 substeps (see :class:`~formation_env.envs.parallel.FormationParallelEnv`).
     - v1: bounded reward (see :class:`~formation_env.envs.parallel.FormationParallelEnv`).
     - v0: initial release.
     """

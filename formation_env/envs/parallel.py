@@ -204,7 +204,7 @@ class FormationParallelEnv(ParallelEnv):
     |---|---|---|
     | scenario | "paper_tetrahedron" | preset name, ``tetrahedron``, ``random_<N>`` or a Scenario |
     | dt | 0.05 | control period (s); actions are held over it |
-    | substeps | 5 | integrator steps per period (RK4 at 10 ms; <= 4e-5 m off continuous time in 30 s) |
+    | substeps | task's | integrator steps per period: the task's RK4 entry (2 to 7, 1e-4 m) |
     | method | "rk4" | "rk5" (Butcher, order 5) or "euler" (semi-implicit) |
     | damping | "quadratic" | plant damping model: paper, quadratic, linear, none |
     | damping_range, mass_range | None | (lo, hi) random factors per episode |
@@ -239,6 +239,8 @@ class FormationParallelEnv(ParallelEnv):
     ((14,), (15,))
 
     ## Version History
+    - v2: each task's own RK4 substeps by reference (``TaskSpec.substeps``: the fewest within
+      1e-4 m of the continuous-time loop over 30 s); v1 had 5 on every task.
     - v1: bounded reward in [0, 1], a termination earns nothing (``reward="bounded"``); the
       sensing and actuation options (off by default: same dynamics and observations as v0).
     - v0: initial release (``reward="quadratic"``).

@@ -154,7 +154,10 @@ class EnvConfig:
         Without ``substeps``, an RK4 task takes its substeps for the chosen reference from
         :attr:`TaskSpec.substeps <formation_env.task_registry.TaskSpec.substeps>` (the fewest
         within 1e-4 m of the continuous-time loop); a Scenario, another method or a task without
-        an entry takes the field's default (5)."""
+        an entry takes the field's default (5). The entry follows ``reference`` in every action
+        mode: it was measured on the residual loop with the reference on the true state, the
+        fastest of them, so in force mode and with ``reference_input="measured"`` (the plant
+        under a held force) it is conservative."""
         fields = cls.__dataclass_fields__
         unknown = sorted(set(options) - set(fields))
         if unknown:
