@@ -54,7 +54,9 @@ class TaskSpec:
         :data:`ACCURACY_BOUND` of the continuous-time loop over 30 s (``benchmarks/accuracy.py``,
         docs/accuracy.md). :meth:`EnvConfig.make <formation_env.envs.task.EnvConfig.make>` uses
         it when the caller gives no ``substeps`` and the method is RK4; otherwise, and for a
-        reference not listed, ``EnvConfig``'s default (5) holds.
+        reference not listed, ``EnvConfig``'s default (5) holds. Measured at the default
+        ``dt = 0.05`` s: with another ``dt`` the step is ``dt / substeps``, so pass ``substeps``
+        to keep a step size.
     """
 
     name: str
