@@ -96,7 +96,7 @@ def env_run(task_name: str, reference: str, method: str, substeps: int, dt: floa
     measured over the whole horizon; the first termination is returned as ``(step, reason)`` or
     ``None``.
     """
-    from formation_env.envs.task import REASONS, FormationTask
+    from formation_env.envs.task import FormationTask
 
     task = FormationTask(env_config(task_name, reference, method, substeps, dt))
     # the comparison is only meaningful if the env integrates exactly the scenario's plant
@@ -106,6 +106,15 @@ def env_run(task_name: str, reference: str, method: str, substeps: int, dt: floa
     b = task.sample(np.random.default_rng(0), 1)
     assert np.array_equal(b.q[0], scenario.q0) and np.array_equal(b.p[0], scenario.p0)
     assert np.array_equal(b.m[0], scenario.agents.m) and np.array_equal(b.c[0], scenario.agents.c)
+    return _positions(task, b, n_steps)
+
+
+def _positions(task, b, n_steps: int):
+    """Step the one-episode batch ``b`` with zero actions for ``n_steps`` periods: its positions
+    (n_steps + 1, N, 3), its first termination ``(step, reason)`` or ``None``, and whether its
+    state stopped being finite."""
+    from formation_env.envs.task import REASONS
+
     zero = np.zeros((1, task.n_agents, 3))
     q = [b.q[0].copy()]
     first = None
@@ -157,18 +166,11 @@ def random_start_run(task_name: str, reference: str, method: str, substeps: int,
                      n_steps: int, seed: int):
     """Positions (n_steps + 1, N, 3) of the zero-residual episode of
     :func:`random_start_reference` (the same sample), and whether it diverged."""
-    from formation_env.envs.task import REASONS, FormationTask
+    from formation_env.envs.task import FormationTask
 
     task = FormationTask(random_start_config(task_name, reference, method, substeps, dt))
-    b = task.sample(np.random.default_rng(seed), 1)
-    zero = np.zeros((1, task.n_agents, 3))
-    q = [b.q[0].copy()]
-    diverged = False
-    for _ in range(n_steps):
-        tr = task.transition(b, zero)
-        q.append(b.q[0].copy())
-        diverged = diverged or (tr.terminated[0] and REASONS[int(tr.reason[0])] == "non_finite")
-    return np.array(q), diverged
+    q, _, diverged = _positions(task, task.sample(np.random.default_rng(seed), 1), n_steps)
+    return q, diverged
 
 
 def steps_per_s(task_name: str, reference: str, method: str, substeps: int, dt: float,
