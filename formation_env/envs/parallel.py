@@ -11,6 +11,7 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from .actions import ActionCheck, to_real_array
+from .arenas import ArenaReserve
 from .task import REASONS, Batch, EnvConfig, FormationTask
 
 
@@ -199,6 +200,12 @@ class FormationParallelEnv(ParallelEnv):
     ## State
     ``state()`` is ``[q.ravel(), p.ravel(), theta.ravel()]`` (float64, 9N), ``state_space``.
 
+    ## Memory
+    From ``RESERVE_MIN_AGENTS`` = 2,000 agents on, the env keeps 2.4 kB per agent of CPython's
+    small-object arenas mapped while it lives (:mod:`~formation_env.envs.arenas`: 24 MB at
+    10,000 agents), so that the arenas of a dropped step's output are not unmapped and mapped
+    again for the next one; ``close()`` lets them go.
+
     ## Arguments
     | argument | default | meaning |
     |---|---|---|
@@ -291,6 +298,7 @@ class FormationParallelEnv(ParallelEnv):
         ends = np.cumsum(counts)
         self._incident_slices = [slice(int(e - k), int(e)) for e, k in zip(ends, counts,
                                                                           strict=True)]
+        self._arenas = _arena_reserve(self.task.n_agents)
 
     # -- spaces (built once: the same object on every call) ---------------------------------
     def observation_space(self, agent):
@@ -428,6 +436,7 @@ class FormationParallelEnv(ParallelEnv):
                                      int(self._batch.steps[0]) * self.config.dt)
 
     def close(self):
+        self._arenas = None  # (the memory it kept mapped goes back with its arenas)
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
@@ -436,6 +445,21 @@ class FormationParallelEnv(ParallelEnv):
         d = self.__dict__.copy()
         d["_renderer"] = None
         return d
+
+
+#: From this many agents on, an env keeps pymalloc's arenas for two steps' output mapped
+#: (:mod:`~formation_env.envs.arenas`): 2,400 bytes an agent, twice what a step returns (with
+#: less, 1,200 bytes at 10,000 agents, a step still took ~1,150 page faults; with 1,800, 19).
+RESERVE_MIN_AGENTS = 2_000
+RESERVE_BYTES_PER_AGENT = 2_400
+
+
+def _arena_reserve(n_agents: int) -> ArenaReserve | None:
+    """The env's arena reserve (None below :data:`RESERVE_MIN_AGENTS`, where a step's output
+    takes a few arenas and none was seen to be unmapped)."""
+    if n_agents < RESERVE_MIN_AGENTS:
+        return None
+    return ArenaReserve(RESERVE_BYTES_PER_AGENT * n_agents)
 
 
 class _InfoTemplate:
