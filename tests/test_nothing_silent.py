@@ -110,6 +110,8 @@ def test_non_finite_or_absurd_option_is_a_value_error_naming_it(name, value):
 BAD_TYPES = [
     ("dt", "0.05"), ("substeps", float("nan")), ("scenario", None), ("dt", True),
     ("max_steps", True), ("obs_theta", "False"), ("substeps", 5.0),
+    # a range of the wrong shape: a 0-d array has no len() (it raised that TypeError, unnamed)
+    ("damping_range", np.array(0.5)), ("mass_range", np.ones((2, 2))),
 ]
 
 

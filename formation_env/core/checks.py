@@ -68,7 +68,8 @@ def real_range(name: str, value, lo: float, hi: float) -> tuple[float, float] | 
     if value is None:
         return None
     expected = f"None or a pair (lo, hi) with {lo:g} <= lo <= hi <= {hi:g}"
-    if not isinstance(value, (tuple, list, np.ndarray)) or len(value) != 2:
+    if (not isinstance(value, (tuple, list, np.ndarray)) or np.ndim(value) != 1
+            or len(value) != 2):  # (a 0-d array has no len; a (2, k) one is no pair)
         raise TypeError(f"{name} must be {expected}, got {_given(value)}")
     a = real(f"{name}[0]", value[0], lo, hi)
     b = real(f"{name}[1]", value[1], lo, hi)
