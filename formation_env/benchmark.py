@@ -151,6 +151,11 @@ def _scaling_run(env, zero, k: int, clock: dict) -> tuple[float, float, int]:
     return wall, cpu, ended
 
 
+SCALING_SLICES = 5
+"""Passes over the sizes in one round of :func:`scaling` (a round of the largest size lasts
+about 1.5 s; one pass of each size at a time brings the moments compared within ~0.3 s)."""
+
+
 def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
     """``ParallelEnv.step`` alone, ``reset`` apart, and the peak traced memory, on the seeded
     random rigid formations ``random_<N>`` (sparse incidence), for each N in ``ns``.
@@ -160,9 +165,11 @@ def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
     of ``step`` (``quick``: max(5, 2000 // N)) in residual mode with zero residual actions
     (float32 arrays built once), so the embedded reference controller flies the formation; the
     median over ``repeats`` rounds, after a warm-up round of up to 10 steps. The sizes are
-    interleaved: every env is built first, and each round times every size once, in an order
-    that alternates between rounds, so that a ratio of two sizes compares times taken at the
-    same moments of a shared machine (``round_s_per_call``: each round's seconds per call).
+    interleaved: every env is built first, and a round makes ``SCALING_SLICES`` passes over
+    the sizes, each size taking a fifth of its steps per pass, in an order that alternates
+    from pass to pass, so that a ratio of two sizes compares times taken at the same moments
+    of a shared machine (``round_s_per_call``: each round's seconds per call, its passes
+    summed).
     Nothing else is inside the timed region: when an episode reaches its time limit
     (``max_steps``) or ends early (a collision, counted in ``episodes_ended``), the env is
     reset outside the timing before the next step.
@@ -187,14 +194,23 @@ def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
         steps = max(5, 2_000 // n) if quick else max(50, 100_000 // n)
         runs[n] = {"env": env, "zero": zero, "steps": steps, "clock": {"left": env.config.max_steps},
                    "ended": 0, "times": []}
-    for rep in range(repeats + 1):  # the first: a warm-up (compilation, caches)
-        for n in (ns if rep % 2 else list(ns)[::-1]):
-            r = runs[n]
-            k = min(r["steps"], 10) if rep == 0 else r["steps"]
-            wall, cpu, ended = _scaling_run(r["env"], r["zero"], k, r["clock"])
-            if rep > 0:
-                r["times"].append((wall, cpu))
+    for n in (list(ns)[::-1]):  # a warm-up round (compilation, caches)
+        r = runs[n]
+        _scaling_run(r["env"], r["zero"], min(r["steps"], 10), r["clock"])
+    for rep in range(repeats):
+        # a round: SCALING_SLICES passes over the sizes, each running its share of the round's
+        # steps, the order alternating from pass to pass; a size's round time is the sum
+        times = {n: [0.0, 0.0] for n in ns}
+        for part in range(SCALING_SLICES):
+            for n in (list(ns)[::-1] if (rep * SCALING_SLICES + part) % 2 else ns):
+                r = runs[n]
+                k = r["steps"] // SCALING_SLICES + (part < r["steps"] % SCALING_SLICES)
+                wall, cpu, ended = _scaling_run(r["env"], r["zero"], k, r["clock"])
+                times[n][0] += wall
+                times[n][1] += cpu
                 r["ended"] += ended
+        for n in ns:
+            runs[n]["times"].append(tuple(times[n]))
     out = []
     for n in ns:
         run = runs.pop(n)

@@ -471,25 +471,40 @@ def test_bugs_are_not_swallowed(monkeypatch, tmp_path):
 
 
 def test_benchmark_scaling_interleaves_the_sizes(monkeypatch):
-    """Every env is built before the first timed step; each round steps every size once, in
-    an order that alternates between rounds; the ratios are reported of the medians and round
-    by round."""
+    """Every env is built before the first timed step; each round makes SCALING_SLICES passes
+    over the sizes, each with its share of the round's steps, in an order that alternates from
+    pass to pass, and sums them; the ratios are reported of the medians and round by round."""
     from formation_env import benchmark
 
-    order = []
+    order, walls = [], []
     real = benchmark._scaling_run
 
     def spy(env, zero, k, clock):
-        order.append(env.task.n_agents)
-        return real(env, zero, k, clock)
+        out = real(env, zero, k, clock)
+        order.append((env.task.n_agents, k))
+        walls.append(out[0])
+        return out
 
     monkeypatch.setattr(benchmark, "_scaling_run", spy)
     sc = benchmark.scaling((3, 5), repeats=3, quick=True)
-    assert order == [5, 3, 3, 5, 5, 3, 3, 5]  # warm-up round, then three timed ones
+    slices = benchmark.SCALING_SLICES
+    assert order[:2] == [(5, 10), (3, 10)]  # the warm-up round
+    timed = order[2:]
+    assert len(timed) == 3 * slices * 2
+    sizes = [n for n, _ in timed]
+    assert sizes == [3, 5, 5, 3] * (3 * slices // 2) + [3, 5] * (3 * slices % 2)
+    steps = {3: 666, 5: 400}  # max(5, 2000 // N)
+    for n, per in steps.items():  # each round: every step of the size, over the passes
+        ks = [k for m, k in timed if m == n]
+        assert [sum(ks[i * slices:(i + 1) * slices]) for i in range(3)] == [per] * 3
     assert [r["n_agents"] for r in sc] == [3, 5]
-    for r in sc:
+    for j, r in enumerate(sc):
         assert len(r["round_s_per_call"]) == 3
         assert r["median_s_per_call"] == sorted(r["round_s_per_call"])[1]
+        mine = [w for (n, _), w in zip(timed, walls[2:], strict=True) if n == (3, 5)[j]]
+        for i in range(3):
+            assert r["round_s_per_call"][i] == pytest.approx(
+                sum(mine[i * slices:(i + 1) * slices]) / steps[(3, 5)[j]], rel=1e-12)
     ratio = benchmark.scaling_ratio(sc, 3, 5)
     rounds = [b / a for a, b in zip(sc[0]["round_s_per_call"], sc[1]["round_s_per_call"],
                                     strict=True)]
