@@ -38,7 +38,8 @@ def test_empty_without_pymalloc(monkeypatch):
 
 
 @pytest.mark.parametrize("env_value, active", [("malloc", False), ("malloc_debug", False),
-                                               ("pymalloc", True), ("pymalloc_debug", True)])
+                                               ("pymalloc", True), ("pymalloc_debug", True),
+                                               ("debug", True), ("default", True), ("", True)])
 def test_pymalloc_follows_the_environment(monkeypatch, env_value, active):
     monkeypatch.setenv("PYTHONMALLOC", env_value)
     built_with = bool(arenas.sysconfig.get_config_var("WITH_PYMALLOC")) and not \

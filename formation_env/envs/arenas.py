@@ -30,10 +30,13 @@ _KEEP_EVERY = 1024
 
 
 def pymalloc_active() -> bool:
-    """Whether small objects come from pymalloc's arenas in this interpreter."""
+    """Whether small objects come from pymalloc's arenas in this interpreter: built with it,
+    not free-threaded, and ``PYTHONMALLOC`` unset or naming it (``debug`` adds hooks on top
+    of the default allocators, so it counts; ``malloc`` and ``malloc_debug`` do not)."""
     return (bool(sysconfig.get_config_var("WITH_PYMALLOC"))
             and not sysconfig.get_config_var("Py_GIL_DISABLED")
-            and os.environ.get("PYTHONMALLOC", "pymalloc") in ("pymalloc", "pymalloc_debug", ""))
+            and os.environ.get("PYTHONMALLOC", "") in ("", "default", "debug", "pymalloc",
+                                                       "pymalloc_debug"))
 
 
 class ArenaReserve:
