@@ -194,7 +194,7 @@ def scaling(ns=SCALING_N, repeats=3, seed=0, quick=False):
         steps = max(5, 2_000 // n) if quick else max(50, 100_000 // n)
         runs[n] = {"env": env, "zero": zero, "steps": steps, "clock": {"left": env.config.max_steps},
                    "ended": 0, "times": []}
-    for n in (list(ns)[::-1]):  # a warm-up round (compilation, caches)
+    for n in list(ns)[::-1]:  # a warm-up round (compilation, caches)
         r = runs[n]
         _scaling_run(r["env"], r["zero"], min(r["steps"], 10), r["clock"])
     for rep in range(repeats):
