@@ -110,6 +110,9 @@ class Runner:
     """
 
     kind = "constant"
+    integrator = ""
+    """How this runner's env integrates (:func:`integrator_label`; set by
+    :func:`plan_evaluation`, which builds that env)."""
 
     def __init__(self, label: str, spec: str, options: dict, note: str = ""):
         self.label, self.spec, self.options, self.note = label, spec, options, note
@@ -377,6 +380,12 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None,
 
 def _norm(x):
     return list(x) if isinstance(x, tuple) else x
+
+
+def integrator_label(cfg) -> str:
+    """How an env of config ``cfg`` integrates a control period: the method, the substeps and
+    the step h, e.g. ``"rk4 x3, h 16.7 ms"``."""
+    return f"{cfg.method} x{cfg.substeps}, h {1e3 * cfg.dt / cfg.substeps:.3g} ms"
 
 
 def read_model_meta(meta_path: Path) -> dict:
@@ -688,11 +697,11 @@ class EvalResult:
             lines += [f"Command: `{self.command}`", ""]
         opts = ", ".join(f"{k}={v}" for k, v in sorted(self.options.items())) or "defaults"
         lines += [f"Scenario: env `{self.env_scenario}` with {opts}.", ""]
-        lines += ["| policy | " + " | ".join(head) + " | settled | collisions |",
-                  "|---" * (len(head) + 3) + "|"]
+        lines += ["| policy | integrator | " + " | ".join(head) + " | settled | collisions |",
+                  "|---" * (len(head) + 4) + "|"]
         for r, s in zip(self.runners, self.summaries, strict=True):
             cells = [_cell(n, s[n]) for n in METRICS]
-            lines.append(f"| {r.label} | " + " | ".join(cells)
+            lines.append(f"| {r.label} | {r.integrator or '-'} | " + " | ".join(cells)
                          + f" | {s['settled']}/{s['n']} | {s['collisions']} |")
         lines += [
             "",
@@ -706,8 +715,18 @@ class EvalResult:
             "of all agents. The analytic controllers by their plain names run in continuous "
             "time on the true state (inside the integrator, residual mode with zero residual): "
             "privileged; `(sampled)` ones act on the agents' observations at the control rate; "
-            "`zero` applies no force.",
+            "`zero` applies no force. Integrator: the method, substeps per control period and "
+            "step h of each row's env (the analytic rows take the task's default for their "
+            "reference; a saved model keeps the interface it was trained with, its "
+            "`model.json`).",
         ]
+        settings = {r.integrator for r in self.runners if r.integrator}
+        if len(settings) > 1:
+            lines.append(
+                f"\nThe rows do not all integrate alike ({'; '.join(sorted(settings))}): a "
+                "row's errors include its own setting's integration error "
+                "(docs/accuracy.md measures it per task and setting)."
+            )
         if self.options.get("obs_noise", 0):
             lines.append(
                 "\nSensor noise (`obs_noise`) enters the observations only: the embedded reference "
@@ -720,11 +739,12 @@ class EvalResult:
         return "\n".join(lines)
 
     def rows(self) -> list[dict]:
-        """One flat dict per policy: ``<metric>_mean/_lo/_hi``, counts."""
+        """One flat dict per policy: its label, spec and integrator, ``<metric>_mean/_lo/_hi``,
+        counts."""
         out = []
         for r, s in zip(self.runners, self.summaries, strict=True):
-            row = {"policy": r.label, "spec": r.spec, "n": s["n"], "settled": s["settled"],
-                   "collisions": s["collisions"]}
+            row = {"policy": r.label, "spec": r.spec, "integrator": r.integrator, "n": s["n"],
+                   "settled": s["settled"], "collisions": s["collisions"]}
             for n in METRICS:
                 row[f"{n}_mean"], row[f"{n}_lo"], row[f"{n}_hi"] = s[n]
             out.append(row)
@@ -869,6 +889,7 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
             r.check(task)
         except ValueError as exc:
             raise EvalInputError("policies", str(exc)) from None
+        r.integrator = integrator_label(task.config)
         runners.append(r)
     seen: dict[str, int] = {}
     for r in runners:

@@ -156,3 +156,35 @@ def test_settling_times_equal_the_scalar_definition():
         x[:, 2] = np.nan
         want = np.array([settling_time(t, x[:, i], 0.02) for i in range(7)])
         np.testing.assert_array_equal(settling_times(t, x, 0.02), want)
+
+
+def test_every_row_says_how_its_env_integrates(tmp_path):
+    """The table and results.csv give each row's integrator (method, substeps, step): the
+    analytic rows at the task's defaults per reference, a saved model at the substeps it was
+    trained with, a distributed policy at its own dt; a note says when the rows differ."""
+    from formation_env.envs.task import EnvConfig, FormationTask
+    from formation_env.saved import save_mlp_policy
+    from formation_env.task_registry import get_task
+
+    task = FormationTask(EnvConfig.make("tetrahedron"))
+    rng = np.random.default_rng(0)
+    d, k = int(task.obs_total), int(np.sum(task.n_free))
+    nets = {"team": [(rng.normal(0, 0.3, (d, 8)).astype(np.float32), np.zeros(8, np.float32)),
+                     (rng.normal(0, 0.3, (8, k)).astype(np.float32), np.zeros(k, np.float32))]}
+    save_mlp_policy(nets, tmp_path / "m", task="tetrahedron", options={"substeps": 2},
+                    algo="ppo", view="centralized")
+    res = evaluate(["adaptive", "gradient", str(tmp_path / "m"), "policy:adaptive@0.01"],
+                   "tetrahedron", n_seeds=1, t_final=0.5)
+    subs = get_task("tetrahedron").substeps
+    assert [r.integrator for r in res.runners] == [
+        f"rk4 x{subs['adaptive']}, h {50 / subs['adaptive']:.3g} ms",
+        f"rk4 x{subs['gradient']}, h {50 / subs['gradient']:.3g} ms",
+        "rk4 x2, h 25 ms", "rk4 x1, h 10 ms"]
+    text = res.markdown()
+    assert "| policy | integrator |" in text
+    for r in res.runners:
+        assert f"| {r.label} | {r.integrator} |" in text
+    assert "do not all integrate alike" in text
+    assert [row["integrator"] for row in res.rows()] == [r.integrator for r in res.runners]
+    alike = evaluate(["adaptive"], "tetrahedron", n_seeds=1, t_final=0.5)
+    assert "do not all integrate alike" not in alike.markdown()
