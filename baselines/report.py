@@ -160,11 +160,12 @@ def regime_report(regime: str, args: Args, out: Path) -> tuple[list[str], list[d
                 "agents' observations" if runner.spec.startswith("sampled:") else "none")
         stats = {m: summ[m] if m == "success" else interval(ep.metrics[m]) for m in METRICS}
         rows.append({"regime": regime, "policy": runner.label, "information": info,
-                     "n_training_seeds": 0, **stats,
+                     "integrator": runner.integrator, "n_training_seeds": 0, **stats,
                      "collisions": f"{summ['collisions']}/{summ['n']}"})
     k = n_analytic
     for c, runs in learned.items():
         eps = res.episodes[k:k + len(runs)]
+        integrators = sorted({r.integrator for r in plan.runners[k:k + len(runs)]})
         k += len(runs)
         per_seed = {m: np.array([e.metrics[m].mean() for e in eps]) for m in METRICS}
         tts = [time_to_threshold(r["curve"]) for r in runs]
@@ -185,6 +186,7 @@ def regime_report(regime: str, args: Args, out: Path) -> tuple[list[str], list[d
             "information": ("agents' observations" if c in ("ippo", "rippo_measured") else
                             "team's observations" if c == "ppo" else
                             "own observations + privileged base"),
+            "integrator": "; ".join(integrators),
             "n_training_seeds": len(runs),
             **{m: interval(per_seed[m]) for m in METRICS},
             "collisions": f"{sum(rr['collisions'] for rr in run_rows[-len(runs):])}/"
@@ -222,7 +224,21 @@ def table(regime: str, rows: list[dict], res, args: Args) -> list[str]:
             + f" | {r['collisions']} | {r['n_training_seeds'] or ''} | "
             f"{_fmt(r['env_steps']) if learned else ''} | "
             f"{_fmt(r['env_steps_per_s']) if learned else ''} | {tt} |")
-    return lines + [""]
+    return lines + ["", integrators_line(rows), ""]
+
+
+def integrators_line(rows: list[dict]) -> str:
+    """How the rows' envs integrate, grouped by setting (a trained policy keeps the substeps
+    of the id it was trained on; the analytic rows take the task's defaults)."""
+    by: dict[str, list[str]] = {}
+    for r in rows:
+        by.setdefault(r["integrator"] or "-", []).append(r["policy"])
+    parts = [f"{setting}: {', '.join(names)}" for setting, names in by.items()]
+    head = "Integrators (method x substeps per control period, step h)"
+    if len(by) > 1:
+        head += ", not the same for every row"
+    return head + ": " + "; ".join(parts) + "."
+
 
 
 def curves(regime: str, learned: dict, path: Path, references: dict | None = None) -> None:

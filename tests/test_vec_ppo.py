@@ -209,6 +209,18 @@ def test_report_aggregates_training_seeds(tmp_path):
     per_seed = np.array([float(r["success"]) for r in runs])
     rows = {r["policy"]: r for r in csv.DictReader(open(tmp_path / "out" / "results.csv"))}
     assert float(rows["decentralized PPO"]["success_mean"]) == pytest.approx(per_seed.mean())
+    # every row says how its env integrates: the analytic ones at the task's defaults, the
+    # learned one at what its model.json records
+    from formation_env.saved import load_policy
+    from formation_env.task_registry import get_task
+
+    subs = get_task("tetrahedron").substeps["adaptive"]
+    assert rows["adaptive"]["integrator"] == f"rk4 x{subs}, h {50 / subs:.3g} ms"
+    trained = load_policy(next((tmp_path / "runs").rglob("model.json")).parent).interface
+    ppo = rows["decentralized PPO"]["integrator"]
+    assert ppo.startswith(f"{trained.get('method', 'rk4')} x{trained['substeps']},")
+    line = next(x for x in text.splitlines() if x.startswith("Integrators"))
+    assert f"{ppo}: " in line and "decentralized PPO" in line
 
 
 def test_report_helpers():
