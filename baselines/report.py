@@ -240,7 +240,6 @@ def integrators_line(rows: list[dict]) -> str:
     return head + ": " + "; ".join(parts) + "."
 
 
-
 def curves(regime: str, learned: dict, path: Path, references: dict | None = None) -> None:
     """The learning curves of one regime; ``references``: {label: held-out success rate} of
     analytic controllers, drawn as horizontal lines on the success panels."""
