@@ -8,6 +8,9 @@ the control rate), and every trained policy (one row per configuration, aggregat
 training seeds). Learned rows: the mean over training seeds of each seed's held-out mean, with a
 95% stratified-bootstrap interval over training seeds (rliable); analytic rows: one deterministic
 controller, the interval is over held-out seeds (Wilson for success, bootstrap otherwise).
+Every row integrates alike: when a regime's trained runs agree on their integrator (method,
+substeps, control period in their ``model.json``), the analytic rows are evaluated with it
+(``formation_env.evaluation.trained_integrator``); a line under each table says how every row integrates.
 
 Learning curves (``curves_<regime>.png``): validation success rate and final max error (the
 deterministic policy on 32 validation seeds, 5000 and up) against env steps and against training
@@ -130,7 +133,7 @@ def _cell(metric: str, stat) -> str:
 
 def regime_report(regime: str, args: Args, out: Path) -> tuple[list[str], list[dict], list[dict]]:
     """Evaluate one regime; return (markdown lines, policy rows, run rows)."""
-    from formation_env.evaluation import plan_evaluation, run_plan
+    from formation_env.evaluation import plan_evaluation, run_plan, trained_integrator
 
     learned = {c: runs_of(Path(args.runs) / regime / c) for c in args.configs}
     learned = {c: r for c, r in learned.items() if r}
@@ -140,7 +143,9 @@ def regime_report(regime: str, args: Args, out: Path) -> tuple[list[str], list[d
         for r in runs:
             specs.append(str(r["dir"]))
             labels.append(f"{CONFIGS[c][0]} (seed {r['seed']})")
-    plan = plan_evaluation(specs, regime, n_seeds=args.eval_seeds)
+    # every row integrates alike: the analytic rows as the trained runs do, when they agree
+    plan = plan_evaluation(specs, regime, n_seeds=args.eval_seeds, options=trained_integrator(
+        [r["dir"] for runs in learned.values() for r in runs]))
     for runner, label in zip(plan.runners, labels, strict=True):
         if label is not None:
             runner.label = label

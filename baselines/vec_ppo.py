@@ -547,9 +547,11 @@ def main(args: Args) -> dict:
                "env_steps_per_s": steps / max(train_wall, 1e-9), "run_dir": str(out)}
     assert env_id is None or env_id in ENV_IDS
     if args.eval_seeds:
-        from formation_env.evaluation import plan_evaluation, run_plan
+        from formation_env.evaluation import plan_evaluation, run_plan, trained_integrator
 
-        plan = plan_evaluation([*args.compare, str(out)], task, n_seeds=args.eval_seeds)
+        # the analytic rows integrate as the trained policy does
+        plan = plan_evaluation([*args.compare, str(out)], task, n_seeds=args.eval_seeds,
+                               options=trained_integrator([out]))
         plan.runners[-1].label = label
         res = run_plan(plan)
         res.command = ("python baselines/vec_ppo.py " + " ".join(sys.argv[1:])).strip()

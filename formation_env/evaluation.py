@@ -382,6 +382,26 @@ def _norm(x):
     return list(x) if isinstance(x, tuple) else x
 
 
+INTEGRATOR_OPTIONS = ("method", "substeps", "dt")
+"""The env options that decide how a control period is integrated (and how long it is)."""
+
+
+def trained_integrator(paths) -> dict:
+    """The integrator options (:data:`INTEGRATOR_OPTIONS`) that the saved models at ``paths``
+    (run directories or model files) all recorded in their ``model.json``, when they agree:
+    pass them as ``options`` to evaluate analytic controllers the way those models were
+    trained and are evaluated. ``{}`` when there are no paths, or they differ, or one does not
+    record them all."""
+    from .saved import load_policy
+
+    settings = {tuple(load_policy(p).interface.get(k) for k in INTEGRATOR_OPTIONS)
+                for p in paths}
+    if len(settings) != 1:
+        return {}
+    setting = settings.pop()
+    return {} if None in setting else dict(zip(INTEGRATOR_OPTIONS, setting, strict=True))
+
+
 def integrator_label(cfg) -> str:
     """How an env of config ``cfg`` integrates a control period: the method, the substeps and
     the step h, e.g. ``"rk4 x3, h 16.7 ms"``."""
@@ -725,7 +745,9 @@ class EvalResult:
             lines.append(
                 f"\nThe rows do not all integrate alike ({'; '.join(sorted(settings))}): a "
                 "row's errors include its own setting's integration error "
-                "(docs/accuracy.md measures it per task and setting)."
+                "(docs/accuracy.md measures it per task and setting). To evaluate the analytic "
+                "rows the way a saved model integrates, pass its setting as options (e.g. "
+                "`--set substeps=5`)."
             )
         if self.options.get("obs_noise", 0):
             lines.append(

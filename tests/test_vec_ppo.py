@@ -38,6 +38,10 @@ def test_trainer_smoke_saves_a_policy_that_evaluates_the_same(tmp_path, view, re
     run = Path(summary["run_dir"])
     table = (tmp_path / "results" / "results.md").read_text()  # what make baselines-quick writes
     assert "| zero |" in table and (tmp_path / "results" / "results.csv").is_file()
+    # the analytic rows integrate as the trained policy does
+    assert len({r["integrator"] for r in csv.DictReader(open(tmp_path / "results" /
+                                                             "results.csv"))}) == 1
+    assert "do not all integrate alike" not in table
     progress = list(csv.DictReader(open(run / "progress.csv")))
     curve = list(csv.DictReader(open(run / "curve.csv")))
     assert int(curve[0]["env_steps"]) == 0 and int(curve[-1]["env_steps"]) == 1024
@@ -209,18 +213,35 @@ def test_report_aggregates_training_seeds(tmp_path):
     per_seed = np.array([float(r["success"]) for r in runs])
     rows = {r["policy"]: r for r in csv.DictReader(open(tmp_path / "out" / "results.csv"))}
     assert float(rows["decentralized PPO"]["success_mean"]) == pytest.approx(per_seed.mean())
-    # every row says how its env integrates: the analytic ones at the task's defaults, the
-    # learned one at what its model.json records
+    # every row says how its env integrates; the learned runs agree on theirs (model.json), so
+    # the analytic rows are evaluated with it too: every row integrates alike
     from formation_env.saved import load_policy
-    from formation_env.task_registry import get_task
 
-    subs = get_task("tetrahedron").substeps["adaptive"]
-    assert rows["adaptive"]["integrator"] == f"rk4 x{subs}, h {50 / subs:.3g} ms"
     trained = load_policy(next((tmp_path / "runs").rglob("model.json")).parent).interface
     ppo = rows["decentralized PPO"]["integrator"]
-    assert ppo.startswith(f"{trained.get('method', 'rk4')} x{trained['substeps']},")
+    assert ppo == (f"{trained['method']} x{trained['substeps']}, "
+                   f"h {1e3 * trained['dt'] / trained['substeps']:.3g} ms")
+    assert {r["integrator"] for r in rows.values()} == {ppo}
     line = next(x for x in text.splitlines() if x.startswith("Integrators"))
-    assert f"{ppo}: " in line and "decentralized PPO" in line
+    assert line.startswith(f"Integrators (method x substeps per control period, step h): {ppo}: ")
+    assert "not the same" not in line
+
+
+def test_trained_integrator_is_what_every_saved_model_agrees_on(tmp_path):
+    """trained_integrator: the (method, substeps, dt) every model.json records when they agree,
+    else nothing (the analytic rows keep the task's defaults)."""
+    from formation_env.evaluation import trained_integrator
+    from formation_env.saved import save_mlp_policy
+
+    task = FormationTask(EnvConfig.make("tetrahedron"))
+    nets = _random_team_mlp(task, np.random.default_rng(2))
+    for i, subs in enumerate((5, 5, 3)):
+        save_mlp_policy(nets, tmp_path / str(i), task="tetrahedron", options={"substeps": subs},
+                        algo="ppo", view="centralized")
+    dirs = [tmp_path / str(i) for i in range(3)]
+    assert trained_integrator(dirs[:2]) == {"method": "rk4", "substeps": 5, "dt": 0.05}
+    assert trained_integrator(dirs) == {}
+    assert trained_integrator([]) == {}
 
 
 def test_report_helpers():
