@@ -249,6 +249,9 @@ def _check_simulate(args: argparse.Namespace) -> None:
 
     check_dt(args)
     check_steps(args, args.record_dt)
+    if args.record_dt is not None and args.record_dt > args.t_final:
+        args.parser.error(f"argument --record-dt: must be at most --t-final "
+                          f"({args.t_final:g} s), got {args.record_dt:g}")
     if args.seed is not None and not args.scenario.startswith("random_"):
         args.parser.error(f"--seed applies to random_<N> scenarios only, got {args.scenario!r}")
     out = args.out if args.out.suffix == ".npz" else args.out.with_name(args.out.name + ".npz")
@@ -343,6 +346,9 @@ def _add_reproduce(sub) -> None:
 def _check_reproduce(args: argparse.Namespace) -> None:
     check_dt(args)
     check_steps(args, 0.01)  # reproduce records every 0.01 s
+    if args.t_final < 0.01:
+        args.parser.error(f"argument --t-final: must be at least 0.01 s (the figures' sampling "
+                          f"period), got {args.t_final:g}")
     check_writable(args, "--out-dir", args.out_dir, directory=True)
     args.show_progress = want_progress(args)
 
@@ -494,10 +500,14 @@ def _check_evaluate(args: argparse.Namespace) -> None:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     import shlex
 
-    from .evaluation import run_plan
+    from .evaluation import PolicyError, run_plan
 
     t0 = time.perf_counter()
-    result = run_plan(args.plan, progress=args.show_progress)
+    try:
+        result = run_plan(args.plan, progress=args.show_progress)
+    except PolicyError as exc:  # the user's policy failed after its check: one line, no results
+        print(f"{PROG} evaluate: error: {exc}", file=sys.stderr)
+        return 1
     cmd = ["evaluate", "--scenario", args.scenario, "--seeds", str(args.seeds), "--seed-start",
            str(args.seed_start), "--tol", f"{args.tol:g}", "--policies", *args.policies]
     cmd += ["--labels", *args.labels] if args.labels else []
@@ -531,7 +541,7 @@ def _add_sweep(sub) -> None:
         description="Evaluate every policy at every value of one axis (control rate, delays, "
                     "noise, dropout, actuator lag or limit, mass error) on the same held-out "
                     "seeds, and write sweep.csv (success with its Wilson interval, final max "
-                    "error, 2%% settling time, control energy, collisions) and one PNG per "
+                    "error, 2% settling time, control energy, collisions) and one PNG per "
                     "metric. Policy specs as for evaluate; sampled:<name> is an analytic "
                     "controller with the agents' information (reference_input=measured); the "
                     "plain names are the privileged continuous-time ones.",
@@ -572,10 +582,15 @@ def _check_sweep(args: argparse.Namespace) -> None:
 def _cmd_sweep(args: argparse.Namespace) -> int:
     import shlex
 
+    from .evaluation import PolicyError
     from .sweep import run_sweep
 
     t0 = time.perf_counter()
-    res = run_sweep(args.plan, progress=args.show_progress)
+    try:
+        res = run_sweep(args.plan, progress=args.show_progress)
+    except PolicyError as exc:  # the user's policy failed after its check: one line, no results
+        print(f"{PROG} sweep: error: {exc}", file=sys.stderr)
+        return 1
     try:
         args.out_dir.mkdir(parents=True, exist_ok=True)
         files = [res.write_csv(args.out_dir / "sweep.csv")]

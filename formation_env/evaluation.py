@@ -83,12 +83,18 @@ def scenario_options(name: str) -> tuple[str, dict]:
     return get_task(name).name, {}
 
 
+MAX_SEED = 2**63 - 1
+"""The largest seed of an evaluation (its seeds are held as int64)."""
+
+
 def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
     """The held-out seeds ``start, ..., start + n - 1``."""
     if n < 1:
         raise ValueError(f"the number of seeds must be >= 1, got {n}")
     if start < 0:
         raise ValueError(f"seeds must be >= 0, got a first seed of {start}")
+    if start + n - 1 > MAX_SEED:
+        raise ValueError(f"seeds must be <= 2**63 - 1, got {n} seeds from {start}")
     return list(range(start, start + n))
 
 
@@ -179,6 +185,11 @@ class SavedRunner(Runner):
         return self.policy.act_batch(task, observations)
 
 
+class PolicyError(ValueError):
+    """A policy of the user's (``module:function``) failed while it was being evaluated: its
+    factory or ``act`` raised, or it returned a bad action. The message names the policy spec."""
+
+
 CALLABLE_SPEC = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*")
 """``module:function`` (dotted names on both sides): a policy factory to import."""
 
@@ -211,8 +222,8 @@ class CallableRunner(DistributedRunner):
         try:
             pol = self.factory(env) if _takes_argument(self.factory) else self.factory()
         except Exception as exc:  # the user's code: say whose, in one line
-            raise ValueError(f"policy {self.spec!r}: the factory raised "
-                             f"{type(exc).__name__}: {exc}") from exc
+            raise PolicyError(f"policy {self.spec!r}: the factory raised "
+                              f"{type(exc).__name__}: {exc}") from exc
         act = getattr(pol, "act", None)
         if callable(act):
             return pol
@@ -220,9 +231,9 @@ class CallableRunner(DistributedRunner):
             from types import SimpleNamespace
 
             return SimpleNamespace(act=pol)
-        raise ValueError(f"policy {self.spec!r}: the factory must return a policy with "
-                         f"act(observations) -> actions, or a callable; got "
-                         f"{type(pol).__name__}")
+        raise PolicyError(f"policy {self.spec!r}: the factory must return a policy with "
+                          f"act(observations) -> actions, or a callable; got "
+                          f"{type(pol).__name__}")
 
     def reset(self, task, n):
         env = self._env(task)
@@ -246,16 +257,16 @@ class CallableRunner(DistributedRunner):
             try:
                 acts = pol.act({nm: observations[i][b] for i, nm in enumerate(task.names)})
             except Exception as exc:  # the user's code: say whose, in one line
-                raise ValueError(f"policy {self.spec!r}: act raised {type(exc).__name__}: "
-                                 f"{exc}") from exc
+                raise PolicyError(f"policy {self.spec!r}: act raised {type(exc).__name__}: "
+                                  f"{exc}") from exc
             try:
                 out[b] = pack_actions(acts, task)[0]
             except ValueError as exc:
-                raise ValueError(f"policy {self.spec!r}: {exc}") from None
+                raise PolicyError(f"policy {self.spec!r}: {exc}") from None
         if not np.isfinite(out).all():
             b, i = (int(x) for x in np.argwhere(~np.isfinite(out))[0][:2])
-            raise ValueError(f"policy {self.spec!r}: agent {task.names[i]!r} got a non-finite "
-                             f"action {out[b, i, :int(task.n_free[i])].tolist()}")
+            raise PolicyError(f"policy {self.spec!r}: agent {task.names[i]!r} got a non-finite "
+                              f"action {out[b, i, :int(task.n_free[i])].tolist()}")
         return np.clip(out, -1.0, 1.0)
 
 
@@ -347,11 +358,14 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None,
                        "reference_input": "measured"},
                       "sampled at the control rate from the agents' observations")
     if spec.startswith("policy:"):
-        name, _, dt = spec[len("policy:"):].partition("@")
+        name, at, dt = spec[len("policy:"):].partition("@")
         from .policies import POLICIES
 
         if name not in POLICIES:
             raise ValueError(f"policy spec {spec!r}: name must be one of {sorted(POLICIES)}")
+        if at and not dt:
+            raise ValueError(f"policy spec {spec!r}: give the control period after '@' (s), "
+                             f"or leave out the '@'")
         opts = {**base, "action_mode": "force", "u_max": DISTRIBUTED_U_MAX}
         if dt:
             try:
@@ -850,6 +864,14 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
     if not _is_int(seed_start) or seed_start < 0:
         raise EvalInputError("seed_start", f"seeds must be integers >= 0, got a first seed of "
                                            f"{seed_start!r}")
+    n_seeds, seed_start = int(n_seeds), int(seed_start)
+    if seed_start + n_seeds - 1 > MAX_SEED:
+        raise EvalInputError("seed_start", f"seeds must be <= 2**63 - 1: {n_seeds} seeds from "
+                                           f"{seed_start} end at {seed_start + n_seeds - 1}")
+    if 2 * n_seeds > MAX_EVAL_SAMPLES:  # at least 2 records per episode (start and one step)
+        raise EvalInputError("n_seeds", f"at most {MAX_EVAL_SAMPLES // 2:.0e} seeds (an "
+                                        "evaluation records (control steps + 1) x seeds <= "
+                                        f"{MAX_EVAL_SAMPLES:.0e} values), got {n_seeds}")
     if not (isinstance(tol, int | float) and math.isfinite(tol) and tol > 0):
         raise EvalInputError("tol", f"tol must be a finite number > 0, got {tol!r}")
     if t_final is not None and not (isinstance(t_final, int | float) and math.isfinite(t_final)
@@ -880,7 +902,6 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
     except (ValueError, TypeError) as exc:
         raise EvalInputError("options", f"env options {options} on {scenario!r}: {exc}") from None
     t_final = float(cfg.max_steps * cfg.dt) if t_final is None else float(t_final)
-    seeds = eval_seeds(n_seeds, seed_start)
 
     runners = []
     for i, spec in enumerate(policies):
@@ -918,6 +939,7 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
         seen[r.label] = seen.get(r.label, 0) + 1
         if seen[r.label] > 1:
             r.label = f"{r.label}#{seen[r.label]}"
+    seeds = eval_seeds(n_seeds, seed_start)  # after every bound on their number
     return EvalPlan(scenario, env_scenario, opts, seeds, float(tol), t_final, runners)
 
 

@@ -159,13 +159,21 @@ def plan_sweep(task: str, axis: str, values, policies, n_seeds: int = 50,
     values = list(values)
     if not values:
         raise EvalInputError("values", "give at least one value")
-    if t_final is None:  # one horizon for every value (the control_rate axis changes dt)
-        from .envs.task import EnvConfig
+    try:
+        numbers = [float(v) for v in values]
+    except (TypeError, ValueError) as exc:
+        raise EvalInputError("values", f"values must be numbers, got {values!r} ({exc})") from None
+    twice = sorted({v for v in numbers if numbers.count(v) > 1})
+    if twice:
+        raise EvalInputError("values", f"each value once, got {', '.join(f'{v:g}' for v in twice)} "
+                                       "more than once")
+    from .envs.task import EnvConfig
 
-        try:
-            cfg = EnvConfig.make(task, **(options or {}))
-        except (TypeError, ValueError) as exc:
-            raise EvalInputError("options", str(exc)) from None
+    try:  # the options alone first, so that an error below is the value's
+        cfg = EnvConfig.make(task, **(options or {}))
+    except (TypeError, ValueError) as exc:
+        raise EvalInputError("options", str(exc)) from None
+    if t_final is None:  # one horizon for every value (the control_rate axis changes dt)
         t_final = cfg.max_steps * cfg.dt
     plans = []
     for v in values:
@@ -173,6 +181,15 @@ def plan_sweep(task: str, axis: str, values, policies, n_seeds: int = 50,
             extra = axis_options(axis, float(v))
         except (TypeError, ValueError) as exc:
             raise EvalInputError("values", str(exc)) from None
+        clash = sorted(set(extra) & set(options or {}))
+        if clash:
+            raise EvalInputError("options", f"the sweep's axis {axis!r} sets "
+                                            f"{', '.join(clash)}: do not also give "
+                                            f"{'it' if len(clash) == 1 else 'them'} as an option")
+        try:
+            EnvConfig.make(task, **{**(options or {}), **extra})
+        except (TypeError, ValueError) as exc:
+            raise EvalInputError("values", f"{axis} = {v:g}: {exc}") from None
         plans.append(plan_evaluation(
             policies, task, n_seeds=n_seeds,
             seed_start=EVAL_SEED_START if seed_start is None else seed_start, tol=tol,

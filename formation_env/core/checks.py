@@ -76,3 +76,21 @@ def real_range(name: str, value, lo: float, hi: float) -> tuple[float, float] | 
     if a > b:
         raise ValueError(f"{name} must be {expected}, got {tuple(value)!r} (lo > hi)")
     return (a, b)
+
+
+MAX_SEED = 2**64 - 1
+"""The largest seed: numpy's ``SeedSequence`` takes any int >= 0; kept to 64 bits here."""
+
+
+def seed(name: str, value) -> int:
+    """``value`` as a seed: an int (Python or numpy) in ``[0, 2**64 - 1]``."""
+    return integer(name, value, 0, MAX_SEED)
+
+
+def options_dict(name: str, value) -> dict:
+    """``value`` as the ``options`` of a ``reset``: ``None`` (no options) or a dict."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise TypeError(f"{name} must be None or a dict, got {_given(value)}")
+    return value

@@ -142,6 +142,9 @@ def simulate(
     q, p = check_initial_state(agents, q, p)
     n_steps = int(round(t_final / dt))
     every = 1 if record_dt is None else max(1, int(round(record_dt / dt)))
+    if every > n_steps:
+        raise ValueError(f"record_dt must be at most t_final ({t_final:g} s, {n_steps} steps of "
+                         f"dt = {dt:g} s), got {record_dt:g}")
     theta0 = np.broadcast_to(
         controller.theta0 if isinstance(controller, Adaptive) else np.zeros((agents.n_agents, 3)),
         q.shape,

@@ -12,7 +12,12 @@ from __future__ import annotations
 import numpy as np
 from gymnasium.utils import seeding
 
+from ..core import checks
 from .task import Batch, FormationTask, Summary, Transition
+
+MAX_NUM_ENVS = 2**20
+"""The most episodes one batched stepper holds (each has its own generator and state; a
+million of them take a few GB)."""
 
 
 class BatchedEpisodes:
@@ -23,10 +28,8 @@ class BatchedEpisodes:
     """
 
     def __init__(self, task: FormationTask, num_envs: int):
-        if isinstance(num_envs, (bool, np.bool_)) or int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.task = task
-        self.num_envs = int(num_envs)
+        self.num_envs = checks.integer("num_envs", num_envs, 1, MAX_NUM_ENVS)
         self.rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
         self.batch: Batch | None = None
         self.summary: Summary | None = None
@@ -37,11 +40,19 @@ class BatchedEpisodes:
         if seeds is None:
             return
         if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, (bool, np.bool_)):
-            seeds = [int(seeds) + b for b in range(self.num_envs)]
-        seeds = list(seeds)
-        if len(seeds) != self.num_envs:
-            raise ValueError(f"seed must be an int or a list of {self.num_envs} seeds, got "
-                             f"{len(seeds)}")
+            first = checks.integer("seed", seeds, 0, checks.MAX_SEED - self.num_envs + 1)
+            seeds = [first + b for b in range(self.num_envs)]
+        elif isinstance(seeds, (list, tuple)) or (isinstance(seeds, np.ndarray)
+                                                  and seeds.ndim == 1):
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed must be an int or a list of {self.num_envs} seeds, got "
+                                 f"{len(seeds)}")
+            seeds = [None if s is None else checks.seed(f"seed[{b}]", s)
+                     for b, s in enumerate(seeds)]
+        else:
+            raise TypeError(f"seed must be None, an int >= 0 or a list of {self.num_envs} seeds "
+                            f"(None keeps that env's generator), got {type(seeds).__name__} "
+                            f"{seeds!r}")
         for b, s in enumerate(seeds):
             if s is not None:
                 self.rngs[b] = seeding.np_random(s)[0]

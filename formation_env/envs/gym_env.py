@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ..core import checks
 from .actions import to_real_array
 from .parallel import FormationParallelEnv
 
@@ -42,6 +43,7 @@ class FormationGymEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (sum(act_dims),), np.float32)
 
     def reset(self, *, seed=None, options=None):
+        seed = None if seed is None else checks.seed("seed", seed)  # numpy ints too
         super().reset(seed=seed)
         if seed is not None:
             self.action_space.seed(seed)

@@ -10,6 +10,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
+from ..core import checks
 from .actions import ActionCheck, to_real_array
 from .arenas import ArenaReserve
 from .task import REASONS, Batch, EnvConfig, FormationTask
@@ -320,7 +321,9 @@ class FormationParallelEnv(ParallelEnv):
 
     # -- API ---------------------------------------------------------------------------------
     def reset(self, seed=None, options=None):
+        checks.options_dict("options", options)  # no option is read (other keys are ignored)
         if seed is not None:
+            seed = checks.seed("seed", seed)
             self.np_random, _ = seeding.np_random(seed)
             for i, agent in enumerate(self.possible_agents):
                 self.action_space(agent).seed(seed + 7919 * (i + 1))

@@ -23,6 +23,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from ..core import checks
 from .actions import ActionCheck, to_real_array
 from .batched import BatchedEpisodes
 from .compiled import mean_rows
@@ -106,6 +107,7 @@ class FormationVecEnv(VecEnv):
     def seed(self, seed: int | None = None):
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
+        seed = checks.integer("seed", seed, 0, checks.MAX_SEED - self.n_formations + 1)
         self._seeds = [seed + b for b in range(self.n_formations)]
         return self._seeds
 

@@ -39,7 +39,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..core import kernels
+from ..core import checks, kernels
 from .actions import ActionCheck, to_real_array
 from .batched import BatchedEpisodes
 from .compiled import mean_rows, unpack_columns
@@ -172,7 +172,8 @@ class FormationVectorEnv(VectorEnv):
     def reset(self, *, seed=None, options=None):
         """Reset every formation (``seed``: an int, formation b gets ``seed + b``, or a list of
         one seed per formation), or those of ``options["reset_mask"]`` (B,) bool."""
-        mask = None if not options else options.get("reset_mask")
+        # reset_mask is the one option read (other keys are ignored)
+        mask = checks.options_dict("options", options).get("reset_mask")
         if mask is not None:
             mask = np.asarray(mask)
             if mask.dtype != np.bool_ or mask.shape != (self.num_envs,):

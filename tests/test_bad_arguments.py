@@ -1,0 +1,203 @@
+"""Bad arguments of the envs' constructors and resets, and of the CLI, found by fuzzing: each is a
+``TypeError``/``ValueError`` (or, from the CLI, one line and a nonzero exit) that names the
+argument, says what it must be and what was given.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import formation_env
+from formation_env.cli import main
+from formation_env.envs.batched import MAX_NUM_ENVS
+from formation_env.envs.vector import FormationVectorEnv
+
+BAD_NUM_ENVS = [(0, ValueError), (MAX_NUM_ENVS + 1, ValueError), (10**12, ValueError),
+                (1e20, TypeError), (float("inf"), TypeError), (float("nan"), TypeError),
+                (None, TypeError), ("abc", TypeError), ([2], TypeError),
+                (np.array([2]), TypeError), (2.0, TypeError), (True, TypeError)]
+
+
+@pytest.mark.parametrize(("value", "error"), BAD_NUM_ENVS,
+                         ids=[repr(v) for v, _ in BAD_NUM_ENVS])
+def test_bad_num_envs_names_it_at_once(value, error):
+    """A huge count fails before anything is built (it used to build generators until the
+    machine ran out of memory)."""
+    with pytest.raises(error, match=r"num_envs must be an integer in \[1, 1048576\], got"):
+        FormationVectorEnv(value)
+
+
+def test_numpy_integer_num_envs_is_accepted():
+    assert FormationVectorEnv(np.int64(2)).num_envs == 2
+
+
+BAD_SEEDS = [(2.5, TypeError), (True, TypeError), (np.float32(1), TypeError),
+             (np.array(3), TypeError), ("1", TypeError), (-1, ValueError), (2**64, ValueError)]
+
+
+@pytest.mark.parametrize(("seed", "error"), BAD_SEEDS, ids=[repr(s) for s, _ in BAD_SEEDS])
+def test_bad_seed_names_it_in_every_env(seed, error):
+    vec = FormationVectorEnv(2)
+    with pytest.raises(error, match=r"seed"):
+        vec.reset(seed=seed)
+    par = formation_env.parallel_env()
+    with pytest.raises(error, match=r"seed must be an integer in \[0, "):
+        par.reset(seed=seed)
+    env = gym.make("formation_env/Tetrahedron-v2")
+    with pytest.raises(error, match=r"seed must be an integer in \[0, "):
+        env.reset(seed=seed)
+
+
+def test_per_env_seeds_are_checked_one_by_one():
+    vec = FormationVectorEnv(2)
+    with pytest.raises(ValueError, match=r"seed\[1\] must be an integer in \[0, .*got -1"):
+        vec.reset(seed=[1, -1])
+    with pytest.raises(ValueError, match=r"a list of 2 seeds, got 3"):
+        vec.reset(seed=[1, 2, 3])
+    vec.reset(seed=[1, None])  # None keeps that env's generator
+
+
+def test_numpy_integer_seeds_give_the_python_int_episode():
+    """Every entry point takes numpy integer seeds, as the same Python int."""
+    a = formation_env.parallel_env().reset(seed=3)[0]
+    b = formation_env.parallel_env().reset(seed=np.int64(3))[0]
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    env = gym.make("formation_env/Tetrahedron-v2")
+    np.testing.assert_array_equal(env.reset(seed=np.int64(3))[0], env.reset(seed=3)[0])
+    vec = FormationVectorEnv(2)
+    np.testing.assert_array_equal(vec.reset(seed=np.int64(3))[0], vec.reset(seed=3)[0])
+
+
+@pytest.mark.parametrize("options", ["abc", 5, [1]])
+def test_reset_options_must_be_a_dict(options):
+    with pytest.raises(TypeError, match=r"options must be None or a dict, got"):
+        FormationVectorEnv(2).reset(options=options)
+    with pytest.raises(TypeError, match=r"options must be None or a dict, got"):
+        formation_env.parallel_env().reset(options=options)
+
+
+def test_unknown_reset_options_are_ignored():
+    """PettingZoo's API test passes ``{"options": 1}``: keys the env does not read are ignored."""
+    formation_env.parallel_env().reset(seed=0, options={"options": 1})
+    FormationVectorEnv(2).reset(seed=0, options={"options": 1})
+
+
+def _cli(capsys, argv):
+    try:
+        code = main(argv)
+    except SystemExit as exc:
+        code = exc.code
+    out, err = capsys.readouterr()
+    assert "Traceback" not in out + err
+    return code, err
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--seed-start", "9223372036854775807", "--seeds", "2"],
+     "argument --seed-start: seeds must be <= 2**63 - 1"),
+    (["--seed-start", "9223372036854775808", "--seeds", "1"],
+     "argument --seed-start: seeds must be <= 2**63 - 1"),
+    (["--seeds", "1000000000000"], "argument --seeds: at most 5e+07 seeds"),
+])
+def test_evaluate_bounds_the_seeds_before_building_them(capsys, tmp_path, argv, message):
+    code, err = _cli(capsys, ["evaluate", "--policies", "zero", "--t-final", "0.5",
+                              "--no-plots", "--out-dir", str(tmp_path), *argv])
+    assert code == 2 and message in err
+
+
+def test_simulate_record_dt_beyond_t_final_names_it(capsys, tmp_path):
+    code, err = _cli(capsys, ["simulate", "--t-final", "0.5", "--record-dt", "0.6", "--out",
+                              str(tmp_path / "x.npz")])
+    assert code == 2
+    assert "argument --record-dt: must be at most --t-final (0.5 s), got 0.6" in err
+
+
+def test_simulate_api_rejects_record_dt_beyond_t_final():
+    from formation_env.core.presets import paper_tetrahedron
+    from formation_env.core.simulate import simulate
+
+    with pytest.raises(ValueError, match=r"record_dt must be at most t_final \(0.5 s"):
+        simulate(paper_tetrahedron("paper"), "ida-pbc", t_final=0.5, record_dt=0.6)
+    assert simulate(paper_tetrahedron("paper"), "ida-pbc", t_final=0.5,
+                    record_dt=0.5).t.tolist() == [0.0, 0.5]
+
+
+def test_reproduce_horizon_shorter_than_its_sampling_names_it(capsys, tmp_path):
+    code, err = _cli(capsys, ["reproduce", "--t-final", "0.005", "--out-dir", str(tmp_path)])
+    assert code == 2 and "argument --t-final: must be at least 0.01 s" in err
+
+
+@pytest.mark.parametrize(("axis", "value", "message"), [
+    ("u_sat", "0", "argument --values: u_sat = 0: u_sat must be"),
+    ("obs_delay", "-1", "argument --values: obs_delay = -1: obs_delay must be"),
+])
+def test_sweep_value_errors_name_the_values(capsys, tmp_path, axis, value, message):
+    code, err = _cli(capsys, ["sweep", "--axis", axis, "--values", value, "--seeds", "1",
+                              "--t-final", "0.5", "--no-plots", "--policies", "adaptive",
+                              "--out-dir", str(tmp_path)])
+    assert code == 2 and message in err
+
+
+def test_sweep_axis_and_set_of_one_option_clash(capsys, tmp_path):
+    code, err = _cli(capsys, ["sweep", "--axis", "obs_noise", "--values", "0.01", "--set",
+                              "obs_noise=0.5", "--seeds", "1", "--t-final", "0.5", "--no-plots",
+                              "--policies", "adaptive", "--out-dir", str(tmp_path)])
+    assert code == 2
+    assert "argument --set: the sweep's axis 'obs_noise' sets obs_noise" in err
+
+
+@pytest.mark.parametrize("command", ["evaluate", "sweep"])
+@pytest.mark.parametrize(("factory", "message"), [
+    ("nan_later", "agent 'planar_0' got a non-finite action [nan, nan]"),
+    ("raise_later", "act raised RuntimeError: boom"),
+])
+def test_policy_failing_after_its_check_is_one_line(capsys, tmp_path, monkeypatch, command,
+                                                    factory, message):
+    """A ``module:function`` policy that passes the check step and fails later in the rollout:
+    one line on stderr naming the policy, exit status 1, no traceback."""
+    (tmp_path / "late_policies.py").write_text(
+        "import numpy as np\n"
+        "def _later(env, bad):\n"
+        "    calls = [0]\n"
+        "    def act(obs):\n"
+        "        calls[0] += 1\n"
+        "        if calls[0] > 3:\n"
+        "            return bad(obs)\n"
+        "        return {a: np.zeros(env.action_space(a).shape) for a in obs}\n"
+        "    return act\n"
+        "def nan_later(env):\n"
+        "    return _later(env, lambda obs: {a: np.full(env.action_space(a).shape, np.nan)\n"
+        "                                    for a in obs})\n"
+        "def _boom(obs):\n"
+        "    raise RuntimeError('boom')\n"
+        "def raise_later(env):\n"
+        "    return _later(env, _boom)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    extra = ["--axis", "obs_noise", "--values", "0"] if command == "sweep" else []
+    code, err = _cli(capsys, [command, *extra, "--policies", f"late_policies:{factory}",
+                              "--seeds", "1", "--t-final", "0.5", "--no-plots", "--out-dir",
+                              str(tmp_path / "out")])
+    assert code == 1
+    assert err.strip() == (f"formation-env {command}: error: policy "
+                           f"'late_policies:{factory}': {message}")
+
+
+def test_sweep_values_are_numbers_given_once():
+    from formation_env.sweep import plan_sweep
+
+    with pytest.raises(ValueError, match=r"each value once, got 1 more than once") as info:
+        plan_sweep("tetrahedron", "obs_noise", [1, 0.5, 1.0], ["adaptive"], n_seeds=1,
+                   t_final=0.5)
+    assert info.value.argument == "values"
+    with pytest.raises(ValueError, match=r"values must be numbers, got \['a'\]"):
+        plan_sweep("tetrahedron", "obs_noise", ["a"], ["adaptive"], n_seeds=1, t_final=0.5)
+
+
+def test_distributed_policy_spec_with_an_empty_period_is_an_error():
+    from formation_env.evaluation import make_runner
+
+    with pytest.raises(ValueError, match=r"'policy:adaptive@': give the control period"):
+        make_runner("policy:adaptive@", {})
+    assert make_runner("policy:adaptive@0.01", {}).options["dt"] == 0.01
