@@ -56,7 +56,7 @@ class FormationVectorEnv(VectorEnv):
     Parameters
     ----------
     num_envs : int
-        Number of formations B.
+        Number of formations B, 1 to :data:`~formation_env.envs.batched.MAX_NUM_ENVS` (2**20).
     scenario : str or Scenario
         A task of :mod:`formation_env.task_registry` or a Scenario.
     view : {"centralized", "grouped"}
@@ -170,8 +170,9 @@ class FormationVectorEnv(VectorEnv):
 
     # -- VectorEnv API -------------------------------------------------------------------------
     def reset(self, *, seed=None, options=None):
-        """Reset every formation (``seed``: an int, formation b gets ``seed + b``, or a list of
-        one seed per formation), or those of ``options["reset_mask"]`` (B,) bool."""
+        """Reset every formation (``seed``: an int >= 0, formation b gets ``seed + b``, or a
+        list of one seed or None per formation), or those of ``options["reset_mask"]`` (B,)
+        bool. ``options`` is None or a dict; keys other than ``reset_mask`` are ignored."""
         # reset_mask is the one option read (other keys are ignored)
         mask = checks.options_dict("options", options).get("reset_mask")
         if mask is not None:
