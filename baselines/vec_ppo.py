@@ -38,6 +38,7 @@ from __future__ import annotations
 import ast
 import csv
 import json
+import math
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -50,6 +51,7 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from baselines.common import EnvId, TaskName, resolve_task, run_dir, seed_everything
+from formation_env.core import checks
 
 DEFAULT_TASK = "tetrahedron"
 HYPERPARAMS = Path(__file__).resolve().parent / "hyperparams"
@@ -176,7 +178,11 @@ def hyperparameters(args: Args, env_id: str, algo_file: str) -> tuple[dict, dict
         if path.is_file():
             import yaml
 
-            table = yaml.safe_load(path.read_text()) or {}
+            try:
+                table = yaml.safe_load(path.read_text()) or {}
+            except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+                raise ValueError(f"--hyperparams {path}: cannot read it as yaml "
+                                 f"({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
             if not isinstance(table, dict):
                 raise ValueError(f"--hyperparams {path}: must map Gymnasium ids to "
                                  f"hyperparameters")
@@ -184,6 +190,9 @@ def hyperparameters(args: Args, env_id: str, algo_file: str) -> tuple[dict, dict
             if entry is not None:
                 used = f"{path}:{env_id}"
                 where = f"{path} [{env_id}]"
+                if not isinstance(entry, dict):
+                    raise ValueError(f"{where}: must map hyperparameter names to values, got "
+                                     f"{type(entry).__name__}")
                 for key, value in entry.items():
                     if key in YAML_KEYS:
                         hp[YAML_KEYS[key]] = value
@@ -194,18 +203,26 @@ def hyperparameters(args: Args, env_id: str, algo_file: str) -> tuple[dict, dict
                             raise ValueError(f"{where}: policy_kwargs {sorted(bad)} are not "
                                              "supported (net_arch, log_std_init are)")
                         if "net_arch" in pk:
-                            hp["net_arch"] = tuple(int(x) for x in pk["net_arch"])
+                            hp["net_arch"] = pk["net_arch"]
                         if "log_std_init" in pk:
-                            hp["log_std_init"] = float(pk["log_std_init"])
+                            hp["log_std_init"] = pk["log_std_init"]
                     elif key == "env_kwargs":
+                        if not isinstance(value, dict):
+                            raise ValueError(f"{where}: env_kwargs must be a mapping, got "
+                                             f"{value!r}")
                         env_kwargs = dict(value)
                     elif key != "policy":
                         raise ValueError(f"{where}: unknown hyperparameter {key!r}; known: "
                                          f"{sorted([*YAML_KEYS, 'policy_kwargs', 'env_kwargs'])}")
+    source = {key: (f"{used} {yaml_key}" if used else key)
+              for yaml_key, key in YAML_KEYS.items()}
+    source.update(net_arch=f"{used} net_arch" if used else "net_arch",
+                  log_std_init=f"{used} log_std_init" if used else "log_std_init")
     for key in DEFAULTS:
         v = getattr(args, key)
         if v is not None:
             hp[key] = v
+            source[key] = f"--{key.replace('_', '-')}"
     lr = hp["learning_rate"]
     hp["lr_schedule"] = "constant"
     if isinstance(lr, str):  # rl-zoo3: 'lin_<x>' anneals linearly from x to 0
@@ -217,9 +234,51 @@ def hyperparameters(args: Args, env_id: str, algo_file: str) -> tuple[dict, dict
             raise ValueError(f"learning_rate must be a number or 'lin_<number>', "
                              f"got {lr!r}") from None
         hp["lr_schedule"] = "linear"
-    hp["learning_rate"] = float(lr)
-    hp["total_timesteps"] = int(float(hp["total_timesteps"]))
+    hp["learning_rate"] = lr
+    check_hyperparameters(hp, source)
+    checks.integer("--torch-threads", args.torch_threads, 1, 1024)
     return hp, env_kwargs, used
+
+
+def check_hyperparameters(hp: dict, source: dict | None = None) -> None:
+    """Every resolved hyperparameter of the right kind and in range (ValueError/TypeError naming
+    where it came from: ``source`` maps a key to its flag or yaml entry), in place:
+    ``total_timesteps`` may be an integral float (rl-zoo3 writes ``!!float 1e6``) and becomes an
+    int; ``net_arch`` a tuple of ints."""
+    source = source or {}
+
+    def named(name):
+        return source.get(name, name)
+
+    tt = hp["total_timesteps"]
+    if isinstance(tt, float) and math.isfinite(tt) and tt.is_integer():
+        tt = int(tt)
+    hp["total_timesteps"] = checks.integer(named("total_timesteps"), tt, 1, 10**12)
+    hp["num_envs"] = checks.integer(named("num_envs"), hp["num_envs"], 1, 2**20)
+    hp["num_steps"] = checks.integer(named("num_steps"), hp["num_steps"], 1, 10**6)
+    if hp["batch_size"] is not None:
+        hp["batch_size"] = checks.integer(named("batch_size"), hp["batch_size"], 1, 10**9)
+    hp["n_epochs"] = checks.integer(named("n_epochs"), hp["n_epochs"], 1, 10**4)
+    hp["warmup_updates"] = checks.integer(named("warmup_updates"), hp["warmup_updates"], 0,
+                                          10**9)
+    hp["learning_rate"] = checks.real(named("learning_rate"), hp["learning_rate"], 0.0, 1.0,
+                                      lo_open=True)
+    hp["gamma"] = checks.real(named("gamma"), hp["gamma"], 0.0, 1.0, lo_open=True)
+    hp["gae_lambda"] = checks.real(named("gae_lambda"), hp["gae_lambda"], 0.0, 1.0)
+    hp["clip_range"] = checks.real(named("clip_range"), hp["clip_range"], 0.0, 10.0,
+                                   lo_open=True)
+    for key in ("ent_coef", "vf_coef"):
+        hp[key] = checks.real(named(key), hp[key], 0.0, 1e6)
+    hp["max_grad_norm"] = checks.real(named("max_grad_norm"), hp["max_grad_norm"], 0.0, 1e9,
+                                      lo_open=True)
+    if hp["log_std_init"] is not None:
+        hp["log_std_init"] = checks.real(named("log_std_init"), hp["log_std_init"], -20.0, 5.0)
+    arch = hp["net_arch"]
+    if isinstance(arch, (str, bytes)) or not hasattr(arch, "__iter__") or not list(arch):
+        raise TypeError(f"{named('net_arch')} must be a non-empty list of layer widths, got "
+                        f"{arch!r}")
+    hp["net_arch"] = tuple(checks.integer(f"{named('net_arch')}[{i}]", w, 1, 100_000)
+                           for i, w in enumerate(arch))
 
 
 def _env_value(text: str):
@@ -497,7 +556,8 @@ def main(args: Args) -> dict:
                     _, logp, ent, v = agents[k].act(flat["obs"][j], flat["act"][j])
                     ratio = (logp - flat["logp"][j]).exp()
                     a = flat["adv"][j]
-                    a = (a - a.mean()) / (a.std() + 1e-8)
+                    if a.numel() > 1:  # (the std of one sample is NaN)
+                        a = (a - a.mean()) / (a.std() + 1e-8)
                     clip = hp["clip_range"]
                     pg = torch.max(-a * ratio, -a * ratio.clamp(1 - clip, 1 + clip)).mean()
                     vl = 0.5 * ((v - flat["ret"][j]) ** 2).mean()
@@ -573,6 +633,6 @@ def main(args: Args) -> dict:
 if __name__ == "__main__":
     try:
         main(tyro.cli(Args))
-    except ValueError as exc:  # bad input: one line naming it, no traceback
+    except (ValueError, TypeError) as exc:  # bad input: one line naming it, no traceback
         print(f"vec_ppo.py: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

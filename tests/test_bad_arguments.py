@@ -201,3 +201,86 @@ def test_distributed_policy_spec_with_an_empty_period_is_an_error():
     with pytest.raises(ValueError, match=r"'policy:adaptive@': give the control period"):
         make_runner("policy:adaptive@", {})
     assert make_runner("policy:adaptive@0.01", {}).options["dt"] == 0.01
+
+
+@pytest.mark.parametrize(("kwargs", "max_steps"), [
+    ({}, 600), ({"max_episode_steps": 3}, 3), ({"max_steps": 3}, 3),
+    ({"max_steps": 5, "max_episode_steps": 3}, 3), ({"max_steps": 3, "max_episode_steps": 5}, 3)])
+def test_make_vec_takes_either_episode_length(kwargs, max_steps):
+    """gymnasium.make_vec passes the registered max_episode_steps next to the registered
+    max_steps; either one alone sets the length, and with both the smaller one ends an
+    episode, as gymnasium.make's TimeLimit does over a single env."""
+    venv = gym.make_vec("formation_env/Tetrahedron-v2", num_envs=2,
+                        vectorization_mode="vector_entry_point", **kwargs)
+    assert venv.task.config.max_steps == max_steps
+    venv.reset(seed=0)
+    zero = np.zeros(venv.action_space.shape, np.float32)
+    truncated = [venv.step(zero)[3].all() for _ in range(max_steps)]
+    assert truncated == [False] * (max_steps - 1) + [True]
+
+
+@pytest.mark.parametrize(("value", "error"), [(0, ValueError), (2.5, TypeError)])
+def test_make_vec_bad_episode_length_names_it(value, error):
+    with pytest.raises(error, match=r"max_episode_steps must be an integer in \[1, "):
+        gym.make_vec("formation_env/Tetrahedron-v2", num_envs=2, max_episode_steps=value)
+
+
+def test_sb3_step_wait_needs_an_accepted_step_async():
+    """A rejected step_async leaves nothing behind: step_wait does not step the previous
+    action again."""
+    pytest.importorskip("stable_baselines3")
+    from formation_env.envs.sb3 import FormationVecEnv
+
+    venv = FormationVecEnv(2)
+    venv.reset()
+    with pytest.raises(RuntimeError, match=r"step_wait\(\) called without an accepted"):
+        venv.step_wait()
+    a = np.zeros((venv.num_envs, *venv.action_space.shape), np.float32)
+    venv.step(a)
+    bad = a.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match=r"env 0, agent 'planar_0': action must be finite"):
+        venv.step_async(bad)
+    with pytest.raises(RuntimeError, match=r"step_wait\(\) called without an accepted"):
+        venv.step_wait()
+
+
+def test_sb3_indices_and_constructor_flags_are_checked():
+    pytest.importorskip("stable_baselines3")
+    from formation_env.envs.sb3 import FormationVecEnv
+
+    venv = FormationVecEnv(2)
+    assert venv.get_attr("render_mode", indices=[0, -1]) == [None, None]
+    with pytest.raises(IndexError, match=r"env index 99 out of range for 2 envs"):
+        venv.get_attr("render_mode", indices=99)
+    with pytest.raises(TypeError, match=r"indices must be ints, got str 'a'"):
+        venv.env_is_wrapped(object, indices=["a"])
+    with pytest.raises(ValueError, match=r"set_attr\('foo'\) acts on every env"):
+        venv.set_attr("foo", 1, indices=[0])
+    venv.set_attr("foo", 1)
+    with pytest.raises(TypeError, match=r"agent_id must be True or False, got 'no'"):
+        FormationVecEnv(2, view="shared", agent_id="no")
+    with pytest.raises(ValueError, match=r"FormationVecEnv does not render"):
+        FormationVecEnv(2, render_mode="human")
+
+
+def test_vec_ppo_hyperparameters_name_their_source(tmp_path):
+    """Bad hyperparameters are named by the flag or the yaml entry they came from, before any
+    training (a NaN gamma or a zero rollout length used to fail deep inside)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from baselines import vec_ppo
+
+    args = vec_ppo.Args(task="tetrahedron", num_steps=0, runs=str(tmp_path))
+    with pytest.raises(ValueError, match=r"--num-steps must be an integer in \[1, "):
+        vec_ppo.hyperparameters(args, "formation_env/Tetrahedron-v2", "ippo")
+    (tmp_path / "h.yml").write_text("formation_env/Tetrahedron-v2:\n  gamma: .nan\n")
+    args = vec_ppo.Args(task="tetrahedron", hyperparams=str(tmp_path / "h.yml"))
+    with pytest.raises(ValueError, match=r"h.yml:formation_env/Tetrahedron-v2 gamma must be a "
+                                         r"finite number in \(0, 1\], got nan"):
+        vec_ppo.hyperparameters(args, "formation_env/Tetrahedron-v2", "ippo")
+    (tmp_path / "h.yml").write_text("formation_env/Tetrahedron-v2: [1, 2\n")
+    with pytest.raises(ValueError, match=r"cannot read it as yaml"):
+        vec_ppo.hyperparameters(args, "formation_env/Tetrahedron-v2", "ippo")

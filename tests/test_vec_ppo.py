@@ -285,3 +285,14 @@ def test_mlp_policy_format_errors_name_the_file(tmp_path):
     (tmp_path / "ok" / "model.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="model.json: key 'networks'"):
         load_policy(tmp_path / "ok")
+
+
+def test_minibatches_of_one_sample_train_finite_weights(tmp_path):
+    """A minibatch of one sample (its advantage has no std) is not normalised: the update stays
+    finite (it used to make every weight NaN)."""
+    summary = vec_ppo.main(vec_ppo.Args(task="tetrahedron", runs=str(tmp_path),
+                                        **{**TINY, "total_timesteps": 32, "num_envs": 2,
+                                           "num_steps": 4, "batch_size": 1, "eval_seeds": 0,
+                                           "val_seeds": 0}))
+    with np.load(Path(summary["run_dir"]) / "policy.npz") as weights:
+        assert weights.files and all(np.isfinite(weights[k]).all() for k in weights.files)

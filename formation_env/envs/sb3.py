@@ -39,7 +39,9 @@ class FormationVecEnv(VecEnv):
                  agent_id: bool = True, seed: int | None = None, **options):
         if view not in VIEWS:
             raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
-        options.pop("render_mode", None)
+        agent_id = checks.flag("agent_id", agent_id)
+        if options.pop("render_mode", None) is not None:
+            raise ValueError("FormationVecEnv does not render; use a single env to render")
         self.task = task = FormationTask(EnvConfig.make(scenario, **options))
         self.episodes = BatchedEpisodes(task, num_envs)
         self.n_formations = self.episodes.num_envs
@@ -119,11 +121,16 @@ class FormationVecEnv(VecEnv):
         return self._to_rows(self.episodes.reset().obs)
 
     def step_async(self, actions) -> None:
+        self._actions = None  # a rejected action leaves nothing for step_wait to step
         self._actions = self._unpack_actions(actions)
 
     def step_wait(self):
         task, ep = self.task, self.episodes
-        tr = ep.step(self._actions)
+        if self._actions is None:
+            raise RuntimeError("step_wait() called without an accepted step_async(actions) "
+                               "before it; call step(actions)")
+        actions, self._actions = self._actions, None
+        tr = ep.step(actions)
         done = tr.terminated | tr.truncated
         if self.view == "centralized":
             rew = mean_rows(tr.rewards).astype(np.float32)
@@ -151,18 +158,47 @@ class FormationVecEnv(VecEnv):
     def close(self) -> None:
         self.episodes.batch = None
 
+    def _get_indices(self, indices) -> list[int]:
+        """The env indices of ``indices`` (None: all), each an int in [-num_envs, num_envs)."""
+        if indices is None:
+            return list(range(self.num_envs))
+        items = [indices] if isinstance(indices, (int, np.integer)) else indices
+        try:
+            items = list(items)
+        except TypeError:
+            raise TypeError(f"indices must be None, an int or a sequence of ints, got "
+                            f"{type(indices).__name__} {indices!r}") from None
+        for i in items:
+            if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)):
+                raise TypeError(f"indices must be ints, got {type(i).__name__} {i!r}")
+            if not -self.num_envs <= i < self.num_envs:
+                raise IndexError(f"env index {i} out of range for {self.num_envs} envs")
+        return [int(i) % self.num_envs for i in items]
+
+    def _whole_batch(self, what: str, indices) -> list[int]:
+        """The indices, which must be every env: the batch is one object."""
+        idx = self._get_indices(indices)
+        if sorted(set(idx)) != list(range(self.num_envs)):
+            raise ValueError(f"{what} acts on every env of this batched VecEnv at once; "
+                             f"indices must be None (or all {self.num_envs} envs), got "
+                             f"{indices!r}")
+        return idx
+
     def get_attr(self, attr_name, indices=None):
-        return [getattr(self, attr_name)] * len(list(self._get_indices(indices)))
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
 
     def set_attr(self, attr_name, value, indices=None) -> None:
+        self._whole_batch(f"set_attr({attr_name!r})", indices)
         setattr(self, attr_name, value)
 
     def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        """The batch's method, called once per index: it acts on the whole batch (one object),
+        so use it for queries (e.g. ``state``); ``reset`` resets every formation."""
         return [getattr(self, method_name)(*method_args, **method_kwargs)
                 for _ in self._get_indices(indices)]
 
     def env_is_wrapped(self, wrapper_class, indices=None):
-        return [False] * len(list(self._get_indices(indices)))
+        return [False] * len(self._get_indices(indices))
 
     def get_images(self):
         return [None] * self.num_envs

@@ -62,7 +62,9 @@ class FormationVectorEnv(VectorEnv):
     view : {"centralized", "grouped"}
     autoreset_mode : AutoresetMode or its value ("NextStep", "SameStep", "Disabled")
     max_episode_steps : int, optional
-        Same as the env option ``max_steps`` (what ``gymnasium.make_vec`` passes).
+        The episode length that ``gymnasium.make_vec`` passes (the registered 600, or the
+        caller's). With ``max_steps`` as well, the smaller one ends an episode, as with
+        ``gymnasium.make`` (its ``TimeLimit`` over the env's own ``max_steps``).
     **options
         Env options (:class:`~formation_env.envs.task.EnvConfig`).
     """
@@ -80,9 +82,13 @@ class FormationVectorEnv(VectorEnv):
             raise ValueError(f"autoreset_mode must be one of {[m.value for m in AutoresetMode]}, "
                              f"got {autoreset_mode!r}") from None
         if max_episode_steps is not None:
-            if options.setdefault("max_steps", max_episode_steps) != max_episode_steps:
-                raise ValueError(f"max_episode_steps ({max_episode_steps}) and max_steps "
-                                 f"({options['max_steps']}) disagree")
+            # gymnasium.make_vec passes the registered 600 unless told otherwise, next to the
+            # registered max_steps: the smaller one ends an episode, as gymnasium.make's
+            # TimeLimit does over a single env with its own max_steps
+            k = checks.integer("max_episode_steps", max_episode_steps, 1, 10**8)
+            if "max_steps" in options:
+                k = min(k, checks.integer("max_steps", options["max_steps"], 1, 10**8))
+            options["max_steps"] = k
         if options.pop("render_mode", None) is not None:
             raise ValueError("FormationVectorEnv does not render; use a single env to render")
         self.task = task = FormationTask(EnvConfig.make(scenario, **options))
