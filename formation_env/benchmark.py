@@ -559,6 +559,10 @@ def format_tables(res: dict) -> str:
     return "\n".join(lines)
 
 
+MAX_REPEATS = 100
+"""Most timed repeats of ``formation-env benchmark`` (each size's repeats take seconds)."""
+
+
 def main(argv=None) -> int:
     """``python benchmarks/throughput.py``: every argument is checked before the first timing."""
     import argparse
@@ -572,6 +576,8 @@ def main(argv=None) -> int:
     p.add_argument("--no-peers", action="store_true", help="measure formation_env only")
     p.add_argument("--json", type=path_arg, help="also write the raw results to this file")
     args = p.parse_args(argv)
+    if args.repeats > MAX_REPEATS:
+        p.error(f"argument --repeats: must be at most {MAX_REPEATS}, got {args.repeats}")
     if args.json is not None and (why := unwritable(args.json)):
         p.error(f"argument --json: {why}")
     try:
@@ -581,8 +587,14 @@ def main(argv=None) -> int:
         return 1
     print(format_tables(res))
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(res, fh, indent=2, default=str)
+        try:
+            with open(args.json, "w") as fh:
+                json.dump(res, fh, indent=2, default=str)
+        except OSError as exc:  # e.g. a path the check could not foresee (/proc, a full disk)
+            print(f"formation-env benchmark: error: argument --json: cannot write "
+                  f"{args.json}: {exc.strerror or exc} (the tables above are the results)",
+                  file=sys.stderr)
+            return 2
     return 0
 
 

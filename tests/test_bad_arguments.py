@@ -284,3 +284,28 @@ def test_vec_ppo_hyperparameters_name_their_source(tmp_path):
     (tmp_path / "h.yml").write_text("formation_env/Tetrahedron-v2: [1, 2\n")
     with pytest.raises(ValueError, match=r"cannot read it as yaml"):
         vec_ppo.hyperparameters(args, "formation_env/Tetrahedron-v2", "ippo")
+
+
+def test_benchmark_json_that_cannot_be_written_is_one_line(monkeypatch, tmp_path, capsys):
+    """The path check cannot foresee everything (as root, /proc passes it): the write after the
+    run is one line naming --json, exit status 2, the tables already printed."""
+    from formation_env import benchmark
+
+    monkeypatch.setattr(benchmark, "run_all", lambda **kw: {"rows": []})
+    monkeypatch.setattr(benchmark, "format_tables", lambda res: "the tables")
+    import formation_env.cli as cli
+
+    monkeypatch.setattr(cli, "unwritable", lambda path: None)  # main imports it from cli
+    code = benchmark.main(["--no-peers", "--json", str(tmp_path / "missing" / "b.json")])
+    out, err = capsys.readouterr()
+    assert code == 2 and "the tables" in out and "Traceback" not in err
+    assert err.startswith("formation-env benchmark: error: argument --json: cannot write")
+
+
+def test_benchmark_repeats_are_bounded(capsys):
+    from formation_env import benchmark
+
+    with pytest.raises(SystemExit) as info:
+        benchmark.main(["--repeats", "1000"])
+    assert info.value.code == 2
+    assert "argument --repeats: must be at most 100, got 1000" in capsys.readouterr().err
