@@ -374,7 +374,7 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None,
                 raise ValueError(f"policy spec {spec!r}: dt must be a number, got {dt!r}") from None
         return DistributedRunner(label or spec[len("policy:"):], spec, opts, name)
     path = Path(spec)
-    if path.suffix in (".zip", ".json") or path.is_dir():
+    if path.suffix in (".zip", ".json", ".npz") or path.is_dir():
         from .saved import load_policy
 
         policy = load_policy(path)  # checks model.json: ValueError names the file and the key

@@ -600,9 +600,11 @@ def load_policy(path) -> SavedPolicy:
     if not meta_path.exists():
         raise ValueError(f"model {model_path}: no {meta_path.name} next to it (the env options "
                          "it was trained with); save models with formation_env.saved.save_policy")
+    meta = read_meta(meta_path)  # first: a bad json is named as such, not as a missing model
     if not model_path.is_file():
-        raise ValueError(f"model {model_path}: no such file (next to {meta_path.name})")
-    return SavedPolicy(model_path, meta_path, read_meta(meta_path))
+        raise ValueError(f"model {model_path}: no such file (next to {meta_path.name}, whose "
+                         f"backend is {meta.get('backend', 'sb3')!r})")
+    return SavedPolicy(model_path, meta_path, meta)
 
 
 class SavedPolicy:

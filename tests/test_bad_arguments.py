@@ -309,3 +309,53 @@ def test_benchmark_repeats_are_bounded(capsys):
         benchmark.main(["--repeats", "1000"])
     assert info.value.code == 2
     assert "argument --repeats: must be at most 100, got 1000" in capsys.readouterr().err
+
+
+def _mlp_run(path):
+    from formation_env.envs.task import EnvConfig, FormationTask
+    from formation_env.saved import save_mlp_policy
+
+    task = FormationTask(EnvConfig.make("tetrahedron"))
+    rng = np.random.default_rng(0)
+    d, k = int(task.obs_total), int(np.sum(task.n_free))
+    nets = {"team": [(rng.normal(0, 0.3, (d, 8)).astype(np.float32), np.zeros(8, np.float32)),
+                     (rng.normal(0, 0.3, (8, k)).astype(np.float32), np.zeros(k, np.float32))]}
+    return save_mlp_policy(nets, path, task="tetrahedron", algo="ppo", view="centralized")
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("{not json", r"model.json"),
+    ("[1, 2]", r"model.json"),
+    ("null", r"model.json"),
+])
+def test_bad_model_json_is_named_not_a_missing_model(tmp_path, text, message):
+    """A run directory whose model.json is broken: the error is about the json (it used to say
+    that a model.zip was missing, since the json's backend could not be read)."""
+    from formation_env.saved import load_policy
+
+    _mlp_run(tmp_path / "run")
+    (tmp_path / "run" / "model.json").write_text(text)
+    with pytest.raises(ValueError, match=message) as info:
+        load_policy(tmp_path / "run")
+    assert "model.zip: no such file" not in str(info.value)
+
+
+def test_unknown_backend_is_named(tmp_path):
+    import json
+
+    from formation_env.saved import load_policy
+
+    _mlp_run(tmp_path / "run")
+    meta = json.loads((tmp_path / "run" / "model.json").read_text())
+    meta["backend"] = "sb4"
+    (tmp_path / "run" / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"backend"):
+        load_policy(tmp_path / "run")
+
+
+def test_evaluate_takes_a_policy_npz_path(tmp_path):
+    from formation_env.evaluation import make_runner
+
+    path = _mlp_run(tmp_path / "run")
+    assert path.suffix == ".npz"
+    assert make_runner(str(path), {}).kind == "saved"
