@@ -46,6 +46,9 @@ from typing import Any
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
+from .core import checks
+from .envs.actions import to_real_array
+
 try:
     import supersuit as ss
     from stable_baselines3.common.vec_env import VecEnv
@@ -107,6 +110,10 @@ class PaddedParallelEnv(BaseParallelWrapper):
         return self._pad(obs), rew, term, trunc, infos
 
 
+MAX_GAMES = 2**16
+"""Most games of one :class:`SharedPolicyVecEnv` (each is a Python env of its own)."""
+
+
 class SharedPolicyVecEnv(VecEnv):
     """All agents of ``num_vec_envs`` independent games as one SB3 ``VecEnv`` (parameter sharing).
 
@@ -139,8 +146,7 @@ class SharedPolicyVecEnv(VecEnv):
 
     def __init__(self, env_fn: Callable[[], Any], num_vec_envs: int = 1, seed: int | None = None,
                  pad: bool = True):
-        if int(num_vec_envs) != num_vec_envs or num_vec_envs < 1:
-            raise ValueError(f"num_vec_envs must be an integer >= 1, got {num_vec_envs!r}")
+        num_vec_envs = checks.integer("num_vec_envs", num_vec_envs, 1, MAX_GAMES)
         self.par_envs = []
         self.games = []
         for _ in range(int(num_vec_envs)):
@@ -164,7 +170,7 @@ class SharedPolicyVecEnv(VecEnv):
         """Seed game k with ``seed + k`` at the next :meth:`reset`; returns each entry's seed."""
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
-        seed = int(seed)
+        seed = checks.integer("seed", seed, 0, checks.MAX_SEED - self.num_games + 1)
         self._game_seeds = [seed + k for k in range(self.num_games)]
         return [s for s in self._game_seeds for _ in range(self.agents_per_game)]
 
@@ -183,7 +189,38 @@ class SharedPolicyVecEnv(VecEnv):
 
     # -- stepping -----------------------------------------------------------------------------
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions)
+        """Check every game's actions before any game steps, so that a rejected step changes
+        nothing: the shape (one row per entry), and finite values in each agent's own entries
+        (the padding is cut off unread)."""
+        self._actions = None
+        a = to_real_array(actions, "actions")
+        shape = (self.num_envs, *self.action_space.shape)
+        if a.shape != shape:
+            raise ValueError(f"actions must have shape {shape} (one row per agent of every "
+                             f"game), got {a.shape}")
+        n = self.agents_per_game
+        for r, c in np.argwhere(~np.isfinite(a)):
+            k, i = divmod(int(r), n)
+            agent = self.possible_agents[i]
+            if c < self._own_dim(k, agent):
+                raise ValueError(f"game {k}, agent {agent!r}: action must be finite, got "
+                                 f"{a[r, :self._own_dim(k, agent)].tolist()}")
+        for k, par in enumerate(self.par_envs):  # games that reject (not clip) out-of-range ones
+            config = getattr(par.unwrapped, "config", None)
+            if getattr(config, "on_invalid_action", None) != "raise":
+                continue
+            for i, agent in enumerate(self.possible_agents):
+                own = a[k * n + i, :self._own_dim(k, agent)]
+                if np.abs(own).max(initial=0.0) > 1.0:
+                    raise ValueError(f"game {k}, agent {agent!r}: action must lie in [-1, 1], "
+                                     f"got {own.tolist()}")
+        self._actions = a
+
+    def _own_dim(self, k: int, agent) -> int:
+        """The size of ``agent``'s own action in game ``k`` (before padding)."""
+        par = self.par_envs[k]
+        dims = getattr(par, "_act_dim", None)
+        return dims[agent] if dims is not None else int(np.prod(par.action_space(agent).shape))
 
     def step_wait(self):
         if self._actions is None:
@@ -208,6 +245,9 @@ class SharedPolicyVecEnv(VecEnv):
             game.close()
 
     # -- attribute access (per entry; the attribute of the entry's game, unwrapped) ------------
+    def _get_indices(self, indices) -> list[int]:
+        return checks.indices(indices, self.num_envs)
+
     def _game_of(self, indices) -> list[Any]:
         return [self.par_envs[i // self.agents_per_game].unwrapped
                 for i in self._get_indices(indices)]

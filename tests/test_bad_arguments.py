@@ -253,7 +253,7 @@ def test_sb3_indices_and_constructor_flags_are_checked():
     assert venv.get_attr("render_mode", indices=[0, -1]) == [None, None]
     with pytest.raises(IndexError, match=r"env index 99 out of range for 2 envs"):
         venv.get_attr("render_mode", indices=99)
-    with pytest.raises(TypeError, match=r"indices must be ints, got str 'a'"):
+    with pytest.raises(TypeError, match=r"indices must be ints, got 'a' \(str\)"):
         venv.env_is_wrapped(object, indices=["a"])
     with pytest.raises(ValueError, match=r"set_attr\('foo'\) acts on every env"):
         venv.set_attr("foo", 1, indices=[0])
@@ -359,3 +359,39 @@ def test_evaluate_takes_a_policy_npz_path(tmp_path):
     path = _mlp_run(tmp_path / "run")
     assert path.suffix == ".npz"
     assert make_runner(str(path), {}).kind == "saved"
+
+
+def test_shared_policy_vec_env_checks_every_game_before_stepping():
+    """A bad action in one game is rejected before any game steps (the games before it used to
+    step); wrong shapes, seeds, counts and indices are named."""
+    pytest.importorskip("supersuit")
+    pytest.importorskip("stable_baselines3")
+    from formation_env.wrappers import shared_policy_vec_env
+
+    for options in ({}, {"on_invalid_action": "raise"}):
+        venv = shared_policy_vec_env(lambda o=options: formation_env.parallel_env("tetrahedron",
+                                                                                  **o), 2, seed=0)
+        venv.reset()
+        a = np.zeros((venv.num_envs, *venv.action_space.shape), np.float32)
+        venv.step(a)
+        before = [p.unwrapped._batch.q.copy() for p in venv.par_envs]
+        bad = a.copy()
+        bad[5, 0] = np.nan if not options else 2.0  # game 1, its second agent
+        what = "be finite" if not options else r"lie in \[-1, 1\]"
+        with pytest.raises(ValueError, match=rf"game 1, agent 'planar_1': action must {what}"):
+            venv.step(bad)
+        assert all(np.array_equal(b, p.unwrapped._batch.q)
+                   for b, p in zip(before, venv.par_envs, strict=True))
+    padded = a.copy()
+    padded[0, 2] = np.nan  # a planar agent's padding entry: cut off unread
+    venv.step(padded)
+    with pytest.raises(ValueError, match=r"actions must have shape \(8, 3\) \(one row per agent"):
+        venv.step(a[:1])
+    with pytest.raises(ValueError, match=r"seed must be an integer in \[0, "):
+        venv.seed(-1)
+    with pytest.raises(TypeError, match=r"seed must be an integer in \[0, .*got 1.5"):
+        venv.seed(1.5)
+    with pytest.raises(IndexError, match=r"env index 99 out of range for 8 envs"):
+        venv.get_attr("render_mode", indices=99)
+    with pytest.raises(TypeError, match=r"num_vec_envs must be an integer in \[1, 65536\]"):
+        shared_policy_vec_env(lambda: formation_env.parallel_env("tetrahedron"), 2.0)

@@ -94,3 +94,22 @@ def options_dict(name: str, value) -> dict:
     if not isinstance(value, dict):
         raise TypeError(f"{name} must be None or a dict, got {_given(value)}")
     return value
+
+
+def indices(value, n: int) -> list[int]:
+    """A VecEnv's ``indices`` argument as a list of env indices: None (all ``n``), an int or a
+    sequence of ints, each in ``[-n, n)`` (negative ones count from the end)."""
+    if value is None:
+        return list(range(n))
+    items = [value] if isinstance(value, (int, np.integer)) else value
+    try:
+        items = list(items)
+    except TypeError:
+        raise TypeError(f"indices must be None, an int or a sequence of ints, got "
+                        f"{_given(value)}") from None
+    for i in items:
+        if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)):
+            raise TypeError(f"indices must be ints, got {_given(i)}")
+        if not -n <= i < n:
+            raise IndexError(f"env index {i} out of range for {n} envs")
+    return [int(i) % n for i in items]

@@ -160,20 +160,7 @@ class FormationVecEnv(VecEnv):
 
     def _get_indices(self, indices) -> list[int]:
         """The env indices of ``indices`` (None: all), each an int in [-num_envs, num_envs)."""
-        if indices is None:
-            return list(range(self.num_envs))
-        items = [indices] if isinstance(indices, (int, np.integer)) else indices
-        try:
-            items = list(items)
-        except TypeError:
-            raise TypeError(f"indices must be None, an int or a sequence of ints, got "
-                            f"{type(indices).__name__} {indices!r}") from None
-        for i in items:
-            if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)):
-                raise TypeError(f"indices must be ints, got {type(i).__name__} {i!r}")
-            if not -self.num_envs <= i < self.num_envs:
-                raise IndexError(f"env index {i} out of range for {self.num_envs} envs")
-        return [int(i) % self.num_envs for i in items]
+        return checks.indices(indices, self.num_envs)
 
     def _whole_batch(self, what: str, indices) -> list[int]:
         """The indices, which must be every env: the batch is one object."""
