@@ -83,6 +83,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .core import checks
 from .envs.layout import OBS_OPTIONS
 
 __all__ = [
@@ -293,6 +294,15 @@ def _mlp_fit(view: str, networks: dict, task) -> str | None:
             f"{want}" + (" (observation widths at least)" if view == "grouped" else ""))
 
 
+def _check_weights(w: np.ndarray, b: np.ndarray, where: str) -> None:
+    """Real numeric, finite weights (a NaN weight makes every action NaN)."""
+    for name, x in (("W", w), ("b", b)):
+        if x.dtype.kind not in "fiu":
+            raise ValueError(f"{where}: {name} must be real numbers, got dtype {x.dtype}")
+        if not np.isfinite(x).all():
+            raise ValueError(f"{where}: {name} has non-finite entries")
+
+
 def save_mlp_policy(networks: dict, run_dir, *, task: str, options: dict | None = None,
                     algo: str, view: str, total_timesteps: int | None = None,
                     extra: dict | None = None) -> Path:
@@ -311,7 +321,13 @@ def save_mlp_policy(networks: dict, run_dir, *, task: str, options: dict | None 
     options = dict(options or {})
     name, cfg = _resolve(task, options)
     arrays, shapes = {}, {}
+    if not isinstance(algo, str) or not algo:
+        raise ValueError(f"algo must be a non-empty string, got {algo!r}")
+    if total_timesteps is not None:
+        checks.integer("total_timesteps", total_timesteps, 0, 10**15)
     for net, layers in networks.items():
+        for i, (w, b) in enumerate(layers):
+            _check_weights(np.asarray(w), np.asarray(b), f"network {net!r} layer {i}")
         layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in layers]
         for i, (w, b) in enumerate(layers):
             if w.ndim != 2 or b.shape != (w.shape[1],) or (
@@ -712,6 +728,7 @@ class SavedPolicy:
                         layers and w.shape[0] != layers[-1][0].shape[1]):
                     raise ValueError(f"model {self.path}: network {name!r} layer {i}: missing "
                                      f"or misshapen weights ({name}/{i}/W, {name}/{i}/b)")
+                _check_weights(w, b, f"model {self.path}: network {name!r} layer {i}")
                 layers.append((w.astype(np.float32), b.astype(np.float32)))
             got = ((layers[0][0].shape[0],), (layers[-1][0].shape[1],))
             want = (tuple(spec["observation_shape"]), tuple(spec["action_shape"]))

@@ -395,3 +395,34 @@ def test_shared_policy_vec_env_checks_every_game_before_stepping():
         venv.get_attr("render_mode", indices=99)
     with pytest.raises(TypeError, match=r"num_vec_envs must be an integer in \[1, 65536\]"):
         shared_policy_vec_env(lambda: formation_env.parallel_env("tetrahedron"), 2.0)
+
+
+def test_mlp_weights_must_be_finite_numbers(tmp_path):
+    """A NaN weight makes every action NaN: rejected when saved and when loaded, naming the
+    layer; so are an empty algo and a negative step count."""
+    from formation_env.saved import load_policy, save_mlp_policy
+
+    path = _mlp_run(tmp_path / "ok")
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    nets = {"team": [(arrays["team/0/W"], arrays["team/0/b"]),
+                     (arrays["team/1/W"], arrays["team/1/b"])]}
+    bad = {"team": [(arrays["team/0/W"].copy(), arrays["team/0/b"]), nets["team"][1]]}
+    bad["team"][0][0][0, 0] = np.nan
+    with pytest.raises(ValueError, match=r"network 'team' layer 0: W has non-finite entries"):
+        save_mlp_policy(bad, tmp_path / "bad", task="tetrahedron", algo="ppo",
+                        view="centralized")
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match=r"algo must be a non-empty string"):
+        save_mlp_policy(nets, tmp_path / "bad", task="tetrahedron", algo="", view="centralized")
+    with pytest.raises(ValueError, match=r"total_timesteps must be an integer in \[0, "):
+        save_mlp_policy(nets, tmp_path / "bad", task="tetrahedron", algo="ppo",
+                        view="centralized", total_timesteps=-5)
+    arrays["team/1/b"] = np.full_like(arrays["team/1/b"], np.inf)
+    np.savez(path, **arrays)
+    with pytest.raises(ValueError, match=r"layer 1: b has non-finite entries"):
+        load_policy(tmp_path / "ok").load()
+    arrays["team/1/b"] = np.array(["a"] * arrays["team/1/b"].size)
+    np.savez(path, **arrays)
+    with pytest.raises(ValueError, match=r"policy.npz: network 'team' layer 1: b must be real"):
+        load_policy(tmp_path / "ok").load()
