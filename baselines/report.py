@@ -133,7 +133,7 @@ def _cell(metric: str, stat) -> str:
 
 def regime_report(regime: str, args: Args, out: Path) -> tuple[list[str], list[dict], list[dict]]:
     """Evaluate one regime; return (markdown lines, policy rows, run rows)."""
-    from formation_env.evaluation import plan_evaluation, run_plan, trained_integrator
+    from formation_env.evaluation import plan_evaluation, run_plan, task_horizon, trained_integrator
 
     learned = {c: runs_of(Path(args.runs) / regime / c) for c in args.configs}
     learned = {c: r for c, r in learned.items() if r}
@@ -145,7 +145,7 @@ def regime_report(regime: str, args: Args, out: Path) -> tuple[list[str], list[d
             labels.append(f"{CONFIGS[c][0]} (seed {r['seed']})")
     # every row integrates alike: the analytic rows as the trained runs do, when they agree
     plan = plan_evaluation(specs, regime, n_seeds=args.eval_seeds, options=trained_integrator(
-        [r["dir"] for runs in learned.values() for r in runs]))
+        [r["dir"] for runs in learned.values() for r in runs]), t_final=task_horizon(regime))
     for runner, label in zip(plan.runners, labels, strict=True):
         if label is not None:
             runner.label = label

@@ -235,8 +235,11 @@ def hyperparameters(args: Args, env_id: str, algo_file: str) -> tuple[dict, dict
                              f"got {lr!r}") from None
         hp["lr_schedule"] = "linear"
     hp["learning_rate"] = lr
-    check_hyperparameters(hp, source)
-    checks.integer("--torch-threads", args.torch_threads, 1, 1024)
+    try:  # a value of the wrong kind is bad input too: reported like one out of range
+        check_hyperparameters(hp, source)
+        checks.integer("--torch-threads", args.torch_threads, 1, 1024)
+    except TypeError as exc:
+        raise ValueError(str(exc)) from None
     return hp, env_kwargs, used
 
 
@@ -251,6 +254,11 @@ def check_hyperparameters(hp: dict, source: dict | None = None) -> None:
         return source.get(name, name)
 
     tt = hp["total_timesteps"]
+    if isinstance(tt, str):  # PyYAML reads 1e6 (no dot) as a string; rl-zoo3 accepts it
+        try:
+            tt = float(tt)
+        except ValueError:
+            pass
     if isinstance(tt, float) and math.isfinite(tt) and tt.is_integer():
         tt = int(tt)
     hp["total_timesteps"] = checks.integer(named("total_timesteps"), tt, 1, 10**12)
@@ -277,7 +285,9 @@ def check_hyperparameters(hp: dict, source: dict | None = None) -> None:
     if isinstance(arch, (str, bytes)) or not hasattr(arch, "__iter__") or not list(arch):
         raise TypeError(f"{named('net_arch')} must be a non-empty list of layer widths, got "
                         f"{arch!r}")
-    hp["net_arch"] = tuple(checks.integer(f"{named('net_arch')}[{i}]", w, 1, 100_000)
+    hp["net_arch"] = tuple(checks.integer(f"{named('net_arch')}[{i}]",
+                                          int(w) if isinstance(w, float) and w.is_integer()
+                                          else w, 1, 100_000)
                            for i, w in enumerate(arch))
 
 
@@ -607,11 +617,16 @@ def main(args: Args) -> dict:
                "env_steps_per_s": steps / max(train_wall, 1e-9), "run_dir": str(out)}
     assert env_id is None or env_id in ENV_IDS
     if args.eval_seeds:
-        from formation_env.evaluation import plan_evaluation, run_plan, trained_integrator
+        from formation_env.evaluation import (
+            plan_evaluation,
+            run_plan,
+            task_horizon,
+            trained_integrator,
+        )
 
-        # the analytic rows integrate as the trained policy does
+        # the analytic rows integrate as the trained policy does, over the task's horizon
         plan = plan_evaluation([*args.compare, str(out)], task, n_seeds=args.eval_seeds,
-                               options=trained_integrator([out]))
+                               options=trained_integrator([out]), t_final=task_horizon(task))
         plan.runners[-1].label = label
         res = run_plan(plan)
         res.command = ("python baselines/vec_ppo.py " + " ".join(sys.argv[1:])).strip()
@@ -633,6 +648,6 @@ def main(args: Args) -> dict:
 if __name__ == "__main__":
     try:
         main(tyro.cli(Args))
-    except (ValueError, TypeError) as exc:  # bad input: one line naming it, no traceback
+    except ValueError as exc:  # bad input: one line naming it, no traceback
         print(f"vec_ppo.py: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

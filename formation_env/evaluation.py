@@ -404,8 +404,9 @@ def trained_integrator(paths) -> dict:
     """The integrator options (:data:`INTEGRATOR_OPTIONS`) that the saved models at ``paths``
     (run directories or model files) all recorded in their ``model.json``, when they agree:
     pass them as ``options`` to evaluate analytic controllers the way those models were
-    trained and are evaluated. ``{}`` when there are no paths, or they differ, or one does not
-    record them all."""
+    trained and are evaluated (with ``t_final=task_horizon(task)``: a ``dt`` of their own would
+    otherwise change the default horizon, ``max_steps * dt``). ``{}`` when there are no paths,
+    or they differ, or one does not record them all."""
     from .saved import load_policy
 
     settings = {tuple(load_policy(p).interface.get(k) for k in INTEGRATOR_OPTIONS)
@@ -414,6 +415,16 @@ def trained_integrator(paths) -> dict:
         return {}
     setting = settings.pop()
     return {} if None in setting else dict(zip(INTEGRATOR_OPTIONS, setting, strict=True))
+
+
+def task_horizon(scenario: str) -> float:
+    """The default evaluation horizon of a named scenario, s: its ``max_steps * dt`` (what
+    :func:`plan_evaluation` takes without ``t_final`` and without options)."""
+    from .envs.task import EnvConfig
+
+    env_scenario, opts = scenario_options(scenario)
+    cfg = EnvConfig.make(env_scenario, **opts)
+    return float(cfg.max_steps * cfg.dt)
 
 
 def integrator_label(cfg) -> str:
@@ -868,10 +879,11 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
     if seed_start + n_seeds - 1 > MAX_SEED:
         raise EvalInputError("seed_start", f"seeds must be <= 2**63 - 1: {n_seeds} seeds from "
                                            f"{seed_start} end at {seed_start + n_seeds - 1}")
-    if 2 * n_seeds > MAX_EVAL_SAMPLES:  # at least 2 records per episode (start and one step)
-        raise EvalInputError("n_seeds", f"at most {MAX_EVAL_SAMPLES // 2:.0e} seeds (an "
-                                        "evaluation records (control steps + 1) x seeds <= "
-                                        f"{MAX_EVAL_SAMPLES:.0e} values), got {n_seeds}")
+    from .envs.batched import MAX_NUM_ENVS
+
+    if n_seeds > MAX_NUM_ENVS:  # a policy's seeds are rolled out as one batch
+        raise EvalInputError("n_seeds", f"at most {MAX_NUM_ENVS} seeds (one batch of episodes), "
+                                        f"got {n_seeds}")
     if not (isinstance(tol, int | float) and math.isfinite(tol) and tol > 0):
         raise EvalInputError("tol", f"tol must be a finite number > 0, got {tol!r}")
     if t_final is not None and not (isinstance(t_final, int | float) and math.isfinite(t_final)

@@ -99,7 +99,7 @@ def _cli(capsys, argv):
      "argument --seed-start: seeds must be <= 2**63 - 1"),
     (["--seed-start", "9223372036854775808", "--seeds", "1"],
      "argument --seed-start: seeds must be <= 2**63 - 1"),
-    (["--seeds", "1000000000000"], "argument --seeds: at most 5e+07 seeds"),
+    (["--seeds", "1000000000000"], "argument --seeds: at most 1048576 seeds"),
 ])
 def test_evaluate_bounds_the_seeds_before_building_them(capsys, tmp_path, argv, message):
     code, err = _cli(capsys, ["evaluate", "--policies", "zero", "--t-final", "0.5",
@@ -281,6 +281,10 @@ def test_vec_ppo_hyperparameters_name_their_source(tmp_path):
     with pytest.raises(ValueError, match=r"h.yml:formation_env/Tetrahedron-v2 gamma must be a "
                                          r"finite number in \(0, 1\], got nan"):
         vec_ppo.hyperparameters(args, "formation_env/Tetrahedron-v2", "ippo")
+    (tmp_path / "h.yml").write_text("formation_env/Tetrahedron-v2:\n  n_timesteps: 1e6\n"
+                                    "  policy_kwargs: dict(net_arch=[64.0, 64])\n")
+    hp = vec_ppo.hyperparameters(args, "formation_env/Tetrahedron-v2", "ippo")[0]
+    assert hp["total_timesteps"] == 10**6 and hp["net_arch"] == (64, 64)  # as before the checks
     (tmp_path / "h.yml").write_text("formation_env/Tetrahedron-v2: [1, 2\n")
     with pytest.raises(ValueError, match=r"cannot read it as yaml"):
         vec_ppo.hyperparameters(args, "formation_env/Tetrahedron-v2", "ippo")

@@ -42,8 +42,8 @@ class BatchedEpisodes:
         if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, (bool, np.bool_)):
             first = checks.integer("seed", seeds, 0, checks.MAX_SEED - self.num_envs + 1)
             seeds = [first + b for b in range(self.num_envs)]
-        elif isinstance(seeds, (list, tuple)) or (isinstance(seeds, np.ndarray)
-                                                  and seeds.ndim == 1):
+        elif isinstance(seeds, (list, tuple, range)) or (isinstance(seeds, np.ndarray)
+                                                         and seeds.ndim == 1):
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed must be an int or a list of {self.num_envs} seeds, got "
                                  f"{len(seeds)}")

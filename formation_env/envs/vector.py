@@ -87,7 +87,15 @@ class FormationVectorEnv(VectorEnv):
             # TimeLimit does over a single env with its own max_steps
             k = checks.integer("max_episode_steps", max_episode_steps, 1, 10**8)
             if "max_steps" in options:
-                k = min(k, checks.integer("max_steps", options["max_steps"], 1, 10**8))
+                m = checks.integer("max_steps", options["max_steps"], 1, 10**8)
+                if m > k:
+                    import warnings
+
+                    warnings.warn(f"max_steps={m} is cut to max_episode_steps={k} (what "
+                                  "gymnasium.make_vec passes: the registered length unless "
+                                  "given); pass max_episode_steps to lengthen episodes",
+                                  UserWarning, stacklevel=2)
+                k = min(k, m)
             options["max_steps"] = k
         if options.pop("render_mode", None) is not None:
             raise ValueError("FormationVectorEnv does not render; use a single env to render")
