@@ -16,8 +16,8 @@ from ..core import checks
 from .task import Batch, FormationTask, Summary, Transition
 
 MAX_NUM_ENVS = 2**20
-"""The most episodes one batched stepper holds (each has its own generator and state; a
-million of them take a few GB)."""
+"""The most episodes one batched stepper holds (each has its own generator, built in a Python
+loop, and its own state)."""
 
 
 class BatchedEpisodes:
