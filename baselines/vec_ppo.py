@@ -12,7 +12,7 @@ Python loop, no SuperSuit):
   (every agent's, concatenated) acting for every agent.
 - ``--residual`` (or a ``...Residual-v1`` id): the policy learns a correction on top of the
   adaptive controller (``action_mode="residual"``), its mean output initialised to zero, so the
-  untrained policy *is* its base; ``--env-kwargs reference_input=measured`` makes the base act
+  untrained policy *is* its base; ``--env-kwargs reference_input measured`` makes the base act
   on the agents' sampled observations (equal information) instead of the true state.
 
 Hyperparameters come from an rl-zoo3-style yaml (``--hyperparams``, default
@@ -21,7 +21,7 @@ centralized one), keyed by Gymnasium id; flags given on the command line overrid
 
     python baselines/vec_ppo.py --env formation_env/Tetrahedron-v1 --seed 0
     python baselines/vec_ppo.py --env formation_env/DigitalTetrahedronResidual-v1 \\
-        --env-kwargs reference_input=true
+        --env-kwargs reference_input true
     python baselines/vec_ppo.py --view centralized --task tetrahedron --total-timesteps 200000
 
 Outputs in ``runs/<task>__<algo>__<seed>__<time>/``: ``progress.csv`` (training episodes as they
@@ -75,7 +75,8 @@ class Args:
     residual: bool = False
     """learn a residual on the adaptive controller (implied by a ...Residual-v1 --env)"""
     env_kwargs: dict[str, str] = field(default_factory=dict)
-    """env options on top of the id's / task's, as name=value (e.g. reference_input=measured)"""
+    """env options on top of the id's / task's, as name value pairs (e.g. --env-kwargs
+    reference_input measured obs_noise 0.01)"""
     hyperparams: str | None = None
     """rl-zoo3-style yaml keyed by Gymnasium id (default baselines/hyperparams/<algo>.yml);
     'none': use the flags' defaults only"""

@@ -559,25 +559,20 @@ def format_tables(res: dict) -> str:
     return "\n".join(lines)
 
 
-MAX_REPEATS = 100
-"""Most timed repeats of ``formation-env benchmark`` (each size's repeats take seconds)."""
-
-
 def main(argv=None) -> int:
     """``python benchmarks/throughput.py``: every argument is checked before the first timing."""
     import argparse
 
-    from .cli import path_arg, positive_int, unwritable
+    from .cli import BENCH_MAX_REPEATS, bench_repeats, path_arg, unwritable
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="few steps, for a smoke run")
-    p.add_argument("--repeats", type=positive_int, default=3,
-                   help="timed repeats, >= 1 (median reported; default: %(default)s)")
+    p.add_argument("--repeats", type=bench_repeats, default=3,
+                   help=f"timed repeats, 1 to {BENCH_MAX_REPEATS} (median reported; default: "
+                        "%(default)s)")
     p.add_argument("--no-peers", action="store_true", help="measure formation_env only")
     p.add_argument("--json", type=path_arg, help="also write the raw results to this file")
     args = p.parse_args(argv)
-    if args.repeats > MAX_REPEATS:
-        p.error(f"argument --repeats: must be at most {MAX_REPEATS}, got {args.repeats}")
     if args.json is not None and (why := unwritable(args.json)):
         p.error(f"argument --json: {why}")
     try:

@@ -86,6 +86,21 @@ def _int_at_least(lo: int):
 positive_int = _int_at_least(1)
 """argparse type: an integer >= 1."""
 
+BENCH_MAX_REPEATS = 100
+"""Most timed repeats of ``formation-env benchmark`` (each size's repeats take seconds)."""
+
+
+def bench_repeats(text: str) -> int:
+    """argparse type of ``benchmark --repeats``: an integer in [1, :data:`BENCH_MAX_REPEATS`]."""
+    try:
+        x = int(text)
+    except ValueError:
+        x = None
+    if x is None or not 1 <= x <= BENCH_MAX_REPEATS:
+        raise argparse.ArgumentTypeError(f"must be an integer in [1, {BENCH_MAX_REPEATS}], "
+                                         f"got {text!r}")
+    return x
+
 nonnegative_int = _int_at_least(0)
 """argparse type: an integer >= 0."""
 
@@ -622,8 +637,9 @@ def _add_benchmark(sub) -> None:
                     "Same as python benchmarks/throughput.py.",
     )
     p.add_argument("--quick", action="store_true", help="few steps: a smoke run")
-    p.add_argument("--repeats", type=positive_int, default=3,
-                   help="timed repeats, >= 1 (median reported; default: %(default)s)")
+    p.add_argument("--repeats", type=bench_repeats, default=3,
+                   help=f"timed repeats, 1 to {BENCH_MAX_REPEATS} (median reported; default: "
+                        "%(default)s)")
     p.add_argument("--no-peers", action="store_true", help="measure formation_env only")
     p.add_argument("--json", type=path_arg, help="also write the raw results to this file")
     p.set_defaults(func=_cmd_benchmark, check=_check_benchmark, parser=p)

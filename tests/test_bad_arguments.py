@@ -312,7 +312,7 @@ def test_benchmark_repeats_are_bounded(capsys):
     with pytest.raises(SystemExit) as info:
         benchmark.main(["--repeats", "1000"])
     assert info.value.code == 2
-    assert "argument --repeats: must be at most 100, got 1000" in capsys.readouterr().err
+    assert "argument --repeats: must be an integer in [1, 100], got '1000'" in capsys.readouterr().err
 
 
 def _mlp_run(path):

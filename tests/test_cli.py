@@ -338,7 +338,9 @@ def test_simulate_bad_numbers(args, flag, tmp_path, capsys):
 
 def test_benchmark_repeats_must_be_positive(capsys):
     code, _, err = run(["benchmark", "--repeats", "0", "--quick", "--no-peers"], capsys)
-    usage_error(code, err, "--repeats", ">= 1", "0")
+    usage_error(code, err, "--repeats", "in [1, 100]", "0")
+    code, _, err = run(["benchmark", "--repeats", "101", "--quick", "--no-peers"], capsys)
+    usage_error(code, err, "--repeats", "in [1, 100]", "101")
 
 
 def test_benchmark_reports_the_batched_env_per_core(monkeypatch):
