@@ -169,32 +169,33 @@ def plan_sweep(task: str, axis: str, values, policies, n_seeds: int = 50,
                                        "more than once")
     from .envs.task import EnvConfig
 
+    options = dict(options or {})
     try:  # the options alone first, so that an error below is the value's
-        cfg = EnvConfig.make(task, **(options or {}))
+        cfg = EnvConfig.make(task, **options)
     except (TypeError, ValueError) as exc:
         raise EvalInputError("options", str(exc)) from None
     if t_final is None:  # one horizon for every value (the control_rate axis changes dt)
         t_final = cfg.max_steps * cfg.dt
     plans = []
-    for v in values:
+    for v in numbers:
         try:
-            extra = axis_options(axis, float(v))
+            extra = axis_options(axis, v)
         except (TypeError, ValueError) as exc:
             raise EvalInputError("values", str(exc)) from None
-        clash = sorted(set(extra) & set(options or {}))
+        clash = sorted(set(extra) & set(options))
         if clash:
             raise EvalInputError("options", f"the sweep's axis {axis!r} sets "
                                             f"{', '.join(clash)}: do not also give "
                                             f"{'it' if len(clash) == 1 else 'them'} as an option")
         try:
-            EnvConfig.make(task, **{**(options or {}), **extra})
+            EnvConfig.make(task, **options, **extra)
         except (TypeError, ValueError) as exc:
             raise EvalInputError("values", f"{axis} = {v:g}: {exc}") from None
         plans.append(plan_evaluation(
             policies, task, n_seeds=n_seeds,
             seed_start=EVAL_SEED_START if seed_start is None else seed_start, tol=tol,
-            options={**(options or {}), **extra}, t_final=t_final, labels=labels))
-    return SweepPlan(task, axis, [float(v) for v in values], plans)
+            options={**options, **extra}, t_final=t_final, labels=labels))
+    return SweepPlan(task, axis, numbers, plans)
 
 
 def run_sweep(plan: SweepPlan, progress: bool = False) -> SweepResult:
