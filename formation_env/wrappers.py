@@ -114,6 +114,12 @@ MAX_GAMES = 2**16
 """Most games of one :class:`SharedPolicyVecEnv` (each is a Python env of its own)."""
 
 
+def _own_dim(par, agent) -> int:
+    """The size of ``agent``'s own action in the game ``par`` (before padding)."""
+    dims = getattr(par, "_act_dim", None)
+    return dims[agent] if dims is not None else int(np.prod(par.action_space(agent).shape))
+
+
 class SharedPolicyVecEnv(VecEnv):
     """All agents of ``num_vec_envs`` independent games as one SB3 ``VecEnv`` (parameter sharing).
 
@@ -149,7 +155,7 @@ class SharedPolicyVecEnv(VecEnv):
         num_vec_envs = checks.integer("num_vec_envs", num_vec_envs, 1, MAX_GAMES)
         self.par_envs = []
         self.games = []
-        for _ in range(int(num_vec_envs)):
+        for _ in range(num_vec_envs):
             par = env_fn()
             if pad:
                 par = PaddedParallelEnv(par)
@@ -162,6 +168,13 @@ class SharedPolicyVecEnv(VecEnv):
                          self.games[0].action_space)
         self._game_seeds: list[int | None] = [None] * self.num_games
         self._actions: np.ndarray | None = None
+        # what step_async checks, per entry: the size of its agent's own action (the padding
+        # after it is cut off unread), and whether its game rejects (not clips) out-of-range ones
+        self._own_dim = np.array([_own_dim(par, agent) for par in self.par_envs
+                                  for agent in self.possible_agents])
+        self._rejects = np.repeat([getattr(getattr(par.unwrapped, "config", None),
+                                           "on_invalid_action", None) == "raise"
+                                   for par in self.par_envs], self.agents_per_game)
         if seed is not None:
             self.seed(seed)
 
@@ -198,29 +211,16 @@ class SharedPolicyVecEnv(VecEnv):
         if a.shape != shape:
             raise ValueError(f"actions must have shape {shape} (one row per agent of every "
                              f"game), got {a.shape}")
-        n = self.agents_per_game
-        for r, c in np.argwhere(~np.isfinite(a)):
-            k, i = divmod(int(r), n)
-            agent = self.possible_agents[i]
-            if c < self._own_dim(k, agent):
-                raise ValueError(f"game {k}, agent {agent!r}: action must be finite, got "
-                                 f"{a[r, :self._own_dim(k, agent)].tolist()}")
-        for k, par in enumerate(self.par_envs):  # games that reject (not clip) out-of-range ones
-            config = getattr(par.unwrapped, "config", None)
-            if getattr(config, "on_invalid_action", None) != "raise":
-                continue
-            for i, agent in enumerate(self.possible_agents):
-                own = a[k * n + i, :self._own_dim(k, agent)]
-                if np.abs(own).max(initial=0.0) > 1.0:
-                    raise ValueError(f"game {k}, agent {agent!r}: action must lie in [-1, 1], "
-                                     f"got {own.tolist()}")
+        own = np.arange(a.shape[1]) < self._own_dim[:, None]
+        bad, rule = own & ~np.isfinite(a), "be finite"
+        if not bad.any():  # then the range, in the games that reject (not clip)
+            bad, rule = own & self._rejects[:, None] & (np.abs(a) > 1.0), "lie in [-1, 1]"
+        if bad.any():
+            r = int(np.argwhere(bad)[0][0])
+            k, i = divmod(r, self.agents_per_game)
+            raise ValueError(f"game {k}, agent {self.possible_agents[i]!r}: action must {rule}, "
+                             f"got {a[r, :self._own_dim[r]].tolist()}")
         self._actions = a
-
-    def _own_dim(self, k: int, agent) -> int:
-        """The size of ``agent``'s own action in game ``k`` (before padding)."""
-        par = self.par_envs[k]
-        dims = getattr(par, "_act_dim", None)
-        return dims[agent] if dims is not None else int(np.prod(par.action_space(agent).shape))
 
     def step_wait(self):
         if self._actions is None:
