@@ -83,7 +83,7 @@ def scenario_options(name: str) -> tuple[str, dict]:
     return get_task(name).name, {}
 
 
-MAX_SEED = 2**63 - 1
+MAX_EVAL_SEED = 2**63 - 1
 """The largest seed of an evaluation (its seeds are held as int64)."""
 
 
@@ -93,7 +93,7 @@ def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
         raise ValueError(f"the number of seeds must be >= 1, got {n}")
     if start < 0:
         raise ValueError(f"seeds must be >= 0, got a first seed of {start}")
-    if start + n - 1 > MAX_SEED:
+    if start + n - 1 > MAX_EVAL_SEED:
         raise ValueError(f"seeds must be <= 2**63 - 1, got {n} seeds from {start}")
     return list(range(start, start + n))
 
@@ -876,7 +876,7 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
         raise EvalInputError("seed_start", f"seeds must be integers >= 0, got a first seed of "
                                            f"{seed_start!r}")
     n_seeds, seed_start = int(n_seeds), int(seed_start)
-    if seed_start + n_seeds - 1 > MAX_SEED:
+    if seed_start + n_seeds - 1 > MAX_EVAL_SEED:
         raise EvalInputError("seed_start", f"seeds must be <= 2**63 - 1: {n_seeds} seeds from "
                                            f"{seed_start} end at {seed_start + n_seeds - 1}")
     from .envs.batched import MAX_NUM_ENVS
