@@ -183,7 +183,7 @@ class SharedPolicyVecEnv(VecEnv):
         """Seed game k with ``seed + k`` at the next :meth:`reset`; returns each entry's seed."""
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
-        seed = checks.integer("seed", seed, 0, checks.MAX_SEED - self.num_games + 1)
+        seed = checks.seed("seed", seed, self.num_games)
         self._game_seeds = [seed + k for k in range(self.num_games)]
         return [s for s in self._game_seeds for _ in range(self.agents_per_game)]
 

@@ -82,9 +82,10 @@ MAX_SEED = 2**64 - 1
 """The largest seed: numpy's ``SeedSequence`` takes any int >= 0; kept to 64 bits here."""
 
 
-def seed(name: str, value) -> int:
-    """``value`` as a seed: an int (Python or numpy) in ``[0, 2**64 - 1]``."""
-    return integer(name, value, 0, MAX_SEED)
+def seed(name: str, value, count: int = 1) -> int:
+    """``value`` as a seed: an int (Python or numpy) in ``[0, 2**64 - 1]``; with ``count``,
+    the first of ``count`` consecutive seeds (``value + k``), all within that range."""
+    return integer(name, value, 0, MAX_SEED - count + 1)
 
 
 def options_dict(name: str, value) -> dict:

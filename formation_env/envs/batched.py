@@ -40,7 +40,7 @@ class BatchedEpisodes:
         if seeds is None:
             return
         if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, (bool, np.bool_)):
-            first = checks.integer("seed", seeds, 0, checks.MAX_SEED - self.num_envs + 1)
+            first = checks.seed("seed", seeds, self.num_envs)
             seeds = [first + b for b in range(self.num_envs)]
         elif isinstance(seeds, (list, tuple, range)) or (isinstance(seeds, np.ndarray)
                                                          and seeds.ndim == 1):

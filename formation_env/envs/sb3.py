@@ -109,7 +109,7 @@ class FormationVecEnv(VecEnv):
     def seed(self, seed: int | None = None):
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
-        seed = checks.integer("seed", seed, 0, checks.MAX_SEED - self.n_formations + 1)
+        seed = checks.seed("seed", seed, self.n_formations)
         self._seeds = [seed + b for b in range(self.n_formations)]
         return self._seeds
 
