@@ -59,7 +59,8 @@ def period(batch: int, task_name: str, method: str, substeps: int, rounds: int) 
         env.step(zero)
     task, b = env.task, env.episodes.batch
     plan = task._period_call.plan
-    spec = specialise.load(specialise.structure(plan)).control_period
+    spec = specialise.load(specialise.structure(
+        plan, noiseless=task._period_call.noiseless)).control_period
     u = np.ascontiguousarray(task.action_to_force(np.zeros((batch, task.n_agents, 3)), b))
     fns = {"generic": compiled.control_period, "specialised": spec}
     outs = {}

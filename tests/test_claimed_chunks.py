@@ -75,7 +75,7 @@ def test_claimed_period_has_the_bits_of_one_call(case, monkeypatch):
 
     task = period_task(case)
     plan = task._period_call.plan
-    mod = specialise.load(specialise.structure(plan))
+    mod = specialise.load(specialise.structure(plan, noiseless=task._period_call.noiseless))
     rng = np.random.default_rng(11)
     nb = kernels.PARALLEL_MIN_BATCH + 2 * kernels.LANES + 5
     b = troubled_batch(task, rng, nb, (1, 200, 3, 290))

@@ -433,9 +433,14 @@ def test_fused_period_has_the_generic_bits(case):
 
     task = period_task(case)
     plan = task._period_call.plan
-    st = specialise.structure(plan)
+    noiseless = task._period_call.noiseless
+    assert noiseless == (task.config.obs_noise == 0)
+    st = specialise.structure(plan, noiseless=noiseless)
     mod = specialise.load(st)
+    fused = specialise.period_lanes_source(st)
     assert "period_lanes(" in specialise.module_source(st)
+    # without noise the fused pass adds 0.0 (the zeros' value) instead of reading nv and nr
+    assert ("nv[b, a, x]" in fused) == (not noiseless)
     rng = np.random.default_rng(5)
     for nb in (3 * kernels.LANES + 5, 2):
         b = troubled_batch(task, rng, nb, (1, 2, 3, 4) if nb > 3 else None)

@@ -630,21 +630,30 @@ def integrate_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_
     cr0, cr1, cr2 = creg == 0, creg == 1, creg == 2
     dm0, dm1, dm2 = damp == 0, damp == 1, damp == 2
     fe = float(ell)
+    # without frames (or an actuator lag) the yaw's cos, sin (the lag's input) are never read:
+    # their rows are set once to zeros instead of loaded for every chunk
+    if not rot:
+        W[:, 0, _CY, :] = 0.0
+        W[:, 0, _SY, :] = 0.0
+    if not lagged:
+        W[:, :, _UL, :] = 0.0
     for b0 in range(0, nb, LANES):
         nl = min(LANES, nb - b0)
         for l in range(nl):
             b = b0 + l
             for a in range(n):
                 W[a, 0, _M, l] = m[b, a]
-                W[a, 0, _CY, l] = cy[b, a]
-                W[a, 0, _SY, l] = sy[b, a]
+                if rot:  # else not read (the rows keep the zeros set above)
+                    W[a, 0, _CY, l] = cy[b, a]
+                    W[a, 0, _SY, l] = sy[b, a]
                 for x in range(3):
                     W[a, x, _Q, l] = q[b, a, x]
                     W[a, x, _P, l] = p[b, a, x]
                     W[a, x, _T, l] = th[b, a, x]
                     W[a, x, _C, l] = c[b, a, x]
                     W[a, x, _UE, l] = uext[b, a, x]
-                    W[a, x, _UL, l] = ulag[b, a, x]
+                    if lagged:
+                        W[a, x, _UL, l] = ulag[b, a, x]
             for x in range(3):
                 W[0, x, _ACC, l] = acc[b, x]
         for a in range(n):

@@ -41,6 +41,7 @@ import hashlib
 import importlib.util
 import inspect
 import os
+import re
 import sys
 import threading
 from pathlib import Path
@@ -134,15 +135,18 @@ class Structure(NamedTuple):
     has_sat: bool
     method: int
     obs: ObsStructure | None = None  # None: the generic observation pass
+    # the task never passes sensor noise (its nv, nr are zeros): the fused pass adds 0.0
+    noiseless: bool = False
 
 
 def _ints(x) -> tuple[int, ...]:
     return tuple(int(v) for v in x)
 
 
-def structure(plan) -> Structure:
+def structure(plan, noiseless: bool = False) -> Structure:
     """The :class:`Structure` of a :attr:`~formation_env.envs.compiled.CompiledPeriod.plan`
-    (``obs`` from its observer's part, when the plan has one)."""
+    (``obs`` from its observer's part, when the plan has one). ``noiseless``: the caller's
+    sensor noise arrays ``nv, nr`` are always zeros."""
     _, _, method, apply, rot, inv_tau = plan[:6]
     planar, _, _, edge_idx, _, damp, kind, creg, ell, has_sat = plan[11:21]
     obs = None
@@ -154,7 +158,8 @@ def structure(plan) -> Structure:
                            bool(adaptive), _ints(coll[0]), _ints(coll[1]))
     return Structure(tuple(bool(x) for x in planar), _ints(edge_idx[0]), _ints(edge_idx[1]),
                      int(ell), int(kind), int(creg), int(damp), bool(rot), bool(apply),
-                     bool(inv_tau > 0.0), bool(has_sat), int(method), obs)
+                     bool(inv_tau > 0.0), bool(has_sat), int(method), obs,
+                     bool(noiseless) and obs is not None)
 
 
 # -- source transformations of integrate_lanes ----------------------------------------------------
@@ -292,91 +297,237 @@ def _check_observe_transcription() -> None:
 # from the lanes of integrate_lanes (lane l of the chunk, episode b = b0 + l); the outputs go to
 # episode b's rows either way ({a}: the column)
 _OUTPUTS = {"obs": "obs[b, {a}]", "err": "err_out[b, {a}]", "stats": "stats[b, {a}]"}
+_NOISE = {"nv": "nv[b, {a}, {x}]", "nr": "nr[b, {a}, {x}]"}  # {a}: the agent or the pair
 _ROWS = {"q": "q[b, {a}, {x}]", "p": "p[b, {a}, {x}]", "th": "theta[b, {a}, {x}]",
          "c": "c[b, {a}, {x}]", "m": "m[b, {a}]", "cy": "cy[b, {a}]", "sy": "sy[b, {a}]",
-         **_OUTPUTS}
+         **_OUTPUTS, **_NOISE}
 _LANES = {"q": "W[{a}, {x}, _Q, l]", "p": "W[{a}, {x}, _P, l]", "th": "W[{a}, {x}, _T, l]",
           "c": "W[{a}, {x}, _C, l]", "m": "W[{a}, 0, _M, l]", "cy": "W[{a}, 0, _CY, l]",
-          "sy": "W[{a}, 0, _SY, l]", **_OUTPUTS}
+          "sy": "W[{a}, 0, _SY, l]", **_OUTPUTS, **_NOISE}
+
+
+def _observe_blocks(st: Structure, at: dict, cst, lanes: bool) -> list[list[str]]:
+    """One episode of ``observe_batch`` written out, as blocks of lines (unindented; each block
+    a unit the lanes version may put in a loop of its own). Values are read and written as
+    ``at`` says (a format string of ``a``, ``x`` or a function of them), the constant arrays'
+    entries as ``cst(name, *index)`` gives them. With ``lanes``, every data-dependent branch is
+    a select of the same value (the largest entry, the NaN flag, the smallest distance), so
+    that LLVM can vectorise the loop over the episodes."""
+    o, rot = st.obs, st.rot
+    n, ne = len(o.planar), len(o.ei)
+
+    def v(name, a, x=0):
+        f = at[name]
+        return f(a, x) if callable(f) else f.format(a=a, x=x)
+
+    blocks = [["kin = 0.0", "pot = 0.0", "est = 0.0"]]
+    for a in range(n):
+        out = blocks[-1] if a == 0 else []
+        base = o.v_col[a]
+        out += [f"vx = {v('p', a, 0)} / {v('m', a)} + {v('nv', a, 0)}",
+                f"vy = {v('p', a, 1)} / {v('m', a)} + {v('nv', a, 1)}"]
+        out.append("vz = 0.0" if o.planar[a] else
+                   f"vz = {v('p', a, 2)} / {v('m', a)} + {v('nv', a, 2)}")
+        if rot:
+            out += [f"ox = {v('cy', a)} * vx + {v('sy', a)} * vy",
+                    f"oy = -{v('sy', a)} * vx + {v('cy', a)} * vy"]
+        else:
+            out += ["ox = vx", "oy = vy"]
+        out += [f"{v('obs', base)} = ox", f"{v('obs', base + 1)} = oy"]
+        if o.n_free[a] == 3:
+            out.append(f"{v('obs', base + 2)} = vz")
+        for k in range(o.pair_start[a], o.pair_start[a + 1]):
+            off, i, j = o.nbr_col[k], o.pair_i[k], o.pair_j[k]
+            for x, r in enumerate(("rx", "ry", "rz")):
+                out.append(f"{r} = {v('q', j, x)} - {v('q', i, x)} + {v('nr', k, x)}")
+            if rot:
+                out += [f"tx = {v('cy', i)} * rx + {v('sy', i)} * ry",
+                        f"ty = -{v('sy', i)} * rx + {v('cy', i)} * ry", "rx = tx", "ry = ty"]
+            out += [f"{v('obs', off)} = rx", f"{v('obs', off + 1)} = ry",
+                    f"{v('obs', off + 2)} = rz",
+                    f"{v('obs', off + 3)} = np.sqrt(rx * rx + ry * ry + rz * rz)"
+                    f" - {cst('pair_d', k)}"]
+        for x in range(3):
+            out += [f"kin += 0.5 * {v('p', a, x)} * {v('p', a, x)} / {v('m', a)}",
+                    f"pot += {v('m', a)} * {cst('g', a, x)} * {v('q', a, x)}"]
+            if o.adaptive:
+                out += [f"dth = {v('th', a, x)} - {v('c', a, x)}",
+                        f"est += dth * dth / (2.0 * {cst('gamma', a, x)})"]
+        if a > 0:
+            blocks.append(out)
+    for a in range(n):
+        out = ["big = 0.0", "nan_seen = False"] if a == 0 else []
+        for x in range(3):
+            out += [f"qx = {v('q', a, x)}", f"px = {v('p', a, x)}", f"tx = {v('th', a, x)}"]
+            if lanes:
+                out += ["nan_seen = nan_seen | (qx != qx) | (px != px) | (tx != tx)",
+                        "av = abs(qx)", "aw = abs(px)", "av = aw if aw > av else av",
+                        "aw = abs(tx)", "av = aw if aw > av else av",
+                        "big = av if av > big else big"]
+            else:
+                out += ["if qx != qx or px != px or tx != tx:", "    nan_seen = True",
+                        "av = max(abs(qx), abs(px), abs(tx))", "if av > big:", "    big = av"]
+        blocks.append(out)
+    out = (["big = np.nan if nan_seen else big"] if lanes else
+           ["if nan_seen:", "    big = np.nan"])
+    out += ["hs = 0.0", "sq_err = 0.0"]
+    for k in range(ne):
+        i, j = o.ei[k], o.ej[k]
+        out += [f"z{x} = {v('q', i, x)} - {v('q', j, x)}" for x in range(3)]
+        out += ["r = np.sqrt(z0 * z0 + z1 * z1 + z2 * z2)", f"{v('err', k)} = r - {cst('d', k)}",
+                f"sq_err += (r - {cst('d', k)}) * (r - {cst('d', k)})"]
+        out.append(f"e = z0 * z0 + z1 * z1 + z2 * z2 - {cst('d', k)} * {cst('d', k)}"
+                   if o.ell == 2 else f"e = r**{cst('fe')} - {cst('d', k)} ** {cst('fe')}")
+        out.append(f"hs += {cst('K', k)} * e * e")
+        blocks.append(out)
+        out = []
+    # the smallest distance: once it is NaN the generic loop stops, so later pairs are skipped
+    out = ["dmin = np.inf"]
+    for k, (i, j) in enumerate(zip(o.pi, o.pj, strict=True)):
+        out += [f"z{x} = {v('q', i, x)} - {v('q', j, x)}" for x in range(3)]
+        out.append("r2 = z0 * z0 + z1 * z1 + z2 * z2")
+        cond = ("r2 < dmin or r2 != r2" if k == 0 else
+                "r2 < dmin or (r2 != r2 and dmin == dmin)")
+        if lanes:
+            cond = ("(r2 < dmin) | (r2 != r2)" if k == 0 else
+                    "(r2 < dmin) | ((r2 != r2) & (dmin == dmin))")
+            out.append(f"dmin = r2 if {cond} else dmin")
+        else:
+            out += [f"if {cond}:", "    dmin = r2"]
+        if len(out) >= _LANES_LOOP_LINES // 2:
+            blocks.append(out)
+            out = []
+    ell = "2" if o.ell == 2 else cst("ell")
+    vals = ("kin", f"hs / (2.0 * {ell})", "est", "pot", "np.sqrt(dmin)", "big",
+            f"-sq_err / {ne}")
+    out += [f"{v('stats', i)} = {val}" for i, val in enumerate(vals)]
+    blocks.append(out)
+    return blocks
 
 
 def _observe_body(st: Structure, pad: str, at: dict, names: dict) -> str:
     """One episode of ``observe_batch`` written out (episode ``b``), each line indented by
     ``pad``; values read as ``at`` says, the constant arrays under ``names`` (``g``, ``gamma``,
     ``d``, ``K``, ``pair_d``, ``ell``, ``fe``)."""
-    o, rot = st.obs, st.rot
-    n, ne = len(o.planar), len(o.ei)
-    g, gamma, d, K, pair_d = (names[k] for k in ("g", "gamma", "d", "K", "pair_d"))
-    fe = names["fe"]
 
-    def v(name, a, x=0):
-        return at[name].format(a=a, x=x)
+    def cst(name, *idx):
+        return f"{names[name]}[{', '.join(map(str, idx))}]" if idx else names[name]
 
-    out = [f"{pad}kin = 0.0\n{pad}pot = 0.0\n{pad}est = 0.0\n"]
-    for a in range(n):
-        base = o.v_col[a]
-        out.append(f"{pad}vx = {v('p', a, 0)} / {v('m', a)} + nv[b, {a}, 0]\n"
-                   f"{pad}vy = {v('p', a, 1)} / {v('m', a)} + nv[b, {a}, 1]\n")
-        out.append(f"{pad}vz = 0.0\n" if o.planar[a] else
-                   f"{pad}vz = {v('p', a, 2)} / {v('m', a)} + nv[b, {a}, 2]\n")
-        if rot:
-            out.append(f"{pad}ox = {v('cy', a)} * vx + {v('sy', a)} * vy\n"
-                       f"{pad}oy = -{v('sy', a)} * vx + {v('cy', a)} * vy\n")
-        else:
-            out.append(f"{pad}ox = vx\n{pad}oy = vy\n")
-        out.append(f"{pad}{v('obs', base)} = ox\n{pad}{v('obs', base + 1)} = oy\n")
-        if o.n_free[a] == 3:
-            out.append(f"{pad}{v('obs', base + 2)} = vz\n")
-        for k in range(o.pair_start[a], o.pair_start[a + 1]):
-            off, i, j = o.nbr_col[k], o.pair_i[k], o.pair_j[k]
-            for x, r in enumerate(("rx", "ry", "rz")):
-                out.append(f"{pad}{r} = {v('q', j, x)} - {v('q', i, x)} + nr[b, {k}, {x}]\n")
-            if rot:
-                out.append(f"{pad}tx = {v('cy', i)} * rx + {v('sy', i)} * ry\n"
-                           f"{pad}ty = -{v('sy', i)} * rx + {v('cy', i)} * ry\n"
-                           f"{pad}rx = tx\n{pad}ry = ty\n")
-            out.append(f"{pad}{v('obs', off)} = rx\n{pad}{v('obs', off + 1)} = ry\n"
-                       f"{pad}{v('obs', off + 2)} = rz\n"
-                       f"{pad}{v('obs', off + 3)} = np.sqrt(rx * rx + ry * ry + rz * rz)"
-                       f" - {pair_d}[{k}]\n")
-        for x in range(3):
-            out.append(f"{pad}kin += 0.5 * {v('p', a, x)} * {v('p', a, x)} / {v('m', a)}\n"
-                       f"{pad}pot += {v('m', a)} * {g}[{a}, {x}] * {v('q', a, x)}\n")
-            if o.adaptive:
-                out.append(f"{pad}dth = {v('th', a, x)} - {v('c', a, x)}\n"
-                           f"{pad}est += dth * dth / (2.0 * {gamma}[{a}, {x}])\n")
-    out.append(f"{pad}big = 0.0\n{pad}nan_seen = False\n")
-    for a in range(n):
-        for x in range(3):
-            out.append(f"{pad}qx = {v('q', a, x)}\n{pad}px = {v('p', a, x)}\n"
-                       f"{pad}tx = {v('th', a, x)}\n"
-                       f"{pad}if qx != qx or px != px or tx != tx:\n{pad}    nan_seen = True\n"
-                       f"{pad}av = max(abs(qx), abs(px), abs(tx))\n"
-                       f"{pad}if av > big:\n{pad}    big = av\n")
-    out.append(f"{pad}if nan_seen:\n{pad}    big = np.nan\n{pad}hs = 0.0\n{pad}sq_err = 0.0\n")
-    for k in range(ne):
-        i, j = o.ei[k], o.ej[k]
-        for x in range(3):
-            out.append(f"{pad}z{x} = {v('q', i, x)} - {v('q', j, x)}\n")
-        out.append(f"{pad}r = np.sqrt(z0 * z0 + z1 * z1 + z2 * z2)\n"
-                   f"{pad}{v('err', k)} = r - {d}[{k}]\n"
-                   f"{pad}sq_err += (r - {d}[{k}]) * (r - {d}[{k}])\n")
-        out.append(f"{pad}e = z0 * z0 + z1 * z1 + z2 * z2 - {d}[{k}] * {d}[{k}]\n"
-                   if o.ell == 2 else f"{pad}e = r**{fe} - {d}[{k}] ** {fe}\n")
-        out.append(f"{pad}hs += {K}[{k}] * e * e\n")
-    # the smallest distance: once it is NaN the generic loop stops, so later pairs are skipped
-    out.append(f"{pad}dmin = np.inf\n")
-    for k, (i, j) in enumerate(zip(o.pi, o.pj, strict=True)):
-        for x in range(3):
-            out.append(f"{pad}z{x} = {v('q', i, x)} - {v('q', j, x)}\n")
-        out.append(f"{pad}r2 = z0 * z0 + z1 * z1 + z2 * z2\n")
-        cond = "r2 < dmin or r2 != r2" if k == 0 else "r2 < dmin or (r2 != r2 and dmin == dmin)"
-        out.append(f"{pad}if {cond}:\n{pad}    dmin = r2\n")
-    ell = "2" if o.ell == 2 else names["ell"]
-    vals = ("kin", f"hs / (2.0 * {ell})", "est", "pot", "np.sqrt(dmin)", "big",
-            f"-sq_err / {ne}")
-    out += [f"{pad}{v('stats', i)} = {val}\n" for i, val in enumerate(vals)]
-    return "".join(out)
+    blocks = _observe_blocks(st, at, cst, lanes=False)
+    return "".join(f"{pad}{line}\n" for block in blocks for line in block)
+
+
+_LANES_LOOP_LINES = 60
+"""The written-out observation pass in the lanes runs as several loops over the episodes of a
+chunk, each of about this many lines: LLVM does not vectorise one loop over all of it (a loop
+with that many loads and stores of the scratch array is beyond its dependence analysis) and
+does vectorise loops of this size."""
+
+# what the lanes pass carries from one of its loops to the next, through scratch rows
+_CARRIED = ("kin", "pot", "est", "big", "nan_seen", "hs", "sq_err", "dmin")
+
+
+def _observe_lanes(st: Structure, pad: str) -> tuple[str, str, int]:
+    """The written-out observation pass over the lanes of a chunk (reading the state where
+    ``integrate_lanes`` holds it): ``(head, pass, rows)``. ``head`` names the constants once
+    per call and allocates the scratch ``V`` (rows, :data:`~formation_env.core.kernels.LANES`);
+    ``pass`` runs at the end of a chunk: the sensor noise of its episodes into ``V`` (unless
+    ``st.noiseless``: then 0.0 is added, the value the arrays hold), then the written-out pass
+    in loops of about :data:`_LANES_LOOP_LINES` lines, each episode's values in ``V``, then one
+    loop that stores them in ``obs``, ``err_out`` and ``stats`` and writes the state back.
+    The third entry is ``V``'s row of ``stats``' first column."""
+    o = st.obs
+    n, n_pairs, ne = len(o.planar), len(o.pair_i), len(o.ei)
+    rows = 0
+    nv_row = nr_row = 0
+    if not st.noiseless:
+        nv_row, nr_row = 0, 3 * n
+        rows = nr_row + 3 * n_pairs
+    obs_cols: list[int] = []
+    obs_row: dict[int, int] = {}
+
+    def obs_at(col, _x):
+        if col not in obs_row:
+            obs_row[col] = len(obs_cols)
+            obs_cols.append(col)
+        return f"V[{{OBS}} + {obs_row[col]}, l]"
+
+    zero = "0.0"
+    at = {**_LANES, "obs": obs_at, "err": "V[{{ERR}} + {a}, l]",
+          "stats": "V[{{STATS}} + {a}, l]",
+          "nv": (lambda a, x: zero) if st.noiseless else (lambda a, x: f"V[{nv_row + 3 * a + x}, l]"),
+          "nr": (lambda k, x: zero) if st.noiseless else (lambda k, x: f"V[{nr_row + 3 * k + x}, l]")}
+    names = {"g": "og", "gamma": "ogamma", "d": "od", "K": "oK", "pair_d": "o_pair_d",
+             "ell": "o_ell", "fe": "ofe"}
+    hoisted: dict[str, str] = {}
+
+    def cst(name, *idx):
+        if not idx:
+            return names[name]
+        local = f"oc_{name}_{'_'.join(map(str, idx))}"
+        hoisted[local] = f"{names[name]}[{', '.join(map(str, idx))}]"
+        return local
+
+    blocks = _observe_blocks(st, at, cst, lanes=True)
+    obs0 = rows
+    err0 = obs0 + len(obs_cols)
+    stats0 = err0 + ne
+    carry0 = stats0 + 7
+    rows = carry0 + len(_CARRIED)
+
+    first = {"OBS": obs0, "ERR": err0, "STATS": stats0}
+
+    def fill(line):  # the rows, as literals
+        return re.sub(r"\{(OBS|ERR|STATS)\} \+ (\d+)",
+                      lambda mt: str(first[mt[1]] + int(mt[2])), line)
+
+    blocks = [[fill(line) for line in block] for block in blocks]
+    # group the blocks into loops
+    loops: list[list[str]] = [[]]
+    for block in blocks:
+        if loops[-1] and len(loops[-1]) + len(block) > _LANES_LOOP_LINES:
+            loops.append([])
+        loops[-1] += block
+    p4 = pad + "    "
+    src = []
+    if not st.noiseless:
+        src.append(f"{pad}for l in range(nl):\n{p4}b = b0 + l\n"
+                   f"{p4}for a in range({n}):\n{p4}    for x in range(3):\n"
+                   f"{p4}        V[{nv_row} + 3 * a + x, l] = nv[b, a, x]\n"
+                   f"{p4}for k in range({n_pairs}):\n{p4}    for x in range(3):\n"
+                   f"{p4}        V[{nr_row} + 3 * k + x, l] = nr[b, k, x]\n")
+    def used(name, lines):
+        pat = re.compile(rf"\b{name}\b")
+        return any(pat.search(line) for line in lines)
+
+    defined: list[str] = []
+    for i, lines in enumerate(loops):
+        later = [line for rest in loops[i + 1:] for line in rest]
+        body = []
+        for name in defined:  # carried in
+            if used(name, lines):
+                row = carry0 + _CARRIED.index(name)
+                body.append(f"{name} = V[{row}, l] != 0.0" if name == "nan_seen" else
+                            f"{name} = V[{row}, l]")
+        body += lines
+        assigned = [name for name in _CARRIED
+                    if any(re.match(rf"{name} (\+|-)?= ", line.strip()) for line in lines)]
+        defined += [name for name in assigned if name not in defined]
+        for name in assigned:  # carried out (a row keeps its value through loops that skip it)
+            if used(name, later):
+                row = carry0 + _CARRIED.index(name)
+                body.append(f"V[{row}, l] = 1.0 if {name} else 0.0" if name == "nan_seen" else
+                            f"V[{row}, l] = {name}")
+        src.append(f"{pad}for l in range(nl):\n" + "".join(f"{p4}{line}\n" for line in body))
+    head = "".join(f"    {k} = {val}\n" for k, val in hoisted.items())
+    head += f"    V = np.empty(({rows}, LANES))\n"
+    # the stores, and the state written back (the written-out observation said whether it is
+    # finite: stats' column 5, the largest |entry|)
+    stores = [f"{p4}obs[b, {col}] = V[{obs0 + r}, l]\n" for r, col in enumerate(obs_cols)]
+    stores += [f"{p4}err_out[b, {k}] = V[{err0 + k}, l]\n" for k in range(ne)]
+    stores += [f"{p4}stats[b, {k}] = V[{stats0 + k}, l]\n" for k in range(7)]
+    src.append(f"{pad}for l in range(nl):\n{p4}b = b0 + l\n" + "".join(stores))
+    return head, "".join(src), stats0
 
 
 def observe_source(st: Structure) -> str:
@@ -427,22 +578,19 @@ def period_lanes_source(st: Structure) -> str:
     heads = ("    og, ogamma = o_agent_vec[0], o_agent_vec[1]\n"
              "    od, oK = o_edge_val[0], o_edge_val[1]\n"
              + ("" if st.obs.ell == 2 else "    ofe = float(o_ell)\n"))
-    src = _once(src, _BODY_START, heads + _BODY_START)
-    names = {"g": "og", "gamma": "ogamma", "d": "od", "K": "oK", "pair_d": "o_pair_d",
-             "ell": "o_ell", "fe": "ofe"}
+    head, lanes_pass, stats0 = _observe_lanes(st, " " * 8)
+    src = _once(src, _BODY_START, heads + head + _BODY_START)
     i0 = _find(src, _WRITE_BACK)
     i1 = _find(src, _WRITE_BACK_END) + len(_WRITE_BACK_END)
     p12, p16 = " " * 12, " " * 16
-    # one loop over the lanes: observe, then write the state back (LLVM vectorises what it can;
-    # observing into scratch lanes first and storing in a second loop was slower)
-    tail = (f"{p12}if n_steps > 0 and big < state_limit:  # else the start's state stays\n"
+    # the last loop: the stores, then the state written back unless it is not finite
+    tail = (f"{p12}if n_steps > 0 and V[{stats0 + 5}, l] < state_limit:"
+            "  # else the start's state stays\n"
             f"{p16}for a in range(n):\n{p16}    for x in range(3):\n"
             f"{p16}        q[b, a, x] = W[a, x, _Q, l]\n{p16}        p[b, a, x] = W[a, x, _P, l]\n"
             f"{p16}        th[b, a, x] = W[a, x, _T, l]\n"
             f"{p16}for x in range(3):\n{p16}    acc[b, x] = W[0, x, _ACC, l]\n")
-    body = (f"        for l in range(nl):\n{p12}b = b0 + l\n"
-            + _observe_body(st, p12, _LANES, names) + tail)
-    return src[:i0] + body + src[i1:]
+    return src[:i0] + lanes_pass + tail + src[i1:]
 
 
 _PERIOD_COPIES = "    q0 = q.copy()\n    p0 = p.copy()\n    th0 = th.copy()\n    acc0 = acc.copy()\n"

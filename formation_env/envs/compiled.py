@@ -219,13 +219,16 @@ class CompiledPeriod:
     controller added to the input (``apply_controller``), actuator time constant ``tau`` (0:
     none), the outcome's thresholds, and ``score_scale`` (E,) = ERROR_SCALE d to score the
     default reward (None: the caller computes the reward; E at most :data:`PAIRWISE_BLOCK`).
+    ``noiseless``: the task never passes sensor noise (``nv``, ``nr`` are always zeros), which
+    lets the specialised kernels add 0.0 instead of reading them.
     """
 
     def __init__(self, loop: CompiledLoop, observer: Observer, n_steps: int, h: float,
                  method: str, rot: bool, apply_controller: bool, tau: float,
                  state_limit: float, collision_dist: float, max_steps: int,
-                 score_scale: np.ndarray | None):
+                 score_scale: np.ndarray | None, noiseless: bool = False):
         self.scored = score_scale is not None
+        self.noiseless = bool(noiseless)
         if self.scored and len(score_scale) > PAIRWISE_BLOCK:
             raise ValueError(f"the compiled period scores at most {PAIRWISE_BLOCK} edges")
         scale = np.ones(1) if score_scale is None else np.array(score_scale, np.float64)
@@ -249,7 +252,8 @@ class CompiledPeriod:
             return control_period, rollout_periods
         if self._specialised is None:
             try:
-                self._specialised = specialise.load(specialise.structure(self.plan))
+                self._specialised = specialise.load(specialise.structure(
+                    self.plan, noiseless=getattr(self, "noiseless", False)))
             except (OSError, SyntaxError, specialise.GenerationError) as err:
                 import warnings
 

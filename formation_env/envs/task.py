@@ -389,7 +389,7 @@ class FormationTask:
             self._period_call = CompiledPeriod(
                 self.loop, self.observer, cfg.substeps, self.h, cfg.method, self.rotate,
                 self._apply, cfg.actuator_tau, STATE_LIMIT, cfg.collision_dist, cfg.max_steps,
-                ERROR_SCALE * f.d if scored else None)
+                ERROR_SCALE * f.d if scored else None, noiseless=not cfg.obs_noise > 0)
         self._senses = self.sensing or bool(cfg.obs_delay) or self.measured
         """Whether :meth:`sense` changes anything (sensing, a delay or a sampled reference)."""
 
