@@ -22,8 +22,10 @@ was checked against (:data:`OBSERVE_SHA`); an edit of ``observe_batch`` raises
 :class:`GenerationError` (the task then keeps the generic kernels, with a warning) until the
 transcription is checked again. The control period is then fused (:func:`period_lanes_source`,
 :func:`period_source`): each episode is observed from the integrator's lanes at the end of its
-chunk, and its new state written back only when it is finite, so the period needs neither copies
-of the state nor a put-back.
+chunk (the pass split into loops over the chunk's episodes that LLVM vectorises, its branches
+selects), and its new state written back only when it is finite, so the period needs neither
+copies of the state nor a put-back. A task without sensor noise adds 0.0 there instead of
+reading its zero noise arrays (``Structure.noiseless``).
 
 The copy, with :func:`~formation_env.core.kernels.integrate`,
 :func:`~formation_env.envs.compiled.control_period` and
@@ -429,13 +431,15 @@ _CARRIED = ("kin", "pot", "est", "big", "nan_seen", "hs", "sq_err", "dmin")
 
 def _observe_lanes(st: Structure, pad: str) -> tuple[str, str, int]:
     """The written-out observation pass over the lanes of a chunk (reading the state where
-    ``integrate_lanes`` holds it): ``(head, pass, rows)``. ``head`` names the constants once
-    per call and allocates the scratch ``V`` (rows, :data:`~formation_env.core.kernels.LANES`);
-    ``pass`` runs at the end of a chunk: the sensor noise of its episodes into ``V`` (unless
-    ``st.noiseless``: then 0.0 is added, the value the arrays hold), then the written-out pass
-    in loops of about :data:`_LANES_LOOP_LINES` lines, each episode's values in ``V``, then one
-    loop that stores them in ``obs``, ``err_out`` and ``stats`` and writes the state back.
-    The third entry is ``V``'s row of ``stats``' first column."""
+    ``integrate_lanes`` holds it): ``(head, pass, stats0)``. ``head`` (function level) names
+    the gains, lengths and gravity once per call and allocates the scratch
+    ``V[row, lane]``; ``pass`` (indented by ``pad``) runs at the end of a chunk: the sensor
+    noise of its episodes into ``V`` (with ``st.noiseless``, 0.0 is added instead, the value
+    the arrays hold), then the written-out pass in loops of about :data:`_LANES_LOOP_LINES`
+    lines, every output in a row of ``V`` and the running sums carried between the loops in
+    rows of their own, then a loop that stores an episode's outputs in ``obs``, ``err_out`` and
+    ``stats`` (the caller appends the write-back of its state to that loop). ``stats0``:
+    ``V``'s row of ``stats``' first column."""
     o = st.obs
     n, n_pairs, ne = len(o.planar), len(o.pair_i), len(o.ei)
     rows = 0
@@ -496,6 +500,7 @@ def _observe_lanes(st: Structure, pad: str) -> tuple[str, str, int]:
                    f"{p4}        V[{nv_row} + 3 * a + x, l] = nv[b, a, x]\n"
                    f"{p4}for k in range({n_pairs}):\n{p4}    for x in range(3):\n"
                    f"{p4}        V[{nr_row} + 3 * k + x, l] = nr[b, k, x]\n")
+
     def used(name, lines):
         pat = re.compile(rf"\b{name}\b")
         return any(pat.search(line) for line in lines)
@@ -521,8 +526,7 @@ def _observe_lanes(st: Structure, pad: str) -> tuple[str, str, int]:
         src.append(f"{pad}for l in range(nl):\n" + "".join(f"{p4}{line}\n" for line in body))
     head = "".join(f"    {k} = {val}\n" for k, val in hoisted.items())
     head += f"    V = np.empty(({rows}, LANES))\n"
-    # the stores, and the state written back (the written-out observation said whether it is
-    # finite: stats' column 5, the largest |entry|)
+    # the stores (only the columns the pass writes)
     stores = [f"{p4}obs[b, {col}] = V[{obs0 + r}, l]\n" for r, col in enumerate(obs_cols)]
     stores += [f"{p4}err_out[b, {k}] = V[{err0 + k}, l]\n" for k in range(ne)]
     stores += [f"{p4}stats[b, {k}] = V[{stats0 + k}, l]\n" for k in range(7)]
