@@ -188,6 +188,7 @@ class SharedPolicyVecEnv(VecEnv):
         return [s for s in self._game_seeds for _ in range(self.agents_per_game)]
 
     def reset(self) -> np.ndarray:
+        self._check_open("reset()")
         obs, infos = [], []
         for k, game in enumerate(self.games):
             opts = self._options[k * self.agents_per_game] or None
@@ -206,6 +207,7 @@ class SharedPolicyVecEnv(VecEnv):
         nothing: the shape (one row per entry), and finite values in each agent's own entries
         (the padding is cut off unread)."""
         self._actions = None
+        self._check_open("step_async()")
         a = to_real_array(actions, "actions")
         shape = (self.num_envs, *self.action_space.shape)
         if a.shape != shape:
@@ -243,6 +245,11 @@ class SharedPolicyVecEnv(VecEnv):
     def close(self) -> None:
         for game in self.games:
             game.close()
+        self.closed = True
+
+    def _check_open(self, call: str) -> None:
+        if getattr(self, "closed", False):
+            raise RuntimeError(f"{call} called after close(); build a new SharedPolicyVecEnv")
 
     # -- attribute access (per entry; the attribute of the entry's game, unwrapped) ------------
     def _get_indices(self, indices) -> list[int]:

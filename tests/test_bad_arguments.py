@@ -258,6 +258,12 @@ def test_sb3_indices_and_constructor_flags_are_checked():
     with pytest.raises(ValueError, match=r"set_attr\('foo'\) acts on every env"):
         venv.set_attr("foo", 1, indices=[0])
     venv.set_attr("foo", 1)
+    assert venv.foo == 1
+    for name in ("view", "num_envs", "task", "_check"):  # the spaces and layout depend on them
+        with pytest.raises(ValueError, match=rf"set_attr\({name!r}\): fixed when the env is"):
+            venv.set_attr(name, "zzz")
+    assert venv.view == "centralized"
+    venv.reset()  # still the env it was
     with pytest.raises(TypeError, match=r"agent_id must be True or False, got 'no'"):
         FormationVecEnv(2, view="shared", agent_id="no")
     with pytest.raises(ValueError, match=r"FormationVecEnv does not render"):
@@ -397,6 +403,12 @@ def test_shared_policy_vec_env_checks_every_game_before_stepping():
         venv.seed(1.5)
     with pytest.raises(IndexError, match=r"env index 99 out of range for 8 envs"):
         venv.get_attr("render_mode", indices=99)
+    venv.close()  # then it no longer steps (it used to, silently)
+    with pytest.raises(RuntimeError, match=r"step_async\(\) called after close\(\)"):
+        venv.step(a)
+    with pytest.raises(RuntimeError, match=r"reset\(\) called after close\(\)"):
+        venv.reset()
+    venv.close()  # twice is fine
     with pytest.raises(TypeError, match=r"num_vec_envs must be an integer in \[1, 65536\]"):
         shared_policy_vec_env(lambda: formation_env.parallel_env("tetrahedron"), 2.0)
 

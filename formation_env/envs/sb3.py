@@ -175,7 +175,13 @@ class FormationVecEnv(VecEnv):
         return [getattr(self, attr_name)] * len(self._get_indices(indices))
 
     def set_attr(self, attr_name, value, indices=None) -> None:
+        """Set an attribute of the batch (one object: ``indices`` must cover every env). What
+        the spaces and the layout were built from cannot be set (:data:`FIXED_ATTRS`)."""
         self._whole_batch(f"set_attr({attr_name!r})", indices)
+        if attr_name in FIXED_ATTRS or str(attr_name).startswith("_"):
+            raise ValueError(f"set_attr({attr_name!r}): fixed when the env is built (its spaces "
+                             f"and layout depend on it); build a new FormationVecEnv instead"
+                             f" (fixed: {', '.join(FIXED_ATTRS)} and private attributes)")
         setattr(self, attr_name, value)
 
     def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
@@ -196,6 +202,11 @@ class FormationVecEnv(VecEnv):
         if self.episodes.batch is None:
             raise RuntimeError("state() called before reset(); call reset() first")
         return self.task.state_vector(self.episodes.batch)
+
+
+FIXED_ATTRS = ("task", "episodes", "n_formations", "num_envs", "view", "agent_id",
+               "observation_space", "action_space")
+"""Attributes of :class:`FormationVecEnv` that :meth:`~FormationVecEnv.set_attr` refuses."""
 
 
 def make_vec_env(num_envs: int, scenario="paper_tetrahedron", view="centralized", seed=None,
