@@ -269,6 +269,9 @@ def _check_simulate(args: argparse.Namespace) -> None:
                           f"({args.t_final:g} s), got {args.record_dt:g}")
     if args.seed is not None and not args.scenario.startswith("random_"):
         args.parser.error(f"--seed applies to random_<N> scenarios only, got {args.scenario!r}")
+    if args.out.is_dir():  # numpy would write DIR.npz beside it
+        args.parser.error(f"argument --out: {args.out} is a directory; give a file name, e.g. "
+                          f"{args.out / 'run.npz'}")
     out = args.out if args.out.suffix == ".npz" else args.out.with_name(args.out.name + ".npz")
     check_writable(args, "--out", out)
     args.out_file = out

@@ -316,6 +316,13 @@ def test_simulate_empty_out(capsys):
     usage_error(code, err, "--out", "''")
 
 
+def test_simulate_out_directory(tmp_path, capsys):
+    """An existing directory as --out is named (it used to write DIR.npz beside it)."""
+    code, _, err = run(["simulate", "--out", str(tmp_path), "--t-final", "0.1"], capsys)
+    usage_error(code, err, "--out", "is a directory", str(tmp_path / "run.npz"))
+    assert list(tmp_path.parent.glob(tmp_path.name + ".npz")) == []
+
+
 def test_simulate_too_many_steps(tmp_path, capsys):
     code, _, err = run(["simulate", "--dt", "1e-300", "--t-final", "0.1",
                         "--out", str(tmp_path / "x.npz")], capsys)
