@@ -380,6 +380,8 @@ PERIOD_CASES = {
     "tetrahedron_sat_noise": ("tetrahedron", {"u_sat": 50.0, "obs_noise": 0.01}, None),
     "octahedron_frames_ell3_idapbc": ("octahedron", {"frame": "local", "reference": "ida-pbc",
                                                      "obs_noise": 0.02}, 3),
+    # noiseless with frames and an actuator lag: the rows integrate_lanes loads only then
+    "square_frames_lag": ("square", {"frame": "local", "actuator_tau": 0.2}, None),
 }
 
 

@@ -384,7 +384,7 @@ def _observe_blocks(st: Structure, at: dict, cst, lanes: bool) -> list[list[str]
         blocks.append(out)
         out = []
     # the smallest distance: once it is NaN the generic loop stops, so later pairs are skipped
-    out = ["dmin = np.inf"]
+    out += ["dmin = np.inf"]  # (out holds the lines before the edges when there are none)
     for k, (i, j) in enumerate(zip(o.pi, o.pj, strict=True)):
         out += [f"z{x} = {v('q', i, x)} - {v('q', j, x)}" for x in range(3)]
         out.append("r2 = z0 * z0 + z1 * z1 + z2 * z2")

@@ -285,7 +285,8 @@ class CompiledPeriod:
     def __call__(self, q, p, theta, acc, steps, u_ext, m, c, cy, sy, u_lag, nv, nr, obs, err,
                  stats):
         """One period of a batch (arrays as :func:`control_period` takes them, all C-contiguous
-        of the batch's shapes). Returns ``(u, lam, u_ref, (reason, terminated, truncated),
+        of the batch's shapes; with :attr:`noiseless`, ``nv`` and ``nr`` must be zeros: the
+        specialised kernels do not read them). Returns ``(u, lam, u_ref, (reason, terminated, truncated),
         rewards)``, the rewards None when not scored."""
         nb, n = q.shape[:2]
         u0 = np.empty_like(q)
