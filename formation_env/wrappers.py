@@ -168,6 +168,7 @@ class SharedPolicyVecEnv(VecEnv):
                          self.games[0].action_space)
         self._game_seeds: list[int | None] = [None] * self.num_games
         self._actions: np.ndarray | None = None
+        self.closed = False
         # what step_async checks, per entry: the size of its agent's own action (the padding
         # after it is cut off unread), and whether its game rejects (not clips) out-of-range ones
         self._own_dim = np.array([_own_dim(par, agent) for par in self.par_envs
@@ -248,7 +249,7 @@ class SharedPolicyVecEnv(VecEnv):
         self.closed = True
 
     def _check_open(self, call: str) -> None:
-        if getattr(self, "closed", False):
+        if self.closed:
             raise RuntimeError(f"{call} called after close(); build a new SharedPolicyVecEnv")
 
     # -- attribute access (per entry; the attribute of the entry's game, unwrapped) ------------

@@ -296,8 +296,9 @@ def _check_observe_transcription() -> None:
 
 
 # where the written-out pass reads an episode's values: from the batch's arrays (episode b) or
-# from the lanes of integrate_lanes (lane l of the chunk, episode b = b0 + l); the outputs go to
-# episode b's rows either way ({a}: the column)
+# from the lanes of integrate_lanes (lane l of the chunk; :func:`_observe_lanes` adds where its
+# noise, outputs and sums go); the row version writes the outputs to episode b's rows ({a}: the
+# column)
 _OUTPUTS = {"obs": "obs[b, {a}]", "err": "err_out[b, {a}]", "stats": "stats[b, {a}]"}
 _NOISE = {"nv": "nv[b, {a}, {x}]", "nr": "nr[b, {a}, {x}]"}  # {a}: the agent or the pair
 _ROWS = {"q": "q[b, {a}, {x}]", "p": "p[b, {a}, {x}]", "th": "theta[b, {a}, {x}]",
@@ -305,7 +306,7 @@ _ROWS = {"q": "q[b, {a}, {x}]", "p": "p[b, {a}, {x}]", "th": "theta[b, {a}, {x}]
          **_OUTPUTS, **_NOISE}
 _LANES = {"q": "W[{a}, {x}, _Q, l]", "p": "W[{a}, {x}, _P, l]", "th": "W[{a}, {x}, _T, l]",
           "c": "W[{a}, {x}, _C, l]", "m": "W[{a}, 0, _M, l]", "cy": "W[{a}, 0, _CY, l]",
-          "sy": "W[{a}, 0, _SY, l]", **_OUTPUTS, **_NOISE}
+          "sy": "W[{a}, 0, _SY, l]"}
 
 
 def _observe_blocks(st: Structure, at: dict, cst, lanes: bool) -> list[list[str]]:
@@ -442,11 +443,10 @@ def _observe_lanes(st: Structure, pad: str) -> tuple[str, str, int]:
     ``V``'s row of ``stats``' first column."""
     o = st.obs
     n, n_pairs, ne = len(o.planar), len(o.pair_i), len(o.ei)
-    rows = 0
-    nv_row = nr_row = 0
-    if not st.noiseless:
-        nv_row, nr_row = 0, 3 * n
-        rows = nr_row + 3 * n_pairs
+    # V's rows: the chunk's sensor noise (none when noiseless: 0.0 is added), then the outputs
+    # and the carried sums (below)
+    nr_row = 3 * n
+    rows = 0 if st.noiseless else nr_row + 3 * n_pairs
     obs_cols: list[int] = []
     obs_row: dict[int, int] = {}
 
@@ -456,11 +456,11 @@ def _observe_lanes(st: Structure, pad: str) -> tuple[str, str, int]:
             obs_cols.append(col)
         return f"V[{{OBS}} + {obs_row[col]}, l]"
 
-    zero = "0.0"
     at = {**_LANES, "obs": obs_at, "err": "V[{{ERR}} + {a}, l]",
           "stats": "V[{{STATS}} + {a}, l]",
-          "nv": (lambda a, x: zero) if st.noiseless else (lambda a, x: f"V[{nv_row + 3 * a + x}, l]"),
-          "nr": (lambda k, x: zero) if st.noiseless else (lambda k, x: f"V[{nr_row + 3 * k + x}, l]")}
+          "nv": (lambda a, x: "0.0") if st.noiseless else (lambda a, x: f"V[{3 * a + x}, l]"),
+          "nr": (lambda k, x: "0.0") if st.noiseless else
+                (lambda k, x: f"V[{nr_row + 3 * k + x}, l]")}
     names = {"g": "og", "gamma": "ogamma", "d": "od", "K": "oK", "pair_d": "o_pair_d",
              "ell": "o_ell", "fe": "ofe"}
     hoisted: dict[str, str] = {}
@@ -497,7 +497,7 @@ def _observe_lanes(st: Structure, pad: str) -> tuple[str, str, int]:
     if not st.noiseless:
         src.append(f"{pad}for l in range(nl):\n{p4}b = b0 + l\n"
                    f"{p4}for a in range({n}):\n{p4}    for x in range(3):\n"
-                   f"{p4}        V[{nv_row} + 3 * a + x, l] = nv[b, a, x]\n"
+                   f"{p4}        V[3 * a + x, l] = nv[b, a, x]\n"
                    f"{p4}for k in range({n_pairs}):\n{p4}    for x in range(3):\n"
                    f"{p4}        V[{nr_row} + 3 * k + x, l] = nr[b, k, x]\n")
 

@@ -286,8 +286,8 @@ class CompiledPeriod:
                  stats):
         """One period of a batch (arrays as :func:`control_period` takes them, all C-contiguous
         of the batch's shapes; with :attr:`noiseless`, ``nv`` and ``nr`` must be zeros: the
-        specialised kernels do not read them). Returns ``(u, lam, u_ref, (reason, terminated, truncated),
-        rewards)``, the rewards None when not scored."""
+        specialised kernels do not read them). Returns ``(u, lam, u_ref, (reason, terminated,
+        truncated), rewards)``, the rewards None when not scored."""
         nb, n = q.shape[:2]
         u0 = np.empty_like(q)
         ur0 = np.empty_like(q)
