@@ -440,7 +440,10 @@ def _observe_lanes(st: Structure, pad: str) -> tuple[str, str, int]:
     lines, every output in a row of ``V`` and the running sums carried between the loops in
     rows of their own, then a loop that stores an episode's outputs in ``obs``, ``err_out`` and
     ``stats`` (the caller appends the write-back of its state to that loop). ``stats0``:
-    ``V``'s row of ``stats``' first column."""
+    ``V``'s row of ``stats``' first column. Every loop but the stores runs over all
+    :data:`~formation_env.core.kernels.LANES` lanes (a constant trip count; the spare lanes of a
+    last, partial chunk hold copies of its last episode, see :func:`period_lanes_source`); the
+    stores run over the chunk's ``nl`` episodes."""
     o = st.obs
     n, n_pairs, ne = len(o.planar), len(o.pair_i), len(o.ei)
     # V's rows: the chunk's sensor noise (none when noiseless: 0.0 is added), then the outputs
@@ -495,7 +498,7 @@ def _observe_lanes(st: Structure, pad: str) -> tuple[str, str, int]:
     p4 = pad + "    "
     src = []
     if not st.noiseless:
-        src.append(f"{pad}for l in range(nl):\n{p4}b = b0 + l\n"
+        src.append(f"{pad}for l in range(LANES):\n{p4}b = min(b0 + l, nb - 1)\n"
                    f"{p4}for a in range({n}):\n{p4}    for x in range(3):\n"
                    f"{p4}        V[3 * a + x, l] = nv[b, a, x]\n"
                    f"{p4}for k in range({n_pairs}):\n{p4}    for x in range(3):\n"
@@ -523,7 +526,7 @@ def _observe_lanes(st: Structure, pad: str) -> tuple[str, str, int]:
                 row = carry0 + _CARRIED.index(name)
                 body.append(f"V[{row}, l] = 1.0 if {name} else 0.0" if name == "nan_seen" else
                             f"V[{row}, l] = {name}")
-        src.append(f"{pad}for l in range(nl):\n" + "".join(f"{p4}{line}\n" for line in body))
+        src.append(f"{pad}for l in range(LANES):\n" + "".join(f"{p4}{line}\n" for line in body))
     head = "".join(f"    {k} = {val}\n" for k, val in hoisted.items())
     head += f"    V = np.empty(({rows}, LANES))\n"
     # the stores (only the columns the pass writes)
@@ -562,6 +565,9 @@ _LANES_SIGNATURE_END = "damp, kind, creg, ell, has_sat):\n"
 _WRITE_BACK = ("        if n_steps > 0:\n            for l in range(nl):\n                b = b0 + l\n"
                "                for a in range(n):\n")
 _WRITE_BACK_END = "                    acc[b, x] = W[0, x, _ACC, l]\n"
+_CHUNK_LOADS = "        for l in range(nl):\n            b = b0 + l\n            for a in range(n):\n"
+_FORCE_STORES = ("                if s == 0 and first:\n                    for l in range(nl):\n"
+                 "                        b = b0 + l\n")
 
 
 def period_lanes_source(st: Structure) -> str:
@@ -572,7 +578,14 @@ def period_lanes_source(st: Structure) -> str:
     below ``state_limit``): otherwise the arrays keep the state at the start of the period, which
     is what that function's put-back restores. Its arguments: ``integrate_lanes``' and then
     ``nv, nr, obs, err_out, stats``, the observer's ``agent_vec, pair_d, edge_val, ell`` and
-    ``state_limit``."""
+    ``state_limit``.
+
+    Its episode loops run over all :data:`~formation_env.core.kernels.LANES` lanes of every
+    chunk, a trip count LLVM knows, so that a loop needs no remainder and no run-time count
+    (about 7% of the period at B = 8192 on one core, measured). The spare lanes of a last,
+    partial chunk (``nl < LANES`` episodes) are loaded with copies of its last episode and
+    computed like the others; only the ``nl`` episodes are stored (each lane is computed
+    alone, so the spare ones cannot change another's numbers)."""
     _check_observe_transcription()
     src = lanes_source(st)
     src = _once(src, _LANES_DEF, "def period_lanes(")
@@ -594,7 +607,17 @@ def period_lanes_source(st: Structure) -> str:
             f"{p16}        q[b, a, x] = W[a, x, _Q, l]\n{p16}        p[b, a, x] = W[a, x, _P, l]\n"
             f"{p16}        th[b, a, x] = W[a, x, _T, l]\n"
             f"{p16}for x in range(3):\n{p16}    acc[b, x] = W[0, x, _ACC, l]\n")
-    return src[:i0] + lanes_pass + tail + src[i1:]
+    # every lane of a chunk (see above): the loads repeat the last episode in the spare lanes,
+    # the stores of the first stage's forces keep to the chunk's episodes
+    integ = src[:i0].replace("for l in range(nl):\n", "for l in range(LANES):\n")
+    integ = integ.replace(", n, nl)\n", ", n, LANES)\n")  # rk5's stages and steps
+    integ = _once(integ, _CHUNK_LOADS.replace("range(nl)", "range(LANES)"),
+                  _CHUNK_LOADS.replace("range(nl)", "range(LANES)").replace(
+                      "b = b0 + l\n", "b = min(b0 + l, nb - 1)  # a spare lane: the last one\n"))
+    integ = _once(integ, _FORCE_STORES.replace("range(nl)", "range(LANES)"), _FORCE_STORES)
+    if "range(nl)" in src[i1:]:
+        raise GenerationError("period_lanes: an episode loop after the write-back")
+    return integ + lanes_pass + tail + src[i1:]
 
 
 _PERIOD_COPIES = "    q0 = q.copy()\n    p0 = p.copy()\n    th0 = th.copy()\n    acc0 = acc.copy()\n"
