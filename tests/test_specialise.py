@@ -11,6 +11,7 @@ mixed agents, and the generic edge loop kept for large formations.
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -360,6 +361,24 @@ def test_fused_period_checks_the_generic_periods_test(monkeypatch):
     with pytest.raises(specialise.GenerationError, match="occurs 0 times"):
         specialise.period_source(st)
 
+
+@pytest.mark.parametrize("case", ["square_frames_lag", "tetrahedron_sat_noise"])
+def test_fused_period_runs_every_lane_and_stores_the_chunks_episodes(case):
+    """The fused period's episode loops run over all LANES lanes (a constant trip count); only
+    the stores (the first stage's forces, the outputs and the state) keep to the chunk's ``nl``
+    episodes, and the loads put the last episode into the spare lanes. The numbers of a partial
+    chunk are held to the generic period by test_fused_period_has_the_generic_bits."""
+    task = period_task(case)
+    noisy = task.config.obs_noise > 0
+    st = specialise.structure(task._period_call.plan, noiseless=not noisy)
+    src = specialise.period_lanes_source(st)
+    per_episode = re.findall(r"for l in range\((\w+)\):\n\s+b = (.*)\n(.*)\n", src)
+    stores = [after.strip() for bound, _, after in per_episode if bound == "nl"]
+    loads = [index for bound, index, _ in per_episode if bound == "LANES"]
+    assert [line.split("[")[0] for line in stores] == ["for a in range(n):", "obs"]
+    assert loads == ["min(b0 + l, nb - 1)  # a spare lane: the last one",
+                     *(["min(b0 + l, nb - 1)"] if noisy else [])]  # the noise
+    assert src.count("range(nl)") == 2  # only those two loops
 
 def test_large_formations_keep_the_generic_observation_pass():
     from formation_env.envs.task import EnvConfig, FormationTask
