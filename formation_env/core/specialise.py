@@ -31,7 +31,7 @@ The copy, with :func:`~formation_env.core.kernels.integrate`,
 :func:`~formation_env.envs.compiled.control_period` and
 :func:`~formation_env.envs.compiled.rollout_periods` calling it, is written as a module into
 :func:`cache_dir` and compiled by numba with its disk cache, like the package's own kernels: the
-first use of a structure compiles it (about 25 s measured for the registered tasks), later
+first use of a structure compiles it (25 to 40 s measured on a 2-vCPU machine), later
 processes load it. The file name is a hash of the generated source and of the sources it
 depends on, so an edit of the kernels gives a new module. ``FORMATION_ENV_SPECIALISE=0`` turns
 the specialised path off.
