@@ -379,6 +379,14 @@ def test_fused_period_runs_every_lane_and_stores_the_chunks_episodes(case):
     assert loads == ["min(b0 + l, nb - 1)  # a spare lane: the last one",
                      *(["min(b0 + l, nb - 1)"] if noisy else [])]  # the noise
     assert src.count("range(nl)") == 2  # only those two loops
+    # a store into a batch array from a loop over every lane is refused, naming the line
+    planted = src.replace("                    W[0, 0, _KA, l] = ka0\n",
+                          "                    W[0, 0, _KA, l] = ka0\n"
+                          "                    obs[b, 0] = ka0\n", 1)
+    assert planted != src
+    with pytest.raises(specialise.GenerationError, match=r"obs\[b, 0\] = ka0"):
+        specialise._check_lane_stores(planted)
+
 
 def test_large_formations_keep_the_generic_observation_pass():
     from formation_env.envs.task import EnvConfig, FormationTask
@@ -401,6 +409,10 @@ PERIOD_CASES = {
                                                      "obs_noise": 0.02}, 3),
     # noiseless with frames and an actuator lag: the rows integrate_lanes loads only then
     "square_frames_lag": ("square", {"frame": "local", "actuator_tau": 0.2}, None),
+    # the other integrators (rk5's stage helpers run over every lane too)
+    "hexagon_rk5": ("hexagon", {"method": "rk5", "substeps": 2}, None),
+    "octahedron_euler_frames_noise": ("octahedron", {"method": "euler", "frame": "local",
+                                                     "obs_noise": 0.01}, None),
 }
 
 
@@ -463,20 +475,26 @@ def test_fused_period_has_the_generic_bits(case):
     # without noise the fused pass adds 0.0 (the zeros' value) instead of reading nv and nr
     assert ("nv[b, a, x]" in fused) == (not noiseless)
     rng = np.random.default_rng(5)
-    for nb in (3 * kernels.LANES + 5, 2):
-        b = troubled_batch(task, rng, nb, (1, 2, 3, 4) if nb > 3 else None)
+    big = 3 * kernels.LANES + 5  # three chunks and a partial one
+    runs = [(big, (1, 2, 3, 4), plan[0]),  # trouble in the first chunk
+            # ... in the partial one, whose last episode the spare lanes copy
+            (big, (big - 1, big - 2, big - 3, big - 4), plan[0]),
+            (2, None, plan[0]),  # below lanes_min: the generic path
+            (big, (big - 1, 1, 2, 3), 0)]  # a period without integration steps
+    for nb, rows, n_steps in runs:
+        b = troubled_batch(task, rng, nb, rows)
         args = _period_inputs(task, b, rng)
         outs = []
         for fn in (compiled.control_period, mod.control_period):
             a = [x.copy() if isinstance(x, np.ndarray) else x for x in args]
-            fn(*a, *plan)
+            fn(*a, n_steps, *plan[1:])
             outs.append(a)
         for x, y in zip(*outs, strict=True):
             if np.asarray(x).dtype.kind == "f":
                 assert_same_bits(x, y)
             else:
                 np.testing.assert_array_equal(x, y)
-        if nb > 3:
+        if rows is not None:
             reason = outs[1][19]
-            assert reason[1] == 2 and reason[2] == 2 and reason[3] == 2
-            np.testing.assert_array_equal(outs[1][0][1], b.q[1])  # put back
+            assert all(reason[r] == 2 for r in rows[:3])  # NaN, inf, too large
+            np.testing.assert_array_equal(outs[1][0][rows[0]], b.q[rows[0]])  # put back

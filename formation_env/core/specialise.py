@@ -582,10 +582,13 @@ def period_lanes_source(st: Structure) -> str:
 
     Its episode loops run over all :data:`~formation_env.core.kernels.LANES` lanes of every
     chunk, a trip count LLVM knows, so that a loop needs no remainder and no run-time count
-    (about 7% of the period at B = 8192 on one core, measured). The spare lanes of a last,
-    partial chunk (``nl < LANES`` episodes) are loaded with copies of its last episode and
-    computed like the others; only the ``nl`` episodes are stored (each lane is computed
-    alone, so the spare ones cannot change another's numbers)."""
+    (0.92x to 1.0x of the period's time at B = 8192 on one core, depending on the task,
+    measured). The spare lanes of a last, partial chunk (``nl < LANES`` episodes) are loaded
+    with copies of its last episode and computed like the others; only the ``nl`` episodes are
+    stored (each lane is computed alone, so the spare ones cannot change another's numbers).
+    :func:`_check_lane_stores` holds the result to that: a store into a batch array from a loop
+    over all lanes (say, one added to ``integrate_lanes`` later) raises
+    :class:`GenerationError` instead of writing past the batch."""
     _check_observe_transcription()
     src = lanes_source(st)
     src = _once(src, _LANES_DEF, "def period_lanes(")
@@ -617,7 +620,36 @@ def period_lanes_source(st: Structure) -> str:
     integ = _once(integ, _FORCE_STORES.replace("range(nl)", "range(LANES)"), _FORCE_STORES)
     if "range(nl)" in src[i1:]:
         raise GenerationError("period_lanes: an episode loop after the write-back")
-    return integ + lanes_pass + tail + src[i1:]
+    if ", nl)" in integ:
+        raise GenerationError("period_lanes: a helper still takes the chunk's count of episodes")
+    return _check_lane_stores(integ + lanes_pass + tail + src[i1:])
+
+
+_BATCH_STORE = re.compile(r"\s*(q|p|th|acc|u_first|uref_first|lam_first|obs|err_out|stats)"
+                          r"\[b\b[^=]*\]\s*=[^=]")
+_LANE_LOOP = re.compile(r"for l in range\((\w+)\):")
+
+
+def _check_lane_stores(src: str) -> str:
+    """``src`` (a generated ``period_lanes``) when every store into a batch array (``q[b, ...] =
+    ...``, ``obs[b, ...] = ...``, ...) sits in a loop over the chunk's ``nl`` episodes; else
+    :class:`GenerationError` naming the line (from a loop over all ``LANES`` lanes, a spare lane
+    of the last chunk would write past the batch, or over another thread's episodes)."""
+    lanes: list[tuple[int, str]] = []  # the enclosing episode loops: (indent, bound)
+    for number, line in enumerate(src.splitlines(), 1):
+        body = line.lstrip()
+        if not body or body.startswith("#"):
+            continue
+        indent = len(line) - len(body)
+        while lanes and lanes[-1][0] >= indent:
+            lanes.pop()
+        loop = _LANE_LOOP.match(body)
+        if loop:
+            lanes.append((indent, loop[1]))
+        elif _BATCH_STORE.match(line) and (not lanes or lanes[-1][1] != "nl"):
+            raise GenerationError(f"period_lanes line {number}: a store into a batch array "
+                                  f"outside a loop over the chunk's nl episodes: {body!r}")
+    return src
 
 
 _PERIOD_COPIES = "    q0 = q.copy()\n    p0 = p.copy()\n    th0 = th.copy()\n    acc0 = acc.copy()\n"
