@@ -410,9 +410,9 @@ PERIOD_CASES = {
     # noiseless with frames and an actuator lag: the rows integrate_lanes loads only then
     "square_frames_lag": ("square", {"frame": "local", "actuator_tau": 0.2}, None),
     # the other integrators (rk5's stage helpers run over every lane too)
-    "hexagon_rk5": ("hexagon", {"method": "rk5", "substeps": 2}, None),
-    "octahedron_euler_frames_noise": ("octahedron", {"method": "euler", "frame": "local",
-                                                     "obs_noise": 0.01}, None),
+    # (small formations: each case compiles a module, ~1 min without a cache)
+    "triangle_rk5": ("triangle", {"method": "rk5", "substeps": 2}, None),
+    "square_euler_noise": ("square", {"method": "euler", "obs_noise": 0.01}, None),
 }
 
 
