@@ -626,7 +626,7 @@ def period_lanes_source(st: Structure) -> str:
 
 
 _BATCH_STORE = re.compile(r"\s*(q|p|th|acc|u_first|uref_first|lam_first|obs|err_out|stats)"
-                          r"\[b\b[^=]*\]\s*=[^=]")
+                          r"\[b\b[^=]*\]\s*[-+*/]?=[^=]")  # an assignment, augmented or not
 _LANE_LOOP = re.compile(r"for l in range\((\w+)\):")
 
 
