@@ -614,9 +614,9 @@ def period_lanes_source(st: Structure) -> str:
     # the stores of the first stage's forces keep to the chunk's episodes
     integ = src[:i0].replace("for l in range(nl):\n", "for l in range(LANES):\n")
     integ = integ.replace(", n, nl)\n", ", n, LANES)\n")  # rk5's stages and steps
-    integ = _once(integ, _CHUNK_LOADS.replace("range(nl)", "range(LANES)"),
-                  _CHUNK_LOADS.replace("range(nl)", "range(LANES)").replace(
-                      "b = b0 + l\n", "b = min(b0 + l, nb - 1)  # a spare lane: the last one\n"))
+    loads = _CHUNK_LOADS.replace("range(nl)", "range(LANES)")
+    integ = _once(integ, loads, loads.replace(
+        "b = b0 + l\n", "b = min(b0 + l, nb - 1)  # a spare lane: the last one\n"))
     integ = _once(integ, _FORCE_STORES.replace("range(nl)", "range(LANES)"), _FORCE_STORES)
     if "range(nl)" in src[i1:]:
         raise GenerationError("period_lanes: an episode loop after the write-back")

@@ -253,7 +253,7 @@ class CompiledPeriod:
         if self._specialised is None:
             try:
                 self._specialised = specialise.load(specialise.structure(
-                    self.plan, noiseless=getattr(self, "noiseless", False)))
+                    self.plan, noiseless=self.noiseless))
             except (OSError, SyntaxError, specialise.GenerationError) as err:
                 import warnings
 
