@@ -187,12 +187,12 @@ def test_run_claimed_waits_for_every_started_thread_before_raising(monkeypatch):
     monkeypatch.setenv(kernels.THREADS_VAR, "3")
     main = threading.get_ident()
     finished, entered = [], []
-    both = threading.Barrier(2, timeout=5)
+    both = threading.Barrier(3, timeout=5)
 
     def pool_fails(counter, chunk, arr):
+        both.wait()  # both pool threads are running (none is cancelled)
         if threading.get_ident() == main:
             return  # the caller is done at once
-        both.wait()  # both pool threads are running
         entered.append(threading.get_ident())
         if len(entered) == 1:
             raise RuntimeError("pool thread failed")
@@ -244,3 +244,48 @@ def test_run_claimed_cancels_pool_work_that_never_started(monkeypatch):
         release.set()
         for f in blockers:
             f.result()
+
+
+def test_spin_until_reads_the_count_and_gives_up():
+    done = np.zeros(1, dtype=np.int64)
+    assert kernels._spin_until(done, 0, 0)
+    assert not kernels._spin_until(done, 1, 1000)
+    kernels._mark_done(done)
+    kernels._mark_done(done)
+    assert int(done[0]) == 2 and kernels._spin_until(done, 2, 0)
+    assert not kernels._spin_until(done, 3, 0)
+
+
+@pytest.mark.parametrize("spins", [1 << 30, 0], ids=["spin", "block"])
+def test_run_claimed_joins_pool_threads_spinning_or_blocking(monkeypatch, spins):
+    """The calling thread returns once every started pool thread's driver has returned, whether it
+    sees that while spinning or, after JOIN_SPINS, blocked on the futures; a pool thread's error
+    reaches it either way, and its writes are visible."""
+    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    monkeypatch.setattr(kernels, "JOIN_SPINS", spins)  # ~30 s of spinning, or none
+    blocked = []
+    real_wait = kernels._wait_all
+    monkeypatch.setattr(kernels, "_wait_all", lambda fs, *a: blocked.append(1) or real_wait(fs, *a))
+    main = threading.get_ident()
+    for fail in (False, True):
+        started = threading.Event()
+        out = np.zeros(1024)
+
+        def driver(counter, chunk, arr, fail=fail, started=started, out=out):
+            if threading.get_ident() == main:
+                started.wait(5)  # the pool thread is running: it is waited for, not cancelled
+                return
+            started.set()
+            time.sleep(0.05)
+            out[:] = 1.0
+            if fail:
+                raise RuntimeError("pool thread failed")
+
+        blocked.clear()
+        if fail:
+            with pytest.raises(RuntimeError, match="pool thread failed"):
+                kernels.run_claimed(driver, 128, _batch(1024))
+        else:
+            kernels.run_claimed(driver, 128, _batch(1024))
+        assert started.is_set() and (out == 1.0).all()
+        assert blocked == ([] if spins else [1])

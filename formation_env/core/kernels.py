@@ -76,6 +76,45 @@ try:  # pragma: no cover - exercised when numba is installed
             return builder.atomic_rmw("add", ptr, val, "seq_cst")
 
         return i64(counter, inc), codegen
+
+    @_intrinsic
+    def _load_acquire(typingctx, counter):
+        """``counter[0]`` read as one atomic load (acquire: what the thread that stored it with
+        :func:`_fetch_add` wrote before is visible after it). ``counter`` as for
+        :func:`_fetch_add`."""
+        i64 = _nb.types.int64
+        if not (isinstance(counter, _nb.types.Array) and counter.dtype == i64
+                and counter.ndim == 1 and counter.layout == "C"):
+            return None
+
+        def codegen(context, builder, signature, args):
+            aty = signature.args[0]
+            ary = context.make_array(aty)(context, builder, args[0])
+            ptr = _cgutils.get_item_pointer(context, builder, aty, ary,
+                                            [context.get_constant(_nb.types.intp, 0)])
+            return builder.load_atomic(ptr, "acquire", 8)
+
+        return i64(counter), codegen
+
+    import platform as _platform
+
+    _PAUSE = _platform.machine().lower() in ("x86_64", "amd64", "i686", "x86")
+
+    @_intrinsic
+    def _cpu_relax(typingctx):
+        """The body of a spin loop: x86's ``pause`` (it tells the core, and a hypervisor, that
+        this thread is waiting), nothing on other machines."""
+
+        def codegen(context, builder, signature, args):
+            if _PAUSE:
+                from llvmlite import ir as _ir
+
+                fn = _cgutils.get_or_insert_function(
+                    builder.module, _ir.FunctionType(_ir.VoidType(), []), "llvm.x86.sse2.pause")
+                builder.call(fn, [])
+            return context.get_dummy_value()
+
+        return _nb.types.void(), codegen
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 
@@ -91,6 +130,13 @@ except ImportError:  # pragma: no cover
             old = int(counter[0])
             counter[0] = old + inc
         return old
+
+    def _load_acquire(counter):
+        with _FETCH_LOCK:
+            return int(counter[0])
+
+    def _cpu_relax():
+        pass
 
     _njit_inline = _njit
 
@@ -1047,6 +1093,28 @@ def claim(counter) -> int:
     return _fetch_add(counter, 1)
 
 
+JOIN_SPINS = 1 << 15
+"""How long the calling thread of :func:`run_claimed` spins (``pause`` loops, without the GIL)
+for the pool threads' last chunks before it blocks: ~0.9 ms on the AMD Zen 4 machine of
+docs/performance.md (28 ns a spin). Blocking would cost a wake-up of the waiting thread on top
+(0.1 to 0.15 ms there, a fifth of a 1024-episode step)."""
+
+
+@_njit
+def _spin_until(counter, target, spins) -> bool:
+    """Whether ``counter[0]`` reaches ``target`` (atomic loads) within ``spins`` tries."""
+    for _ in range(spins):
+        if _load_acquire(counter) >= target:
+            return True
+        _cpu_relax()
+    return _load_acquire(counter) >= target
+
+
+@_njit
+def _mark_done(counter) -> None:
+    _fetch_add(counter, 1)
+
+
 def run_claimed(driver, chunk: int, args: tuple) -> None:
     """``driver(counter, chunk, *args)`` on the calling thread and on :func:`n_threads` - 1 pool
     threads, for a batch (the leading axis of ``args[0]``) whose chunks the driver claims one at
@@ -1058,8 +1126,10 @@ def run_claimed(driver, chunk: int, args: tuple) -> None:
     episodes, or on one thread, one call runs every chunk. A pool thread that has not started
     when the calling thread runs out of chunks is cancelled (it would find none left: so two
     callers sharing the pool, or a call from a pool thread, do not wait for each other's queued
-    work). Every started thread has finished when this returns or raises (the calling thread's
-    error first, else the first pool thread's)."""
+    work). Every started thread's driver has returned when this returns or raises (the calling
+    thread's error first, else the first pool thread's): each pool thread counts itself done
+    once its driver returns, and the calling thread waits for that count, spinning for up to
+    :data:`JOIN_SPINS` before it blocks on the pool's futures."""
     chunk = int(chunk)
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1 episode, got {chunk}")
@@ -1071,13 +1141,31 @@ def run_claimed(driver, chunk: int, args: tuple) -> None:
         return
     chunk = min(chunk, LANES * -(-nb // (2 * k * LANES)))  # at least two chunks per thread
     pool = _pool(k)
-    futures = [pool.submit(driver, counter, chunk, *args) for _ in range(k - 1)]
+    done = np.zeros(1, dtype=np.int64)
+    errors: list = [None] * (k - 1)
+
+    def pool_driver(i):
+        try:
+            driver(counter, chunk, *args)
+        except BaseException as exc:  # raised by the calling thread
+            errors[i] = exc
+        finally:  # the driver's stores come before this count (release, then acquire)
+            _mark_done(done)
+
+    futures = [pool.submit(pool_driver, i) for i in range(k - 1)]
     error = None
     try:
         driver(counter, chunk, *args)  # the calling thread claims chunks too, from the start
     except BaseException as exc:  # re-raised once every started thread has finished
         error = exc
-    _wait_all([f for f in futures if not f.cancel()], error)
+    started = [f for f in futures if not f.cancel()]
+    if not _spin_until(done, len(started), JOIN_SPINS if HAVE_NUMBA else 0):
+        _wait_all(started)
+    if error is not None:
+        raise error
+    for exc in errors:
+        if exc is not None:
+            raise exc
 
 
 def run_split(kernel, per_episode: tuple, shared: tuple) -> None:
