@@ -1156,7 +1156,7 @@ def run_claimed(driver, chunk: int, args: tuple) -> None:
     error = None
     try:
         driver(counter, chunk, *args)  # the calling thread claims chunks too, from the start
-    except BaseException as exc:  # re-raised once every started thread has finished
+    except BaseException as exc:  # re-raised once every started driver has returned
         error = exc
     started = [f for f in futures if not f.cancel()]
     if not _spin_until(done, len(started), JOIN_SPINS if HAVE_NUMBA else 0):
