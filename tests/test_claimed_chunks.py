@@ -190,7 +190,7 @@ def test_run_claimed_waits_for_every_started_thread_before_raising(monkeypatch):
     both = threading.Barrier(3, timeout=5)
 
     def pool_fails(counter, chunk, arr):
-        both.wait()  # both pool threads are running (none is cancelled)
+        both.wait()  # the caller and both pool threads are running (none is cancelled)
         if threading.get_ident() == main:
             return  # the caller is done at once
         entered.append(threading.get_ident())
