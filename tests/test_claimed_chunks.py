@@ -256,13 +256,16 @@ def test_spin_until_reads_the_count_and_gives_up():
     assert not kernels._spin_until(done, 3, 0)
 
 
-@pytest.mark.parametrize("spins", [1 << 30, 0], ids=["spin", "block"])
-def test_run_claimed_joins_pool_threads_spinning_or_blocking(monkeypatch, spins):
+@pytest.mark.parametrize(("spins", "cpus", "blocks"), [(1 << 30, 2, False), (0, 2, True),
+                                                       (1 << 30, 1, True)],
+                         ids=["spin", "block", "more-threads-than-cpus"])
+def test_run_claimed_joins_pool_threads_spinning_or_blocking(monkeypatch, spins, cpus, blocks):
     """The calling thread returns once every started pool thread's driver has returned, whether it
-    sees that while spinning or, after JOIN_SPINS, blocked on the futures; a pool thread's error
-    reaches it either way, and its writes are visible."""
+    sees that while spinning or, after JOIN_SPINS (at once with more threads than CPUs), blocked
+    on the futures; a pool thread's error reaches it either way, and its writes are visible."""
     monkeypatch.setenv(kernels.THREADS_VAR, "2")
     monkeypatch.setattr(kernels, "JOIN_SPINS", spins)  # ~30 s of spinning, or none
+    monkeypatch.setattr(kernels.os, "cpu_count", lambda: cpus)
     blocked = []
     real_wait = kernels._wait_all
     monkeypatch.setattr(kernels, "_wait_all", lambda fs, *a: blocked.append(1) or real_wait(fs, *a))
@@ -288,4 +291,4 @@ def test_run_claimed_joins_pool_threads_spinning_or_blocking(monkeypatch, spins)
         else:
             kernels.run_claimed(driver, 128, _batch(1024))
         assert started.is_set() and (out == 1.0).all()
-        assert blocked == ([] if spins else [1])
+        assert blocked == ([1] if blocks else [])

@@ -1093,11 +1093,13 @@ def claim(counter) -> int:
     return _fetch_add(counter, 1)
 
 
-JOIN_SPINS = 1 << 15
+JOIN_SPINS = 1 << 13
 """How long the calling thread of :func:`run_claimed` spins (``pause`` loops, without the GIL)
-for the pool threads' last chunks before it blocks: ~0.9 ms on the AMD Zen 4 machine of
-docs/performance.md (28 ns a spin). Blocking would cost a wake-up of the waiting thread on top
-(0.1 to 0.15 ms there, a fifth of a 1024-episode step)."""
+for the pool threads' last chunks before it blocks: ~0.23 ms on the AMD Zen 4 machine of
+docs/performance.md (28 ns a spin), past the 0.13 ms by which the pool thread finished after
+the calling thread in nine steps of ten there. Blocking costs a wake-up of the waiting thread on
+top (~0.1 ms there, a sixth of a 1024-episode step). With more threads than CPUs it does not
+spin: its core may be what a pool thread waits for."""
 
 
 @_njit
@@ -1129,7 +1131,8 @@ def run_claimed(driver, chunk: int, args: tuple) -> None:
     work). Every started thread's driver has returned when this returns or raises (the calling
     thread's error first, else the first pool thread's): each pool thread counts itself done
     once its driver returns, and the calling thread waits for that count, spinning for up to
-    :data:`JOIN_SPINS` before it blocks on the pool's futures."""
+    :data:`JOIN_SPINS` (when there are no more threads than CPUs) before it blocks on the pool's
+    futures."""
     chunk = int(chunk)
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1 episode, got {chunk}")
@@ -1159,7 +1162,8 @@ def run_claimed(driver, chunk: int, args: tuple) -> None:
     except BaseException as exc:  # re-raised once every started driver has returned
         error = exc
     started = [f for f in futures if not f.cancel()]
-    if not _spin_until(done, len(started), JOIN_SPINS if HAVE_NUMBA else 0):
+    spins = JOIN_SPINS if HAVE_NUMBA and k <= (os.cpu_count() or 1) else 0
+    if not _spin_until(done, len(started), spins):
         _wait_all(started)
     if error is not None:
         raise error
