@@ -1098,8 +1098,8 @@ JOIN_SPINS = 1 << 13
 for the pool threads' last chunks before it blocks: ~0.23 ms on the AMD Zen 4 machine of
 docs/performance.md (28 ns a spin), past the 0.13 ms by which the pool thread finished after
 the calling thread in nine steps of ten there. Blocking costs a wake-up of the waiting thread on
-top (~0.1 ms there, a sixth of a 1024-episode step). With more threads than CPUs it does not
-spin: its core may be what a pool thread waits for."""
+top (~0.1 ms there). With more threads than CPUs it does not spin: its core may be what a pool
+thread waits for."""
 
 
 @_njit
