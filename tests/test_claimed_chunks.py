@@ -246,6 +246,7 @@ def test_run_claimed_cancels_pool_work_that_never_started(monkeypatch):
             f.result()
 
 
+@pytest.mark.skipif(not kernels._JIT, reason="NUMBA_DISABLE_JIT: the intrinsics do not run")
 def test_spin_until_reads_the_count_and_gives_up():
     done = np.zeros(1, dtype=np.int64)
     assert kernels._spin_until(done, 0, 0)
@@ -256,39 +257,58 @@ def test_spin_until_reads_the_count_and_gives_up():
     assert not kernels._spin_until(done, 3, 0)
 
 
-@pytest.mark.parametrize(("spins", "cpus", "blocks"), [(1 << 30, 2, False), (0, 2, True),
-                                                       (1 << 30, 1, True)],
-                         ids=["spin", "block", "more-threads-than-cpus"])
-def test_run_claimed_joins_pool_threads_spinning_or_blocking(monkeypatch, spins, cpus, blocks):
+@pytest.mark.parametrize(("threads", "spins", "cpus", "blocks"),
+                         [(2, 1 << 30, 2, False), (3, 1 << 30, 4, False), (2, 0, 2, True),
+                          (2, 1 << 30, 1, True)],
+                         ids=["spin", "spin-two-pool-threads", "block", "more-threads-than-cpus"])
+def test_run_claimed_joins_pool_threads_spinning_or_blocking(monkeypatch, threads, spins, cpus,
+                                                            blocks):
     """The calling thread returns once every started pool thread's driver has returned, whether it
     sees that while spinning or, after JOIN_SPINS (at once with more threads than CPUs), blocked
     on the futures; a pool thread's error reaches it either way, and its writes are visible."""
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    if not blocks and not kernels._JIT:
+        pytest.skip("NUMBA_DISABLE_JIT: the join blocks on the futures")
+    monkeypatch.setenv(kernels.THREADS_VAR, str(threads))
     monkeypatch.setattr(kernels, "JOIN_SPINS", spins)  # ~30 s of spinning, or none
-    monkeypatch.setattr(kernels.os, "cpu_count", lambda: cpus)
-    blocked = []
+    monkeypatch.setattr(kernels, "_usable_cpus", lambda: cpus)
+    blocked, released, lock = [], threading.Event(), threading.Lock()
     real_wait = kernels._wait_all
-    monkeypatch.setattr(kernels, "_wait_all", lambda fs, *a: blocked.append(1) or real_wait(fs, *a))
+
+    def wait_all(futures, *a):
+        blocked.append(1)
+        released.set()  # the pool threads of the blocking cases finish only now
+        return real_wait(futures, *a)
+
+    monkeypatch.setattr(kernels, "_wait_all", wait_all)
     main = threading.get_ident()
     for fail in (False, True):
-        started = threading.Event()
-        out = np.zeros(1024)
+        blocked.clear()
+        released.clear()
+        everyone = threading.Barrier(threads, timeout=5)
+        finished = []
+        out = np.zeros(threads - 1)
 
-        def driver(counter, chunk, arr, fail=fail, started=started, out=out):
+        def driver(counter, chunk, arr, fail=fail, everyone=everyone, finished=finished,
+                   out=out):
+            everyone.wait()  # every thread has started: none is cancelled
             if threading.get_ident() == main:
-                started.wait(5)  # the pool thread is running: it is waited for, not cancelled
                 return
-            started.set()
-            time.sleep(0.05)
-            out[:] = 1.0
-            if fail:
+            with lock:
+                me = len(finished)
+                finished.append(None)
+            if blocks:
+                released.wait(5)
+            else:
+                time.sleep(0.02 * (1 + me))  # the pool threads finish one after the other
+            out[me] = 1.0
+            finished[me] = me
+            if fail and me == 0:
                 raise RuntimeError("pool thread failed")
 
-        blocked.clear()
         if fail:
             with pytest.raises(RuntimeError, match="pool thread failed"):
                 kernels.run_claimed(driver, 128, _batch(1024))
         else:
             kernels.run_claimed(driver, 128, _batch(1024))
-        assert started.is_set() and (out == 1.0).all()
+        assert finished == list(range(threads - 1)) and (out == 1.0).all()
         assert blocked == ([1] if blocks else [])

@@ -20,6 +20,7 @@ episode index innermost, so its loops compile to vector instructions (batches fr
 from __future__ import annotations
 
 import os
+import threading
 
 import numpy as np
 
@@ -115,8 +116,13 @@ try:  # pragma: no cover - exercised when numba is installed
             return context.get_dummy_value()
 
         return _nb.types.void(), codegen
+
+    # NUMBA_DISABLE_JIT=1 runs the njit functions as Python, where the intrinsics above do not
+    # run: the join of run_claimed then counts and waits in Python
+    _JIT = not _nb.config.DISABLE_JIT
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
+    _JIT = False
 
     def _njit(f):
         return f
@@ -1098,8 +1104,9 @@ JOIN_SPINS = 1 << 13
 for the pool threads' last chunks before it blocks: ~0.23 ms on the AMD Zen 4 machine of
 docs/performance.md (28 ns a spin), past the 0.13 ms by which the pool thread finished after
 the calling thread in nine steps of ten there. Blocking costs a wake-up of the waiting thread on
-top (~0.1 ms there). With more threads than CPUs it does not spin: its core may be what a pool
-thread waits for."""
+top (~0.1 ms there). With more threads than the CPUs this process may run on
+(:func:`_usable_cpus`) it does not spin: its core may be what a pool thread waits for. Without
+the JIT (``NUMBA_DISABLE_JIT=1``) it blocks at once."""
 
 
 @_njit
@@ -1117,6 +1124,27 @@ def _mark_done(counter) -> None:
     _fetch_add(counter, 1)
 
 
+_DONE_LOCK = threading.Lock()
+
+
+def _count_done(counter) -> None:
+    """``counter[0] += 1`` for :func:`run_claimed`'s join: atomic in compiled code, under a
+    lock without the JIT."""
+    if _JIT:
+        _mark_done(counter)
+    else:
+        with _DONE_LOCK:
+            counter[0] += 1
+
+
+def _usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the OS tells it, else the count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def run_claimed(driver, chunk: int, args: tuple) -> None:
     """``driver(counter, chunk, *args)`` on the calling thread and on :func:`n_threads` - 1 pool
     threads, for a batch (the leading axis of ``args[0]``) whose chunks the driver claims one at
@@ -1131,8 +1159,8 @@ def run_claimed(driver, chunk: int, args: tuple) -> None:
     work). Every started thread's driver has returned when this returns or raises (the calling
     thread's error first, else the first pool thread's): each pool thread counts itself done
     once its driver returns, and the calling thread waits for that count, spinning for up to
-    :data:`JOIN_SPINS` (when there are no more threads than CPUs) before it blocks on the pool's
-    futures."""
+    :data:`JOIN_SPINS` (when there are no more threads than usable CPUs) before it blocks on the
+    pool's futures."""
     chunk = int(chunk)
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1 episode, got {chunk}")
@@ -1153,7 +1181,7 @@ def run_claimed(driver, chunk: int, args: tuple) -> None:
         except BaseException as exc:  # raised by the calling thread
             errors[i] = exc
         finally:  # the driver's stores come before this count (release, then acquire)
-            _mark_done(done)
+            _count_done(done)
 
     futures = [pool.submit(pool_driver, i) for i in range(k - 1)]
     error = None
@@ -1162,8 +1190,8 @@ def run_claimed(driver, chunk: int, args: tuple) -> None:
     except BaseException as exc:  # re-raised once every started driver has returned
         error = exc
     started = [f for f in futures if not f.cancel()]
-    spins = JOIN_SPINS if HAVE_NUMBA and k <= (os.cpu_count() or 1) else 0
-    if not _spin_until(done, len(started), spins):
+    spins = JOIN_SPINS if k <= _usable_cpus() else 0
+    if not (_JIT and _spin_until(done, len(started), spins)):
         _wait_all(started)
     if error is not None:
         raise error
