@@ -246,7 +246,6 @@ def test_run_claimed_cancels_pool_work_that_never_started(monkeypatch):
             f.result()
 
 
-@pytest.mark.skipif(not kernels._JIT, reason="NUMBA_DISABLE_JIT: the intrinsics do not run")
 def test_spin_until_reads_the_count_and_gives_up():
     done = np.zeros(1, dtype=np.int64)
     assert kernels._spin_until(done, 0, 0)

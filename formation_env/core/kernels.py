@@ -118,7 +118,7 @@ try:  # pragma: no cover - exercised when numba is installed
         return _nb.types.void(), codegen
 
     # NUMBA_DISABLE_JIT=1 runs the njit functions as Python, where the intrinsics above do not
-    # run: the join of run_claimed then counts and waits in Python
+    # run: they get the Python forms below
     _JIT = not _nb.config.DISABLE_JIT
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
@@ -127,9 +127,10 @@ except ImportError:  # pragma: no cover
     def _njit(f):
         return f
 
-    import threading as _threading
+    _njit_inline = _njit
 
-    _FETCH_LOCK = _threading.Lock()
+if not _JIT:  # pragma: no cover - without numba, or with NUMBA_DISABLE_JIT=1
+    _FETCH_LOCK = threading.Lock()
 
     def _fetch_add(counter, inc):
         with _FETCH_LOCK:
@@ -143,8 +144,6 @@ except ImportError:  # pragma: no cover
 
     def _cpu_relax():
         pass
-
-    _njit_inline = _njit
 
 
 def available() -> bool:
@@ -1124,19 +1123,6 @@ def _mark_done(counter) -> None:
     _fetch_add(counter, 1)
 
 
-_DONE_LOCK = threading.Lock()
-
-
-def _count_done(counter) -> None:
-    """``counter[0] += 1`` for :func:`run_claimed`'s join: atomic in compiled code, under a
-    lock without the JIT."""
-    if _JIT:
-        _mark_done(counter)
-    else:
-        with _DONE_LOCK:
-            counter[0] += 1
-
-
 def _usable_cpus() -> int:
     """The CPUs this process may run on (its affinity where the OS tells it, else the count)."""
     try:
@@ -1181,7 +1167,7 @@ def run_claimed(driver, chunk: int, args: tuple) -> None:
         except BaseException as exc:  # raised by the calling thread
             errors[i] = exc
         finally:  # the driver's stores come before this count (release, then acquire)
-            _count_done(done)
+            _mark_done(done)
 
     futures = [pool.submit(pool_driver, i) for i in range(k - 1)]
     error = None
@@ -1190,8 +1176,8 @@ def run_claimed(driver, chunk: int, args: tuple) -> None:
     except BaseException as exc:  # re-raised once every started driver has returned
         error = exc
     started = [f for f in futures if not f.cancel()]
-    spins = JOIN_SPINS if k <= _usable_cpus() else 0
-    if not (_JIT and _spin_until(done, len(started), spins)):
+    spins = JOIN_SPINS if _JIT and k <= _usable_cpus() else 0
+    if not _spin_until(done, len(started), spins):
         _wait_all(started)
     if error is not None:
         raise error
