@@ -6,8 +6,8 @@ median of ``repeats`` timed repeats after a warm-up; the peer benchmarks are
 skipped (with a note) when missing. Only the core dependencies are needed (the batched env is the
 Gymnasium-native :class:`~formation_env.envs.vector.FormationVectorEnv`, no SB3). The machine is
 shared: read the ratios, which are measured side by side, rather than the absolute numbers.
-Batches that our env splits over threads (from ``kernels.PARALLEL_MIN_BATCH`` formations) are
-also measured on one thread, beside VMAS's one thread: the per-core comparison.
+Batches that our env splits over threads (from ``kernels.STEP_PARALLEL_MIN_BATCH``
+formations) are also measured on one thread, beside VMAS's one thread: the per-core comparison.
 """
 
 from __future__ import annotations
@@ -449,7 +449,7 @@ def _threads():
 def _parallel_min_batch() -> int:
     from .core import kernels
 
-    return kernels.PARALLEL_MIN_BATCH
+    return kernels.STEP_PARALLEL_MIN_BATCH
 
 
 def _one_thread():
@@ -516,7 +516,7 @@ def format_tables(res: dict) -> str:
             one, vm = row["ours_1thread"]["steps_per_s"], row["vmas"]["steps_per_s"]
             lines.append(f"| {row['num_envs']} | {_fmt(one)} | {_fmt(vm)} | {one / vm:.2f}x |")
         lines += ["", f"(per core: the batched rows above use {res['machine']['threads']} "
-                  "threads from 256 formations; VMAS runs on one)"]
+                  f"threads from {_parallel_min_batch()} formations; VMAS runs on one)"]
     if res.get("rollouts"):
         lines += ["", "| num_envs | whole rollouts: formation_env evaluation.rollout (adaptive "
                   "controller compiled) | JaxMARL lax.scan (simple_spread) | ours / JaxMARL |",

@@ -132,7 +132,7 @@ def _vector_hash(monkeypatch, threads: str, nb: int) -> str:
 
 @pytest.mark.filterwarnings("ignore:actions outside")
 def test_vector_env_is_the_same_on_any_thread_count(monkeypatch):
-    nb = kernels.PARALLEL_MIN_BATCH + 3 * 128 + 17  # chunks of the default size and a tail
+    nb = kernels.STEP_PARALLEL_MIN_BATCH + 3 * 128 + 17  # chunks of the default size, a tail
     hashes = {t: _vector_hash(monkeypatch, t, nb) for t in ("1", "2", "3")}
     assert len(set(hashes.values())) == 1, hashes
 
@@ -311,3 +311,63 @@ def test_run_claimed_joins_pool_threads_spinning_or_blocking(monkeypatch, thread
             kernels.run_claimed(driver, 128, _batch(1024))
         assert finished == list(range(threads - 1)) and (out == 1.0).all()
         assert blocked == ([1] if blocks else [])
+
+
+# run_batched: fixed slices, the first on the calling thread
+def test_run_batched_runs_the_first_slice_on_the_calling_thread(monkeypatch):
+    main = threading.get_ident()
+    nb = 1024
+    for threads, expected in (("1", [(None, True)]),
+                              ("2", [(slice(0, nb // 2), True), (slice(nb // 2, nb), False)]),
+                              ("3", [(slice(0, 341), True), (slice(341, 682), False),
+                                     (slice(682, nb), False)])):
+        monkeypatch.setenv(kernels.THREADS_VAR, threads)
+        seen = []
+        kernels.run_batched(lambda sl, seen=seen: seen.append((sl, threading.get_ident() == main)),
+                            nb)
+        assert sorted(seen, key=lambda x: -1 if x[0] is None else x[0].start) == expected
+    seen = []
+    kernels.run_batched(lambda sl: seen.append(sl), kernels.PARALLEL_MIN_BATCH - 1)  # one call
+    assert seen == [None]
+
+
+@pytest.mark.parametrize("where", ["calling", "pool"])
+def test_run_batched_raises_after_every_slice_has_returned(monkeypatch, where):
+    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    main = threading.get_ident()
+    finished = []
+
+    def fn(sl):
+        on_main = threading.get_ident() == main
+        if not on_main:
+            time.sleep(0.05)  # the pool's slice ends last
+        finished.append(sl.start)
+        if on_main == (where == "calling"):
+            raise RuntimeError(f"{where} slice failed")
+
+    with pytest.raises(RuntimeError, match=f"{where} slice failed"):
+        kernels.run_batched(fn, 1024)
+    assert sorted(finished) == [0, 512]
+
+
+@pytest.mark.filterwarnings("ignore:actions outside")
+def test_sampled_reference_env_is_the_same_on_any_thread_count(monkeypatch):
+    """The step with a sampled reference (its kernel calls split by ``run_split``)."""
+    from formation_env.envs.vector import FormationVectorEnv
+
+    nb = kernels.PARALLEL_MIN_BATCH + 17
+    hashes = {}
+    for threads in ("1", "2", "3"):
+        monkeypatch.setenv(kernels.THREADS_VAR, threads)
+        env = FormationVectorEnv(nb, "tetrahedron", action_mode="residual", max_steps=6,
+                                 reference_input="measured", obs_noise=0.01)
+        assert not env.task._fused
+        h = hashlib.sha256(env.reset(seed=2)[0].tobytes())
+        rng = np.random.default_rng(3)
+        for _ in range(8):  # an autoreset included
+            obs, r, term, trunc, info = env.step(
+                rng.uniform(-1.2, 1.2, env.action_space.shape).astype(np.float32))
+            for x in (obs, r, term, trunc, env.state()):
+                h.update(np.ascontiguousarray(x).tobytes())
+        hashes[threads] = h.hexdigest()
+    assert len(set(hashes.values())) == 1, hashes

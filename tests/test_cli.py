@@ -351,8 +351,8 @@ def test_benchmark_repeats_must_be_positive(capsys):
 
 
 def test_benchmark_reports_the_batched_env_per_core(monkeypatch):
-    """From PARALLEL_MIN_BATCH formations the batched env also runs on one thread, beside VMAS's
-    one thread; FORMATION_ENV_THREADS is restored afterwards."""
+    """From STEP_PARALLEL_MIN_BATCH formations the batched env also runs on one thread, beside
+    VMAS's one thread; FORMATION_ENV_THREADS is restored afterwards."""
     from formation_env import benchmark
     from formation_env.core import kernels
 
@@ -365,16 +365,18 @@ def test_benchmark_reports_the_batched_env_per_core(monkeypatch):
         return real(b, **kw)
 
     monkeypatch.setattr(benchmark, "vec_env_step", spy)
-    res = benchmark.run_all(batch_sizes=(4, kernels.PARALLEL_MIN_BATCH), scaling_ns=(4,),
-                            repeats=1, quick=True, peers=False)
-    assert seen == [(4, 2), (kernels.PARALLEL_MIN_BATCH, 2), (kernels.PARALLEL_MIN_BATCH, 1)]
+    b = kernels.STEP_PARALLEL_MIN_BATCH
+    res = benchmark.run_all(batch_sizes=(4, b - 1, b), scaling_ns=(4,), repeats=1, quick=True,
+                            peers=False)
+    assert seen == [(4, 2), (b - 1, 2), (b, 2), (b, 1)]
     assert kernels.n_threads() == 2
-    assert "ours_1thread" not in res["batched"][0] and "ours_1thread" in res["batched"][1]
+    assert [("ours_1thread" in row) for row in res["batched"]] == [False, False, True]
     assert "formation_env, 1 thread" not in benchmark.format_tables(res)  # no VMAS: no ratio
-    res["batched"][1]["vmas"] = {"steps_per_s": 1000.0}
-    one = res["batched"][1]["ours_1thread"]["steps_per_s"]
-    assert f"| {kernels.PARALLEL_MIN_BATCH} | {one:,.0f} | 1,000 | {one / 1000:.2f}x |" in \
-        benchmark.format_tables(res)
+    res["batched"][2]["vmas"] = {"steps_per_s": 1000.0}
+    one = res["batched"][2]["ours_1thread"]["steps_per_s"]
+    table = benchmark.format_tables(res)
+    assert f"| {b} | {one:,.0f} | 1,000 | {one / 1000:.2f}x |" in table
+    assert f"threads from {b} formations; VMAS runs on one" in table
 
 
 def test_benchmark_rollouts_time_the_same_count_on_both_sides(monkeypatch):
@@ -586,7 +588,7 @@ def test_benchmark_reports_cpu_steal(tmp_path):
 
 
 def test_benchmark_batched_rows_alternate_with_vmas(monkeypatch):
-    """Each batched row: ours (threaded, then one thread from PARALLEL_MIN_BATCH) and VMAS one
+    """Each batched row: ours (threaded, then one thread from STEP_PARALLEL_MIN_BATCH) and VMAS one
     timed repeat each per round, each reported by its median round, the ratio round by round."""
     import types
 
@@ -618,7 +620,7 @@ def test_benchmark_batched_rows_alternate_with_vmas(monkeypatch):
     monkeypatch.setattr(benchmark, "rollout_steps", lambda *a, **k: {
         "steps_per_s": 1.0, "settings": {"steps": 20, "rollouts_per_repeat": 1}})
     monkeypatch.setattr(benchmark, "scaling", lambda *a, **k: [])
-    b = kernels.PARALLEL_MIN_BATCH
+    b = kernels.STEP_PARALLEL_MIN_BATCH
     res = benchmark.run_all(batch_sizes=(b,), repeats=3, quick=True)
     assert calls == [("ours", 2, 1), ("ours", 1, 1), ("vmas", 1)] * 3
     row = res["batched"][0]

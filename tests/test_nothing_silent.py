@@ -134,8 +134,8 @@ def test_huge_substeps_is_rejected_up_front():
 # -------------------------------------------------------------------------------------------------
 # 5. FORMATION_ENV_THREADS
 def _vec_rollout(n_steps: int = 2):
-    env = FormationVecEnv(300, "paper_tetrahedron", seed=0, backend="numba")
-    assert env.num_envs >= kernels.PARALLEL_MIN_BATCH
+    env = FormationVecEnv(kernels.STEP_PARALLEL_MIN_BATCH, "paper_tetrahedron", seed=0,
+                          backend="numba")  # a step reads the thread count
     out = [canon(env.reset())]
     rng = np.random.default_rng(0)
     for _ in range(n_steps):

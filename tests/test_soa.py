@@ -132,10 +132,10 @@ def test_pinned_rollouts_on_the_lanes_kernel(case, monkeypatch):
 
 
 def test_threaded_batch_same_on_both_kernels(monkeypatch):
-    """A batch split over threads (>= PARALLEL_MIN_BATCH) steps the same on both kernels."""
+    """A batch split over threads (>= STEP_PARALLEL_MIN_BATCH) steps the same on both kernels."""
     from formation_env.envs.vector import FormationVectorEnv
 
-    B = kernels.PARALLEL_MIN_BATCH + 2 * kernels.LANES + 3
+    B = kernels.STEP_PARALLEL_MIN_BATCH + 2 * kernels.LANES + 3
     monkeypatch.setenv("FORMATION_ENV_THREADS", "2")
     runs = []
     for lanes_min in (kernels.LANES_MIN_BATCH, 10**9):

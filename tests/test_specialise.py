@@ -75,36 +75,43 @@ def test_specialised_lanes_kernel_has_the_generic_bits(case, monkeypatch):
                              u_lag, n_steps, method, apply, rot, inv_tau, loop.packed[:-1])
 
 
-def _vec_run(monkeypatch, on: str):
+def _vec_run(monkeypatch, on: str, B: int):
     from formation_env.envs import compiled
     from formation_env.envs.vector import FormationVectorEnv
 
     monkeypatch.setenv(specialise.ENV_VAR, on)
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")  # the period's driver is seen by the spy
+    monkeypatch.setenv(kernels.THREADS_VAR, "2")  # a threaded step's driver is seen by the spy
     drivers = []
     real = compiled.run_claimed
     monkeypatch.setattr(compiled, "run_claimed",
                         lambda driver, *a: drivers.append(driver) or real(driver, *a))
-    B = specialise.MIN_BATCH + kernels.LANES + 5
     env = FormationVectorEnv(B, "tetrahedron", action_mode="residual", max_steps=15, u_sat=50.0,
                              obs_noise=0.01)
     call = env.task._period_call
     fns = (*call.kernels_for(B), *call.claimed_for(B))
+    picked = []  # the kernels a step on one thread asks for
+    real_for = call.kernels_for
+    monkeypatch.setattr(call, "kernels_for", lambda nb: picked.append(nb) or real_for(nb))
     out = [env.reset(seed=3)[0]]
     rng = np.random.default_rng(0)
     for _ in range(25):  # resets included (max_steps=15)
         obs, r, term, trunc, info = env.step(
             rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
         out += [obs, r, term, trunc, info["max_error"], env.state()]
-    assert set(drivers) == {fns[2]}  # every step ran the driver of the module picked
+    if B >= kernels.STEP_PARALLEL_MIN_BATCH:
+        assert set(drivers) == {fns[2]}  # every step ran the driver of the module picked
+    else:  # every step ran on this thread, the period of the module picked
+        assert drivers == [] and len(picked) >= 20 and set(picked) == {B}  # (an autoreset)
     return fns, out
 
 
-def test_batched_env_steps_the_same_specialised(monkeypatch):
+@pytest.mark.parametrize("threaded", [False, True])
+def test_batched_env_steps_the_same_specialised(monkeypatch, threaded):
     from formation_env.envs import compiled
 
-    fns_on, on = _vec_run(monkeypatch, "1")
-    fns_off, off = _vec_run(monkeypatch, "0")
+    B = (kernels.STEP_PARALLEL_MIN_BATCH if threaded else specialise.MIN_BATCH) + kernels.LANES + 5
+    fns_on, on = _vec_run(monkeypatch, "1", B)
+    fns_off, off = _vec_run(monkeypatch, "0", B)
     assert fns_off == (compiled.control_period, compiled.rollout_periods,
                        compiled.control_period_claimed, compiled.rollout_periods_claimed)
     assert fns_on[0] is not compiled.control_period

@@ -207,8 +207,8 @@ def test_kernel_matches_numpy_with_yaw_batch_parameters_and_saturation(name, app
 
 @pytest.mark.skipif(not kernels.available(), reason="numba not installed")
 def test_threaded_large_batch_equals_one_thread(monkeypatch):
-    """Batches >= PARALLEL_MIN_BATCH are split over threads; the numbers do not change."""
-    B = kernels.PARALLEL_MIN_BATCH + 17
+    """Batches >= STEP_PARALLEL_MIN_BATCH are split over threads; the numbers do not change."""
+    B = kernels.STEP_PARALLEL_MIN_BATCH + 17
     out = []
     for threads in ("1", "2"):
         monkeypatch.setenv("FORMATION_ENV_THREADS", threads)

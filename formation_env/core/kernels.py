@@ -1055,7 +1055,18 @@ LANES_MAX_AGENTS = 128
 :func:`integrate_lanes` keeps ~11 kB of scratch per agent, which no longer fits in cache."""
 
 PARALLEL_MIN_BATCH = 256
-"""Batches at least this large are split over threads (the kernels release the GIL)."""
+"""Batches at least this large are split over threads (the kernels release the GIL): whole
+compiled rollouts (:func:`~formation_env.evaluation.rollout`, which hand their chunks to the
+pool once, not once a step) and the kernel calls of :class:`CompiledLoop`
+(:func:`run_split`). Below it :func:`run_claimed` and :func:`run_batched` run one call."""
+
+STEP_PARALLEL_MIN_BATCH = 1024
+"""A step of the batched envs' compiled control period
+(:class:`~formation_env.envs.compiled.CompiledPeriod`) is split over threads from this many
+episodes. Below it the handoff to the pool and the join, every step, cost more than the second
+thread saves: on the 2-vCPU AMD Zen 3 machine of docs/performance.md two threads ran the step
+at 0.60x to 0.89x of one thread's speed at 256 and 384 episodes, 0.99x to 1.03x at 512, 0.84x
+to 1.53x at 768 and 1.05x to 1.23x at 1024."""
 
 _POOL = None
 
@@ -1102,9 +1113,10 @@ def _pool(k: int):
 
 
 def run_batched(fn, nb: int) -> None:
-    """Call ``fn(sl)`` over the batch: once with ``sl=None`` (the whole batch), or with
-    contiguous slices on a thread pool for large batches (the thread count is read only for
-    those)."""
+    """Call ``fn(sl)`` over the batch: once with ``sl=None`` (the whole batch), or for large
+    batches with one contiguous slice per thread (the thread count is read only for those),
+    the first on the calling thread and the others on the pool, joined as in
+    :func:`run_claimed`. Batches below :data:`PARALLEL_MIN_BATCH` run as one call."""
     if nb < PARALLEL_MIN_BATCH:
         fn(None)
         return
@@ -1112,11 +1124,9 @@ def run_batched(fn, nb: int) -> None:
     if k <= 1:
         fn(None)
         return
-    pool = _pool(k)
     bounds = np.linspace(0, nb, k + 1).astype(int)
-    futures = [pool.submit(fn, slice(int(a), int(b))) for a, b in zip(bounds[:-1], bounds[1:],
-                                                                      strict=True)]
-    _wait_all(futures)
+    slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    _on_threads(lambda i: fn(slices[i]), k, cancel_unstarted=False)
 
 
 def _wait_all(futures, first_error=None) -> None:
@@ -1197,25 +1207,37 @@ def run_claimed(driver, chunk: int, args: tuple) -> None:
         driver(counter, chunk, *args)
         return
     chunk = min(chunk, LANES * -(-nb // (2 * k * LANES)))  # at least two chunks per thread
+    # the calling thread claims chunks too, from the start; a pool thread that has not started
+    # when it runs out would find none left
+    _on_threads(lambda i: driver(counter, chunk, *args), k, cancel_unstarted=True)
+
+
+def _on_threads(work, k: int, cancel_unstarted: bool) -> None:
+    """``work(i)`` for ``i`` in ``range(k)``: ``work(0)`` on the calling thread, the others on
+    the pool's threads (``cancel_unstarted``: those that have not started once ``work(0)`` has
+    returned are cancelled). Returns or raises once every started call has returned: each pool
+    thread counts itself done, and the calling thread waits for that count, spinning for up to
+    :data:`JOIN_SPINS` (when there are no more threads than usable CPUs) before it blocks on
+    the futures. Raises the calling thread's error first, else the first pool thread's."""
     pool = _pool(k)
     done = np.zeros(1, dtype=np.int64)
     errors: list = [None] * (k - 1)
 
-    def pool_driver(i):
+    def on_pool(i):
         try:
-            driver(counter, chunk, *args)
+            work(i + 1)
         except BaseException as exc:  # raised by the calling thread
             errors[i] = exc
-        finally:  # the driver's stores come before this count (release, then acquire)
+        finally:  # the work's stores come before this count (release, then acquire)
             _mark_done(done)
 
-    futures = [pool.submit(pool_driver, i) for i in range(k - 1)]
+    futures = [pool.submit(on_pool, i) for i in range(k - 1)]
     error = None
     try:
-        driver(counter, chunk, *args)  # the calling thread claims chunks too, from the start
-    except BaseException as exc:  # re-raised once every started driver has returned
+        work(0)
+    except BaseException as exc:  # re-raised once every started call has returned
         error = exc
-    started = [f for f in futures if not f.cancel()]
+    started = [f for f in futures if not f.cancel()] if cancel_unstarted else futures
     spins = JOIN_SPINS if _JIT and k <= _usable_cpus() else 0
     if not _spin_until(done, len(started), spins):
         _wait_all(started)

@@ -298,7 +298,7 @@ class CompiledPeriod:
         rewards = np.empty((nb, n))
         args = (q, p, theta, acc, u_ext, m, c, cy, sy, u0, ur0, lam0, u_lag, nv, nr, obs, err,
                 stats, steps, reason, terminated, truncated, rewards, *self.plan)
-        if nb < kernels.PARALLEL_MIN_BATCH or kernels.n_threads() <= 1:
+        if nb < kernels.STEP_PARALLEL_MIN_BATCH or kernels.n_threads() <= 1:
             (control_period if nb < specialise.MIN_BATCH else self.kernels_for(nb)[0])(*args)
         else:
             run_claimed(self.claimed_for(nb)[0], CLAIM_CHUNK, args)
