@@ -1149,11 +1149,11 @@ def claim(counter) -> int:
 
 
 JOIN_SPINS = 1 << 13
-"""How long the calling thread of :func:`run_claimed` spins (``pause`` loops, without the GIL)
-for the pool threads' last chunks before it blocks: ~0.23 ms on the AMD Zen 4 machine of
-docs/performance.md (28 ns a spin), past the 0.13 ms by which the pool thread finished after
-the calling thread in nine steps of ten there. Blocking costs a wake-up of the waiting thread on
-top (~0.1 ms there). With more threads than the CPUs this process may run on
+"""How long the calling thread of :func:`run_claimed` and :func:`run_batched` spins (``pause``
+loops, without the GIL) for the pool threads' last chunks or slices before it blocks: ~0.23 ms
+on the AMD Zen 4 machine of docs/performance.md (28 ns a spin), past the 0.13 ms by which the
+pool thread finished after the calling thread in nine steps of ten there. Blocking costs a
+wake-up of the waiting thread on top (~0.1 ms there). With more threads than the CPUs this process may run on
 (:func:`_usable_cpus`) it does not spin: its core may be what a pool thread waits for. Without
 the JIT (``NUMBA_DISABLE_JIT=1``) it blocks at once."""
 
