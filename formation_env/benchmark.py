@@ -346,7 +346,7 @@ def run_all(batch_sizes=BATCH_SIZES, scaling_ns=SCALING_N, repeats=3, quick=Fals
         # ours (threaded, then on one thread: what VMAS runs on) and VMAS alternating, one timed
         # repeat each per round (each call builds and warms up its env), so that a slow moment
         # of the shared machine falls on both; each reported by its median round
-        per_core = _threads() > 1 and b >= _parallel_min_batch()
+        per_core = _threads() > 1 and b >= _step_parallel_min_batch()
         rounds: dict[str, list] = {"ours": [], "ours_1thread": [], "vmas": []}
         why = None
         for _ in range(repeats):
@@ -446,7 +446,7 @@ def _threads():
     return kernels.n_threads()
 
 
-def _parallel_min_batch() -> int:
+def _step_parallel_min_batch() -> int:
     from .core import kernels
 
     return kernels.STEP_PARALLEL_MIN_BATCH
@@ -516,7 +516,7 @@ def format_tables(res: dict) -> str:
             one, vm = row["ours_1thread"]["steps_per_s"], row["vmas"]["steps_per_s"]
             lines.append(f"| {row['num_envs']} | {_fmt(one)} | {_fmt(vm)} | {one / vm:.2f}x |")
         lines += ["", f"(per core: the batched rows above use {res['machine']['threads']} "
-                  f"threads from {_parallel_min_batch()} formations; VMAS runs on one)"]
+                  f"threads from {_step_parallel_min_batch()} formations; VMAS runs on one)"]
     if res.get("rollouts"):
         lines += ["", "| num_envs | whole rollouts: formation_env evaluation.rollout (adaptive "
                   "controller compiled) | JaxMARL lax.scan (simple_spread) | ours / JaxMARL |",

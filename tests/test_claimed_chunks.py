@@ -114,12 +114,13 @@ def test_period_call_uses_the_claimed_driver_of_its_module(monkeypatch):
     assert call.claimed_for(kernels.PARALLEL_MIN_BATCH) == generic
 
 
-def _vector_hash(monkeypatch, threads: str, nb: int) -> str:
+def _vector_hash(monkeypatch, threads: str, nb: int, fused: bool = True, **options) -> str:
     from formation_env.envs.vector import FormationVectorEnv
 
     monkeypatch.setenv(kernels.THREADS_VAR, threads)
     env = FormationVectorEnv(nb, "tetrahedron", action_mode="residual", max_steps=12,
-                             u_sat=50.0, obs_noise=0.01)
+                             u_sat=50.0, obs_noise=0.01, **options)
+    assert env.task._fused == fused
     h = hashlib.sha256(env.reset(seed=4)[0].tobytes())
     rng = np.random.default_rng(1)
     for _ in range(20):  # autoresets included (max_steps=12)
@@ -353,21 +354,7 @@ def test_run_batched_raises_after_every_slice_has_returned(monkeypatch, where):
 @pytest.mark.filterwarnings("ignore:actions outside")
 def test_sampled_reference_env_is_the_same_on_any_thread_count(monkeypatch):
     """The step with a sampled reference (its kernel calls split by ``run_split``)."""
-    from formation_env.envs.vector import FormationVectorEnv
-
     nb = kernels.PARALLEL_MIN_BATCH + 17
-    hashes = {}
-    for threads in ("1", "2", "3"):
-        monkeypatch.setenv(kernels.THREADS_VAR, threads)
-        env = FormationVectorEnv(nb, "tetrahedron", action_mode="residual", max_steps=6,
-                                 reference_input="measured", obs_noise=0.01)
-        assert not env.task._fused
-        h = hashlib.sha256(env.reset(seed=2)[0].tobytes())
-        rng = np.random.default_rng(3)
-        for _ in range(8):  # an autoreset included
-            obs, r, term, trunc, info = env.step(
-                rng.uniform(-1.2, 1.2, env.action_space.shape).astype(np.float32))
-            for x in (obs, r, term, trunc, env.state()):
-                h.update(np.ascontiguousarray(x).tobytes())
-        hashes[threads] = h.hexdigest()
+    hashes = {t: _vector_hash(monkeypatch, t, nb, fused=False, reference_input="measured")
+              for t in ("1", "2", "3")}
     assert len(set(hashes.values())) == 1, hashes
