@@ -22,6 +22,7 @@ Seeds: training episodes use seeds < :data:`EVAL_SEED_START`; the evaluation har
 from __future__ import annotations
 
 import random
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -30,6 +31,7 @@ from typing import Annotated, Literal
 import numpy as np
 import tyro
 
+from formation_env.envs.task import REASONS
 from formation_env.evaluation import EVAL_SEED_START
 from formation_env.registration import ENV_IDS
 from formation_env.saved import save_policy
@@ -360,10 +362,23 @@ def EpisodeStats():
                     self.logger.record_mean("episode/final_max_err",
                                             float(np.max(np.abs(info["edge_errors"]))))
                     self.logger.record_mean("episode/collided",
-                                            float(info.get("reason") == "collision"))
+                                            float(info.get("reason") == REASONS.index("collision")))
             return True
 
     return _EpisodeStats()
+
+
+def show_progress(wanted: bool) -> bool:
+    """Whether to draw a progress bar: ``wanted`` (``--progress``, the default, or
+    ``--no-progress``), stderr is a terminal, and tqdm is installed (it is in the ``train`` and
+    ``plot`` extras; without it: no bar)."""
+    if not wanted or not sys.stderr.isatty():
+        return False
+    try:
+        import tqdm  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def ProgressBar(total: int):
@@ -373,7 +388,8 @@ def ProgressBar(total: int):
 
     class _ProgressBar(BaseCallback):
         def _on_training_start(self) -> None:
-            self.bar = tqdm(total=total, unit="step", mininterval=5.0, dynamic_ncols=True)
+            self.bar = tqdm(total=total, unit="step", mininterval=5.0, dynamic_ncols=True,
+                            file=sys.stderr)
 
         def _on_step(self) -> bool:
             self.bar.update(self.training_env.num_envs)

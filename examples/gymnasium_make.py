@@ -37,6 +37,8 @@ def main(argv=None) -> dict:
     base = env.unwrapped
     print("agents", base.agent_names, "action slices", [(s.start, s.stop) for s in base.action_slices])
 
+    from formation_env import reason_name  # imported by gymnasium.make above
+
     out = {}
     # In residual mode a zero action is the embedded adaptive controller; random actions perturb it.
     for label, policy in [("zero action", lambda: np.zeros(env.action_space.shape, np.float32)),
@@ -49,9 +51,10 @@ def main(argv=None) -> dict:
             steps += 1
             done = terminated or truncated
         err = float(np.abs(info["edge_errors"]).max())
-        print(f"{label:>13}: {steps} steps, return {ret:8.3f}, ended by {info['reason']}, "
+        reason = reason_name(info["reason"])  # the integer code's name
+        print(f"{label:>13}: {steps} steps, return {ret:8.3f}, ended by {reason}, "
               f"max |edge error| {err:.2e} m, V = {info['V']:.3e}")
-        out[label] = {"return": ret, "steps": steps, "max_err": err, "reason": info["reason"]}
+        out[label] = {"return": ret, "steps": steps, "max_err": err, "reason": reason}
     env.close()
     return out
 

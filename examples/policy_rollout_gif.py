@@ -56,7 +56,7 @@ def main(argv=None) -> dict:
     iio.imwrite(args.output, np.stack(frames), duration=1000.0 / args.fps, loop=0)
     print(f"{len(frames)} frames of {frames[0].shape[1]}x{frames[0].shape[0]} -> {args.output}; "
           f"after {step * env.config.dt:.1f} s max |edge error| = {max_err:.2e} m "
-          f"({infos[env.possible_agents[0]]['reason']})")
+          f"({formation_env.reason_name(infos[env.possible_agents[0]]['reason'])})")
     return {"output": args.output, "frames": len(frames), "steps": step, "max_err": max_err}
 
 

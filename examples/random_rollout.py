@@ -38,7 +38,7 @@ def main(argv=None) -> list[dict]:
             obs, rewards, terms, truncs, infos = env.step(actions)
             ret += rewards[env.possible_agents[0]]  # the team reward (local_ratio = 0)
             steps += 1
-        reason = infos[env.possible_agents[0]]["reason"]
+        reason = formation_env.reason_name(infos[env.possible_agents[0]]["reason"])
         max_err = max(float(np.abs(infos[a]["edge_errors"]).max()) for a in env.possible_agents)
         print(f"episode {ep}: {steps:4d} steps, return {ret:9.2f}, ended by {reason:>10}, "
               f"max |edge error| {max_err:.3f} m")

@@ -7,10 +7,9 @@ group ``"planar"`` (observation (3, 14), action (3, 2)) and the free agent the g
 ((1, 15), (1, 3)); each group is one tensordict entry that a TorchRL/BenchMARL multi-agent
 network processes with shared or per-agent parameters.
 
-TorchRL turns every info entry into a tensor, but the env's ``info["reason"]`` is ``None`` or a
-string; :class:`NumericInfos` replaces it by the integer ``reason_code`` (index into
-``formation_env.envs.task.REASONS``: 0 running, 1 collision, 2 non_finite, 3 time_limit) and
-keeps the numeric entries (edge_errors, lambda, theta, u_ref, u, V, H, ...).
+TorchRL turns every info entry into a tensor: the env's infos are all numeric and of a fixed
+shape per agent (``info["reason"]`` is the integer code, ``formation_env.REASONS`` names it: 0
+running, 1 collision, 2 non_finite, 3 time_limit), so the env is wrapped as it is.
 
 :func:`benchmarl_task` is the same env as a BenchMARL ``TaskClass`` (BenchMARL 1.5 needs
 ``torchrl<0.12``, so it lives in its own environment; see docs/trainers.md).
@@ -20,39 +19,7 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-from pettingzoo.utils import BaseParallelWrapper
-
-from formation_env.envs.task import REASONS
-
 GROUP_MAP_BY_KIND = "by_kind"
-
-
-class NumericInfos(BaseParallelWrapper):
-    """Pass-through ParallelEnv wrapper whose infos hold only numbers (for TorchRL)."""
-
-    @staticmethod
-    def _clean(infos: dict) -> dict:
-        out = {}
-        for agent, info in infos.items():
-            clean = {}
-            for key, value in info.items():
-                if key == "reason":
-                    clean["reason_code"] = np.int64(REASONS.index(value))
-                else:
-                    arr = np.asarray(value)
-                    if arr.dtype.kind in "biuf":
-                        clean[key] = arr
-            out[agent] = clean
-        return out
-
-    def reset(self, seed=None, options=None):
-        obs, infos = self.env.reset(seed=seed, options=options)
-        return obs, self._clean(infos)
-
-    def step(self, actions):
-        obs, rew, term, trunc, infos = self.env.step(actions)
-        return obs, rew, term, trunc, self._clean(infos)
 
 
 def group_by_kind(env) -> dict[str, list[str]]:
@@ -82,7 +49,7 @@ def make_torchrl_env(scenario: str = "tetrahedron", seed: int | None = 0, device
 
     import formation_env
 
-    env = NumericInfos(formation_env.parallel_env(scenario, **options))
+    env = formation_env.parallel_env(scenario, **options)
     return PettingZooWrapper(env, group_map=group_by_kind(env),
                              return_state=True, seed=seed, device=device)
 

@@ -17,7 +17,15 @@ from .core import (
     paper_tetrahedron,
     simulate,
 )
-from .envs import EnvConfig, FormationGymEnv, FormationParallelEnv, env, parallel_env
+from .envs import (
+    REASONS,
+    EnvConfig,
+    FormationGymEnv,
+    FormationParallelEnv,
+    env,
+    parallel_env,
+    reason_name,
+)
 from .registration import ENV_IDS, register_envs
 from .task_registry import TaskSpec, get_task, tasks
 
@@ -27,6 +35,7 @@ register_envs()
 
 __all__ = [
     "ENV_IDS",
+    "REASONS",
     "AgentParams",
     "EnvConfig",
     "Formation",
@@ -40,6 +49,7 @@ __all__ = [
     "make_scenario",
     "paper_tetrahedron",
     "parallel_env",
+    "reason_name",
     "simulate",
     "tasks",
 ]

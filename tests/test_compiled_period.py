@@ -77,7 +77,7 @@ def test_compiled_period_equals_numpy_path(scenario, options):
         np.testing.assert_array_equal(o1, o2)
         np.testing.assert_array_equal(r1, r2)
         assert (te1, tu1) == (te2, tu2)
-        assert (i1["reason"], i1["reason_code"]) == (i2["reason"], i2["reason_code"])
+        assert type(i1["reason"]) is int and i1["reason"] == i2["reason"]
         reasons.add(i1["reason"])
         np.testing.assert_array_equal(s1, s2)
         for k in ("edge_errors", "lambda", "theta", "u_ref", "u"):
@@ -85,7 +85,7 @@ def test_compiled_period_equals_numpy_path(scenario, options):
         for k in ("V", "H", "dissipated", "damping_work", "effort"):
             assert i1[k] == pytest.approx(i2[k], rel=1e-12, abs=1e-12), k
     if options.get("u_max") == 1e6:
-        assert reasons - {None}, "the hard case should end episodes"
+        assert reasons - {0}, "the hard case should end episodes"
 
 
 @pytest.mark.parametrize("scenario", ["triangle", "octahedron", "random_12", "random_40"])

@@ -240,7 +240,7 @@ def test_time_limit_is_600_steps():
     while not (term or trunc):
         obs, r, term, trunc, info = env.step(a)
         steps += 1
-    assert (steps, term, trunc, info["reason"]) == (600, False, True, "time_limit")
+    assert (steps, term, trunc, formation_env.reason_name(info["reason"])) == (600, False, True, "time_limit")
 
 
 def test_make_kwargs_are_env_options():

@@ -181,7 +181,7 @@ def test_collision_terminates_with_penalty_and_reason():
         obs, r, term, trunc, info = env.step(a)
         if term or trunc:
             break
-    assert term and not trunc and info["reason"] == "collision"
+    assert term and not trunc and formation_env.reason_name(info["reason"]) == "collision"
     q = par.positions
     dist = np.linalg.norm(q[:, None] - q[None], axis=-1)[np.triu_indices(4, 1)]
     assert dist.min() < env.task.config.collision_dist
@@ -200,7 +200,7 @@ def test_non_finite_state_terminates_cleanly():
         obs, rew, terms, truncs, infos = env.step(zero_actions(env))
         steps += 1
     assert steps < 100 and all(terms.values()) and not any(truncs.values())
-    assert {i["reason"] for i in infos.values()} == {"non_finite"}
+    assert {formation_env.reason_name(i["reason"]) for i in infos.values()} == {"non_finite"}
     assert all(np.isfinite(o).all() for o in obs.values())
     s = env.state()
     assert np.isfinite(s).all() and np.abs(s).max() < 1e6  # restored to the last finite state
@@ -217,9 +217,9 @@ def test_truncation_at_max_steps():
         obs, rew, terms, truncs, infos = env.step(zero_actions(env))
         assert obs["planar_0"][-1] == pytest.approx((7 - k) / 7)
         if k < 7:
-            assert not any(truncs.values()) and infos["planar_0"]["reason"] is None
+            assert not any(truncs.values()) and infos["planar_0"]["reason"] == 0
     assert all(truncs.values()) and not any(terms.values())
-    assert {i["reason"] for i in infos.values()} == {"time_limit"}
+    assert {formation_env.reason_name(i["reason"]) for i in infos.values()} == {"time_limit"}
     assert env.agents == []
 
 
@@ -316,7 +316,7 @@ def test_property_random_episodes_end_cleanly(seed, action_seed, init_noise, ini
         assert all(np.isfinite(r) for r in rew.values())
         assert np.all(env.positions[PLANAR, 2] == 0.0) and np.all(env.momenta[PLANAR, 2] == 0.0)
         assert len(set(terms.values())) == 1 and len(set(truncs.values())) == 1
-    reason, term, trunc = infos["planar_0"]["reason"], terms["planar_0"], truncs["planar_0"]
+    reason, term, trunc = formation_env.reason_name(infos["planar_0"]["reason"]), terms["planar_0"], truncs["planar_0"]
     if reason == "time_limit":
         assert trunc and not term and steps == max_steps
     else:

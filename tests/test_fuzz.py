@@ -267,8 +267,7 @@ def test_any_action_is_rejected_cleanly_or_stepped_finitely(backend, seed, on_in
         finite_step(obs, rew)
         assert np.isfinite(env.state()).all()
         for info in infos.values():
-            assert info["reason"] in REASONS
-            assert REASONS[info["reason_code"]] == info["reason"]
+            assert type(info["reason"]) is int and 0 <= info["reason"] < len(REASONS)
             assert isinstance(info["n_clipped"], int) and info["n_clipped"] >= 0
         assert set(obs) == set(rew) == set(AGENTS)
 
@@ -368,7 +367,7 @@ def test_vec_env_any_action_is_rejected_cleanly_or_stepped_finitely(backend, vie
         assert obs.shape == (env.num_envs, *env.observation_space.shape)
         for info in infos:
             if "reason" in info:
-                assert info["reason"] in REASONS
+                assert type(info["reason"]) is int and 0 <= info["reason"] < len(REASONS)
                 assert np.isfinite(info["terminal_observation"]).all()
 
 
@@ -491,7 +490,7 @@ def test_any_options_are_rejected_naming_one_or_give_a_working_env(backend, case
         actions = {a: rng.uniform(-1, 1, env.action_space(a).shape) for a in env.possible_agents}
         obs, rew, term, trunc, infos = env.step(actions)
         finite_step(obs, rew)
-        assert all(info["reason"] in REASONS for info in infos.values())
+        assert all(0 <= info["reason"] < len(REASONS) for info in infos.values())
         assert np.isfinite(env.state()).all()
 
 
@@ -548,7 +547,7 @@ def test_extreme_physics_inside_the_limits_stays_finite(backend, scenario, dt, m
             before = env.state().copy()
             obs, rew, term, trunc, infos = env.step(actions)
             finite_step(obs, rew)
-            reasons = {info["reason"] for info in infos.values()}
+            reasons = {formation_env.reason_name(info["reason"]) for info in infos.values()}
             assert len(reasons) == 1 and reasons <= set(REASONS)
             if reasons == {"non_finite"}:  # rolled back to the last finite state
                 assert np.array_equal(env.state(), before)

@@ -238,7 +238,7 @@ def _crash_then(env, prefix_steps=None):
         _, rew, _, _, infos = env.step(act)
         total += rew["planar_0"]
         steps += 1
-        reason = infos["planar_0"]["reason"]
+        reason = formation_env.reason_name(infos["planar_0"]["reason"])
     return total, steps, reason
 
 

@@ -59,7 +59,7 @@ def _rollout_until_end(backend: str, max_steps: int = 600):
         for a in env.possible_agents:
             assert np.isfinite(obs[a]).all(), f"{backend}: non-finite observation at step {k}"
             assert np.isfinite(rew[a]), f"{backend}: non-finite reward at step {k}"
-        reason = infos["planar_0"]["reason"]
+        reason = formation_env.reason_name(infos["planar_0"]["reason"])
         if term["planar_0"] or trunc["planar_0"]:
             return k, reason
     return None, None
@@ -327,7 +327,7 @@ def test_non_finite_step_with_u_ref_block_is_silent(backend):
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
         obs, rew, term, _, infos = env.step(ones)
-    assert infos["free_0"]["reason"] == "non_finite" and term["free_0"]
+    assert formation_env.reason_name(infos["free_0"]["reason"]) == "non_finite" and term["free_0"]
     assert all(np.isfinite(o).all() for o in obs.values())
     assert all(np.isfinite(r) for r in rew.values())
 

@@ -19,7 +19,6 @@ from gymnasium.utils import seeding
 
 import formation_env
 from formation_env.envs.parallel import pack_actions
-from formation_env.envs.task import REASONS
 
 
 # -------------------------------------------------------------------------------------------------
@@ -48,7 +47,7 @@ def ref_infos(env, summary, u, lam, u_ref, code) -> dict:
         incident = np.flatnonzero((edges[:, 0] == i) | (edges[:, 1] == i))
         infos[ag] = {"edge_errors": summary.err[0, incident], "lambda": float(lam[0, i]),
                      "theta": b.theta[0, i].copy(), "u_ref": u_ref[0, i], "u": u[0, i],
-                     **energies, "reason": REASONS[code], "reason_code": code,
+                     **energies, "reason": code,
                      "n_clipped": env._n_clipped}
     return infos
 
@@ -487,5 +486,5 @@ def test_info_dicts_share_one_key_table():
             assert type(info) is dict
             assert list(info) == ["edge_errors", "lambda", "theta", "u_ref", "u", "V", "H",
                                   "dissipated", "damping_work", "effort", "reason",
-                                  "reason_code", "n_clipped"]
+                                  "n_clipped"]
             assert sys.getsizeof(info) < sys.getsizeof(dict(info))

@@ -69,7 +69,7 @@ def run_policy(cls, reference, frame="world", n_steps=None, check_forces=True, *
         obs, rew, terms, truncs, infos = env.step(acts)
         steps += 1
     err = max(float(np.abs(infos[a]["edge_errors"]).max()) for a in env.possible_agents)
-    return err, steps, worst, infos["planar_0"]["reason"]
+    return err, steps, worst, formation_env.reason_name(infos["planar_0"]["reason"])
 
 
 @functools.cache

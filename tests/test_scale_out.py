@@ -142,8 +142,9 @@ def test_torchrl_wrapper_groups_by_kind_and_rolls_out():
     # truncation at max_steps=10, reported through the reason code (3 = time_limit)
     trunc = td["next", "truncated"].squeeze(-1)
     assert trunc[9] and not trunc[:9].any()
-    assert td["next", "free", "info", "reason_code"][9].item() == 3
-    assert td["next", "free", "info", "reason_code"][:9].eq(0).all()
+    assert td["next", "free", "info", "reason"][9].item() == 3
+    assert td["next", "free", "info", "reason"][:9].eq(0).all()
+    assert formation_env.reason_name(td["next", "free", "info", "reason"][9]) == "time_limit"
     env.close()
 
 
@@ -170,6 +171,48 @@ def test_torchrl_wrapper_matches_parallel_env():
         td = env.step(td)["next"]
         obs, rew, *_ = par.step(actions)
         assert np.isclose(td["free", "reward"].item(), rew["free_0"])
+    env.close()
+
+
+def torchrl_env_with_defaults(task: str):
+    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+
+    return PettingZooWrapper(formation_env.parallel_env(task), use_mask=False)
+
+
+def has_equal_observations_per_kind(task: str) -> bool:
+    """Whether the agents of each kind (planar, free) have observations of one size: what
+    TorchRL's default group map (by name prefix) needs to stack them."""
+    env = formation_env.parallel_env(task)
+    sizes: dict[str, set] = {}
+    for a in env.possible_agents:
+        sizes.setdefault(a.rsplit("_", 1)[0], set()).add(env.observation_space(a).shape)
+    return all(len(s) == 1 for s in sizes.values())
+
+
+@pytest.mark.parametrize("task", [t for t in formation_env.task_registry.task_names()
+                                  if t != "random_<N>"])
+def test_check_env_specs_with_torchrl_defaults(task):
+    """TorchRL's own checker on every registered task: every info value is numeric and of a
+    fixed shape (the episode end is the integer ``reason``). Where agents of one kind have
+    different observation sizes (unequal degrees: square, hexagon), the default group map cannot
+    stack them: there the check passes with one group per agent, and the default is shown to
+    fail on the observations, not on the infos."""
+    pytest.importorskip("torchrl", reason=TORCHRL_MISSING)
+    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+    from torchrl.envs.utils import MarlGroupMapType, check_env_specs
+
+    if has_equal_observations_per_kind(task):
+        env = torchrl_env_with_defaults(task)
+        check_env_specs(env, seed=0)
+        assert {"reason", "n_clipped", "V", "edge_errors"} <= set(
+            env.observation_spec[next(iter(env.group_map)), "info"].keys())
+    else:
+        with pytest.raises(RuntimeError, match="Failed to stack tensors"):
+            check_env_specs(torchrl_env_with_defaults(task), seed=0)
+        env = PettingZooWrapper(formation_env.parallel_env(task), use_mask=False,
+                                group_map=MarlGroupMapType.ONE_GROUP_PER_AGENT)
+        check_env_specs(env, seed=0)
     env.close()
 
 
@@ -224,8 +267,10 @@ def test_docs_snippet_runs(index, request):
 
 # -- BenchMARL (its 1.5 release needs torchrl<0.12: in practice a separate environment) ----------
 def test_benchmarl_mappo_one_iteration(tmp_path):
-    pytest.importorskip("benchmarl", reason="benchmarl is not installed (needs torchrl<0.12; "
-                                            "see docs/trainers.md)")
+    # benchmarl.experiment, not benchmarl: BenchMARL 1.5 installed beside torchrl 0.15 imports,
+    # but its experiment module does not (torchrl.collectors.SyncDataCollector is gone)
+    pytest.importorskip("benchmarl.experiment", reason="benchmarl is not installed, or not with "
+                        "torchrl<0.12 (see docs/trainers.md)", exc_type=ImportError)
     from benchmarl.algorithms import MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
     from benchmarl.models.mlp import MlpConfig

@@ -130,8 +130,8 @@ def test_logged_episodes_equal_plain_rollouts():
             assert logged[0] == pytest.approx(ret, rel=1e-6)
             assert logged[1] == length
             assert logged[2] == pytest.approx(err, rel=1e-6)
-            assert logged[3] == i0["reason_code"]
-            reasons.add(i0["reason_code"])
+            assert logged[3] == i0["reason"]
+            reasons.add(i0["reason"])
             o, _ = single.reset()
     assert reasons >= {1, 3}  # both collisions and time limits were compared
 

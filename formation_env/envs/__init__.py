@@ -2,7 +2,7 @@
 
 from .gym_env import FormationGymEnv
 from .parallel import FormationParallelEnv, env, pack_actions, parallel_env
-from .task import REASONS, EnvConfig, FormationTask
+from .task import REASONS, EnvConfig, FormationTask, reason_name
 from .vector import FormationVectorEnv
 
 __all__ = [
@@ -15,4 +15,5 @@ __all__ = [
     "pack_actions",
     "env",
     "parallel_env",
+    "reason_name",
 ]

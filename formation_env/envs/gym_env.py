@@ -19,10 +19,12 @@ class FormationGymEnv(gym.Env):
     ``obs_slices``/``action_slices`` give each agent's part. The reward is the mean of the
     per-agent rewards (the team reward when ``local_ratio = 0``). Options, dynamics, episode end
     and info are those of :class:`~formation_env.envs.parallel.FormationParallelEnv`; ``info``
-    holds the shared energies, ``reason``, and per-agent arrays ``edge_errors`` (E,),
+    holds the shared energies, ``reason`` (int code into :data:`~formation_env.envs.task.REASONS`),
+    and per-agent arrays ``edge_errors`` (E,),
     ``lambda`` (N,), ``theta``, ``u_ref``, ``u`` (N, 3).
 
     ## Version History
+    - infos (all versions): ``info["reason"]`` is the integer code (was the name).
     - v2: each task's own RK4 substeps (see :class:`~formation_env.envs.parallel.FormationParallelEnv`).
     - v1: bounded reward (see :class:`~formation_env.envs.parallel.FormationParallelEnv`).
     - v0: initial release.

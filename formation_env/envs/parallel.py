@@ -13,7 +13,7 @@ from pettingzoo import ParallelEnv
 from ..core import checks
 from .actions import ActionCheck, to_real_array
 from .arenas import ArenaReserve
-from .task import REASONS, Batch, EnvConfig, FormationTask
+from .task import Batch, EnvConfig, FormationTask
 
 
 def pack_actions(actions, task: FormationTask) -> np.ndarray:
@@ -188,15 +188,19 @@ class FormationParallelEnv(ParallelEnv):
 
     ## Episode End
     Termination: two agents closer than ``collision_dist`` (all pairs up to 64 agents, the
-    formation's edges above), ``info["reason"] = "collision"``; or a non-finite state,
-    ``"non_finite"`` (the state is restored to the last finite one, observations stay finite).
-    Truncation: ``max_steps`` control periods, ``"time_limit"``. All agents end together.
+    formation's edges above), ``info["reason"] = 1`` (``"collision"``); or a non-finite state,
+    2 (``"non_finite"``; the state is restored to the last finite one, observations stay finite).
+    Truncation: ``max_steps`` control periods, 3 (``"time_limit"``). All agents end together.
+    The codes' names are :data:`~formation_env.envs.task.REASONS` (0: running);
+    :func:`~formation_env.envs.task.reason_name` maps a code to its name.
 
     ## Info
     Per agent: ``edge_errors`` (its incident edges, m), ``lambda`` (constraint force, N), ``theta``,
     ``u_ref`` and ``u`` (reference and applied force at the start of the step, world frame, N),
-    ``reason``; and the shared ``V``, ``H``, ``dissipated`` (integral of v'R_d v), ``damping_work``,
-    ``effort`` (integral of \\|u\\|^2).
+    ``reason`` (int code, see Episode End); and the shared ``V``, ``H``, ``dissipated`` (integral
+    of v'R_d v), ``damping_work``, ``effort`` (integral of \\|u\\|^2), ``n_clipped`` (clipped
+    agent actions of the episode). Every value is numeric and of a fixed shape per agent, so that
+    tensor-based libraries (TorchRL's ``PettingZooWrapper``) take them as they are.
 
     ## State
     ``state()`` is ``[q.ravel(), p.ravel(), theta.ravel()]`` (float64, 9N), ``state_space``.
@@ -247,6 +251,9 @@ class FormationParallelEnv(ParallelEnv):
     ((14,), (15,))
 
     ## Version History
+    - infos (all versions, no new id: dynamics, rewards and observations are unchanged):
+      ``info["reason"]`` is the integer code (it was the name, ``None`` or a string, with the code
+      in ``reason_code``, now removed); ``reason_name(info["reason"])`` gives the name.
     - v2: each task's own RK4 substeps by reference (``TaskSpec.substeps``: the fewest within
       1e-4 m of the continuous-time loop over 30 s); v1 had 5 on every task.
     - v1: bounded reward in [0, 1], a termination earns nothing (``reward="bounded"``); the
@@ -379,8 +386,7 @@ class FormationParallelEnv(ParallelEnv):
         for key in _OWN_INFO:  # (an update() of the empty dict would copy a combined table)
             info[key] = None
         info.update(self.task.episode_energies(summary.stats.tolist()[0], b.acc.tolist()[0]))
-        info["reason"] = REASONS[code]
-        info["reason_code"] = code
+        info["reason"] = code
         info["n_clipped"] = self._n_clipped
         err = summary.err[0, self._incident_all]  # each agent's incident edges: a slice
         infos = self._none_dict.copy()  # every key in place: the loop below only replaces

@@ -3,7 +3,8 @@
 Needs the ``train`` extra (this module is the only one of the envs that imports SB3; it is
 imported when the class is first used). Auto-reset in SB3's convention (the observation after a
 done is the next episode's first, the last one is ``infos[i]["terminal_observation"]``),
-``TimeLimit.truncated``, ``reason``/``reason_code`` and ``n_clipped`` in the infos of a done,
+``TimeLimit.truncated``, ``reason`` (int code into
+:data:`~formation_env.envs.task.REASONS`) and ``n_clipped`` in the infos of a done,
 ``seed()``/``reset()`` seeding. Two views:
 
 - ``view="centralized"``: one row per formation, observations and actions concatenated over
@@ -27,7 +28,7 @@ from ..core import checks
 from .actions import ActionCheck, to_real_array
 from .batched import BatchedEpisodes
 from .compiled import mean_rows
-from .task import REASONS, EnvConfig, FormationTask
+from .task import EnvConfig, FormationTask
 
 VIEWS = ("centralized", "shared")
 
@@ -149,8 +150,7 @@ class FormationVecEnv(VecEnv):
                     info = infos[b * rows_per + r]
                     info["terminal_observation"] = terminal[n_ * rows_per + r]
                     info["TimeLimit.truncated"] = bool(tr.truncated[b])
-                    info["reason"] = REASONS[int(tr.reason[b])]
-                    info["reason_code"] = int(tr.reason[b])
+                    info["reason"] = int(tr.reason[b])
                     info["n_clipped"] = int(self._n_clipped[b])
             self._n_clipped[idx] = 0
         return self._to_rows(ep.summary.obs), rew, dones, infos

@@ -180,7 +180,38 @@ STATE_LIMIT = 1e6
 """Positions, momenta or estimates beyond this magnitude end an episode as ``non_finite``."""
 
 REASONS = (None, "collision", "non_finite", "time_limit")
-"""``info["reason"]`` by code: 0 running, 1 collision, 2 non-finite state, 3 time limit."""
+"""Names of the episode-end codes ``info["reason"]`` (an int in every env and kernel): 0 running
+(``None``), 1 ``"collision"``, 2 ``"non_finite"`` (a non-finite or escaping state), 3
+``"time_limit"``. :func:`reason_name` maps a code to its name."""
+
+
+def reason_name(code) -> str | None:
+    """The name of an episode-end code: ``REASONS[code]`` (``None`` while running).
+
+    Parameters
+    ----------
+    code : int or integer array of size 1
+        ``info["reason"]`` of any env of the package (a Python int, a NumPy integer, or a
+        one-element array or tensor as TorchRL returns it).
+
+    Returns
+    -------
+    str or None
+        ``"collision"``, ``"non_finite"``, ``"time_limit"``, or ``None`` for 0 (running).
+
+    Raises
+    ------
+    ValueError
+        If ``code`` is not one of 0, 1, 2, 3.
+    """
+    try:
+        value = int(code.item() if hasattr(code, "item") else code)
+    except (TypeError, ValueError):
+        value = None
+    if value is None or not 0 <= value < len(REASONS) or value != code:
+        raise ValueError(f"reason code must be one of 0..{len(REASONS) - 1} "
+                         f"({', '.join(f'{i} {n}' for i, n in enumerate(REASONS))}), got {code!r}")
+    return REASONS[value]
 
 
 class Stat(IntEnum):
