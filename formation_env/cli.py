@@ -454,14 +454,17 @@ def _add_evaluate(sub) -> None:
                     "of interface options, e.g. {\"action_mode\": \"residual\"}); see "
                     "formation_env.evaluation.",
     )
-    p.add_argument("--scenario", "--task", type=scenario_name, default="paper_tetrahedron",
-                   help=f"a task ({', '.join(task_names())}) "
-                        "(default: %(default)s)")
+    p.add_argument("--scenario", "--task", type=scenario_name, default=None,
+                   help=f"a task ({', '.join(task_names())}) (default: the training task of "
+                        "the saved models among --policies, else paper_tetrahedron; a saved "
+                        "model evaluated on another task is reported on stderr)")
     p.add_argument("--policies", nargs="+", default=["zero", "adaptive", "ida-pbc", "gradient"],
                    metavar="SPEC",
-                   help="policy specs: zero, adaptive, ida-pbc, gradient, policy:<name>[@<dt>], "
-                        "a saved model's run directory or model.zip, or module:function "
-                        "(default: %(default)s)")
+                   help="policy specs: zero, adaptive, ida-pbc, gradient (privileged "
+                        "continuous-time controllers), sampled:<name> (the same controller "
+                        "sampled at the control rate from the agents' observations; name one of "
+                        "adaptive, ida-pbc, gradient), policy:<name>[@<dt>], a saved model's run "
+                        "directory or model.zip, or module:function (default: %(default)s)")
     add_rollout_args(p, seeds=100)
     p.add_argument("--out-dir", type=path_arg, default=Path("results/eval"),
                    help="directory for results.md/.csv, episodes.csv and plots "
@@ -500,9 +503,28 @@ def parse_overrides(args: argparse.Namespace) -> dict:
     return options
 
 
-def _check_evaluate(args: argparse.Namespace) -> None:
-    from .evaluation import EvalInputError, plan_evaluation
+def resolve_task(args: argparse.Namespace, fallback: str, flag: str = "--task") -> None:
+    """Set ``args.scenario`` when not given: the saved models' training task, else ``fallback``;
+    a saved model on another task than its training task gets one line on stderr."""
+    from .evaluation import EvalInputError, saved_model_task
 
+    policies = args.policies if isinstance(args.policies, list) else [args.policies]
+    try:
+        trained = saved_model_task(policies)
+    except EvalInputError as exc:
+        args.parser.error(f"argument {flag if exc.argument == 'scenario' else '--policies'}: "
+                          f"{exc}")
+    if args.scenario is None:
+        args.scenario = trained or fallback
+    elif trained is not None and trained != args.scenario:
+        print(f"{args.parser.prog}: note: the saved model was trained on {trained!r}, evaluated "
+              f"on {args.scenario!r}", file=sys.stderr)
+
+
+def _check_evaluate(args: argparse.Namespace) -> None:
+    from .evaluation import DEFAULT_TASK, EvalInputError, plan_evaluation
+
+    resolve_task(args, DEFAULT_TASK, "--scenario")
     options = check_rollout_args(args)
     check_writable(args, "--markdown", args.markdown)
     try:
@@ -565,7 +587,10 @@ def _add_sweep(sub) -> None:
                     "plain names are the privileged continuous-time ones.",
     )
     p.add_argument("--task", "--scenario", dest="scenario", type=scenario_name,
-                   default="hard_tetrahedron", help="a task (default: %(default)s)")
+                   default=None, help=f"a task (default: the training task of the saved models "
+                                      f"among --policies, else {SWEEP_DEFAULT_TASK}: its "
+                                      "saturation, noise and randomised physics are where "
+                                      "analytic control starts to break)")
     p.add_argument("--axis", choices=sorted(AXES), required=True, help="the swept quantity")
     p.add_argument("--values", nargs="+", type=finite_float, required=True, metavar="V",
                    help="the axis values, in the axis' unit (see formation_env.sweep)")
@@ -581,10 +606,15 @@ def _add_sweep(sub) -> None:
     p.set_defaults(func=_cmd_sweep, check=_check_sweep, parser=p)
 
 
+SWEEP_DEFAULT_TASK = "hard_tetrahedron"
+"""The task of ``formation-env sweep`` when none is given and no saved model names one."""
+
+
 def _check_sweep(args: argparse.Namespace) -> None:
     from .evaluation import EvalInputError
     from .sweep import plan_sweep
 
+    resolve_task(args, SWEEP_DEFAULT_TASK)
     options = check_rollout_args(args)
     flags = {**EVAL_FLAGS, "axis": "--axis", "values": "--values"}
     try:
@@ -626,6 +656,102 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         print(f"{r['policy'][:22]:<22} {r['value']:>8g} {r['success']:>8.0%} "
               f"{r['final_max']:>14.4g} {r['settling']:>12.2f} {r['collisions']:>10d}")
     print(f"wrote {len(files)} files to {args.out_dir} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+# --- replay ----------------------------------------------------------------------------------------
+
+
+def _add_replay(sub) -> None:
+    from .evaluation import EVAL_SEED_START
+    from .replay import MAX_FRAMES
+
+    p = sub.add_parser(
+        "replay",
+        help="an episode as one self-contained HTML page: rotate, zoom and scrub it in a browser",
+        description="Write one HTML file (no network needed to open it) of an episode: the "
+                    "agents in 3D (drag to rotate, wheel to zoom), the plane z = 0 of the planar "
+                    "agents, edges coloured by their distance error, a time slider and play "
+                    "button, the max distance error and the energies V, H against time. The "
+                    "episode is either a record of `formation-env simulate` (give its .npz) or "
+                    "one episode of a policy on a task and seed, as `formation-env evaluate` "
+                    "runs it (give --policy).",
+    )
+    p.add_argument("npz", nargs="?", type=path_arg, default=None,
+                   help="an .npz written by formation-env simulate (or give --policy)")
+    p.add_argument("--policy", default=None, metavar="SPEC",
+                   help="a policy spec as for evaluate: zero, adaptive, ida-pbc, gradient, "
+                        "sampled:<name>, policy:<name>[@<dt>], a saved model's run directory or "
+                        "model.zip, or module:function")
+    p.add_argument("--task", "--scenario", dest="scenario", type=scenario_name, default=None,
+                   help="the task of --policy (default: a saved model's training task, else "
+                        "paper_tetrahedron)")
+    p.add_argument("--seed", type=nonnegative_int, default=EVAL_SEED_START,
+                   help="the episode's reset seed (default: %(default)s, the first held-out "
+                        "seed of evaluate)")
+    p.add_argument("--t-final", type=positive_float, default=None, metavar="S",
+                   help="episode length, s (default: the task's max_steps * dt = 30 s)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override an env option of the task, as for evaluate; repeatable")
+    p.add_argument("--max-frames", type=_int_at_least(2), default=MAX_FRAMES, metavar="K",
+                   help="most frames in the page; a longer record is thinned "
+                        "(default: %(default)s)")
+    p.add_argument("--out", type=path_arg, default=None,
+                   help="the HTML file (default: the .npz with .html, or episode.html)")
+    p.set_defaults(func=_cmd_replay, check=_check_replay, parser=p)
+
+
+def _check_replay(args: argparse.Namespace) -> None:
+    from .evaluation import DEFAULT_TASK, EvalInputError
+    from .replay import from_simulation, record_episode
+
+    if (args.npz is None) == (args.policy is None):
+        args.parser.error("give either a simulate .npz or --policy SPEC (not both), got "
+                          + ("neither" if args.npz is None else f"{args.npz} and --policy "
+                             f"{args.policy}"))
+    if args.npz is not None:
+        for flag, given in (("--task", args.scenario is not None), ("--set", args.overrides),
+                            ("--t-final", args.t_final is not None)):
+            if given:
+                args.parser.error(f"argument {flag}: applies to --policy only; a simulate .npz "
+                                  "holds its own scenario and horizon")
+    out = args.out
+    if out is None:
+        out = args.npz.with_suffix(".html") if args.npz is not None else Path("episode.html")
+    check_writable(args, "--out", out)
+    args.out_file = out
+    if args.npz is not None:
+        try:
+            args.recording = from_simulation(args.npz)
+        except (OSError, ValueError) as exc:
+            args.parser.error(f"argument npz: {exc}")
+        return
+    options = parse_overrides(args)
+    args.policies = [args.policy]
+    resolve_task(args, DEFAULT_TASK)
+    scenario = args.scenario
+    flags = {**EVAL_FLAGS, "policies": "--policy", "seed_start": "--seed", "scenario": "--task"}
+    try:
+        args.recording = record_episode(args.policy, scenario, args.seed, options=options,
+                                        t_final=args.t_final)
+    except EvalInputError as exc:
+        args.parser.error(f"argument {flags.get(exc.argument, exc.argument)}: {exc}")
+    except ImportError as exc:
+        args.parser.error(f"argument --policy: {exc}")
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from .replay import write_html
+
+    rec = args.recording
+    try:
+        path = write_html(rec, args.out_file, max_frames=args.max_frames)
+    except OSError as exc:
+        args.parser.error(f"argument --out: cannot write {args.out_file}: {exc.strerror or exc}")
+    shown = rec.thinned(args.max_frames).n_frames
+    print(f"{rec.title}: {rec.n_frames} samples over {float(rec.t[-1] - rec.t[0]):.2f} s, "
+          f"{shown} frames in the page")
+    print(f"wrote {path} ({path.stat().st_size / 1e3:.0f} kB); open it in a browser")
     return 0
 
 
@@ -703,7 +829,7 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 SUBCOMMANDS: list[Callable] = [_add_tasks, _add_simulate, _add_reproduce, _add_evaluate,
-                               _add_sweep, _add_benchmark]
+                               _add_sweep, _add_benchmark, _add_replay]
 """Parser builders, one per subcommand, in the order ``--help`` lists them."""
 
 

@@ -83,6 +83,43 @@ def scenario_options(name: str) -> tuple[str, dict]:
     return get_task(name).name, {}
 
 
+DEFAULT_TASK = "paper_tetrahedron"
+"""The task of ``formation-env evaluate`` and ``replay`` when none is given and no saved model
+names its training task."""
+
+
+def is_saved_model_spec(spec: str) -> bool:
+    """Whether a policy spec names a saved model (a run directory, ``.zip``, ``.json``, ``.npz``)."""
+    path = Path(spec)
+    return path.suffix in (".zip", ".json", ".npz") or path.is_dir()
+
+
+def saved_model_task(policies) -> str | None:
+    """The training task of the saved models among the policy specs (read from their
+    ``model.json``), or None if there is none.
+
+    Raises
+    ------
+    EvalInputError
+        ``argument="policies"``: a model's ``model.json`` is bad (names the file), or the saved
+        models were trained on different tasks (then a task must be given).
+    """
+    from .saved import load_policy
+
+    tasks: dict[str, str] = {}
+    for spec in policies:
+        if isinstance(spec, str) and spec and is_saved_model_spec(spec):
+            try:
+                tasks.setdefault(load_policy(spec).task, spec)
+            except ValueError as exc:
+                raise EvalInputError("policies", str(exc)) from None
+    if len(tasks) > 1:
+        raise EvalInputError("scenario", "the saved models were trained on different tasks ("
+                             + ", ".join(f"{spec}: {t}" for t, spec in tasks.items())
+                             + "): give the task to evaluate them on")
+    return next(iter(tasks), None)
+
+
 MAX_EVAL_SEED = 2**63 - 1
 """The largest seed of an evaluation (its seeds are held as int64)."""
 
