@@ -166,7 +166,8 @@ def regime_report(regime: str, args: Args, out: Path) -> tuple[list[str], list[d
         stats = {m: summ[m] if m == "success" else interval(ep.metrics[m]) for m in METRICS}
         rows.append({"regime": regime, "policy": runner.label, "information": info,
                      "integrator": runner.integrator, "n_training_seeds": 0, **stats,
-                     "collisions": f"{summ['collisions']}/{summ['n']}"})
+                     "collisions": f"{summ['collisions']}/{summ['n']}",
+                     "diverged": f"{summ['diverged']}/{summ['n']}"})
     k = n_analytic
     for c, runs in learned.items():
         eps = res.episodes[k:k + len(runs)]
@@ -181,8 +182,8 @@ def regime_report(regime: str, args: Args, out: Path) -> tuple[list[str], list[d
                              "train_wall_s": round(s["train_wall_s"], 1),
                              "env_steps_per_s": round(s["env_steps_per_s"]),
                              **{m: float(e.metrics[m].mean()) for m in METRICS},
-                             "collisions": sum(x in ("collision", "non_finite")
-                                               for x in e.reason),
+                             "collisions": sum(x == "collision" for x in e.reason),
+                             "diverged": sum(x == "non_finite" for x in e.reason),
                              "steps_to_90": time_to_threshold(r["curve"])[0],
                              "wall_to_90_s": time_to_threshold(r["curve"])[1]})
         reached = [t for t in tts if math.isfinite(t[0])]
@@ -196,6 +197,8 @@ def regime_report(regime: str, args: Args, out: Path) -> tuple[list[str], list[d
             **{m: interval(per_seed[m]) for m in METRICS},
             "collisions": f"{sum(rr['collisions'] for rr in run_rows[-len(runs):])}/"
                           f"{len(runs) * args.eval_seeds}",
+            "diverged": f"{sum(rr['diverged'] for rr in run_rows[-len(runs):])}/"
+                        f"{len(runs) * args.eval_seeds}",
             "env_steps": int(np.mean([r["summary"]["env_steps"] for r in runs])),
             "env_steps_per_s": float(np.median([r["summary"]["env_steps_per_s"]
                                                 for r in runs])),
@@ -216,9 +219,9 @@ def table(regime: str, rows: list[dict], res, args: Args) -> list[str]:
     lines = [f"### `{regime}`: {len(seeds)} held-out seeds ({seeds[0]}..{seeds[-1]}), "
              f"T = {res.t_final:g} s", "",
              "| policy | information | success | final max err (m) | 2% settling (s) | "
-             "episode return | ∫‖u‖² dt (N² s) | collisions | training seeds | env steps | "
-             "env-steps/s | to 90% (steps / wall s) |",
-             "|---" * 12 + "|"]
+             "episode return | ∫‖u‖² dt (N² s) | collisions | diverged | training seeds | "
+             "env steps | env-steps/s | to 90% (steps / wall s) |",
+             "|---" * 13 + "|"]
     for r in rows:
         learned = r["n_training_seeds"] > 0
         tt = (f"{r['reached_90']}: {_fmt(r['steps_to_90'])} / {_fmt(r['wall_to_90_s'])}"
@@ -226,7 +229,7 @@ def table(regime: str, rows: list[dict], res, args: Args) -> list[str]:
         lines.append(
             f"| {r['policy']} | {r['information']} | "
             + " | ".join(_cell(m, r[m]) for m in METRICS)
-            + f" | {r['collisions']} | {r['n_training_seeds'] or ''} | "
+            + f" | {r['collisions']} | {r['diverged']} | {r['n_training_seeds'] or ''} | "
             f"{_fmt(r['env_steps']) if learned else ''} | "
             f"{_fmt(r['env_steps_per_s']) if learned else ''} | {tt} |")
     return lines + ["", integrators_line(rows), ""]
@@ -310,7 +313,8 @@ def main(args: Args) -> Path:
     md += [
         "Learned rows: mean over training seeds of each trained policy's held-out mean, with a "
         "95% stratified-bootstrap interval over training seeds (rliable, "
-        f"{BOOTSTRAP_REPS} resamples); collisions summed over seeds. Analytic rows: one "
+        f"{BOOTSTRAP_REPS} resamples); collisions (two agents closer than collision_dist) and "
+        "divergences (a non-finite or escaping state) summed over seeds, apart. Analytic rows: one "
         "deterministic controller, 95% interval over held-out seeds (Wilson for success, "
         "stratified bootstrap otherwise). Success: final max |e_k| < 0.05 m and no collision. Settling: 2% settling "
         "time of max_k |e_k| (failures count as T). Information: `privileged` = continuous time "

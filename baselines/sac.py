@@ -54,6 +54,7 @@ from baselines.common import (
     run_dir,
     save_run,
     seed_everything,
+    show_progress,
     trainer_env,
     zero_init_sac,
 )
@@ -126,7 +127,7 @@ class Args:
     runs: str = "runs"
     """root directory of the run directories"""
     progress: bool = True
-    """show a progress bar"""
+    """a tqdm bar over env steps on stderr when it is a terminal (--no-progress: none)"""
     torch_threads: int = 1
     """torch intra-op threads"""
 
@@ -197,7 +198,7 @@ def main(argv: list[str] | None = None) -> Path:
                  Checkpoints(args.checkpoint_every, save, path / "checkpoints")]
     if args.residual and args.warmup_steps > 0:
         callbacks.append(ActorWarmup(args.warmup_steps, verbose=1))
-    if args.progress:
+    if show_progress(args.progress):
         callbacks.append(ProgressBar(args.total_timesteps))
     print(f"run directory: {path}", flush=True)
 

@@ -50,7 +50,14 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from baselines.common import EnvId, TaskName, resolve_task, run_dir, seed_everything
+from baselines.common import (
+    EnvId,
+    TaskName,
+    resolve_task,
+    run_dir,
+    seed_everything,
+    show_progress,
+)
 from formation_env.core import checks
 
 DEFAULT_TASK = "tetrahedron"
@@ -126,7 +133,10 @@ class Args:
     """policy specs evaluated on the same seeds beside the trained policy (formation-env
     evaluate's specs; the plain analytic names are privileged)"""
     results_dir: str | None = None
-    """write the final comparison (results.md, results.csv, episodes.csv) here"""
+    """write the final comparison (results.md, results.csv, episodes.csv) here (default: the run
+    directory's heldout/)"""
+    progress: bool = True
+    """a tqdm bar over env steps on stderr when it is a terminal (--no-progress: none)"""
     time_limit_min: float | None = None
     """stop after this many minutes of training (the run is saved as it is)"""
     runs: str = "runs"
@@ -513,6 +523,12 @@ def main(args: Args) -> dict:
     validate(0, 0.0)
     t0 = time.perf_counter()
     mb = hp["batch_size"]
+    bar = None
+    if show_progress(args.progress):
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_updates * B * T, unit="step", mininterval=5.0, dynamic_ncols=True,
+                   file=sys.stderr, desc=label)
     for update in range(n_updates):
         frac = 1.0 - update / n_updates if hp["lr_schedule"] == "linear" else 1.0
         for o in opts.values():
@@ -580,6 +596,8 @@ def main(args: Args) -> dict:
                     torch.nn.utils.clip_grad_norm_(agents[k].parameters(), hp["max_grad_norm"])
                     opts[k].step()
         train_wall += time.perf_counter() - t0
+        if bar is not None:
+            bar.update(B * T)
         r = log.take()
         if r.size:
             writer.writerow([steps, f"{train_wall:.1f}", len(r), f"{r[:, 0].mean():.3f}",
@@ -589,7 +607,8 @@ def main(args: Args) -> dict:
             progress.flush()
             print(f"steps {steps:>9,}  {steps / train_wall:>7,.0f}/s  episodes {len(r):>4}  "
                   f"return {r[:, 0].mean():7.2f}  final max err {r[:, 2].mean():.4f} m  "
-                  f"success {r[:, 4].mean():.0%}  collisions {int((r[:, 3] == 1).sum())}",
+                  f"success {r[:, 4].mean():.0%}  collisions {int((r[:, 3] == 1).sum())}  "
+                  f"diverged {int((r[:, 3] == 2).sum())}",
                   flush=True)
         stop = args.time_limit_min is not None and train_wall > 60 * args.time_limit_min
         if steps >= next_eval + args.eval_every or update == n_updates - 1 or stop:
@@ -601,6 +620,8 @@ def main(args: Args) -> dict:
         t0 = time.perf_counter()
         if stop:
             break
+    if bar is not None:
+        bar.close()
     progress.close()
     curve_f.close()
     from formation_env.saved import save_mlp_policy
@@ -635,9 +656,12 @@ def main(args: Args) -> dict:
         summary["eval"] = {m: s[m] for m in ("success", "final_max", "settling", "return",
                                              "energy")}
         summary["eval"]["collisions"] = s["collisions"]
-        if args.results_dir is not None:
-            res.write(args.results_dir, plots=False)
-            print(res.markdown())
+        summary["eval"]["diverged"] = s["diverged"]
+        # beside the run by default: the comparison is part of the run's outputs
+        heldout = Path(args.results_dir) if args.results_dir is not None else out / "heldout"
+        res.write(heldout, plots=False)
+        summary["eval"]["results_dir"] = str(heldout)
+        print(res.markdown())
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     print(json.dumps({k: summary[k] for k in ("task", "algo", "env_steps", "train_wall_s",
                                                "env_steps_per_s", "run_dir")}, default=float))

@@ -504,8 +504,9 @@ def parse_overrides(args: argparse.Namespace) -> dict:
 
 
 def resolve_task(args: argparse.Namespace, fallback: str, flag: str = "--task") -> None:
-    """Set ``args.scenario`` when not given: the saved models' training task, else ``fallback``;
-    a saved model on another task than its training task gets one line on stderr."""
+    """Set ``args.scenario`` when not given: the saved models' training task, else ``fallback``.
+    A saved model on another task than its training task sets ``args.note``, the line
+    :func:`main` prints on stderr once every argument has been checked."""
     from .evaluation import EvalInputError, saved_model_task
 
     policies = args.policies if isinstance(args.policies, list) else [args.policies]
@@ -517,8 +518,8 @@ def resolve_task(args: argparse.Namespace, fallback: str, flag: str = "--task") 
     if args.scenario is None:
         args.scenario = trained or fallback
     elif trained is not None and trained != args.scenario:
-        print(f"{args.parser.prog}: note: the saved model was trained on {trained!r}, evaluated "
-              f"on {args.scenario!r}", file=sys.stderr)
+        args.note = (f"{args.parser.prog}: note: the saved model was trained on {trained!r}, "
+                     f"evaluated on {args.scenario!r}")
 
 
 def _check_evaluate(args: argparse.Namespace) -> None:
@@ -581,7 +582,7 @@ def _add_sweep(sub) -> None:
         description="Evaluate every policy at every value of one axis (control rate, delays, "
                     "noise, dropout, actuator lag or limit, mass error) on the same held-out "
                     "seeds, and write sweep.csv (success with its Wilson interval, final max "
-                    "error, 2% settling time, control energy, collisions) and one PNG per "
+                    "error, 2% settling time, control energy, collisions, divergences) and one PNG per "
                     "metric. Policy specs as for evaluate; sampled:<name> is an analytic "
                     "controller with the agents' information (reference_input=measured); the "
                     "plain names are the privileged continuous-time ones.",
@@ -651,10 +652,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
            str(args.seeds)]
     print(f"{PROG} " + shlex.join(cmd))
     print(f"{'policy':<22} {'value':>8} {'success':>8} {'final max (m)':>14} {'settling (s)':>12}"
-          f" {'collisions':>10}")
+          f" {'collisions':>10} {'diverged':>8}")
     for r in res.rows:
         print(f"{r['policy'][:22]:<22} {r['value']:>8g} {r['success']:>8.0%} "
-              f"{r['final_max']:>14.4g} {r['settling']:>12.2f} {r['collisions']:>10d}")
+              f"{r['final_max']:>14.4g} {r['settling']:>12.2f} {r['collisions']:>10d} "
+              f"{r['diverged']:>8d}")
     print(f"wrote {len(files)} files to {args.out_dir} in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -790,10 +792,15 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
 def _add_tasks(sub) -> None:
     p = sub.add_parser(
         "tasks",
-        help="list the registered tasks (name, agents, dimensions, edges, options, Gymnasium ids)",
-        description="Every task of the task registry (formation_env.task_registry), as a table.",
+        help="list the registered tasks (name, agents, action dimensions, edges, RK4 substeps, "
+             "default options)",
+        description="Every task of the task registry (formation_env.task_registry), as a table: "
+                    "name, agents (planar+free), action dimensions, edges, RK4 substeps by "
+                    "reference and default options. --markdown adds each task's Gymnasium ids "
+                    "and description.",
     )
-    p.add_argument("--markdown", action="store_true", help="a markdown table with descriptions")
+    p.add_argument("--markdown", action="store_true",
+                   help="a markdown table, with the Gymnasium ids and a description per task")
     p.set_defaults(func=_cmd_tasks, parser=p)
 
 
@@ -860,12 +867,32 @@ def main(argv: list[str] | None = None) -> int:
     """
     args = build_parser().parse_args(argv)
     check = getattr(args, "check", None)
-    if check is not None:
-        try:
-            check(args)
-        except USER_ERRORS as exc:  # a check that raised instead of calling parser.error
-            args.parser.error(str(exc) or type(exc).__name__)
-    return int(args.func(args) or 0)
+    try:
+        if check is not None:
+            try:
+                check(args)
+            except USER_ERRORS as exc:  # a check that raised instead of calling parser.error
+                args.parser.error(str(exc) or type(exc).__name__)
+        if getattr(args, "note", None):  # about good arguments: after the checks
+            print(args.note, file=sys.stderr)
+        return int(args.func(args) or 0)
+    except BrokenPipeError:
+        return _closed_stdout()
+
+
+def _closed_stdout() -> int:
+    """The reader of stdout went away (``formation-env tasks | head``): stop quietly, as CLI tools
+    do on SIGPIPE, with exit status 128 + SIGPIPE. Python ignores SIGPIPE and raises
+    BrokenPipeError instead; stdout is pointed at /dev/null so that flushing it at exit does not
+    raise again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout without a file descriptor (captured)
+        pass
+    finally:
+        os.close(devnull)
+    return 128 + 13  # SIGPIPE is 13 on every POSIX system
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -720,14 +720,17 @@ def wilson(k: float, n: int, level: float = 0.95) -> tuple[float, float, float]:
 
 
 def summarize(ep: Episodes) -> dict:
-    """``{metric: (mean, lo, hi)}`` plus ``n``, ``settled`` and ``collisions`` counts."""
+    """``{metric: (mean, lo, hi)}`` plus the counts ``n``, ``settled``, ``collisions`` (episodes
+    ended by two agents closer than ``collision_dist``) and ``diverged`` (ended by a non-finite or
+    escaping state, reason ``non_finite``: not a collision)."""
     out = {}
     for name in METRICS:
         x = ep.metrics[name]
         out[name] = wilson(float(x.sum()), x.size) if name == "success" else mean_ci(x)
     out["n"] = len(ep.seeds)
     out["settled"] = int(np.sum(ep.metrics["settling"] < ep.t[-1]))
-    out["collisions"] = sum(r in ("collision", "non_finite") for r in ep.reason)
+    out["collisions"] = sum(r == "collision" for r in ep.reason)
+    out["diverged"] = sum(r == "non_finite" for r in ep.reason)
     return out
 
 
@@ -779,16 +782,18 @@ class EvalResult:
             lines += [f"Command: `{self.command}`", ""]
         opts = ", ".join(f"{k}={v}" for k, v in sorted(self.options.items())) or "defaults"
         lines += [f"Scenario: env `{self.env_scenario}` with {opts}.", ""]
-        lines += ["| policy | integrator | " + " | ".join(head) + " | settled | collisions |",
-                  "|---" * (len(head) + 4) + "|"]
+        lines += ["| policy | integrator | " + " | ".join(head) + " | settled | collisions | diverged |",
+                  "|---" * (len(head) + 5) + "|"]
         for r, s in zip(self.runners, self.summaries, strict=True):
             cells = [_cell(n, s[n]) for n in METRICS]
             lines.append(f"| {r.label} | {r.integrator or '-'} | " + " | ".join(cells)
-                         + f" | {s['settled']}/{s['n']} | {s['collisions']} |")
+                         + f" | {s['settled']}/{s['n']} | {s['collisions']} | {s['diverged']} |")
         lines += [
             "",
             f"Mean ± half-width of the 95% Student-t interval over seeds (success: rate and 95% "
-            f"Wilson interval). Success: final max |e_k| < {self.tol:g} m and no collision. "
+            f"Wilson interval). Success: final max |e_k| < {self.tol:g} m and no collision or "
+            f"divergence. Collisions: episodes ended by two agents closer than collision_dist; "
+            f"diverged: ended by a non-finite or escaping state (|q|, |p| or |theta| > 1e6). "
             f"Settling: 2% settling time of max_k |e_k|(t) (relative to its peak); an episode that "
             f"never settles, or fails, counts as T = {self.t_final:g} s. Episode return: the "
             f"sum of the env's reward (mean over agents) up to the episode's end, with the "
@@ -828,7 +833,8 @@ class EvalResult:
         out = []
         for r, s in zip(self.runners, self.summaries, strict=True):
             row = {"policy": r.label, "spec": r.spec, "integrator": r.integrator, "n": s["n"],
-                   "settled": s["settled"], "collisions": s["collisions"]}
+                   "settled": s["settled"], "collisions": s["collisions"],
+                   "diverged": s["diverged"]}
             for n in METRICS:
                 row[f"{n}_mean"], row[f"{n}_lo"], row[f"{n}_hi"] = s[n]
             out.append(row)
@@ -994,8 +1000,13 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
 
 def run_plan(plan: EvalPlan, progress: bool = False) -> EvalResult:
     """Roll out every runner of a checked :class:`EvalPlan` and summarize."""
+    runners = plan.runners
+    if progress and len(runners) > 1:  # the per-step bar of each rollout sits below this one
+        from tqdm.auto import tqdm
+
+        runners = tqdm(runners, desc="policies", unit="policy", leave=False)
     episodes = [rollout(r, plan.env_scenario, plan.seeds, plan.t_final, plan.tol, progress)
-                for r in plan.runners]
+                for r in runners]
     res = EvalResult(plan.scenario, plan.env_scenario, plan.options, plan.seeds, plan.tol,
                      plan.t_final, episodes, plan.runners)
     res.summaries = [summarize(ep) for ep in episodes]

@@ -3,7 +3,7 @@
 ``formation-env sweep --task T --axis A --values v1 v2 ... --policies ... --seeds M --out-dir D``
 runs :func:`formation_env.evaluation.evaluate` once per value (all policies, all seeds as one
 batch each) and writes ``D/sweep.csv`` (one row per policy and value: success rate with its Wilson
-interval, final max error, 2% settling time, control energy, with 95% intervals, collisions) and
+interval, final max error, 2% settling time, control energy, with 95% intervals, collisions and divergences apart) and
 one PNG per metric (the metric against the axis value, one line per policy, its interval as a
 band).
 
@@ -68,7 +68,7 @@ AXES: dict[str, tuple[str, Callable[[float], dict]]] = {
 
 COLUMNS = ("policy", "spec", "privileged", "axis", "value", "n", "success", "success_lo",
            "success_hi", "final_max", "final_max_lo", "final_max_hi", "settling", "settling_lo",
-           "settling_hi", "energy", "energy_lo", "energy_hi", "collisions")
+           "settling_hi", "energy", "energy_lo", "energy_hi", "collisions", "diverged")
 PLOTTED = {"success": "success rate", "final_max": "final max |e_k| (m)",
            "settling": "2% settling time (s)", "energy": "∫‖u‖² dt (N² s)"}
 
@@ -203,12 +203,17 @@ def run_sweep(plan: SweepPlan, progress: bool = False) -> SweepResult:
     from .evaluation import PRIVILEGED, run_plan
 
     rows = []
-    for v, ev in zip(plan.values, plan.plans, strict=True):
+    pairs = list(zip(plan.values, plan.plans, strict=True))
+    if progress:
+        from tqdm.auto import tqdm
+
+        pairs = tqdm(pairs, desc=f"{plan.axis} values", unit="value")
+    for v, ev in pairs:
         res = run_plan(ev, progress=progress)
         for runner, s in zip(res.runners, res.summaries, strict=True):
             row = {"policy": runner.label, "spec": runner.spec,
                    "privileged": runner.note == PRIVILEGED, "axis": plan.axis, "value": v,
-                   "n": s["n"], "collisions": s["collisions"]}
+                   "n": s["n"], "collisions": s["collisions"], "diverged": s["diverged"]}
             for m in ("success", "final_max", "settling", "energy"):
                 row[m], row[f"{m}_lo"], row[f"{m}_hi"] = s[m]
             rows.append(row)
