@@ -48,6 +48,17 @@ def test_from_simulation_reads_the_record_and_its_scenario(sim_npz):
     np.testing.assert_allclose(np.linalg.norm(z, axis=-1) - rec.d, rec.dist_err, atol=1e-9)
 
 
+def test_from_simulation_rebuilds_a_seeded_random_formation(tmp_path):
+    """A random_<N> record names its seed; the rebuilt formation is the simulated one."""
+    out = tmp_path / "r.npz"
+    assert main(["simulate", "--scenario", "random_6", "--seed", "3", "--t-final", "1",
+                 "--out", str(out), "--no-progress"]) == 0
+    rec = replay.from_simulation(out)
+    z = rec.q[:, rec.edges[:, 0]] - rec.q[:, rec.edges[:, 1]]
+    np.testing.assert_allclose(np.linalg.norm(z, axis=-1) - rec.d, rec.dist_err, atol=1e-9)
+    assert rec.planar.shape == (6,)
+
+
 @pytest.mark.parametrize("seed", [10_000, 10_003])  # 10_003 diverges at 0.3 s
 def test_recorded_episode_is_the_evaluated_one(seed):
     """The replayed episode of a policy and seed is the one ``evaluate`` rolls out (same
