@@ -3,12 +3,14 @@
 A *policy spec* names what drives the env:
 
 - ``zero``: ``action_mode="force"`` with action 0 (no actuation at all);
-- ``adaptive``, ``ida-pbc``, ``gradient``: ``action_mode="residual"``, ``reference=<spec>``, action
-  0, i.e. the continuous-time controller, evaluated inside every integrator stage on the true
-  state: **privileged** (it sees more than the agents do), and labelled so in every table;
-- ``sampled:<name>`` (``name`` one of those three): the same controller as a sampled-data policy
+- ``adaptive``, ``ida-pbc``, ``gradient``, ``pid``, ``adaptive-zoh`` (:data:`ANALYTIC`):
+  ``action_mode="residual"``, ``reference=<spec>``, action 0, i.e. the continuous-time
+  controller, evaluated inside every integrator stage on the true state: **privileged** (it sees
+  more than the agents do), and labelled so in every table;
+- ``sampled:<name>`` (``name`` one of those): the same controller as a sampled-data policy
   with the agents' information: ``reference_input="measured"``, computed from each agent's own
-  observation (noise, delay, dropout, sensing range) at the control rate and held;
+  observation (noise, delay, dropout, sensing range) at the control rate and held. ``pid`` and
+  ``adaptive-zoh`` (:data:`SAMPLED_DATA`) are designed for that hold at the env's ``dt``;
 - ``policy:<name>[@<dt>]``: a distributed policy of :mod:`formation_env.policies` in
   ``action_mode="force"`` (zero-order hold over the control period; with ``@<dt>``: ``dt=<dt>``,
   ``substeps=1``), ``u_max`` = :data:`DISTRIBUTED_U_MAX`;
@@ -74,7 +76,15 @@ METRIC_LABELS = {
     "energy": "∫‖u‖² dt (N² s)",
     "peak_lambda": "peak |λ| (N)",
 }
-ANALYTIC = ("adaptive", "ida-pbc", "gradient")
+ANALYTIC = ("adaptive", "ida-pbc", "gradient", "pid", "adaptive-zoh")
+"""The analytic controllers of the evaluation specs (each as ``<name>``, privileged, and as
+``sampled:<name>``): the paper's laws and the two sampled-data designs for the control period
+(:data:`SAMPLED_DATA`)."""
+SAMPLED_DATA = ("pid", "adaptive-zoh")
+"""The controllers designed for the zero-order hold at the env's ``dt``
+(:class:`~formation_env.core.controllers.Pid`,
+:class:`~formation_env.core.controllers.AdaptiveZoh`); their plain names run their
+continuous-time form on the true state (privileged), like the paper's laws."""
 
 
 def scenario_options(name: str) -> tuple[str, dict]:

@@ -1,9 +1,12 @@
 """Gymnasium ids, generated from the task registry (:mod:`formation_env.task_registry`).
 
-Every task with a ``gym_name`` gets ``formation_env/<Name>-v2`` (force mode) and
-``formation_env/<Name>Residual-v2`` (residual mode), in the ``formation_env`` namespace only, and
-the same with ``-v1`` (5 RK4 substeps on every task) and ``-v0`` (also the first release's
-reward) (:data:`~formation_env.task_registry.VERSIONS`).
+Every task with a ``gym_name`` gets ``formation_env/<Name>-v2`` (force mode),
+``formation_env/<Name>Residual-v3`` (residual mode on the sampled-data PID base with the agents'
+information, :data:`~formation_env.task_registry.RESIDUAL_VERSIONS`) and
+``formation_env/<Name>Residual-v2`` (residual mode on the privileged continuous-time adaptive
+base), in the ``formation_env`` namespace only, and the same with ``-v1`` (5 RK4 substeps on
+every task) and ``-v0`` (also the first release's reward)
+(:data:`~formation_env.task_registry.VERSIONS`).
 ``gymnasium.make_vec(id, num_envs, vectorization_mode="vector_entry_point")`` gives the native
 batched :class:`~formation_env.envs.vector.FormationVectorEnv`.
 Without importing the package first: ``gymnasium.make("formation_env:formation_env/<Name>-v0")``
@@ -16,7 +19,7 @@ import warnings
 
 import gymnasium
 
-from .task_registry import TASKS, VERSIONS
+from .task_registry import RESIDUAL_VERSIONS, TASKS, VERSIONS
 
 ENTRY_POINT = "formation_env.envs.gym_env:FormationGymEnv"
 VECTOR_ENTRY_POINT = "formation_env.envs.vector:FormationVectorEnv"
@@ -26,6 +29,9 @@ ENV_IDS: dict[str, tuple[str, dict]] = {}
 """Every registered id -> (task name, options the id adds to the task's own)."""
 for _task in TASKS.values():
     if _task.gym_name is not None:
+        for _v, _opts in RESIDUAL_VERSIONS.items():
+            ENV_IDS[f"formation_env/{_task.gym_name}Residual-{_v}"] = (
+                _task.name, {"action_mode": "residual", **_opts})
         for _v, _opts in VERSIONS.items():
             ENV_IDS[f"formation_env/{_task.gym_name}-{_v}"] = (_task.name, dict(_opts))
             ENV_IDS[f"formation_env/{_task.gym_name}Residual-{_v}"] = (

@@ -45,7 +45,8 @@ class TaskSpec:
     doc : str
         One paragraph: what the task is and why it exists.
     gym_name : str or None
-        CamelCase name of the Gymnasium ids ``formation_env/<gym_name>-v2`` and
+        CamelCase name of the Gymnasium ids ``formation_env/<gym_name>-v2``,
+        ``formation_env/<gym_name>Residual-v3`` (:data:`RESIDUAL_VERSIONS`) and
         ``formation_env/<gym_name>Residual-v2`` (and the older versions of :data:`VERSIONS`);
         ``None``: not registered with Gymnasium.
     substeps : mapping
@@ -83,8 +84,9 @@ class TaskSpec:
         force and residual action mode."""
         if self.gym_name is None:
             return ()
-        return tuple(f"formation_env/{self.gym_name}{mode}-{v}" for v in VERSIONS
-                     for mode in ("", "Residual"))
+        return (*(f"formation_env/{self.gym_name}Residual-{v}" for v in RESIDUAL_VERSIONS),
+                *(f"formation_env/{self.gym_name}{mode}-{v}" for v in VERSIONS
+                  for mode in ("", "Residual")))
 
 
 VERSIONS: dict[str, dict] = {
@@ -98,6 +100,17 @@ substeps within :data:`ACCURACY_BOUND` of the continuous-time loop; 2 to 7 by ta
 reference). v1: the bounded reward in [0, 1] where a termination earns nothing (and the sensing
 and actuation options, off by default), 5 RK4 substeps on every task. v0: the first release
 (reward -mean e^2, collision penalty 100), kept by name for comparison."""
+
+RESIDUAL_VERSIONS: dict[str, dict] = {
+    "v3": {"reference": "pid", "reference_input": "measured"},
+}
+"""Versions of the residual-mode ids only, newest first, above those of :data:`VERSIONS`, with
+the options they add to the task's own. v3: the residual's base is the sampled-data PID
+(:class:`~formation_env.core.controllers.Pid`, designed for the hold at ``dt``) on the agents'
+own observations (``reference_input="measured"``), not the privileged continuous-time adaptive
+law; a zero residual forms on every tetrahedron task (docs/analytic_baselines.md). The
+integrator takes the default 5 RK4 substeps (the base is held over the period, so the plant
+under a held force is all that is integrated)."""
 
 ACCURACY_BOUND = 1e-4
 """m: the largest distance between an agent of a task's zero-residual closed loop, at its default

@@ -15,10 +15,12 @@ from formation_env.core import kernels
 from formation_env.core.controllers import (
     CONTROLLERS,
     Adaptive,
+    AdaptiveZoh,
     CompiledForm,
     Controller,
     Gradient,
     IdaPbc,
+    Pid,
     ZeroController,
     make_controller,
     register_controller,
@@ -60,14 +62,18 @@ def _toy_warnings(record) -> list:
 
 # -- registry ----------------------------------------------------------------------------------
 def test_builtin_controllers_are_registered_in_order_with_compiled_forms():
-    assert list(CONTROLLERS) == ["ida-pbc", "adaptive", "gradient", "zero"]
+    assert list(CONTROLLERS) == ["ida-pbc", "adaptive", "gradient", "zero", "pid",
+                                 "adaptive-zoh"]
     assert CONTROLLERS == {"ida-pbc": IdaPbc, "adaptive": Adaptive, "gradient": Gradient,
-                           "zero": ZeroController}
+                           "zero": ZeroController, "pid": Pid, "adaptive-zoh": AdaptiveZoh}
     sc = paper_tetrahedron()
     for name, cls in CONTROLLERS.items():
         assert cls.name == name
         form = make_controller(name, sc.formation, sc.agents).compiled()
-        assert isinstance(form, CompiledForm), name
+        if name in ("pid", "adaptive-zoh"):  # sampled-data designs: numpy code between periods
+            assert form is None
+        else:
+            assert isinstance(form, CompiledForm), name
     assert not hasattr(kernels, "CONTROLLER_CODE")
 
 
@@ -92,7 +98,7 @@ def test_make_controller_keeps_its_numbers():
     for a, b in zip(ctrl(q, v, th), ref(q, v, th), strict=True):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match=r"controller must be one of \('ida-pbc', 'adaptive'"):
-        make_controller("pid", sc.formation, sc.agents)
+        make_controller("pd", sc.formation, sc.agents)
 
 
 def test_register_rejects_a_nameless_class_and_a_taken_name():

@@ -112,7 +112,7 @@ class Controller:
         vb = to_body(v, yaw)
         axis, theta_dot = self.axis_terms(vb, theta)
         u = self.gravity_compensation() + to_body(axis, yaw, inverse=True)
-        return u - grad_spring_energy(q, self.formation, self.ops), theta_dot
+        return u - grad_spring_energy(q, self.law_formation, self.ops), theta_dot
 
     def axis_terms(self, vb: np.ndarray, theta):  # pragma: no cover - abstract
         """Body-axis part of the force, and the estimate's derivative (or None)."""
@@ -124,15 +124,26 @@ class Controller:
     def sampled(self, vb: np.ndarray, spring: np.ndarray, theta=None):
         """The sampled-data, distributed form: ``(u, theta_dot)`` (..., N, 3) in each agent's own
         frame from what the agent measures: its velocity ``vb`` in its frame and ``spring``, its
-        spring force :math:`-\nabla_{q_i} H_s` computed from its neighbours' measured relative
-        positions (:func:`spring_force_local`). Gravity acts along z, which every agent's frame
-        shares, so the same law holds in every frame."""
+        spring force :math:`-\\nabla_{q_i} H_s` of :attr:`law_formation` computed from its
+        neighbours' measured relative positions (:func:`spring_force_local`). Gravity acts along
+        z, which every agent's frame shares, so the same law holds in every frame.
+
+        ``theta_dot`` is the rate held over the control period: the env advances the estimate
+        (or integral) state to ``theta + dt * theta_dot`` exactly."""
         axis, theta_dot = self.axis_terms(vb, theta)
         return self.gravity_compensation() + axis + spring, theta_dot
 
     def gravity_compensation(self) -> np.ndarray:
         """:math:`\\nabla P_i = m_i g_i`, shape (N, 3)."""
         return self.model.m[:, None] * self.model.g
+
+    @property
+    def law_formation(self) -> Formation:
+        """The formation whose spring force :math:`-\\nabla_{q_i} H_s` enters this law (its
+        ``K`` and ``ell``; the same edges and distances as :attr:`formation`): the task's own
+        here, another gain or exponent in the sampled-data designs. :meth:`__call__` and the
+        env's sampled form (``spring`` of :meth:`sampled`) both use it."""
+        return self.formation
 
     def compiled(self) -> CompiledForm | None:
         """This controller's form in the compiled integrator, or ``None`` when it has none (it
@@ -254,6 +265,331 @@ class ZeroController(Controller):
 
     def compiled(self) -> CompiledForm:
         return CompiledForm(kind=0)
+
+
+# --- sampled-data designs ---------------------------------------------------------------------
+
+
+def zoh_mode_matrix(dt: float, lam: float, kp: float, kd: float, ki: float = 0.0,
+                    rho: float = 1.0, delay: int = 0) -> np.ndarray:
+    """Closed-loop matrix of one mode of the sampled-data loop, one control period long.
+
+    The mode is :math:`\\ddot x = \\rho\\, a_k` with the acceleration command held over
+    :math:`[t_k, t_k + dt)` (zero-order hold),
+
+    .. math:: a_k = -\\lambda k_p x_k - k_d v_k - \\lambda k_i \\sigma_k, \\qquad
+        \\sigma_{k+1} = \\sigma_k + dt\\, x_k ,
+
+    exactly integrated: :math:`x_{k+1} = x_k + dt\\, v_k + \\tfrac{dt^2}{2}\\rho a_k`,
+    :math:`v_{k+1} = v_k + dt\\,\\rho a_k`. ``lam`` (:math:`\\lambda`) is the mode's stiffness
+    (an eigenvalue of the linearised spring map), ``rho`` the true / nominal mass ratio, ``delay``
+    0 or 1 control period between the measurement of :math:`(x, v)` and the command. The state is
+    :math:`(x, v, \\sigma)` (with one period of delay also the held measurement: 5 states);
+    with ``ki = 0`` (PD) :math:`\\sigma` is left out, since it no longer feeds back.
+    Gains per unit mass: ``kp`` in 1/s², ``kd`` in 1/s, ``ki`` in 1/s³.
+    """
+    a = _zoh_full_matrix(dt, lam, kp, kd, ki, rho, delay)
+    if ki == 0:  # sigma feeds nothing back: leave it out (its pole 1 is not the loop's)
+        keep = np.arange(a.shape[0] - 1) if delay else np.arange(2)
+        a = a[np.ix_(keep, keep)]
+    return a
+
+
+def _zoh_full_matrix(dt, lam, kp, kd, ki, rho, delay) -> np.ndarray:
+    step = np.array([[1.0, dt], [0.0, 1.0]])
+    hold = np.array([0.5 * dt * dt, dt]) * rho
+    if delay == 0:
+        a = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [dt, 0.0, 1.0]])
+        a[:2] -= np.outer(hold, [lam * kp, kd, lam * ki])
+    elif delay == 1:
+        a = np.zeros((5, 5))  # x, v, x measured a period ago, v measured a period ago, sigma
+        a[:2, :2] = step
+        a[2, 0] = a[3, 1] = a[4, 4] = 1.0
+        a[4, 2] = dt
+        a[:2, 2:] -= np.outer(hold, [lam * kp, kd, lam * ki])
+    else:
+        raise ValueError(f"zoh_mode_matrix: delay must be 0 or 1 control period, got {delay!r}")
+    return a
+
+
+def zoh_spectral_radius(dt: float, lams, kp: float, kd: float, ki: float = 0.0,
+                        rhos=(1.0,), delays=(0,)) -> float:
+    """The largest modulus of the discrete closed-loop poles (:func:`zoh_mode_matrix`) over the
+    modes ``lams``, mass ratios ``rhos`` and delays ``delays``: < 1 is stability of the sampled
+    linearisation, and ``-dt / log(radius)`` (s) the time constant of its slowest mode."""
+    return max(float(np.max(np.abs(np.linalg.eigvals(zoh_mode_matrix(dt, lam, kp, kd, ki, r,
+                                                                      d)))))
+               for lam in np.atleast_1d(lams) for r in rhos for d in delays)
+
+
+def zoh_pid_gains(dt: float, omega: float, omega_i: float) -> tuple[float, float, float]:
+    """Gains per unit mass ``(kp, kd, ki)`` (1/s², 1/s, 1/s³) that place the poles of the unit
+    mode (:math:`\\lambda = 1`, :func:`zoh_mode_matrix`) of the sampled-data loop at period ``dt``.
+
+    The poles are the images :math:`z = e^{s\\, dt}` of a double pole :math:`s = -\\omega` and a
+    pole :math:`s = -\\omega_i` (rad/s): the design is exact for the zero-order hold, not an
+    emulation. The characteristic polynomial is affine in :math:`(k_p, k_d, k_i)`, so the gains
+    solve a 3 x 3 linear system.
+    """
+    for nm, x in (("dt", dt), ("omega", omega), ("omega_i", omega_i)):
+        if not (np.isfinite(x) and x > 0):
+            raise ValueError(f"zoh_pid_gains: {nm} must be finite and > 0, got {x!r}")
+    target = np.poly(np.exp(-dt * np.array([omega, omega, omega_i])))[1:]
+
+    def coeffs(g):
+        return np.real(np.poly(_zoh_full_matrix(dt, 1.0, *g, 1.0, 0)))[1:]
+
+    c0 = coeffs((0.0, 0.0, 0.0))
+    jac = np.stack([coeffs(e) - c0 for e in np.eye(3)], axis=1)
+    kp, kd, ki = np.linalg.solve(jac, target - c0)
+    return float(kp), float(kd), float(ki)
+
+
+def _held_rate(theta, step_value, dt, lo, hi):
+    """The rate that, held over ``dt``, moves ``theta`` to ``clip(theta + dt * step_value, lo,
+    hi)``: a discrete integration with a projection onto ``[lo, hi]`` (anti-windup)."""
+    return (np.clip(theta + dt * step_value, lo, hi) - theta) / dt
+
+
+def _check_positive_option(owner: str, name: str, value) -> float:
+    x = value
+    if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not (
+            np.isfinite(x) and x > 0):
+        raise ValueError(f"{owner}.{name} must be a finite number > 0, got {value!r}")
+    return float(x)
+
+
+@register_controller
+@dataclass(frozen=True, eq=False)
+class Pid(Controller):
+    """Distributed PID on the distance errors, designed for the zero-order hold at period ``dt``.
+
+    Agent i, from its own velocity and its neighbours' relative positions :math:`r_{ij}`:
+
+    .. math::
+        e_i = \\sum_{j \\in \\mathcal N_i} (\\|r_{ij}\\| - d_{ij}) \\frac{r_{ij}}{\\|r_{ij}\\|},
+        \\qquad u_i = \\hat m_i g_i + \\hat m_i (k_p e_i + k_i s_i - k_d v_i),
+
+    :math:`e_i` is the spring force of the paper's :math:`H_s` with :math:`\\ell = 1` and unit
+    gains (:attr:`law_formation`): its stiffness along an edge is 1 N/m whatever the distance, so
+    poles placed for the sampled linearisation hold over the whole workspace (the paper's
+    :math:`\\ell = 2` stiffness grows with the squared distance). Gains scale with the nominal
+    mass :math:`\\hat m_i`, so every agent has the same closed loop per unit mass and the
+    linearised loop splits into modes :math:`\\ddot x = -\\lambda(k_p x + k_i\\sigma) - k_d v`,
+    :math:`\\lambda` an eigenvalue of the unit rigidity Laplacian (:func:`zoh_mode_matrix`).
+    The integral :math:`s_i` (m s, free coordinates only) is carried in the estimate state
+    ``theta``: sampled, :math:`s_{k+1} = \\mathrm{clip}(s_k + dt\\, e_k, \\pm s_{max})` (the
+    held rate of :meth:`sampled` integrates to exactly that), with the anti-windup bound
+    :math:`s_{max} = a_{max} / k_i` so that the integral term never commands more than
+    ``integral_limit`` per unit mass; in continuous time (:meth:`__call__`, privileged)
+    :math:`\\dot s_i = e_i` with conditional integration at the bound.
+
+    The bandwidth is limited by the sensor noise :math:`\\sigma` (``obs_noise``): the noise
+    reaches the positions through :math:`k_p` each period, and in the linearisation the
+    position error it causes has a standard deviation :math:`\\propto \\sigma
+    \\sqrt{k_p / k_d} \\propto \\sigma \\sqrt{\\omega}`. So the design pole is
+    :math:`\\omega_d = \\omega \\min(1, (\\sigma_{ref} / \\sigma)^2)`, kept at least
+    ``omega_min``: the full ``omega`` up to ``noise_ref``, and the same noise-induced error above
+    it.
+
+    Parameters
+    ----------
+    dt : float
+        Control period the gains are designed for, s (the env passes its ``dt``).
+    obs_noise : float
+        Sensor noise std the gains are designed for, m and m/s (the env passes its
+        ``obs_noise``).
+    omega, omega_i : float
+        Design poles, rad/s (:func:`zoh_pid_gains`): a double pole at :math:`-\\omega_d` and one
+        at :math:`-\\omega_i` (default :math:`\\omega_d / 2`) for the unit mode, mapped to
+        :math:`e^{s\\,dt}`.
+    noise_ref, omega_min : float
+        The noise rule above: :math:`\\sigma_{ref}` (m) and the smallest :math:`\\omega_d`
+        (rad/s).
+    gains : (kp, kd, ki) or None
+        Gains per unit mass (1/s², 1/s, 1/s³) instead of the design; ``ki`` may be 0 (PD).
+    integral_limit : float
+        Anti-windup bound :math:`a_{max}` of the integral term, m/s² per unit mass (5: half of
+        g, a nominal mass off by up to 50% under gravity).
+    """
+
+    dt: float = 0.05
+    obs_noise: float = 0.0
+    omega: float = 2.75
+    omega_i: float | None = None
+    noise_ref: float = 0.0067
+    omega_min: float = 1.0
+    gains: tuple[float, float, float] | None = None
+    integral_limit: float = 5.0
+
+    adaptive = True  # the integral rides the estimate state
+    name = "pid"
+    env_options = ("dt", "obs_noise")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        dt = _check_positive_option("Pid", "dt", self.dt)
+        sigma = self.obs_noise
+        if isinstance(sigma, bool) or not isinstance(sigma, (int, float, np.integer,
+                                                             np.floating)) or not (
+                np.isfinite(sigma) and sigma >= 0):
+            raise ValueError(f"Pid.obs_noise must be a finite number >= 0, got {sigma!r}")
+        omega = _check_positive_option("Pid", "omega", self.omega)
+        noise_ref = _check_positive_option("Pid", "noise_ref", self.noise_ref)
+        omega_min = _check_positive_option("Pid", "omega_min", self.omega_min)
+        if sigma > noise_ref:
+            omega = max(omega_min, omega * (noise_ref / sigma) ** 2)
+        omega_i = _check_positive_option("Pid", "omega_i",
+                                         0.5 * omega if self.omega_i is None else self.omega_i)
+        limit = _check_positive_option("Pid", "integral_limit", self.integral_limit)
+        if self.gains is None:
+            gains = zoh_pid_gains(dt, omega, omega_i)
+        else:
+            g = tuple(self.gains) if isinstance(self.gains, (tuple, list)) else ()
+            ok = len(g) == 3 and all(
+                not isinstance(x, bool) and isinstance(x, (int, float, np.integer, np.floating))
+                and np.isfinite(x) for x in g)
+            if not ok or g[0] <= 0 or g[1] <= 0 or g[2] < 0:
+                raise ValueError(f"Pid.gains must be (kp, kd, ki) with kp, kd > 0 and ki >= 0, "
+                                 f"got {self.gains!r}")
+            gains = tuple(float(x) for x in g)
+        for k, v in dict(dt=dt, obs_noise=float(sigma), omega_i=omega_i, integral_limit=limit,
+                         gains=gains).items():
+            object.__setattr__(self, k, v)
+        f = self.formation
+        object.__setattr__(self, "_law", Formation(f.edges, f.d, 1.0, ell=1))
+        kp, kd, ki = gains
+        m = self.model.m[:, None]
+        object.__setattr__(self, "_kp", kp * m)
+        object.__setattr__(self, "_kd", kd * m)
+        object.__setattr__(self, "_ki", ki * m)
+        object.__setattr__(self, "omega_d", omega)  # the design pole after the noise rule
+        s_max = limit / ki if ki > 0 else 0.0
+        # (N, 3) anti-windup bound of the integral, m s (0 on a planar agent's z)
+        object.__setattr__(self, "s_max", s_max * self.model.free_mask)
+
+    @property
+    def law_formation(self) -> Formation:
+        return self._law
+
+    def _force(self, e, v, s):
+        return self.gravity_compensation() + self._kp * e + self._ki * s - self._kd * v
+
+    def sampled(self, vb, spring, theta=None):
+        s = np.zeros_like(vb) if theta is None else theta
+        rate = _held_rate(s, spring, self.dt, -self.s_max, self.s_max)
+        return self._force(spring, vb, s), rate
+
+    def __call__(self, q, v, theta=None, yaw=None):
+        e = -grad_spring_energy(q, self._law, self.ops)
+        s = np.zeros(np.broadcast_shapes(q.shape, v.shape)) if theta is None else theta
+        # conditional integration: frozen at the bound while e pushes outwards
+        held = (np.abs(s) >= self.s_max) & (s * e > 0)
+        rate = np.where(held, 0.0, e) * self.model.free_mask
+        return self._force(e, v, s), rate
+
+    def compiled(self) -> CompiledForm | None:
+        return None
+
+
+@register_controller
+@dataclass(frozen=True, eq=False)
+class AdaptiveZoh(Adaptive):
+    """The paper's adaptive law (eqs. (13)-(14)) as a sampled-data design for period ``dt``.
+
+    .. math::
+        u_i = \\nabla P_i + (\\mathrm{diag}(\\theta_i)\\xi_i(v_i) - \\hat m_i \\beta)\\, v_i
+              - \\kappa \\nabla_{q_i} H_s, \\qquad
+        \\theta_{k+1} = \\Pi\\big(\\theta_k - dt\\,\\gamma\\, \\xi(v_k)\\, v_k^2\\big),
+
+    the force held over the period, :math:`\\Pi` the projection onto
+    :math:`|\\theta_{ij}| \\le \\theta_{max,ij}`. Emulation with the gains chosen from ``dt``: the
+    injected damping :math:`R_{di} = \\hat m_i \\beta` with :math:`\\beta\\,dt` = ``beta_dt``,
+    and the paper's springs scaled by :math:`\\kappa = \\min(1, \\bar\\omega^2 dt^2 /
+    (\\bar\\mu\\, dt^2))` with :math:`\\bar\\omega^2 dt^2` = ``stiff_dt2`` and :math:`\\bar\\mu`
+    the Gershgorin bound :math:`\\max_i \\frac{2}{\\hat m_i} \\sum_{j} K_{ij}
+    \\ell\\, d_{ij}^{2\\ell - 2}` on the stiffest mode of :math:`M^{-1}\\nabla^2 H_s` at the
+    formation. A mode :math:`\\ddot x = -\\omega^2 x_k - \\beta v_k` under the hold is stable iff
+    :math:`\\omega^2 dt / 2 < \\beta < 2 / dt` (Jury), so ``beta_dt`` < 2 and ``stiff_dt2`` <
+    2 ``beta_dt`` bound every mode of the linearisation. The estimate (the plant's drag
+    linearises to 0 at rest) and the projection keep the held cancellation term at most the
+    nominal drag's size (``theta_max``, default the nominal :math:`c`).
+
+    Parameters
+    ----------
+    dt : float
+        Control period, s (the env passes its ``dt``).
+    beta_dt : float
+        :math:`\\beta\\, dt` (dimensionless, in (0, 2)).
+    stiff_dt2 : float
+        :math:`\\bar\\omega^2 dt^2` of the stiffest mode bound (dimensionless, > 0).
+    theta_max : scalar, (N,), (N, 3) or None
+        Projection bound of the estimate (the unit of ``c``); ``None``: the nominal ``c``.
+    regressor, gamma, theta0
+        As :class:`Adaptive`.
+    """
+
+    dt: float = 0.05
+    beta_dt: float = 0.35
+    stiff_dt2: float = 0.33
+    theta_max: np.ndarray | float | None = None
+
+    name = "adaptive-zoh"
+    env_options = ("gamma", "dt")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        dt = _check_positive_option("AdaptiveZoh", "dt", self.dt)
+        beta_dt = _check_positive_option("AdaptiveZoh", "beta_dt", self.beta_dt)
+        if beta_dt >= 2.0:
+            raise ValueError(f"AdaptiveZoh.beta_dt must be < 2 (the hold's stability bound "
+                             f"beta < 2 / dt), got {self.beta_dt!r}")
+        stiff = _check_positive_option("AdaptiveZoh", "stiff_dt2", self.stiff_dt2)
+        n = self.model.n_agents
+        t_max = (self.model.c if self.theta_max is None
+                 else _per_agent_vec3("AdaptiveZoh.theta_max", self.theta_max, n))
+        if np.any(~np.isfinite(t_max)) or np.any(t_max < 0):
+            raise ValueError(f"AdaptiveZoh.theta_max must be finite and >= 0, got "
+                             f"{np.asarray(t_max).tolist()}")
+        f, m = self.formation, self.model.m
+        ell = f.ell
+        per_edge = 2.0 * f.K * ell * f.d ** (2 * ell - 2)  # 2 x the stiffness along the edge
+        load = np.zeros(n)
+        np.add.at(load, f.edges[:, 0], per_edge)
+        np.add.at(load, f.edges[:, 1], per_edge)
+        mu_bar = float(np.max(load / m))
+        kappa = min(1.0, stiff / (mu_bar * dt * dt))
+        for k, v in dict(dt=dt, beta_dt=beta_dt, stiff_dt2=stiff, theta_max=np.asarray(
+                t_max, dtype=np.float64)).items():
+            object.__setattr__(self, k, v)
+        object.__setattr__(self, "kappa", kappa)  # the spring scale of the design
+        # the injected damping m_i beta (N, 3), kg/s
+        object.__setattr__(self, "R_d", np.broadcast_to(m[:, None] * beta_dt / dt, (n, 3)).copy())
+        object.__setattr__(self, "_law", Formation(f.edges, f.d, kappa * f.K, ell=ell))
+
+    @property
+    def law_formation(self) -> Formation:
+        return self._law
+
+    def _axis(self, vb, theta):
+        if theta is None:
+            theta = self.theta0
+        xi = damping_regressor(vb, self.regressor)
+        return (theta * xi - self.R_d) * vb, -self.gamma * xi * vb * vb, theta
+
+    def axis_terms(self, vb, theta):
+        axis, step_value, theta = self._axis(vb, theta)
+        at_bound = ((theta >= self.theta_max) & (step_value > 0)) | (
+            (theta <= -self.theta_max) & (step_value < 0))
+        return axis, np.where(at_bound, 0.0, step_value)
+
+    def sampled(self, vb, spring, theta=None):
+        axis, step_value, theta = self._axis(vb, theta)
+        rate = _held_rate(theta, step_value, self.dt, -self.theta_max, self.theta_max)
+        return self.gravity_compensation() + axis + spring, rate
+
+    def compiled(self) -> CompiledForm | None:
+        return None
 
 
 def make_controller(name: str, formation: Formation, model: AgentParams, **kwargs) -> Controller:

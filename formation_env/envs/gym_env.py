@@ -23,6 +23,8 @@ class FormationGymEnv(gym.Env):
     ``lambda`` (N,), ``theta``, ``u_ref``, ``u`` (N, 3).
 
     ## Version History
+    - v3 (residual ids only): the residual's base is the sampled-data PID on the agents' own
+      observations (see :class:`~formation_env.envs.parallel.FormationParallelEnv`).
     - v2: each task's own RK4 substeps (see :class:`~formation_env.envs.parallel.FormationParallelEnv`).
     - v1: bounded reward (see :class:`~formation_env.envs.parallel.FormationParallelEnv`).
     - v0: initial release.

@@ -219,7 +219,7 @@ class FormationParallelEnv(ParallelEnv):
     | init | scenario's | "fixed" or "random"; init_noise=1.0 m, init_speed=0.5 m/s |
     | frame | "world" | or "local" |
     | action_mode | "force" | or "residual" |
-    | reference | "adaptive" | embedded controller: adaptive, ida-pbc, gradient; gamma=1.0 |
+    | reference | "adaptive" | embedded controller: adaptive, ida-pbc, gradient, pid, adaptive-zoh; gamma=1.0 |
     | u_max | 100.0 | force scale in "force" mode, N |
     | residual_scale | 10.0 | residual scale in "residual" mode, N |
     | u_sat | None | actuator limit on each agent's force norm, N |
@@ -247,6 +247,10 @@ class FormationParallelEnv(ParallelEnv):
     ((14,), (15,))
 
     ## Version History
+    - v3 (residual ids only, ``<Name>Residual-v3``): the residual's base is the sampled-data PID
+      (``reference="pid"``, designed for the hold at ``dt``) on the agents' own observations
+      (``reference_input="measured"``), so a zero residual forms with the agents' information;
+      v2's residual base is the privileged continuous-time adaptive law. Force ids stay v2.
     - v2: each task's own RK4 substeps by reference (``TaskSpec.substeps``: the fewest within
       1e-4 m of the continuous-time loop over 30 s); v1 had 5 on every task.
     - v1: bounded reward in [0, 1], a termination earns nothing (``reward="bounded"``); the

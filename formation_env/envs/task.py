@@ -302,8 +302,9 @@ class FormationTask:
         # control rate (FormationTask.sense); the integrator then carries no controller
         self.measured = cfg.reference_input == "measured"
         self._loop_controller = None if self.measured else self.reference
-        # a reference without a compiled form runs on the numpy path ("auto", one warning)
-        self.use_numba = kernels.use_compiled(cfg.backend, self.reference, "reference")
+        # a reference in the integrator without a compiled form runs on the numpy path ("auto",
+        # one warning); a sampled reference is numpy code between compiled periods
+        self.use_numba = kernels.use_compiled(cfg.backend, self._loop_controller, "reference")
         if self.use_numba:
             self.loop = kernels.CompiledLoop(a, f, self._loop_controller, cfg.u_sat)
         self.sensing = bool(cfg.dropout > 0 or cfg.sense_radius is not None or cfg.obs_links)
@@ -335,6 +336,8 @@ class FormationTask:
         self._nbr_cols = self._nbr_col[:, None] + np.arange(NBR_SIZE)  # (P, 4)
         self._link_cols = lay.link_starts()[:, None] + np.arange(LINK_SIZE)  # (P, 2) or (0, 2)
         self.pair_K = f.K[self.pair_edge]
+        law = self.reference.law_formation  # the spring law of the sampled reference
+        self._law_K, self._law_ell = law.K[self.pair_edge], law.ell
         # optional blocks that are on: where their entries go
         self._optional = {name: lay.scatter(name) for flag, name, _ in OPTIONAL_BLOCKS
                           if getattr(cfg, flag)}
@@ -762,19 +765,19 @@ class FormationTask:
         """The reference controller's sampled-data form from the observations (B, total):
         ``(u, theta_dot)`` (B, N, 3) in each agent's frame, each agent from its own velocity and
         its neighbour blocks only (a masked neighbour, a zero block, exerts no spring force)."""
-        f = self.formation
         nb = obs.shape[0]
         vb = np.zeros((nb, self.n_agents, 3))
         agent, entry, col = self._v_scatter
         vb[:, agent, entry] = obs[:, col]
         r = obs[:, self._nbr_cols[:, :3]].astype(np.float64)  # (B, P, 3): r_ij measured
         r2 = np.sum(r * r, axis=-1)
-        if f.ell == 2:
-            coef = self.pair_K * (r2 - self.pair_d ** 2)
+        K, ell = self._law_K, self._law_ell
+        if ell == 2:
+            coef = K * (r2 - self.pair_d ** 2)
         else:
             nr = np.sqrt(r2)
             with np.errstate(divide="ignore", invalid="ignore"):
-                coef = self.pair_K * (nr ** f.ell - self.pair_d ** f.ell) * nr ** (f.ell - 2)
+                coef = K * (nr ** ell - self.pair_d ** ell) * nr ** (ell - 2)
             coef = np.where(r2 > 0, coef, 0.0)
         spring = np.add.reduceat(coef[..., None] * r, self.pair_start[:-1], axis=1)
         theta = b.theta if self.reference.adaptive else None
