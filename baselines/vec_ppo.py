@@ -133,6 +133,10 @@ class Args:
     """root directory of the run directories"""
     label: str | None = None
     """the policy's label in the tables (default: from the algo)"""
+    init_from: str | None = None
+    """a saved grouped MLP policy (run directory, e.g. of baselines/dagger.py) whose networks
+    start the actors (PPO fine-tuning); its task's observations and its hidden layers must
+    match"""
 
 
 DEFAULTS = dict(total_timesteps=1_000_000, num_envs=64, num_steps=128, learning_rate="lin_3e-4",
@@ -354,6 +358,38 @@ def export_layers(agent) -> list:
             for m in agent.actor if isinstance(m, nn.Linear)]
 
 
+def load_actors(agents: dict, path: str, task, view: str, residual: bool) -> None:
+    """Start each kind's actor from the networks of the saved MLP policy at ``path``
+    (:mod:`formation_env.saved`); ``ValueError`` names the flag and what does not match."""
+    import torch
+    from torch import nn
+
+    from formation_env.saved import load_policy
+
+    try:
+        saved = load_policy(path)
+        saved.check_task(task)
+        nets = saved.model
+    except ValueError as exc:
+        raise ValueError(f"--init-from: {exc}") from None
+    if saved.backend != "mlp" or saved.view != view or residual:
+        raise ValueError(f"--init-from {path}: needs a {view!r} MLP policy and a force-mode run; "
+                         f"it is a {saved.backend} {saved.view!r} policy"
+                         + (" and this run is residual" if residual else ""))
+    for k, agent in agents.items():
+        linear = [m for m in agent.actor if isinstance(m, nn.Linear)]
+        layers = nets.get(k)
+        if layers is None or [w.shape for w, _ in layers] != [tuple(m.weight.shape[::-1])
+                                                               for m in linear]:
+            raise ValueError(f"--init-from {path}: network {k!r} has layers "
+                             f"{[w.shape for w, _ in layers or []]}, this run's actor "
+                             f"{[tuple(m.weight.shape[::-1]) for m in linear]} (set --net-arch)")
+        with torch.no_grad():
+            for m, (w, b) in zip(linear, layers, strict=True):
+                m.weight.copy_(torch.as_tensor(w.T))
+                m.bias.copy_(torch.as_tensor(b))
+
+
 class TeamView:
     """The vector env's observations, actions and rewards as groups of agents (B, n_g, ...):
     the kinds of the grouped view, or one group ``team`` of one 'agent' for the centralized."""
@@ -472,6 +508,8 @@ def main(args: Args) -> dict:
         agents[k] = make_agent(view.obs_dim[k], view.act_dim[k], tuple(hp["net_arch"]),
                                hp["log_std_init"], zero_mean=residual)
         opts[k] = torch.optim.Adam(agents[k].parameters(), lr=hp["learning_rate"], eps=1e-5)
+    if args.init_from is not None:
+        load_actors(agents, args.init_from, env.task, args.view, residual)
     n_updates = max(1, hp["total_timesteps"] // (B * T))
     buf = {k: {"obs": torch.zeros(T, B, idx.size, view.obs_dim[k]),
                "act": torch.zeros(T, B, idx.size, view.act_dim[k]),

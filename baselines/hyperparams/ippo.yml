@@ -45,3 +45,14 @@ formation_env/TetrahedronResidual-v2:
   <<: *residual
 formation_env/DigitalTetrahedronResidual-v2:
   <<: *v1_digitaltetrahedronresidual
+
+# v3 residual ids: residual PPO on the sampled-data PID base (the agents' information). The base
+# already forms on every seed, so the residual starts small (std e^-3 of residual_scale = 10 N)
+# and the critic learns alone for the first 5 updates.
+formation_env/TetrahedronResidual-v3: &residual_pid
+  <<: *scratch
+  n_timesteps: !!float 1e6
+  warmup_updates: 5
+  policy_kwargs: "dict(net_arch=[128, 128], log_std_init=-3.0)"
+formation_env/DigitalTetrahedronResidual-v3:
+  <<: *residual_pid
