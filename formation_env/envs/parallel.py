@@ -223,7 +223,7 @@ class FormationParallelEnv(ParallelEnv):
     | init | scenario's | "fixed" or "random"; init_noise=1.0 m, init_speed=0.5 m/s |
     | frame | "world" | or "local" |
     | action_mode | "force" | or "residual" |
-    | reference | "adaptive" | embedded controller: adaptive, ida-pbc, gradient; gamma=1.0 |
+    | reference | "adaptive" | embedded controller: adaptive, ida-pbc, gradient, pid, adaptive-zoh; gamma=1.0 |
     | u_max | 100.0 | force scale in "force" mode, N |
     | residual_scale | 10.0 | residual scale in "residual" mode, N |
     | u_sat | None | actuator limit on each agent's force norm, N |
@@ -251,6 +251,10 @@ class FormationParallelEnv(ParallelEnv):
     ((14,), (15,))
 
     ## Version History
+    - v3 (residual ids only, ``<Name>Residual-v3``): the residual's base is the sampled-data PID
+      (``reference="pid"``, designed for the hold at ``dt``) on the agents' own observations
+      (``reference_input="measured"``), so a zero residual forms with the agents' information;
+      v2's residual base is the privileged continuous-time adaptive law. Force ids stay v2.
     - infos (all versions, no new id: dynamics, rewards and observations are unchanged):
       ``info["reason"]`` is the integer code (it was the name, ``None`` or a string, with the code
       in ``reason_code``, now removed); ``reason_name(info["reason"])`` gives the name.
