@@ -34,9 +34,13 @@ class BatchedEpisodes:
         self.batch: Batch | None = None
         self.summary: Summary | None = None
 
-    def seed(self, seeds) -> None:
+    def seed(self, seeds, mask=None) -> None:
         """New generators: ``seeds`` is one int (episode b gets ``seed + b``) or one per episode
-        (``None`` keeps that episode's generator)."""
+        (``None`` keeps that episode's generator).
+
+        ``mask`` (B,) bool: only the episodes where it is True take their seed, the others keep
+        their generators (a reset by mask, as Gymnasium's ``SyncVectorEnv`` resets only the
+        masked envs, env b with ``seed + b`` or ``seeds[b]``)."""
         if seeds is None:
             return
         if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, (bool, np.bool_)):
@@ -54,7 +58,7 @@ class BatchedEpisodes:
                             f"(None keeps that env's generator), got {type(seeds).__name__} "
                             f"{seeds!r}")
         for b, s in enumerate(seeds):
-            if s is not None:
+            if s is not None and (mask is None or mask[b]):
                 self.rngs[b] = seeding.np_random(s)[0]
 
     def noise_rngs(self, idx=None):

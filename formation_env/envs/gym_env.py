@@ -43,6 +43,7 @@ class FormationGymEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (sum(act_dims),), np.float32)
 
     def reset(self, *, seed=None, options=None):
+        self.par._check_open("reset()")
         seed = None if seed is None else checks.seed("seed", seed)  # numpy ints too
         super().reset(seed=seed)
         if seed is not None:

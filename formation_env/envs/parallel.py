@@ -9,11 +9,13 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from ..core import checks
 from .actions import ActionCheck, to_real_array
 from .arenas import ArenaReserve
-from .task import REASONS, Batch, EnvConfig, FormationTask
+from .task import REASONS, Batch, EnvConfig, FormationTask, closed_error
 
 
 def pack_actions(actions, task: FormationTask) -> np.ndarray:
@@ -175,7 +177,10 @@ class FormationParallelEnv(ParallelEnv):
     ``reference_input="measured"``: the embedded reference (residual mode, the u_ref block and
     info) is computed from the agent's own observation at the control rate and held (zero-order
     hold), like any policy's; ``"true"`` (default): from the true state inside every integrator
-    stage, which is privileged information.
+    stage, which is privileged information. With a measured reference the u_ref block shows the
+    force that is actually applied over the next period: the one sampled from the observation
+    delivered now (with ``obs_delay`` k, the measurement of k periods ago), which is the next
+    step's ``info["u_ref"]`` in the agent's frame.
 
     ## Starting State
     ``init="fixed"``: the scenario's initial condition (Table I for ``paper_tetrahedron``).
@@ -300,6 +305,12 @@ class FormationParallelEnv(ParallelEnv):
         self._incident_slices = [slice(int(e - k), int(e)) for e, k in zip(ends, counts,
                                                                           strict=True)]
         self._arenas = _arena_reserve(self.task.n_agents)
+        self._closed = False
+
+    def _check_open(self, call: str) -> None:
+        """Refuse ``call`` after :meth:`close`."""
+        if self._closed:
+            raise closed_error(call)
 
     # -- spaces (built once: the same object on every call) ---------------------------------
     def observation_space(self, agent):
@@ -321,6 +332,7 @@ class FormationParallelEnv(ParallelEnv):
 
     # -- API ---------------------------------------------------------------------------------
     def reset(self, seed=None, options=None):
+        self._check_open("reset()")
         checks.options_dict("options", options)  # no option is read (other keys are ignored)
         if seed is not None:
             seed = checks.seed("seed", seed)
@@ -337,6 +349,7 @@ class FormationParallelEnv(ParallelEnv):
         return self._obs_dict(summary), self._infos(summary, zeros, zeros[..., 0], u_ref, 0)
 
     def step(self, actions):
+        self._check_open("step()")
         if self._batch is None or not self.agents:
             raise RuntimeError("step() called before reset() or after the episode ended; "
                                "call reset()")
@@ -399,12 +412,14 @@ class FormationParallelEnv(ParallelEnv):
         return infos
 
     def state(self) -> np.ndarray:
+        self._check_open("state()")
         if self._batch is None:
             raise RuntimeError("state() called before reset()")
         return self.task.state_vector(self._batch)[0]
 
     def reference_force(self) -> dict[str, np.ndarray]:
         """The embedded reference controller's force at the current state, per agent (world, N)."""
+        self._check_open("reference_force()")
         if self._batch is None:
             raise RuntimeError("reference_force() called before reset()")
         u = self.task.reference_force(self._batch)[0]
@@ -439,6 +454,9 @@ class FormationParallelEnv(ParallelEnv):
                                      int(self._batch.steps[0]) * self.config.dt)
 
     def close(self):
+        """Release the renderer and the arena reserve; the env then neither steps nor resets
+        (``step()``, ``state()``, ``reset()`` say it is closed). Closing twice is fine."""
+        self._closed = True
         self._arenas = None  # (the memory it kept mapped goes back with its arenas)
         if self._renderer is not None:
             self._renderer.close()
@@ -477,8 +495,16 @@ def parallel_env(scenario="paper_tetrahedron", **options) -> FormationParallelEn
     return FormationParallelEnv(scenario, **options)
 
 
-def env(scenario="paper_tetrahedron", **options):
-    """The AEC form, through PettingZoo's ``parallel_to_aec`` conversion."""
-    from pettingzoo.utils.conversions import parallel_to_aec
+class _FormationAEC(parallel_to_aec_wrapper):
+    """PettingZoo's ``parallel_to_aec`` conversion, which also refuses a step after ``close()``
+    for every agent (the conversion steps the ParallelEnv only at the last agent's turn)."""
 
-    return parallel_to_aec(parallel_env(scenario, **options))
+    def step(self, action) -> None:
+        self.env._check_open("step()")
+        super().step(action)
+
+
+def env(scenario="paper_tetrahedron", **options):
+    """The AEC form, through PettingZoo's ``parallel_to_aec`` conversion (wrapped in its
+    ``OrderEnforcingWrapper``, as ``parallel_to_aec`` does)."""
+    return OrderEnforcingWrapper(_FormationAEC(parallel_env(scenario, **options)))

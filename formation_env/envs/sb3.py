@@ -27,7 +27,7 @@ from ..core import checks
 from .actions import ActionCheck, to_real_array
 from .batched import BatchedEpisodes
 from .compiled import mean_rows
-from .task import REASONS, EnvConfig, FormationTask
+from .task import REASONS, EnvConfig, FormationTask, closed_error
 
 VIEWS = ("centralized", "shared")
 
@@ -74,6 +74,7 @@ class FormationVecEnv(VecEnv):
         self._actions = None
         self._check = ActionCheck(task.names, task.n_free, task.config.on_invalid_action)
         self._n_clipped = np.zeros(self.n_formations, dtype=np.int64)
+        self.closed = False
         if seed is not None:
             self.seed(seed)
 
@@ -114,6 +115,8 @@ class FormationVecEnv(VecEnv):
         return self._seeds
 
     def reset(self):
+        if self.closed:
+            raise closed_error("reset()")
         self.episodes.seed(self._seeds[: self.n_formations])
         self._reset_seeds()  # the next reset continues the generators
         self._reset_options()
@@ -122,6 +125,8 @@ class FormationVecEnv(VecEnv):
 
     def step_async(self, actions) -> None:
         self._actions = None  # a rejected action leaves nothing for step_wait to step
+        if self.closed:
+            raise closed_error("step()")
         self._actions = self._unpack_actions(actions)
 
     def step_wait(self):
@@ -156,6 +161,8 @@ class FormationVecEnv(VecEnv):
         return self._to_rows(ep.summary.obs), rew, dones, infos
 
     def close(self) -> None:
+        """Release the batch; the env then neither steps nor resets. Closing twice is fine."""
+        self.closed = True
         self.episodes.batch = None
 
     def _get_indices(self, indices) -> list[int]:
@@ -199,6 +206,8 @@ class FormationVecEnv(VecEnv):
     # -- extras ------------------------------------------------------------------------------
     def state(self) -> np.ndarray:
         """Global state of every formation, (B, 9N) float64."""
+        if self.closed:
+            raise closed_error("state()")
         if self.episodes.batch is None:
             raise RuntimeError("state() called before reset(); call reset() first")
         return self.task.state_vector(self.episodes.batch)

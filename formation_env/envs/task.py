@@ -183,6 +183,12 @@ REASONS = (None, "collision", "non_finite", "time_limit")
 """``info["reason"]`` by code: 0 running, 1 collision, 2 non-finite state, 3 time limit."""
 
 
+def closed_error(call: str) -> RuntimeError:
+    """The error of ``call`` (``"step()"``, ``"state()"``, ...) on an env after its ``close()``:
+    a closed env neither steps nor resets again (every view says so alike)."""
+    return RuntimeError(f"{call} called after close(): the env is closed; build a new one")
+
+
 class Stat(IntEnum):
     """Columns of :attr:`Summary.stats`."""
 
@@ -647,11 +653,14 @@ class FormationTask:
         raise NotImplementedError(f"observation block {name!r} has no fill code in "
                                   "FormationTask._optional_values")
 
-    def _fill_optional_blocks(self, obs, b: Batch, u_ref) -> None:
+    def _fill_optional_blocks(self, obs, b: Batch, u_ref, skip=()) -> None:
+        """Write the optional own-state blocks that are on (but those named in ``skip``) into
+        ``obs`` (B, total), in place; ``u_ref`` is the u_ref block's values (agent frame)."""
         # a state that is about to be rolled back (non_finite) may not fit in float32
         with np.errstate(over="ignore", invalid="ignore"):
             for name, (agent, entry, col) in self._optional.items():
-                obs[:, col] = self._optional_values(name, b, u_ref)[:, agent, entry]
+                if name not in skip:
+                    obs[:, col] = self._optional_values(name, b, u_ref)[:, agent, entry]
 
     def _summarize_numpy(self, b: Batch, noise, obs, err, stats) -> None:
         """The numpy twin of :func:`formation_env.core.kernels.observe_batch`."""
@@ -746,9 +755,9 @@ class FormationTask:
             b.obs_hist[:, :-1] = b.obs_hist[:, 1:]
             b.obs_hist[:, -1] = obs
             obs[...] = delivered
-            if self._optional:  # own state: current
-                self._fill_optional_blocks(obs, b, self._u_ref_body(b) if not self.measured
-                                           else None)
+            if self._optional:  # own state: current (a sampled u_ref is filled just below)
+                self._fill_optional_blocks(obs, b, self._u_ref_body(b),
+                                           skip=("u_ref",) if self.measured else ())
         if self.measured:
             u_body, theta_dot = self.sampled_reference(obs, b)
             b.u_meas[...] = to_body(u_body, b.yaw, inverse=True) if self.rotate else u_body

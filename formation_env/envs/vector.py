@@ -43,7 +43,7 @@ from ..core import checks, kernels
 from .actions import ActionCheck, to_real_array
 from .batched import BatchedEpisodes
 from .compiled import mean_rows, unpack_columns
-from .task import EnvConfig, FormationTask
+from .task import EnvConfig, FormationTask, closed_error
 
 VIEWS = ("centralized", "grouped")
 KINDS = ("planar", "free")
@@ -147,7 +147,12 @@ class FormationVectorEnv(VectorEnv):
             out[k] = o
         return out
 
-    def _actions(self, actions) -> np.ndarray:
+    def _actions(self, actions, ignored=None) -> np.ndarray:
+        """The packed (B, N, 3) actions, checked and clipped. ``ignored`` (B,) bool: formations
+        whose actions are not used (being autoreset in NEXT_STEP mode): their rows are zeros,
+        so that whatever they hold (NaN, out of range) is neither rejected nor counted, as
+        ``SyncVectorEnv`` never passes them to its envs (the shapes and dtypes are still
+        checked: they are those of the whole batch)."""
         task, nb = self.task, self.num_envs
         if self.view == "centralized":
             a = to_real_array(actions, "actions")
@@ -162,15 +167,20 @@ class FormationVectorEnv(VectorEnv):
         else:
             out = np.zeros((nb, task.n_agents, 3))
             if not isinstance(actions, dict) or set(actions) != set(self.groups):
+                # keys of any type are named in the message (sorted by their repr: keys of
+                # mixed types do not compare)
+                given = (f" with keys [{', '.join(sorted(map(repr, actions)))}]"
+                         if isinstance(actions, dict) else "")
                 raise ValueError(f"actions must be a dict with keys {sorted(self.groups)}, got "
-                                 f"{type(actions).__name__}"
-                                 f"{sorted(actions) if isinstance(actions, dict) else ''}")
+                                 f"{type(actions).__name__}{given}")
             for k, idx in self.groups.items():
                 a = to_real_array(actions[k], f"actions[{k!r}]")
                 shape = (nb, *self.single_action_space[k].shape)
                 if a.shape != shape:
                     raise ValueError(f"actions[{k!r}] must have shape {shape}, got {a.shape}")
                 out[:, idx, : shape[2]] = a
+        if ignored is not None and ignored.any():
+            out[ignored] = 0.0
         out, clipped = self._check(out, batched=True)
         self._n_clipped += clipped
         return out
@@ -186,7 +196,13 @@ class FormationVectorEnv(VectorEnv):
     def reset(self, *, seed=None, options=None):
         """Reset every formation (``seed``: an int >= 0, formation b gets ``seed + b``, or a
         list of one seed or None per formation), or those of ``options["reset_mask"]`` (B,)
-        bool. ``options`` is None or a dict; keys other than ``reset_mask`` are ignored."""
+        bool. ``options`` is None or a dict; keys other than ``reset_mask`` are ignored.
+
+        A reset by mask is Gymnasium's ``SyncVectorEnv``'s: only the masked formations take
+        their seed (``seed + b`` or ``seed[b]``) and draw anything; the others keep their
+        generators and their episodes, and the infos' ``"_key"`` masks are the reset mask."""
+        if self.closed:
+            raise closed_error("reset()")
         # reset_mask is the one option read (other keys are ignored)
         mask = checks.options_dict("options", options).get("reset_mask")
         if mask is not None:
@@ -194,8 +210,9 @@ class FormationVectorEnv(VectorEnv):
             if mask.dtype != np.bool_ or mask.shape != (self.num_envs,):
                 raise ValueError(f"options['reset_mask'] must be a bool array of shape "
                                  f"({self.num_envs},), got {mask.dtype} {mask.shape}")
-        if seed is not None:
-            self.episodes.seed(seed)
+        if self.episodes.batch is None:  # the first reset starts every formation
+            mask = None
+        self.episodes.seed(seed, mask)
         if mask is None:
             summary = self.episodes.reset()
             self._n_clipped[:] = 0
@@ -205,15 +222,17 @@ class FormationVectorEnv(VectorEnv):
             self._n_clipped[mask] = 0
             self._prev_done[mask] = False
         codes = np.zeros(self.num_envs, dtype=np.int64)
-        return self._obs(summary.obs), self._infos(codes, summary)
+        return self._obs(summary.obs), self._infos(codes, summary, mask)
 
     def step(self, actions):
         ep = self.episodes
+        if self.closed:
+            raise closed_error("step()")
         if ep.batch is None:
             raise RuntimeError("step() called before reset(); call reset() first")
-        a = self._actions(actions)
         mode = self.autoreset_mode
         resetting = self._prev_done if mode == AutoresetMode.NEXT_STEP else None
+        a = self._actions(actions, ignored=resetting)
         if resetting is not None and resetting.any():
             ep.reset(resetting)
             self._n_clipped[resetting] = 0
@@ -253,6 +272,8 @@ class FormationVectorEnv(VectorEnv):
 
     def state(self) -> np.ndarray:
         """Global state of every formation, (B, 9N) float64."""
+        if self.closed:
+            raise closed_error("state()")
         if self.episodes.batch is None:
             raise RuntimeError("state() called before reset(); call reset() first")
         return self.task.state_vector(self.episodes.batch)
