@@ -94,7 +94,8 @@ def test_env_keeps_a_reserve_from_the_threshold_on(monkeypatch):
         assert np.array_equal(out[0][a], out_twin[0][a])
     env.close()
     assert env._arenas is None
-    env.step(zero)  # still steps after close (the reserve is only memory)
+    with pytest.raises(RuntimeError, match=r"step\(\) called after close\(\)"):
+        env.step(zero)  # a closed env says so
 
 
 def test_default_threshold():
