@@ -756,8 +756,10 @@ class FormationTask:
             b.obs_hist[:, -1] = obs
             obs[...] = delivered
             if self._optional:  # own state: current (a sampled u_ref is filled just below)
-                self._fill_optional_blocks(obs, b, self._u_ref_body(b),
-                                           skip=("u_ref",) if self.measured else ())
+                if self.measured:
+                    self._fill_optional_blocks(obs, b, None, skip=("u_ref",))
+                else:
+                    self._fill_optional_blocks(obs, b, self._u_ref_body(b))
         if self.measured:
             u_body, theta_dot = self.sampled_reference(obs, b)
             b.u_meas[...] = to_body(u_body, b.yaw, inverse=True) if self.rotate else u_body

@@ -179,7 +179,7 @@ class FormationVectorEnv(VectorEnv):
                 if a.shape != shape:
                     raise ValueError(f"actions[{k!r}] must have shape {shape}, got {a.shape}")
                 out[:, idx, : shape[2]] = a
-        if ignored is not None and ignored.any():
+        if ignored is not None:
             out[ignored] = 0.0
         out, clipped = self._check(out, batched=True)
         self._n_clipped += clipped
@@ -232,8 +232,10 @@ class FormationVectorEnv(VectorEnv):
             raise RuntimeError("step() called before reset(); call reset() first")
         mode = self.autoreset_mode
         resetting = self._prev_done if mode == AutoresetMode.NEXT_STEP else None
+        if resetting is not None and not resetting.any():
+            resetting = None
         a = self._actions(actions, ignored=resetting)
-        if resetting is not None and resetting.any():
+        if resetting is not None:
             ep.reset(resetting)
             self._n_clipped[resetting] = 0
             tr = ep.step(a, active=~resetting)
