@@ -47,6 +47,9 @@ OPTION_SETS = {
                   obs_noise=0.02, actuator_tau=0.1),
     "numpy": dict(backend="numpy", obs_noise=0.05, dropout=0.2, reference_input="measured",
                   mass_range=(0.8, 1.2)),
+    # strong forces and a wide collision distance: ~10% of the episodes end in a collision
+    # within 3 steps, so formations also end apart from the time limit (SB3 autoresets a part)
+    "collisions": dict(u_max=5000.0, collision_dist=1.2, obs_noise=0.05),
 }
 """Option sets, each drawing random numbers at reset (initial state, masses, damping, frames)
 and at every step (noise, dropout)."""
@@ -179,9 +182,8 @@ def sb3_env(options: str):
 
 @settings(FUZZ, max_examples=40)
 @given(options=st.sampled_from(sorted(OPTION_SETS)), seed=seeds,
-       script=st.lists(st.one_of(st.tuples(st.just("step"), seeds),
-                                 st.tuples(st.just("reset"), st.one_of(st.none(), seeds))),
-                       min_size=4, max_size=16))
+       script=st.lists(st.tuples(st.integers(0, 5), seeds, st.one_of(st.none(), seeds)),
+                       min_size=4, max_size=24))
 def test_sb3_autoresets_equal_sync_vector_env(options, seed, script):
     """The SB3 adapter's autoresets (the observation after a done is the next episode's first,
     the last one in ``terminal_observation``) and seeded or unseeded resets are SyncVectorEnv's
@@ -190,14 +192,14 @@ def test_sb3_autoresets_equal_sync_vector_env(options, seed, script):
     ours, ref = sb3_env(options), sync_env(AutoresetMode.SAME_STEP, options)
     ours.seed(seed)
     np.testing.assert_array_equal(ours.reset(), ref.reset(seed=seed)[0])
-    for k, op in enumerate(script):
-        if op[0] == "reset":
-            if op[1] is not None:
-                ours.seed(op[1])
-            np.testing.assert_array_equal(ours.reset(), ref.reset(seed=op[1])[0],
+    for k, (kind, action_seed, reset_seed) in enumerate(script):
+        if kind == 0:  # a reset (one in six: SB3 resets every formation)
+            if reset_seed is not None:
+                ours.seed(reset_seed)
+            np.testing.assert_array_equal(ours.reset(), ref.reset(seed=reset_seed)[0],
                                           err_msg=f"reset {k}")
         else:
-            a = np.random.default_rng(op[1]).uniform(-1, 1, ref.action_space.shape)
+            a = np.random.default_rng(action_seed).uniform(-1, 1, ref.action_space.shape)
             a = a.astype(np.float32)
             obs, rew, dones, infos = ours.step(a)
             o2, r2, term, trunc, info2 = ref.step(a)
