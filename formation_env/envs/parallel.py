@@ -261,6 +261,7 @@ class FormationParallelEnv(ParallelEnv):
 
     metadata = {"render_modes": ["rgb_array", "human"], "name": "formation_v1",
                 "is_parallelizable": True, "render_fps": 20}
+    _closed = False  # set by close() (a class default: envs pickled before it know it too)
 
     def __init__(self, scenario="paper_tetrahedron", **options):
         self.task = FormationTask(EnvConfig.make(scenario, **options))
@@ -305,7 +306,6 @@ class FormationParallelEnv(ParallelEnv):
         self._incident_slices = [slice(int(e - k), int(e)) for e, k in zip(ends, counts,
                                                                           strict=True)]
         self._arenas = _arena_reserve(self.task.n_agents)
-        self._closed = False
 
     def _check_open(self, call: str) -> None:
         """Refuse ``call`` after :meth:`close`."""

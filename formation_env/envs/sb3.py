@@ -35,6 +35,8 @@ VIEWS = ("centralized", "shared")
 class FormationVecEnv(VecEnv):
     """B formations in one SB3 VecEnv (see the module docstring for the two views)."""
 
+    closed = False  # set by close()
+
     def __init__(self, num_envs: int, scenario="paper_tetrahedron", view: str = "centralized",
                  agent_id: bool = True, seed: int | None = None, **options):
         if view not in VIEWS:
@@ -74,7 +76,6 @@ class FormationVecEnv(VecEnv):
         self._actions = None
         self._check = ActionCheck(task.names, task.n_free, task.config.on_invalid_action)
         self._n_clipped = np.zeros(self.n_formations, dtype=np.int64)
-        self.closed = False
         if seed is not None:
             self.seed(seed)
 
