@@ -16,9 +16,13 @@ Views:
   ``infos["agent_rewards"]`` holds the per-agent rewards per group.
 
 Autoreset (``autoreset_mode``, :class:`gymnasium.vector.AutoresetMode`): ``NEXT_STEP`` (default:
-the step after a done resets that formation, its action is ignored, reward 0), ``SAME_STEP`` (a
+the step after a done resets that formation, its action is ignored unchecked (NaN there is no
+error, as ``SyncVectorEnv`` never passes it on), reward 0), ``SAME_STEP`` (a
 done formation is reset at once; its last observation and info are in ``infos["final_obs"]`` and
-``infos["final_info"]``) or ``DISABLED`` (call ``reset(options={"reset_mask": mask})``).
+``infos["final_info"]``) or ``DISABLED`` (call ``reset(options={"reset_mask": mask})``). A reset
+by mask is ``SyncVectorEnv``'s: a seed reseeds the masked formations only, the others go on with
+their generators. After ``close()``, ``step()``, ``state()`` and ``reset()`` raise
+``RuntimeError`` ("the env is closed").
 
 Infos (arrays over the batch, Gymnasium's ``"_key"`` masks beside them): ``reason`` (int code into
 :data:`~formation_env.envs.task.REASONS`: 0 running, 1 collision, 2 non-finite, 3 time limit),
