@@ -109,35 +109,39 @@ def test_grouped_action_with_a_non_string_key_is_a_value_error():
         env.step(act)
 
 
-def _views():
-    """Every view, reset: (name, env, one zero step)."""
-    par = formation_env.parallel_env("triangle")
-    aec = formation_env.env("triangle")
-    gym = gymnasium.make("formation_env/Triangle-v2")
-    vec = FormationVectorEnv(2, "triangle")
+def _view(which: str):
+    """One view of the triangle: ``(env, step, state, reset)``, each call a zero step, its
+    state, a seeded reset."""
+    if which == "parallel":
+        env = formation_env.parallel_env("triangle")
+        return (env, lambda: env.step({a: np.zeros(2) for a in env.possible_agents}), env.state,
+                lambda: env.reset(seed=0))
+    if which == "aec":  # (the AEC env steps its ParallelEnv at the last agent's turn only)
+        env = formation_env.env("triangle")
+        return env, lambda: env.step(np.zeros(2)), env.state, lambda: env.reset(seed=0)
+    if which == "gymnasium":
+        env = gymnasium.make("formation_env/Triangle-v2")
+        return (env, lambda: env.step(np.zeros(6, np.float32)), env.unwrapped.state,
+                lambda: env.reset(seed=0))
+    if which == "vector":
+        env = FormationVectorEnv(2, "triangle")
+        return (env, lambda: env.step(np.zeros((2, 6), np.float32)), env.state,
+                lambda: env.reset(seed=0))
     from formation_env.envs.sb3 import FormationVecEnv
 
-    sb3 = FormationVecEnv(2, "triangle", seed=0)
-    return [
-        ("parallel", par, lambda: par.step({a: np.zeros(2) for a in par.possible_agents}),
-         par.state, lambda: par.reset(seed=0)),
-        ("aec", aec, lambda: aec.step(np.zeros(2)), aec.state, lambda: aec.reset(seed=0)),
-        ("gymnasium", gym, lambda: gym.step(np.zeros(6, np.float32)), gym.unwrapped.state,
-         lambda: gym.reset(seed=0)),
-        ("vector", vec, lambda: vec.step(np.zeros((2, 6), np.float32)), vec.state,
-         lambda: vec.reset(seed=0)),
-        ("sb3", sb3, lambda: sb3.step(np.zeros((2, 6), np.float32)), sb3.state, sb3.reset),
-    ]
+    env = FormationVecEnv(2, "triangle", seed=0)
+    return env, lambda: env.step(np.zeros((2, 6), np.float32)), env.state, env.reset
 
 
 @pytest.mark.parametrize("which", ["parallel", "aec", "gymnasium", "vector", "sb3"])
 def test_step_and_state_after_close_say_the_env_is_closed(which):
-    name, env, step, state, reset = next(v for v in _views() if v[0] == which)
+    env, step, state, reset = _view(which)
     reset()
     step()
     env.close()
     for call, what in ((step, "step"), (state, "state"), (reset, "reset")):
-        with pytest.raises(RuntimeError, match=rf"{what}\(\) called after close\(\)"):
+        with pytest.raises(RuntimeError, match=rf"{what}\(\) called after close\(\): the env "
+                                               r"is closed"):
             call()
     env.close()  # twice is fine
 
