@@ -16,9 +16,13 @@ Views:
   ``infos["agent_rewards"]`` holds the per-agent rewards per group.
 
 Autoreset (``autoreset_mode``, :class:`gymnasium.vector.AutoresetMode`): ``NEXT_STEP`` (default:
-the step after a done resets that formation, its action is ignored, reward 0), ``SAME_STEP`` (a
+the step after a done resets that formation, its action is ignored unchecked (NaN there is no
+error, as ``SyncVectorEnv`` never passes it on), reward 0), ``SAME_STEP`` (a
 done formation is reset at once; its last observation and info are in ``infos["final_obs"]`` and
-``infos["final_info"]``) or ``DISABLED`` (call ``reset(options={"reset_mask": mask})``).
+``infos["final_info"]``) or ``DISABLED`` (call ``reset(options={"reset_mask": mask})``). A reset
+by mask is ``SyncVectorEnv``'s: a seed reseeds the masked formations only, the others go on with
+their generators. After ``close()``, ``step()``, ``state()`` and ``reset()`` raise
+``RuntimeError`` ("the env is closed").
 
 Infos (arrays over the batch, Gymnasium's ``"_key"`` masks beside them): ``reason`` (int code into
 :data:`~formation_env.envs.task.REASONS`: 0 running, 1 collision, 2 non-finite, 3 time limit),
@@ -43,7 +47,7 @@ from ..core import checks, kernels
 from .actions import ActionCheck, to_real_array
 from .batched import BatchedEpisodes
 from .compiled import mean_rows, unpack_columns
-from .task import EnvConfig, FormationTask
+from .task import EnvConfig, FormationTask, closed_error
 
 VIEWS = ("centralized", "grouped")
 KINDS = ("planar", "free")
@@ -147,7 +151,12 @@ class FormationVectorEnv(VectorEnv):
             out[k] = o
         return out
 
-    def _actions(self, actions) -> np.ndarray:
+    def _actions(self, actions, ignored=None) -> np.ndarray:
+        """The packed (B, N, 3) actions, checked and clipped. ``ignored`` (B,) bool: formations
+        whose actions are not used (being autoreset in NEXT_STEP mode): their rows are zeros,
+        so that whatever they hold (NaN, out of range) is neither rejected nor counted, as
+        ``SyncVectorEnv`` never passes them to its envs (the shapes and dtypes are still
+        checked: they are those of the whole batch)."""
         task, nb = self.task, self.num_envs
         if self.view == "centralized":
             a = to_real_array(actions, "actions")
@@ -162,15 +171,20 @@ class FormationVectorEnv(VectorEnv):
         else:
             out = np.zeros((nb, task.n_agents, 3))
             if not isinstance(actions, dict) or set(actions) != set(self.groups):
+                # keys of any type are named in the message (sorted by their repr: keys of
+                # mixed types do not compare)
+                given = (f" with keys [{', '.join(sorted(map(repr, actions)))}]"
+                         if isinstance(actions, dict) else "")
                 raise ValueError(f"actions must be a dict with keys {sorted(self.groups)}, got "
-                                 f"{type(actions).__name__}"
-                                 f"{sorted(actions) if isinstance(actions, dict) else ''}")
+                                 f"{type(actions).__name__}{given}")
             for k, idx in self.groups.items():
                 a = to_real_array(actions[k], f"actions[{k!r}]")
                 shape = (nb, *self.single_action_space[k].shape)
                 if a.shape != shape:
                     raise ValueError(f"actions[{k!r}] must have shape {shape}, got {a.shape}")
                 out[:, idx, : shape[2]] = a
+        if ignored is not None:
+            out[ignored] = 0.0
         out, clipped = self._check(out, batched=True)
         self._n_clipped += clipped
         return out
@@ -186,7 +200,13 @@ class FormationVectorEnv(VectorEnv):
     def reset(self, *, seed=None, options=None):
         """Reset every formation (``seed``: an int >= 0, formation b gets ``seed + b``, or a
         list of one seed or None per formation), or those of ``options["reset_mask"]`` (B,)
-        bool. ``options`` is None or a dict; keys other than ``reset_mask`` are ignored."""
+        bool. ``options`` is None or a dict; keys other than ``reset_mask`` are ignored.
+
+        A reset by mask is Gymnasium's ``SyncVectorEnv``'s: only the masked formations take
+        their seed (``seed + b`` or ``seed[b]``) and draw anything; the others keep their
+        generators and their episodes, and the infos' ``"_key"`` masks are the reset mask."""
+        if self.closed:
+            raise closed_error("reset()")
         # reset_mask is the one option read (other keys are ignored)
         mask = checks.options_dict("options", options).get("reset_mask")
         if mask is not None:
@@ -194,8 +214,9 @@ class FormationVectorEnv(VectorEnv):
             if mask.dtype != np.bool_ or mask.shape != (self.num_envs,):
                 raise ValueError(f"options['reset_mask'] must be a bool array of shape "
                                  f"({self.num_envs},), got {mask.dtype} {mask.shape}")
-        if seed is not None:
-            self.episodes.seed(seed)
+        if self.episodes.batch is None:  # the first reset starts every formation
+            mask = None
+        self.episodes.seed(seed, mask)
         if mask is None:
             summary = self.episodes.reset()
             self._n_clipped[:] = 0
@@ -205,16 +226,20 @@ class FormationVectorEnv(VectorEnv):
             self._n_clipped[mask] = 0
             self._prev_done[mask] = False
         codes = np.zeros(self.num_envs, dtype=np.int64)
-        return self._obs(summary.obs), self._infos(codes, summary)
+        return self._obs(summary.obs), self._infos(codes, summary, mask)
 
     def step(self, actions):
         ep = self.episodes
+        if self.closed:
+            raise closed_error("step()")
         if ep.batch is None:
             raise RuntimeError("step() called before reset(); call reset() first")
-        a = self._actions(actions)
         mode = self.autoreset_mode
         resetting = self._prev_done if mode == AutoresetMode.NEXT_STEP else None
-        if resetting is not None and resetting.any():
+        if resetting is not None and not resetting.any():
+            resetting = None
+        a = self._actions(actions, ignored=resetting)
+        if resetting is not None:
             ep.reset(resetting)
             self._n_clipped[resetting] = 0
             tr = ep.step(a, active=~resetting)
@@ -253,6 +278,8 @@ class FormationVectorEnv(VectorEnv):
 
     def state(self) -> np.ndarray:
         """Global state of every formation, (B, 9N) float64."""
+        if self.closed:
+            raise closed_error("state()")
         if self.episodes.batch is None:
             raise RuntimeError("state() called before reset(); call reset() first")
         return self.task.state_vector(self.episodes.batch)
