@@ -1,12 +1,13 @@
 # make demo: set up .venv if needed, reproduce the paper's Section V (figures + summary)
 # make test: set up .venv if needed, run the test suite
+# make docs: the docs site (strict: any warning fails), docs/_build/html/index.html
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 OUT ?= results
 
-.PHONY: demo test lint format bench baselines baselines-quick baselines-sb3 sweeps clean
+.PHONY: demo test docs lint format bench baselines baselines-quick baselines-sb3 sweeps clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +22,16 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2
+
+# The docs extra on top of the venv; torch stays the build installed above (pinned for pip).
+DOCS_STAMP := $(VENV)/.docs-installed
+$(DOCS_STAMP): $(STAMP) pyproject.toml
+	$(PY) -m pip freeze | grep -i '^torch==' > $(VENV)/torch-pin.txt || true
+	$(PY) -m pip install -c $(VENV)/torch-pin.txt -e ".[docs]"
+	touch $(DOCS_STAMP)
+
+docs: $(DOCS_STAMP)
+	$(PY) -m sphinx -b html -W --keep-going -n -q docs docs/_build/html
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
@@ -74,4 +85,4 @@ sweeps: $(STAMP)
 	$(SWEEP) $(AT100HZ) --axis dropout --values 0 0.1 0.2 0.3 0.5 --out-dir $(OUT)/sweeps/dropout
 
 clean:
-	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache docs/_build docs/_generated docs/tasks docs/_static/tasks

@@ -37,11 +37,11 @@ episode of ``env.reset(seed=s)`` (the M episodes are integrated as one batch of 
 
 Metrics per episode (e_k = ||z_k|| - d_k, T = max_steps * dt):
 
-- ``final_rms``: sqrt(mean_k e_k^2) at the end (m); ``final_max``: max_k |e_k| at the end (m);
-- ``settling``: 2% settling time of max_k |e_k|(t), the first time after which it stays below
+- ``final_rms``: sqrt(mean_k e_k^2) at the end (m); ``final_max``: max_k ``|e_k|`` at the end (m);
+- ``settling``: 2% settling time of max_k ``|e_k|(t)``, the first time after which it stays below
   2% of its largest value (s); an episode that never settles counts as T (censored);
 - ``energy``: integral of ||u||^2 over the episode, all agents, actuated force (N^2 s);
-- ``peak_lambda``: max over time and agents of the constraint force |lambda_i| (N);
+- ``peak_lambda``: max over time and agents of the constraint force ``|lambda_i|`` (N);
 - ``success``: final_max < tol and no collision / non-finite state.
 
 Each is reported as the mean over seeds with a 95% interval (Student t for means, Wilson for the
@@ -983,7 +983,7 @@ def evaluate(policies, scenario: str = "paper_tetrahedron", n_seeds: int = 100,
 
 
 def plot(res: EvalResult, out_dir: Path) -> list[Path]:
-    """``error_vs_time.png`` (mean and 10-90% band of max_k |e_k| per policy) and
+    """``error_vs_time.png`` (mean and 10-90% band of max_k ``|e_k|`` per policy) and
     ``trajectories.png`` (the first seed's paths, one panel per policy)."""
     try:
         import matplotlib

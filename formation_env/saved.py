@@ -63,7 +63,7 @@ out) and ``<name>/<l>/b`` of the npz, tanh between layers, linear output). Their
 Actions are in [-1, 1] (clipped, exactly as the envs clip a float32 action). A ``model.json``
 without ``format_version`` (written by the training scripts before this module existed: keys
 ``interface`` = the view, ``env_scenario`` and ``env_options`` = the overrides only) is read as
-format 0 and converted; nothing writes it any more.
+format 0 and converted; nothing writes it any more. For example::
 
     from formation_env.saved import load_policy
     policy = load_policy("runs/hard_tetrahedron__rsac__0__1797125401")

@@ -71,6 +71,7 @@ COLUMNS = ("policy", "spec", "privileged", "axis", "value", "n", "success", "suc
            "settling_hi", "energy", "energy_lo", "energy_hi", "collisions")
 PLOTTED = {"success": "success rate", "final_max": "final max |e_k| (m)",
            "settling": "2% settling time (s)", "energy": "∫‖u‖² dt (N² s)"}
+"""The metrics that :meth:`SweepResult.plot` draws against the axis, metric -> axis label."""
 
 
 @dataclass

@@ -181,7 +181,7 @@ class SharedPolicyVecEnv(VecEnv):
 
     # -- seeding and reset --------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
-        """Seed game k with ``seed + k`` at the next :meth:`reset`; returns each entry's seed."""
+        """Seed game k with ``seed + k`` at the next ``reset()``; returns each entry's seed."""
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
         seed = checks.seed("seed", seed, self.num_games)

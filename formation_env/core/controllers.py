@@ -124,7 +124,7 @@ class Controller:
     def sampled(self, vb: np.ndarray, spring: np.ndarray, theta=None):
         """The sampled-data, distributed form: ``(u, theta_dot)`` (..., N, 3) in each agent's own
         frame from what the agent measures: its velocity ``vb`` in its frame and ``spring``, its
-        spring force :math:`-\nabla_{q_i} H_s` computed from its neighbours' measured relative
+        spring force :math:`-\\nabla_{q_i} H_s` computed from its neighbours' measured relative
         positions (:func:`spring_force_local`). Gravity acts along z, which every agent's frame
         shares, so the same law holds in every frame."""
         axis, theta_dot = self.axis_terms(vb, theta)

@@ -28,7 +28,7 @@ _DENSE_LIMIT = 4096
 
 
 class EdgeOps:
-    """Gather node quantities onto edges and scatter edge quantities back, in O(|E|).
+    """Gather node quantities onto edges and scatter edge quantities back, in O(E) for E edges.
 
     ``gather(q)`` gives :math:`z = \\bar B^\\top q` (shape ``(..., E, 3)``) and ``scatter(f)`` gives
     :math:`\\bar B f` (shape ``(..., N, 3)``). Small graphs use a dense incidence matrix (fastest

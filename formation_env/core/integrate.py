@@ -27,6 +27,7 @@ from .dynamics import damping_force, plant_acceleration
 from .params import AgentParams
 
 METHODS = ("rk4", "euler", "rk5")
+"""The integrators of :func:`step`: classical RK4, semi-implicit Euler, Butcher's fifth-order RK."""
 
 RK5_C = (0.0, 0.25, 0.25, 0.5, 0.75, 1.0)
 """Stage times (fractions of the step) of :func:`rk5_step`."""

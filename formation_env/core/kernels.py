@@ -29,6 +29,7 @@ from .integrate import RK5_A, RK5_B, RK5_C
 from .params import AgentParams, Formation
 
 DAMPING_CODE = {"paper": 0, "quadratic": 1, "linear": 2, "none": 3}
+"""The kernels' integer code of each damping model of :data:`~formation_env.core.params.DAMPING_MODELS`."""
 METHOD_CODE = {"rk4": 0, "euler": 1, "rk5": 2}
 
 # the rk5 tableau of formation_env.core.integrate, dense (numba freezes global arrays as
@@ -1154,7 +1155,7 @@ loops, without the GIL) for the pool threads' last chunks or slices before it bl
 on the AMD Zen 4 machine of docs/performance.md (28 ns a spin), past the 0.13 ms by which the
 pool thread finished after the calling thread in nine steps of ten there. Blocking costs a
 wake-up of the waiting thread on top (~0.1 ms there). With more threads than the CPUs this process may run on
-(:func:`_usable_cpus`) it does not spin: its core may be what a pool thread waits for. Without
+(``_usable_cpus``) it does not spin: its core may be what a pool thread waits for. Without
 the JIT (``NUMBA_DISABLE_JIT=1``) it blocks at once."""
 
 
@@ -1373,7 +1374,7 @@ def observe_batch(q, p, theta, c, m, cy, sy, nv, nr, obs, err_out, stats,
     added in the world frame first, then vectors are turned into the agent's frame).
     ``err_out`` (B, E) gets :math:`\\|z_k\\| - d_k`; ``stats`` (B, 7) gets the columns of
     :class:`~formation_env.envs.task.Stat`, in order: kinetic energy, H_s, estimate term of V,
-    gravity potential, min distance over the pairs (pi, pj), max |entry| of q, p, theta (NaN if
+    gravity potential, min distance over the pairs (pi, pj), max ``|entry|`` of q, p, theta (NaN if
     any is NaN), -mean_k (\\|z_k\\| - d_k)^2.
 
     The constant arrays come stacked by the index they run over (:class:`Observer` builds them

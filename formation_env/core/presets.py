@@ -409,6 +409,8 @@ PRESETS: dict[str, Callable[..., Scenario]] = {
     "hexagon": hexagon,
     "octahedron": octahedron,
 }
+"""The scenario presets by name, name -> function building the :class:`~formation_env.core.params.Scenario`
+(``random_<N>`` is made by :func:`make_scenario`)."""
 
 
 def make_scenario(name: str, damping: str | None = None, **kwargs) -> Scenario:

@@ -146,7 +146,7 @@ def _ints(x) -> tuple[int, ...]:
 
 
 def structure(plan, noiseless: bool = False) -> Structure:
-    """The :class:`Structure` of a :attr:`~formation_env.envs.compiled.CompiledPeriod.plan`
+    """The :class:`Structure` of a ``CompiledPeriod.plan``
     (``obs`` from its observer's part, when the plan has one). ``noiseless``: the caller's
     sensor noise arrays ``nv, nr`` are always zeros."""
     _, _, method, apply, rot, inv_tau = plan[:6]
@@ -586,7 +586,7 @@ def period_lanes_source(st: Structure) -> str:
     measured). The spare lanes of a last, partial chunk (``nl < LANES`` episodes) are loaded
     with copies of its last episode and computed like the others; only the ``nl`` episodes are
     stored (each lane is computed alone, so the spare ones cannot change another's numbers).
-    :func:`_check_lane_stores` holds the result to that: a store into a batch array from a loop
+    ``_check_lane_stores`` holds the result to that: a store into a batch array from a loop
     over all lanes (say, one added to ``integrate_lanes`` later) raises
     :class:`GenerationError` instead of writing past the batch."""
     _check_observe_transcription()

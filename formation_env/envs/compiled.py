@@ -1,8 +1,7 @@
 """The control period of :class:`~formation_env.envs.task.FormationTask` as one compiled call.
 
 On the compiled path (numba, a reference evaluated inside the integrator) one call of
-:func:`control_period` does what :meth:`FormationTask._period
-<formation_env.envs.task.FormationTask._period>` and the reward do step by step with numpy:
+:func:`control_period` does what ``FormationTask._period`` and the reward do step by step with numpy:
 integrate the period (:func:`~formation_env.core.kernels.integrate`), observe the new state
 (:func:`~formation_env.core.kernels.observe_batch`), count the step, judge it (the reason codes of
 :data:`~formation_env.envs.task.REASONS`, putting back an episode whose state stopped being
@@ -121,7 +120,7 @@ def control_period(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_f
     :func:`~formation_env.core.kernels.observe_batch`, in place), then per episode:
 
     - ``steps += 1``;
-    - the outcome: ``reason`` 2 when the largest |entry| of q, p, theta is not below
+    - the outcome: ``reason`` 2 when the largest ``|entry|`` of q, p, theta is not below
       ``state_limit`` (NaN included: the episode's q, p, theta, acc are put back to their values
       at the start; ``obs, err, stats`` keep the summary of the state that blew up), else 1 when
       the smallest distance is below ``collision_dist``, else 3 when ``steps`` reached
@@ -177,7 +176,7 @@ def control_period_claimed(counter, chunk, q, p, th, acc, uext, m, c, cy, sy, u_
     """:func:`control_period` over the batch's chunks of ``chunk`` episodes, claimed one at a
     time from ``counter`` (:func:`~formation_env.core.kernels.claim`) until none is left; threads
     that call it at once with the same arguments share the batch. ``plan``: the period's constant
-    arguments (:attr:`CompiledPeriod.plan`). Every episode is computed alone, so the numbers do
+    arguments (``CompiledPeriod.plan``). Every episode is computed alone, so the numbers do
     not depend on the chunks or on which thread ran them."""
     nb = q.shape[0]
     while True:
@@ -335,7 +334,7 @@ def rollout_periods(q, p, th, acc, steps, uext, m, c, cy, sy, ulag, nv, nr,
     batch is the rollout's first seed), ``q_first`` (S+1, N, 3) (row 0 filled by the caller).
 
     Each period is :func:`control_period` (the arguments after ``r_min`` are its constant ones,
-    :attr:`CompiledPeriod.plan`), then what :meth:`FormationTask.transition
+    ``CompiledPeriod.plan``), then what :meth:`FormationTask.transition
     <formation_env.envs.task.FormationTask.transition>` adds on the default reward: a put-back
     (non-finite) episode is observed again at its restored state, a terminated one earns
     ``r_min``. Values are recorded while an episode is ``alive`` and held after it ended (it keeps

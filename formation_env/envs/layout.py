@@ -16,7 +16,7 @@ envs' spaces and ``obs_layout``) takes offsets from it.
 
 Adding an observation block: its entry in :data:`OPTIONAL_BLOCKS`, its option (a bool field of
 :class:`~formation_env.envs.task.EnvConfig`), its values in
-:meth:`FormationTask._optional_values <formation_env.envs.task.FormationTask._optional_values>`,
+``FormationTask._optional_values``,
 and its test.
 """
 

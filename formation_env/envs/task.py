@@ -184,7 +184,7 @@ REASONS = (None, "collision", "non_finite", "time_limit")
 
 
 class Stat(IntEnum):
-    """Columns of :attr:`Summary.stats`."""
+    """Columns of ``stats`` of :class:`Summary`."""
 
     KINETIC = 0  # sum_i |p_i|^2 / 2 m_i, J
     SPRING = 1  # H_s, J
@@ -196,7 +196,7 @@ class Stat(IntEnum):
 
 
 STATS_FIELDS = tuple(s.name.lower() for s in Stat)
-"""Names of the columns of :attr:`Summary.stats`, in order."""
+"""Names of the columns of ``stats`` of :class:`Summary`, in order."""
 N_STATS = len(STATS_FIELDS)
 
 
@@ -412,7 +412,7 @@ class FormationTask:
     # ----------------------------------------------------------------------------------------
     def obs_layout(self, i: int) -> list[tuple[str, int]]:
         """Named entries of agent i's observation, in order, each with its size (1); the blocks
-        are in :attr:`layout`."""
+        are in ``layout``."""
         return [(e, 1) for e in self.layout.entries(i)]
 
     # ----------------------------------------------------------------------------------------
