@@ -64,7 +64,7 @@ def render_gif(name: str, path: Path) -> str:
     from formation_env.rendering import FormationRenderer
 
     env = formation_env.parallel_env(name, action_mode="residual", reference="adaptive",
-                                     max_steps=GIF_STEPS)
+                                     reference_input="true", max_steps=GIF_STEPS)
     task = env.task
     edges, d = np.asarray(task.formation.edges), np.asarray(task.formation.d)
     renderer = FormationRenderer(task, "rgb_array", size=GIF_SIZE)
@@ -146,7 +146,8 @@ def task_page(name: str, docs: Path, sections: dict[str, str], gif_note: str | N
     if name not in RESULTS:
         lines += ["No evaluation of this task is recorded yet. To measure the analytic "
                   "controllers on it (privileged and sampled):", "",
-                  "```bash", f"formation-env evaluate --scenario {name} --seeds 100 --policies "
+                  "<!-- docs-test: run; replace: --seeds 100 => --seeds 2 -->", "```bash",
+                  f"formation-env evaluate --scenario {name} --seeds 100 --policies "
                   "zero adaptive ida-pbc gradient sampled:adaptive sampled:ida-pbc "
                   "sampled:gradient", "```", ""]
     lines += ["## The privileged adaptive controller", ""]
@@ -158,7 +159,7 @@ def task_page(name: str, docs: Path, sections: dict[str, str], gif_note: str | N
     lines += ["## A learned policy", "",
               "No trained run is kept in the repository. To train a decentralized PPO policy on "
               "this task, evaluate it against the analytic controllers and render it:", "",
-              "```bash",
+              "<!-- docs-test: shell-only -->", "```bash",
               f"python baselines/vec_ppo.py --env formation_env/{spec.gym_name or 'Tetrahedron'}"
               f"-v1 --seed 0 --runs runs/{name}",
               f"formation-env evaluate --scenario {name} --seeds 100 --policies adaptive "
