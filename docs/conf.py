@@ -105,9 +105,20 @@ def _md_tables_to_rst(lines: list[str]) -> list[str]:
     return out
 
 
+_ABS = re.compile(r"(?<![\\|`\w])\|(\w[\w()]*)\|(?![`\w])")  # |x|: an absolute value
+_CODE = re.compile(r"(``.*?``|`[^`]*`)")
+
+
+def _absolute_values(line: str) -> str:
+    """``|entry|`` in running text is an absolute value, not a substitution reference."""
+    parts = _CODE.split(line)
+    return "".join(p if k % 2 else _ABS.sub(r"\\|\1\\|", p) for k, p in enumerate(parts))
+
+
 def _process_docstring(app, what, name, obj, options, lines):
     if any(re.match(r"^\s*(## |\|)", ln) for ln in lines):
         lines[:] = _md_tables_to_rst(lines)
+    lines[:] = [_absolute_values(ln) for ln in lines]
 
 
 

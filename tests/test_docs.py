@@ -24,6 +24,7 @@ extras and Ray); the generated task pages are built here from the registry.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import os
 import re
 import shlex
@@ -257,3 +258,108 @@ def test_markers_are_checked():
                   "formation-env tasks\n```\n", "x.md")
     with pytest.raises(AssertionError, match="matches nothing"):
         b.tiny()
+
+
+def test_learned_policy_gif_from_a_trained_run(tmp_path):
+    """A trained run under the runs directory gets its GIF on the task page."""
+    pytest.importorskip("torch", reason="baselines/vec_ppo.py needs torch (extra 'train')")
+    pytest.importorskip("imageio", reason="GIFs need imageio (extra 'plot')")
+    from baselines import vec_ppo
+
+    summary = vec_ppo.main(vec_ppo.Args(
+        task="tetrahedron", runs=str(tmp_path / "runs"), total_timesteps=1024, num_envs=4,
+        num_steps=64, eval_every=512, val_seeds=2, eval_seeds=2, compare=("zero",),
+        hyperparams="none"))
+    runs = gen_tasks.trained_runs(tmp_path / "runs")
+    assert list(runs) == ["tetrahedron"]
+    assert Path(runs["tetrahedron"].path).resolve().is_relative_to(
+        Path(summary["run_dir"]).resolve())
+    gif = tmp_path / "learned.gif"
+    note = gen_tasks.render_gif("tetrahedron", gif, runs["tetrahedron"], seed=10_000)
+    import imageio.v3 as iio
+
+    frames = iio.imread(gif)
+    assert frames.shape[0] >= 2 and frames.shape[1:3] == gen_tasks.GIF_SIZE[::-1]
+    assert "seed 10000" in note
+    page = gen_tasks.task_page("tetrahedron", DOCS, gen_tasks.env_sections(), "n",
+                               ("runs/x", note))
+    assert "tetrahedron-learned.gif" in page and "No trained run" not in page
+    assert "No trained run" in gen_tasks.task_page("tetrahedron", DOCS,
+                                                   gen_tasks.env_sections(), "n")
+
+
+# -- the docstrings the API reference is built from ------------------------------------------
+API_MODULES = ["formation_env", "formation_env.task_registry", "formation_env.registration",
+               "formation_env.envs", "formation_env.envs.parallel", "formation_env.envs.gym_env",
+               "formation_env.envs.vector", "formation_env.envs.task", "formation_env.envs.layout",
+               "formation_env.policies", "formation_env.saved", "formation_env.evaluation",
+               "formation_env.sweep", "formation_env.core", "formation_env.core.params",
+               "formation_env.core.presets", "formation_env.core.graph",
+               "formation_env.core.dynamics", "formation_env.core.controllers",
+               "formation_env.core.integrate", "formation_env.core.simulate",
+               "formation_env.envs.compiled", "formation_env.core.kernels"]
+
+
+def _docstrings(module):
+    """(qualified name, docstring) of a module and of what it defines (classes' members too)."""
+    import inspect
+
+    out = [(module.__name__, module.__doc__ or "")]
+    for name, obj in vars(module).items():
+        if getattr(obj, "__module__", None) != module.__name__ or name.startswith("_"):
+            continue
+        out.append((f"{module.__name__}.{name}", inspect.getdoc(obj) or ""))
+        if inspect.isclass(obj):
+            for member, value in vars(obj).items():
+                doc = getattr(value, "__doc__", None)
+                if not member.startswith("_") and isinstance(doc, str) and callable(value):
+                    out.append((f"{module.__name__}.{name}.{member}", inspect.cleandoc(doc)))
+    return out
+
+
+def test_docstrings_are_valid_markup():
+    """Every docstring of the API reference parses as reStructuredText without a warning, as the
+    docs build reads it (napoleon for the numpydoc sections, the Markdown tables of the env
+    docstrings converted as ``docs/conf.py`` does). The strict ``make docs`` checks the
+    cross-references on top."""
+    pytest.importorskip("sphinx", reason="the docs extra (sphinx) is not installed")
+    import docutils.core
+    import docutils.utils
+    from docutils.parsers.rst import Directive, directives, roles
+    from sphinx.ext.napoleon import Config
+    from sphinx.ext.napoleon.docstring import NumpyDocstring
+
+    spec = importlib.util.spec_from_file_location("docs_conf", DOCS / "conf.py")
+    conf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(conf)
+    for role in ("func", "class", "meth", "attr", "mod", "data", "obj", "exc", "doc", "ref"):
+        roles.register_generic_role(role, docutils.nodes.literal)
+
+    class SphinxDirective(Directive):
+        """Stand-in for a Sphinx directive napoleon emits (``.. attribute::`` ...): its content
+        is parsed as reStructuredText, so the markup inside is checked too."""
+
+        has_content, optional_arguments, final_argument_whitespace = True, 1, True
+        option_spec = {"type": directives.unchanged, "value": directives.unchanged,
+                       "no-index": directives.flag}
+
+        def run(self):
+            node = docutils.nodes.container()
+            self.state.nested_parse(self.content, self.content_offset, node)
+            return [node]
+
+    for name in ("attribute", "method", "seealso", "versionadded", "versionchanged"):
+        directives.register_directive(name, SphinxDirective)
+    config = Config(napoleon_use_param=False, napoleon_use_rtype=False)
+    problems = []
+    for modname in API_MODULES:
+        for name, doc in _docstrings(importlib.import_module(modname)):
+            lines = doc.splitlines()
+            conf._process_docstring(None, "", name, None, {}, lines)
+            text = "\n".join(NumpyDocstring(lines, config).lines())
+            doctree = docutils.core.publish_doctree(text, settings_overrides={
+                "report_level": 5, "halt_level": 5, "warning_stream": False})
+            messages = [m for m in doctree.traverse(docutils.nodes.system_message)
+                        if m["level"] >= docutils.utils.Reporter.WARNING_LEVEL]
+            problems += [f"{name}: {m.astext()[:160]}" for m in messages]
+    assert not problems, "\n".join(problems)

@@ -16,6 +16,7 @@ missing or older than the code that draws it. The generated files are not tracke
 from __future__ import annotations
 
 import inspect
+import os
 import re
 import sys
 from pathlib import Path
@@ -55,16 +56,25 @@ def _code(x) -> str:
     return f"`{x}`"
 
 
-def render_gif(name: str, path: Path) -> str:
-    """Render the privileged adaptive controller on task ``name`` into ``path``; a summary."""
+def render_gif(name: str, path: Path, policy=None, seed: int = 0) -> str:
+    """Render one episode of task ``name`` into the GIF ``path``; a one-line summary.
+
+    ``policy=None``: the privileged adaptive controller (residual mode, zero residual, the
+    reference on the true state); otherwise a saved policy (:func:`formation_env.saved.load_policy`
+    of a grouped or shared run) in the env it was trained on."""
     import imageio.v3 as iio
 
     import formation_env
     from formation_env.policies import ZeroPolicy
     from formation_env.rendering import FormationRenderer
 
-    env = formation_env.parallel_env(name, action_mode="residual", reference="adaptive",
-                                     reference_input="true", max_steps=GIF_STEPS)
+    if policy is None:
+        env = formation_env.parallel_env(name, action_mode="residual", reference="adaptive",
+                                         reference_input="true", max_steps=GIF_STEPS)
+        actor = ZeroPolicy(env)
+    else:
+        env = policy.make_env(max_steps=GIF_STEPS)
+        actor = policy
     task = env.task
     edges, d = np.asarray(task.formation.edges), np.asarray(task.formation.d)
     renderer = FormationRenderer(task, "rgb_array", size=GIF_SIZE)
@@ -74,12 +84,12 @@ def render_gif(name: str, path: Path) -> str:
         e = np.linalg.norm(q[edges[:, 0]] - q[edges[:, 1]], axis=1) - d
         return renderer.render(q, e, step * env.config.dt)
 
-    policy = ZeroPolicy(env)
-    obs, infos = env.reset(seed=0)
-    policy.reset()
+    obs, infos = env.reset(seed=seed)
+    if hasattr(actor, "reset"):
+        actor.reset()
     frames, step = [frame(0)], 0
     while env.agents:
-        obs, _, _, _, infos = env.step(policy.act(obs))
+        obs, _, _, _, infos = env.step(actor.act(obs))
         step += 1
         if step % GIF_EVERY == 0 or not env.agents:
             frames.append(frame(step))
@@ -88,16 +98,35 @@ def render_gif(name: str, path: Path) -> str:
     err = max(float(np.abs(infos[a]["edge_errors"]).max()) for a in env.possible_agents)
     path.parent.mkdir(parents=True, exist_ok=True)
     iio.imwrite(path, np.stack(frames), duration=1000.0 / GIF_FPS, loop=0)
-    return (f"{len(frames)} frames, seed 0, after {step * env.config.dt:.1f} s the largest "
+    return (f"{len(frames)} frames, seed {seed}, after {step * env.config.dt:.1f} s the largest "
             f"distance error is {err:.2g} m ({infos[env.possible_agents[0]]['reason']})")
+
+
+def trained_runs(runs_dir: Path) -> dict:
+    """The newest saved run per task under ``runs_dir`` whose policy acts on a ParallelEnv
+    (the grouped and shared views), as ``{task: SavedPolicy}``."""
+    from formation_env.saved import load_policy
+
+    found = {}
+    metas = sorted(runs_dir.rglob("model.json"), key=lambda p: p.stat().st_mtime) \
+        if runs_dir.is_dir() else []
+    for meta in metas:
+        try:
+            policy = load_policy(meta.parent)
+        except (ValueError, OSError):
+            continue
+        if policy.view in ("shared", "grouped"):
+            found[policy.task] = policy  # the newest wins
+    return found
 
 
 def _stale(target: Path, sources: list[Path]) -> bool:
     return not target.exists() or any(s.stat().st_mtime > target.stat().st_mtime for s in sources)
 
 
-def task_page(name: str, docs: Path, sections: dict[str, str], gif_note: str | None) -> str:
-    """The Markdown (MyST) page of task ``name``."""
+def task_page(name: str, docs: Path, sections: dict[str, str], gif_note: str | None,
+              learned: tuple[str, str] | None = None) -> str:
+    """The Markdown (MyST) page of task ``name``; ``learned``: (run, note) of its learned GIF."""
     import formation_env
     from formation_env.task_registry import describe, get_task
 
@@ -156,15 +185,22 @@ def task_page(name: str, docs: Path, sections: dict[str, str], gif_note: str | N
                   "Residual mode with a zero residual: the embedded adaptive IDA-PBC controller "
                   "acting on the true state inside every integrator stage (privileged, "
                   f"continuous-time). Rendered at build time ({gif_note}).", ""]
-    lines += ["## A learned policy", "",
-              "No trained run is kept in the repository. To train a decentralized PPO policy on "
-              "this task, evaluate it against the analytic controllers and render it:", "",
-              "<!-- docs-test: shell-only -->", "```bash",
+    lines += ["## A learned policy", ""]
+    if learned:
+        path, note = learned
+        lines += [f"![A learned policy on {name}](../_static/tasks/{name}-learned.gif)", "",
+                  f"The saved run `{path}` on a held-out seed, rendered at build time ({note}).",
+                  ""]
+    else:
+        lines += ["No trained run was found at build time (`make docs` looks under `runs/`, "
+                  "or `FORMATION_ENV_DOCS_RUNS`). To train a decentralized PPO policy on this "
+                  "task, evaluate it against the analytic controllers and render it here:", ""]
+    lines += ["<!-- docs-test: shell-only -->", "```bash",
               f"python baselines/vec_ppo.py --env formation_env/{spec.gym_name or 'Tetrahedron'}"
               f"-v1 --seed 0 --runs runs/{name}",
               f"formation-env evaluate --scenario {name} --seeds 100 --policies adaptive "
               f"sampled:adaptive runs/{name}/<run>",
-              "```", "",
+              "make docs", "```", "",
               "and see {doc}`../tutorials/evaluate-your-policy` for rendering any policy.", ""]
     return "\n".join(lines)
 
@@ -179,6 +215,7 @@ def generate(docs: Path, gifs: bool = True) -> list[Path]:
     sections = env_sections()
     root = Path(formation_env.__file__).parent
     sources = [root / "rendering.py", root / "task_registry.py", Path(__file__)]
+    runs = trained_runs(Path(os.environ.get("FORMATION_ENV_DOCS_RUNS", docs.parent / "runs")))
     written = []
     index = ["# Tasks", "",
              "Every task is one entry of the task registry (`formation_env/task_registry.py`); "
@@ -194,8 +231,19 @@ def generate(docs: Path, gifs: bool = True) -> list[Path]:
                 note_file.parent.mkdir(parents=True, exist_ok=True)
                 note_file.write_text(render_gif(name, gif))
             note = note_file.read_text()
+        learned = None
+        if gifs and name in runs:
+            policy = runs[name]
+            gif = docs / "_static" / "tasks" / f"{name}-learned.gif"
+            note_file = gif.with_suffix(".txt")
+            key = f"{policy.path}\n"
+            if (_stale(gif, [*sources, policy.meta_path]) or not note_file.exists()
+                    or not note_file.read_text().startswith(key)):
+                note_file.write_text(key + render_gif(name, gif, policy, seed=10_000))
+            learned = (str(policy.path.parent if policy.path.is_file() else policy.path),
+                       note_file.read_text().split("\n", 1)[1])
         page = out / f"{name}.md"
-        text = task_page(name, docs, sections, note)
+        text = task_page(name, docs, sections, note, learned)
         if not page.exists() or page.read_text() != text:
             page.write_text(text)
         written.append(page)

@@ -1374,7 +1374,7 @@ def observe_batch(q, p, theta, c, m, cy, sy, nv, nr, obs, err_out, stats,
     added in the world frame first, then vectors are turned into the agent's frame).
     ``err_out`` (B, E) gets :math:`\\|z_k\\| - d_k`; ``stats`` (B, 7) gets the columns of
     :class:`~formation_env.envs.task.Stat`, in order: kinetic energy, H_s, estimate term of V,
-    gravity potential, min distance over the pairs (pi, pj), max ``|entry|`` of q, p, theta (NaN if
+    gravity potential, min distance over the pairs (pi, pj), max |entry| of q, p, theta (NaN if
     any is NaN), -mean_k (\\|z_k\\| - d_k)^2.
 
     The constant arrays come stacked by the index they run over (:class:`Observer` builds them
