@@ -110,9 +110,11 @@ _CODE = re.compile(r"(``.*?``|`[^`]*`)")
 
 
 def _absolute_values(line: str) -> str:
-    """``|entry|`` in running text is an absolute value, not a substitution reference."""
+    """``|entry|`` in running text is an absolute value, not a substitution reference (and an
+    escaped ``\\|`` inside a code span is a plain ``|`` there)."""
     parts = _CODE.split(line)
-    return "".join(p if k % 2 else _ABS.sub(r"\\|\1\\|", p) for k, p in enumerate(parts))
+    return "".join(p.replace("\\|", "|") if k % 2 else _ABS.sub(r"\\|\1\\|", p)
+                   for k, p in enumerate(parts))
 
 
 def _process_docstring(app, what, name, obj, options, lines):

@@ -139,8 +139,8 @@ TASKS: dict[str, TaskSpec] = {t.name: t for t in [
              "observations one control period old (``obs_delay=1``), and the residual mode's "
              "reference acting on those observations (``reference_input='measured'``), so a "
              "residual policy and its base know what the agents know. At 20 Hz alone the sampled "
-             "analytic controllers are below 15% success (README, 'Where analytic control "
-             "breaks'); with the noise and the delay all three are at 0% (sampled adaptive and "
+             "analytic controllers are below 15% success (docs/analytic-limits.md); with the "
+             "noise and the delay all three are at 0% (sampled adaptive and "
              "IDA-PBC collide on every seed), while the privileged continuous-time adaptive "
              "controller stays at 100%.",
              "DigitalTetrahedron", _RANDOM_TETRA_SUBSTEPS),

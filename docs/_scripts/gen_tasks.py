@@ -52,6 +52,16 @@ def env_sections() -> dict[str, str]:
     return {parts[i].strip(): parts[i + 1].strip() for i in range(1, len(parts), 2)}
 
 
+def as_markdown(section: str) -> str:
+    """A docstring section as Markdown: paragraphs unwrapped (a line that starts with ``+`` or
+    ``-`` inside a formula must not start a list), ``\\|`` plain inside code spans."""
+    paragraphs = [" ".join(p.split()) for p in re.split(r"\n\s*\n", section)]
+    code = re.compile(r"(``.+?``)")
+    return "\n\n".join(
+        "".join(c.replace("\\|", "|") if k % 2 else c for k, c in enumerate(code.split(p)))
+        for p in paragraphs)
+
+
 def _code(x) -> str:
     return f"`{x}`"
 
@@ -136,7 +146,7 @@ def task_page(name: str, docs: Path, sections: dict[str, str], gif_note: str | N
     kinds = {}
     for a in agents:
         kinds.setdefault(a.split("_")[0], a)
-    lines = [f"# `{name}`", "", spec.doc.replace("README, 'Where analytic control breaks'",
+    lines = [f"# `{name}`", "", spec.doc.replace("docs/analytic-limits.md",
                                                  "{doc}`../analytic-limits`"), ""]
     lines += ["| | |", "|---|---|",
               f"| agents | {row['agents']} ({row['planar']} planar + {row['free']} free): "
@@ -164,7 +174,7 @@ def task_page(name: str, docs: Path, sections: dict[str, str], gif_note: str | N
               "options that add to them are on {doc}`../environments`.", ""]
     env.close()
     for title in ("Rewards", "Episode End"):
-        lines += [f"## {title.capitalize()}", "", sections[title], ""]
+        lines += [f"## {title.capitalize()}", "", as_markdown(sections[title]), ""]
     lines += ["## Results", ""]
     for file, marker, title in RESULTS.get(name, []):
         lines += [f"### {title}", "", "```{include} ../" + file]
