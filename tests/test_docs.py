@@ -4,8 +4,9 @@ A fenced block is classified by the HTML comment on the line right before it
 (``docs/development.md`` lists the markers):
 
 - ``<!-- docs-test: shell-only -->``: setup or a long run, not executed here;
-- ``<!-- docs-test: run -->``: a shell block, run line by line with ``formation-env`` as
-  ``python -m formation_env`` and ``python`` as this interpreter;
+- ``<!-- docs-test: run -->``: a shell block, run line by line with ``formation-env`` run as
+  its console script runs (the working directory not on ``sys.path``), ``python`` as this
+  interpreter, and leading ``VAR=value`` words as the line's environment;
 - ``<!-- docs-test: file NAME -->``: the block is written to ``NAME`` (a module a later block
   imports);
 - ``; replace: A => B | C => D``: tiny budgets for the test; each ``A`` must occur in the block,
@@ -143,6 +144,7 @@ def _importable(module: str) -> bool:
 
 
 def _scratch(tmp_path: Path) -> Path:
+    tmp_path.mkdir(parents=True, exist_ok=True)
     for d in ("baselines", "benchmarks", "examples"):
         (tmp_path / d).symlink_to(ROOT / d)
     return tmp_path
@@ -169,9 +171,13 @@ def run_page(page: str, text: str, tmp_path: Path) -> int:
     from formation_env.task_registry import TASKS
 
     page_blocks = blocks(text, page)
-    cwd = _scratch(tmp_path)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(cwd), str(ROOT)]),
-           "MPLBACKEND": "Agg"}
+    cwd = _scratch(tmp_path / "cwd")
+    # ``formation-env`` as its console script runs: sys.path[0] is the script's directory, not
+    # the working directory (a shell block that needs the latter sets PYTHONPATH itself)
+    launcher = tmp_path / "bin" / "formation-env"
+    launcher.parent.mkdir()
+    launcher.write_text("import sys\nfrom formation_env.cli import main\nsys.exit(main())\n")
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
     namespace = {"__name__": "__docs__"}
     ran, missing = 0, []
     saved = [(reg, dict(reg)) for reg in (TASKS, presets.PRESETS, controllers.CONTROLLERS)]
@@ -192,13 +198,17 @@ def run_page(page: str, text: str, tmp_path: Path) -> int:
                 ran += 1
             elif b.mode == "run":
                 for line in _shell_lines(b.tiny()):
-                    argv = shlex.split(line)
+                    argv, line_env = shlex.split(line), dict(env)
+                    while re.fullmatch(r"[A-Z_][A-Z0-9_]*=.*", argv[0]):  # VAR=value command
+                        name, _, value = argv.pop(0).partition("=")
+                        line_env[name] = (os.pathsep.join([value, env["PYTHONPATH"]])
+                                          if name == "PYTHONPATH" else value)
                     if argv[0] == "formation-env":
-                        argv = [sys.executable, "-m", "formation_env", *argv[1:]]
+                        argv = [sys.executable, str(launcher), *argv[1:]]
                     elif argv[0] == "python":
                         argv = [sys.executable, *argv[1:]]
-                    res = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True,
-                                         timeout=TIMEOUT_S)
+                    res = subprocess.run(argv, cwd=cwd, env=line_env, capture_output=True,
+                                         text=True, timeout=TIMEOUT_S)
                     assert res.returncode == 0, (f"{where}: {line!r} exited {res.returncode}:\n"
                                                  f"{res.stderr[-3000:]}")
                 ran += 1
