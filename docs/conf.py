@@ -204,6 +204,7 @@ autosummary_context = {"exports": {
 def setup(app):
     import gen_tasks
 
-    app.connect("builder-inited", lambda app: gen_tasks.generate(DOCS))
+    # before the builder starts: it checks html_static_path, which the GIFs are written into
+    app.connect("config-inited", lambda app, config: gen_tasks.generate(DOCS))
     app.connect("missing-reference", _resolve)
     app.connect("autodoc-process-docstring", _process_docstring)
