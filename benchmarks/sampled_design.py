@@ -13,8 +13,9 @@ Two parts, both on what the design may use (never the held-out seeds, 10000 and 
    design as ``reference_input="measured"`` with a zero residual on each task, its success rate
    at 1 mm and 1 cm, the mean and worst final max distance error and the 2% settling time.
 
-The designs are the default of each controller and a small grid around it, registered under
-their own names for the run only.
+The designs are the default of each controller and a small grid around it, and the
+``adaptive-zoh`` law with integral action in place of its adaptation (:func:`integral_variant`),
+registered under their own names for the run only.
 """
 
 from __future__ import annotations
@@ -28,9 +29,11 @@ from formation_env.core.controllers import (
     CONTROLLERS,
     AdaptiveZoh,
     Pid,
+    _held_rate,
     register_controller,
     zoh_spectral_radius,
 )
+from formation_env.core.dynamics import damping_regressor
 from formation_env.core.graph import rigidity_matrix
 from formation_env.evaluation import Runner, rollout
 from formation_env.task_registry import get_task
@@ -59,7 +62,8 @@ def formation_modes(task: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def pid_variant(omega: float, ratio: float) -> str:
-    """Register a :class:`Pid` with design poles ``omega`` and ``omega_i = ratio * omega``."""
+    """Register a :class:`Pid` with design poles ``omega`` and ``omega_i = ratio * omega``
+    whatever the sensor noise (its noise rule off)."""
     name = f"pid[w={omega:g},wi/w={ratio:g}]"
     w, wi = omega, ratio * omega
     if name not in CONTROLLERS:
@@ -67,6 +71,7 @@ def pid_variant(omega: float, ratio: float) -> str:
         class Variant(Pid):
             omega: float = w
             omega_i: float | None = wi
+            noise_ref: float = 1e6
 
         Variant.name = name
         register_controller(Variant)
@@ -88,6 +93,31 @@ def adaptive_variant(beta_dt: float, stiff_dt2: float) -> str:
     return name
 
 
+def integral_variant(ki: float, accel_limit: float = 5.0) -> str:
+    """Register an :class:`AdaptiveZoh` with integral action instead of adaptation: the state
+    carries :math:`s_i`, the clamped discrete integral of the spring acceleration
+    :math:`-\\kappa\\nabla_{q_i}H_s / \\hat m_i` (m/s), the force gains
+    :math:`\\hat m_i k_i s_i` (``ki`` in 1/s, at most ``accel_limit`` m/s² per kg), and the
+    damping estimate stays at ``theta0`` (one 3-vector of state per agent holds one of the two).
+    """
+    name = f"adaptive-zoh+I[ki={ki:g}]"
+    k_i, a_max = ki, accel_limit
+    if name not in CONTROLLERS:
+        @dataclass(frozen=True, eq=False)
+        class Variant(AdaptiveZoh):
+            def sampled(self, vb, spring, theta=None):
+                s = np.zeros_like(vb) if theta is None else theta
+                m = self.model.m[:, None]
+                axis = (self.theta0 * damping_regressor(vb, self.regressor) - self.R_d) * vb
+                s_max = a_max / k_i * self.model.free_mask
+                rate = _held_rate(s, spring / m, self.dt, -s_max, s_max)
+                return self.gravity_compensation() + axis + spring + m * k_i * s, rate
+
+        Variant.name = name
+        register_controller(Variant)
+    return name
+
+
 def linearisation_rows(task: str, dt: float) -> list[str]:
     lap, hess = formation_modes(task)
     sc = get_task(task).make_scenario()
@@ -95,7 +125,7 @@ def linearisation_rows(task: str, dt: float) -> list[str]:
             f"M^-1 Hess H_s {np.round(hess, 1).tolist()} 1/s²", "",
             "| design | kp, kd, ki (per kg) | radius, no delay | radius, 1 period delay | slowest τ (s) |",
             "|---|---|---|---|---|"]
-    for omega in (2.0, 2.75, 3.5):
+    for omega in (1.0, 1.25, 1.5, 2.0, 2.75, 3.5):
         for ratio in (0.25, 0.5, 1.0):
             ctrl = Pid(sc.formation, sc.agents, dt=dt, omega=omega, omega_i=ratio * omega)
             r0 = zoh_spectral_radius(dt, lap, *ctrl.gains, rhos=RHOS)
@@ -122,6 +152,7 @@ def linearisation_rows(task: str, dt: float) -> list[str]:
 def validation_rows(tasks, seeds, designs) -> list[str]:
     rows = ["| task | design | success (1 mm) | success (1 cm) | final max err (m), mean | "
             "worst | 2% settling (s) | collisions |", "|---|---|---|---|---|---|---|---|"]
+    print("\n".join(rows), flush=True)
     for task in tasks:
         for name in designs:
             runner = Runner(name, f"sampled:{name}", {"action_mode": "residual",
@@ -155,10 +186,11 @@ def main(argv=None) -> None:
         print("\n".join(linearisation_rows(args.tasks[0], args.dt)), "\n", flush=True)
     if args.part in ("both", "validation"):
         designs = ["pid", "adaptive-zoh"]
-        designs += [pid_variant(w, r) for w in (2.0, 2.75, 3.5) for r in (0.25, 0.5, 1.0)
-                    if (w, r) != (2.75, 0.5)]
+        designs += [pid_variant(w, r) for w in (1.0, 1.25, 1.5, 2.0, 2.75, 3.5)
+                    for r in (0.25, 0.5, 1.0)]
         designs += [adaptive_variant(b, s) for b, s in ((0.25, 0.33), (0.5, 0.33), (0.35, 0.5),
                                                          (0.35, 0.2))]
+        designs += [integral_variant(k) for k in (0.25, 0.5, 1.0)]
         validation_rows(args.tasks, list(range(args.seed_start, args.seed_start + args.seeds)),
                         designs)
 

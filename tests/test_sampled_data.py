@@ -192,6 +192,21 @@ def test_zero_residual_forms_the_tetrahedron_from_the_paper_start(name):
     np.testing.assert_allclose(q[3, 2] - q[:3, 2].mean(), 5 * np.sqrt(2 / 3), atol=1e-3)
 
 
+@pytest.mark.parametrize("task_name", ["paper_tetrahedron", "tetrahedron"])
+def test_pid_comes_to_rest_without_drift_or_spin(task_name):
+    """An integral of relative errors cannot see the formation's rigid motions: without the
+    velocity term (alpha = 0) its leftover drives a steady drift or turn of the formed
+    formation (measured: 1-4 cm/s after 30 s); with it every agent comes to rest."""
+    for seed in (0, 2):
+        env = formation_env.parallel_env(task_name, action_mode="residual", reference="pid",
+                                         reference_input="measured")
+        infos, n = run(env, seed=seed)
+        assert n == 600 and final_max_error(infos) < 1e-5
+        p = env.state()[12:24].reshape(4, 3)
+        v = p / env.task.agents.m[:, None]  # (nominal masses: a velocity scale is enough)
+        assert np.abs(v).max() < 1e-3, v
+
+
 @dataclass(frozen=True, eq=False)
 class _Pd(Pid):
     """The PID without its integral (ki = 0): what the integral is for."""

@@ -271,55 +271,61 @@ class ZeroController(Controller):
 
 
 def zoh_mode_matrix(dt: float, lam: float, kp: float, kd: float, ki: float = 0.0,
-                    rho: float = 1.0, delay: int = 0) -> np.ndarray:
+                    rho: float = 1.0, delay: int = 0, alpha: float = 0.0) -> np.ndarray:
     """Closed-loop matrix of one mode of the sampled-data loop, one control period long.
 
     The mode is :math:`\\ddot x = \\rho\\, a_k` with the acceleration command held over
-    :math:`[t_k, t_k + dt)` (zero-order hold),
+    :math:`[t_k, t_k + dt)` (zero-order hold), from the error :math:`e = -\\lambda x`:
 
-    .. math:: a_k = -\\lambda k_p x_k - k_d v_k - \\lambda k_i \\sigma_k, \\qquad
-        \\sigma_{k+1} = \\sigma_k + dt\\, x_k ,
+    .. math:: a_k = -\\lambda k_p x_k - k_d v_k + k_i s_k, \\qquad
+        s_{k+1} = s_k + dt\\,(-\\lambda x_k - \\alpha v_k) ,
 
     exactly integrated: :math:`x_{k+1} = x_k + dt\\, v_k + \\tfrac{dt^2}{2}\\rho a_k`,
     :math:`v_{k+1} = v_k + dt\\,\\rho a_k`. ``lam`` (:math:`\\lambda`) is the mode's stiffness
-    (an eigenvalue of the linearised spring map), ``rho`` the true / nominal mass ratio, ``delay``
-    0 or 1 control period between the measurement of :math:`(x, v)` and the command. The state is
-    :math:`(x, v, \\sigma)` (with one period of delay also the held measurement: 5 states);
-    with ``ki = 0`` (PD) :math:`\\sigma` is left out, since it no longer feeds back.
+    (an eigenvalue of the linearised spring map; 0 for a rigid motion of the formation), ``rho``
+    the true / nominal mass ratio, ``delay`` 0 or 1 control period between the measurement of
+    :math:`(x, v)` and the command, ``alpha`` (s) the velocity term of the integral
+    (:class:`Pid`). The state is :math:`(x, v, s)` (with one period of delay also the held
+    measurement: 5 states). A state that feeds nothing back is left out: :math:`s` with
+    ``ki = 0`` (PD), and :math:`x` of a rigid motion (``lam = 0``: the formation may rest
+    anywhere), so that their neutral pole 1 is not counted as the loop's.
     Gains per unit mass: ``kp`` in 1/s², ``kd`` in 1/s, ``ki`` in 1/s³.
     """
-    a = _zoh_full_matrix(dt, lam, kp, kd, ki, rho, delay)
-    if ki == 0:  # sigma feeds nothing back: leave it out (its pole 1 is not the loop's)
-        keep = np.arange(a.shape[0] - 1) if delay else np.arange(2)
-        a = a[np.ix_(keep, keep)]
-    return a
+    a = _zoh_full_matrix(dt, lam, kp, kd, ki, rho, delay, alpha)
+    drop = set()
+    if ki == 0:
+        drop.add(a.shape[0] - 1)
+    if lam == 0:
+        drop |= {0, 2} if delay else {0}
+    keep = [k for k in range(a.shape[0]) if k not in drop]
+    return a[np.ix_(keep, keep)]
 
 
-def _zoh_full_matrix(dt, lam, kp, kd, ki, rho, delay) -> np.ndarray:
+def _zoh_full_matrix(dt, lam, kp, kd, ki, rho, delay, alpha=0.0) -> np.ndarray:
     step = np.array([[1.0, dt], [0.0, 1.0]])
     hold = np.array([0.5 * dt * dt, dt]) * rho
     if delay == 0:
-        a = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [dt, 0.0, 1.0]])
-        a[:2] -= np.outer(hold, [lam * kp, kd, lam * ki])
+        a = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [-dt * lam, -dt * alpha, 1.0]])
+        a[:2] -= np.outer(hold, [lam * kp, kd, -ki])
     elif delay == 1:
-        a = np.zeros((5, 5))  # x, v, x measured a period ago, v measured a period ago, sigma
+        a = np.zeros((5, 5))  # x, v, x measured a period ago, v measured a period ago, s
         a[:2, :2] = step
         a[2, 0] = a[3, 1] = a[4, 4] = 1.0
-        a[4, 2] = dt
-        a[:2, 2:] -= np.outer(hold, [lam * kp, kd, lam * ki])
+        a[4, 2], a[4, 3] = -dt * lam, -dt * alpha
+        a[:2, 2:] -= np.outer(hold, [lam * kp, kd, -ki])
     else:
         raise ValueError(f"zoh_mode_matrix: delay must be 0 or 1 control period, got {delay!r}")
     return a
 
 
 def zoh_spectral_radius(dt: float, lams, kp: float, kd: float, ki: float = 0.0,
-                        rhos=(1.0,), delays=(0,)) -> float:
+                        rhos=(1.0,), delays=(0,), alpha: float = 0.0) -> float:
     """The largest modulus of the discrete closed-loop poles (:func:`zoh_mode_matrix`) over the
     modes ``lams``, mass ratios ``rhos`` and delays ``delays``: < 1 is stability of the sampled
     linearisation, and ``-dt / log(radius)`` (s) the time constant of its slowest mode."""
-    return max(float(np.max(np.abs(np.linalg.eigvals(zoh_mode_matrix(dt, lam, kp, kd, ki, r,
-                                                                      d)))))
-               for lam in np.atleast_1d(lams) for r in rhos for d in delays)
+    return max(float(np.max(np.abs(np.linalg.eigvals(
+        zoh_mode_matrix(dt, lam, kp, kd, ki, r, d, alpha)))))
+        for lam in np.atleast_1d(lams) for r in rhos for d in delays)
 
 
 def zoh_pid_gains(dt: float, omega: float, omega_i: float) -> tuple[float, float, float]:
@@ -337,7 +343,7 @@ def zoh_pid_gains(dt: float, omega: float, omega_i: float) -> tuple[float, float
     target = np.poly(np.exp(-dt * np.array([omega, omega, omega_i])))[1:]
 
     def coeffs(g):
-        return np.real(np.poly(_zoh_full_matrix(dt, 1.0, *g, 1.0, 0)))[1:]
+        return np.real(np.poly(_zoh_full_matrix(dt, 1.0, *g, 1.0, 0, 0.0)))[1:]
 
     c0 = coeffs((0.0, 0.0, 0.0))
     jac = np.stack([coeffs(e) - c0 for e in np.eye(3)], axis=1)
@@ -378,11 +384,12 @@ class Pid(Controller):
     linearised loop splits into modes :math:`\\ddot x = -\\lambda(k_p x + k_i\\sigma) - k_d v`,
     :math:`\\lambda` an eigenvalue of the unit rigidity Laplacian (:func:`zoh_mode_matrix`).
     The integral :math:`s_i` (m s, free coordinates only) is carried in the estimate state
-    ``theta``: sampled, :math:`s_{k+1} = \\mathrm{clip}(s_k + dt\\, e_k, \\pm s_{max})` (the
+    ``theta``: sampled, :math:`s_{k+1} = \\mathrm{clip}(s_k + dt\\,(e_k - \\alpha v_k),
+    \\pm s_{max})` (the
     held rate of :meth:`sampled` integrates to exactly that), with the anti-windup bound
     :math:`s_{max} = a_{max} / k_i` so that the integral term never commands more than
     ``integral_limit`` per unit mass; in continuous time (:meth:`__call__`, privileged)
-    :math:`\\dot s_i = e_i` with conditional integration at the bound.
+    :math:`\\dot s_i = e_i - \\alpha v_i` with conditional integration at the bound.
 
     The bandwidth is limited by the sensor noise :math:`\\sigma` (``obs_noise``): the noise
     reaches the positions through :math:`k_p` each period, and in the linearisation the
@@ -406,6 +413,14 @@ class Pid(Controller):
     noise_ref, omega_min : float
         The noise rule above: :math:`\\sigma_{ref}` (m) and the smallest :math:`\\omega_d`
         (rad/s).
+    alpha : float or None
+        Velocity term of the integral, s: :math:`s_i` integrates :math:`e_i - \\alpha v_i`.
+        An integral of relative errors alone cannot see a rigid motion of the formation (a
+        translation, a turn about z), so whatever part of it drives one is never unwound, and
+        the formation would drift or spin at rest shape; the velocity term stops those motions
+        and vanishes at rest, so the equilibrium is still :math:`e_i = 0`. Default
+        :math:`\\alpha = k_d / (4 k_i)`: the rigid motions' slow pole at
+        :math:`k_i\\alpha/k_d = 0.25` s⁻¹ (0 without integral).
     gains : (kp, kd, ki) or None
         Gains per unit mass (1/s², 1/s, 1/s³) instead of the design; ``ki`` may be 0 (PD).
     integral_limit : float
@@ -421,6 +436,7 @@ class Pid(Controller):
     omega_min: float = 1.0
     gains: tuple[float, float, float] | None = None
     integral_limit: float = 5.0
+    alpha: float | None = None
 
     adaptive = True  # the integral rides the estimate state
     name = "pid"
@@ -464,6 +480,15 @@ class Pid(Controller):
         object.__setattr__(self, "_kd", kd * m)
         object.__setattr__(self, "_ki", ki * m)
         object.__setattr__(self, "omega_d", omega)  # the design pole after the noise rule
+        if self.alpha is None:
+            alpha = 0.25 * kd / ki if ki > 0 else 0.0
+        else:
+            alpha = self.alpha
+            if isinstance(alpha, bool) or not isinstance(alpha, (int, float, np.integer,
+                                                                 np.floating)) or not (
+                    np.isfinite(alpha) and alpha >= 0):
+                raise ValueError(f"Pid.alpha must be a finite number >= 0, got {alpha!r}")
+        object.__setattr__(self, "alpha", float(alpha))
         s_max = limit / ki if ki > 0 else 0.0
         # (N, 3) anti-windup bound of the integral, m s (0 on a planar agent's z)
         object.__setattr__(self, "s_max", s_max * self.model.free_mask)
@@ -477,15 +502,16 @@ class Pid(Controller):
 
     def sampled(self, vb, spring, theta=None):
         s = np.zeros_like(vb) if theta is None else theta
-        rate = _held_rate(s, spring, self.dt, -self.s_max, self.s_max)
+        rate = _held_rate(s, spring - self.alpha * vb, self.dt, -self.s_max, self.s_max)
         return self._force(spring, vb, s), rate
 
     def __call__(self, q, v, theta=None, yaw=None):
         e = -grad_spring_energy(q, self._law, self.ops)
         s = np.zeros(np.broadcast_shapes(q.shape, v.shape)) if theta is None else theta
-        # conditional integration: frozen at the bound while e pushes outwards
-        held = (np.abs(s) >= self.s_max) & (s * e > 0)
-        rate = np.where(held, 0.0, e) * self.model.free_mask
+        w = e - self.alpha * v
+        # conditional integration: frozen at the bound while the input pushes outwards
+        held = (np.abs(s) >= self.s_max) & (s * w > 0)
+        rate = np.where(held, 0.0, w) * self.model.free_mask
         return self._force(e, v, s), rate
 
     def compiled(self) -> CompiledForm | None:
