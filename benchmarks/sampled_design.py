@@ -123,17 +123,23 @@ def linearisation_rows(task: str, dt: float) -> list[str]:
     sc = get_task(task).make_scenario()
     rows = [f"modes of `{task}`: unit Laplacian {np.round(lap, 3).tolist()}, "
             f"M^-1 Hess H_s {np.round(hess, 1).tolist()} 1/s²", "",
-            "| design | kp, kd, ki (per kg) | radius, no delay | radius, 1 period delay | slowest τ (s) |",
+            "| design | kp, kd, ki (per kg), alpha (s) | radius, no delay | radius, 1 period delay | "
+            "slowest τ (s) |",
             "|---|---|---|---|---|"]
     for omega in (1.0, 1.25, 1.5, 2.0, 2.75, 3.5):
         for ratio in (0.25, 0.5, 1.0):
             ctrl = Pid(sc.formation, sc.agents, dt=dt, omega=omega, omega_i=ratio * omega)
-            r0 = zoh_spectral_radius(dt, lap, *ctrl.gains, rhos=RHOS)
-            r1 = zoh_spectral_radius(dt, lap, *ctrl.gains, rhos=RHOS, delays=(1,))
+            r0 = zoh_spectral_radius(dt, lap, *ctrl.gains, rhos=RHOS, alpha=ctrl.alpha)
+            r1 = zoh_spectral_radius(dt, lap, *ctrl.gains, rhos=RHOS, delays=(1,),
+                                     alpha=ctrl.alpha)
+            # the rigid motions (lam = 0), which only the integral's velocity term stops
+            rr = zoh_spectral_radius(dt, [0.0], *ctrl.gains, rhos=RHOS, delays=(0, 1),
+                                     alpha=ctrl.alpha)
             tau = -dt / np.log(max(r0, r1)) if max(r0, r1) < 1 else float("inf")
             rows.append(f"| pid ω={omega:g}, ω_i={ratio * omega:g} | "
-                        f"{', '.join(f'{g:.2f}' for g in ctrl.gains)} | {r0:.4f} | {r1:.4f} | "
-                        f"{tau:.2f} |")
+                        f"{', '.join(f'{g:.2f}' for g in ctrl.gains)}, {ctrl.alpha:.3f} | "
+                        f"{r0:.4f} | {r1:.4f} | {tau:.2f} (rigid motions: {rr:.4f}, "
+                        f"{-dt / np.log(rr):.2f}) |")
     for beta_dt in (0.25, 0.35, 0.5):
         for stiff in (0.2, 0.33, 0.5):
             ctrl = AdaptiveZoh(sc.formation, sc.agents, dt=dt, beta_dt=beta_dt, stiff_dt2=stiff)

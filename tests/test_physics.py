@@ -39,6 +39,11 @@ HEIGHT = 5.0 * np.sqrt(2.0 / 3.0)  # apex of the regular tetrahedron of side 5 m
 # pairs whose solution escapes in finite time: the sign-blind `paper` drag is not passive and
 # only the pH controllers cancel it (SimulationDiverged before ~0.5 s)
 NON_PASSIVE = {("zero", "paper"), ("gradient", "paper")}
+# the controllers with a compiled form (the paper's laws and zero), for the tests that run the
+# compiled integrator; the sampled-data designs have none (tests/test_sampled_data.py)
+COMPILED = [c for c in CONTROLLERS
+            if make_controller(c, paper_tetrahedron().formation,
+                               paper_tetrahedron().agents).compiled() is not None]
 
 
 # ------------------------------------------------------------------------------------------
@@ -164,7 +169,7 @@ def test_section_v_estimates_settle(section_v):
 # 2. The planar constraint and its force
 # ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("damping", DAMPING_MODELS)
-@pytest.mark.parametrize("controller", CONTROLLERS)
+@pytest.mark.parametrize("controller", COMPILED)
 def test_planar_agents_exactly_in_plane_and_lambda(controller, damping):
     """Planar z and p_z are exactly 0 along the whole run, and lambda is the ground reaction.
 
@@ -223,7 +228,7 @@ def test_planar_exact_under_random_actions(controller, damping, method):
 
 @pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("damping", DAMPING_MODELS)
-@pytest.mark.parametrize("controller", CONTROLLERS)
+@pytest.mark.parametrize("controller", COMPILED)
 def test_planar_exact_under_random_actions_compiled(controller, damping, method):
     """The same through the compiled loop, on a batch of 3, one step per action."""
     sc = with_gravity_everywhere(paper_tetrahedron(damping))
@@ -563,7 +568,7 @@ def test_paper_damping_breaks_even_quarter_turns(quarter_turns):
 
 
 @pytest.mark.parametrize("damping", DAMPING_MODELS)
-@pytest.mark.parametrize("controller", CONTROLLERS)
+@pytest.mark.parametrize("controller", COMPILED)
 def test_rotation_equivariance_with_body_frames(controller, damping):
     """Rotating the initial condition *and* every agent's damping axes (yaw) by the same generic
     angle rotates the trajectory, for every controller and damping model; the estimate, being

@@ -77,8 +77,12 @@ def test_the_default_design_is_stable_on_every_mode_mass_ratio_and_one_period_de
     sc = paper_tetrahedron()
     for sigma in (0.0, 0.01):  # the noise-free and the 1 cm design
         ctrl = Pid(sc.formation, sc.agents, dt=0.05, obs_noise=sigma)
-        r = zoh_spectral_radius(0.05, lam, *ctrl.gains, rhos=(0.8, 1.0, 1.25), delays=(0, 1))
+        modes = np.concatenate([[0.0], lam])  # the rigid motions too, through alpha
+        r = zoh_spectral_radius(0.05, modes, *ctrl.gains, rhos=(0.8, 1.0, 1.25), delays=(0, 1),
+                                alpha=ctrl.alpha)
         assert r < 0.99, (sigma, r)
+        # without the velocity term the rigid motions are not damped by the integral's state
+        assert zoh_spectral_radius(0.05, [0.0], *ctrl.gains, alpha=0.0) >= 1 - 1e-12
     # the continuous-time paper springs under the same hold are not (the reason for the design)
     ad = AdaptiveZoh(sc.formation, sc.agents, dt=0.05)
     assert 0 < ad.kappa < 1
@@ -410,3 +414,30 @@ def test_make_controller_passes_the_env_options():
     sc = paper_tetrahedron()
     assert isinstance(make_controller("adaptive-zoh", sc.formation, sc.agents, dt=0.1),
                       AdaptiveZoh)
+
+
+@pytest.mark.parametrize("name", SAMPLED)
+def test_continuous_forms_turn_with_the_body_frames(name):
+    """Turning the initial condition and every agent's body frame (yaw) by the same angle turns
+    the privileged continuous-time trajectory; the integral (PID) and the estimate, per body
+    axis, are unchanged."""
+    from formation_env.core.integrate import State, step
+
+    sc = paper_tetrahedron("quadratic")
+    ctrl = make_controller(name, sc.formation, sc.agents)
+    ang = 0.7
+    rot = np.array([[np.cos(ang), -np.sin(ang), 0.0], [np.sin(ang), np.cos(ang), 0.0],
+                    [0.0, 0.0, 1.0]])
+
+    def run(q, p, yaw):
+        st = State(q, p, np.zeros((4, 3)), np.zeros(3))
+        for _ in range(300):
+            st, _ = step(st, 1e-3, sc.agents, ctrl, yaw=yaw, method="rk4")
+        return st
+
+    a = run(sc.q0.copy(), sc.p0.copy(), None)
+    b = run(sc.q0 @ rot.T, sc.p0 @ rot.T, np.full(4, ang))
+    assert np.abs(a.theta).max() > 1e-3  # the integral / estimate did move
+    np.testing.assert_allclose(b.q, a.q @ rot.T, atol=1e-9)
+    np.testing.assert_allclose(b.p, a.p @ rot.T, atol=1e-9)
+    np.testing.assert_allclose(b.theta, a.theta, atol=1e-9)

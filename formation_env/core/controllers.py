@@ -497,22 +497,26 @@ class Pid(Controller):
     def law_formation(self) -> Formation:
         return self._law
 
-    def _force(self, e, v, s):
-        return self.gravity_compensation() + self._kp * e + self._ki * s - self._kd * v
+    def _feedback(self, e, v, s):
+        return self._kp * e + self._ki * s - self._kd * v
 
     def sampled(self, vb, spring, theta=None):
         s = np.zeros_like(vb) if theta is None else theta
         rate = _held_rate(s, spring - self.alpha * vb, self.dt, -self.s_max, self.s_max)
-        return self._force(spring, vb, s), rate
+        return self.gravity_compensation() + self._feedback(spring, vb, s), rate
 
     def __call__(self, q, v, theta=None, yaw=None):
-        e = -grad_spring_energy(q, self._law, self.ops)
+        # in each agent's body frame (yaw about z), as the sampled form in the env's local
+        # frame: the integral is per body axis, like the adaptive estimate
+        e = to_body(-grad_spring_energy(q, self._law, self.ops), yaw)
+        vb = to_body(v, yaw)
         s = np.zeros(np.broadcast_shapes(q.shape, v.shape)) if theta is None else theta
-        w = e - self.alpha * v
+        w = e - self.alpha * vb
         # conditional integration: frozen at the bound while the input pushes outwards
         held = (np.abs(s) >= self.s_max) & (s * w > 0)
         rate = np.where(held, 0.0, w) * self.model.free_mask
-        return self._force(e, v, s), rate
+        u = to_body(self._feedback(e, vb, s), yaw, inverse=True)
+        return self.gravity_compensation() + u, rate
 
     def compiled(self) -> CompiledForm | None:
         return None
