@@ -63,7 +63,8 @@ baselines-quick: $(STAMP)
 # README "Where analytic control breaks": sampled-data analytic controllers (the agents'
 # information) against the privileged continuous-time ones, 50 held-out seeds per value.
 SWEEP = $(VENV)/bin/formation-env sweep --task tetrahedron --seeds 50 --no-progress \
-	--policies sampled:adaptive sampled:ida-pbc sampled:gradient adaptive ida-pbc gradient
+	--policies sampled:pid sampled:adaptive-zoh sampled:adaptive sampled:ida-pbc \
+	sampled:gradient adaptive ida-pbc gradient
 AT100HZ = --set dt=0.01 --set substeps=1 --t-final 30
 sweeps: $(STAMP)
 	$(SWEEP) --axis control_rate --values 5 10 20 50 100 200 --out-dir $(OUT)/sweeps/control_rate
