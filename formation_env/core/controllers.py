@@ -381,12 +381,12 @@ class Pid(Controller):
     poles placed for the sampled linearisation hold over the whole workspace (the paper's
     :math:`\\ell = 2` stiffness grows with the squared distance). Gains scale with the nominal
     mass :math:`\\hat m_i`, so every agent has the same closed loop per unit mass and the
-    linearised loop splits into modes :math:`\\ddot x = -\\lambda(k_p x + k_i\\sigma) - k_d v`,
-    :math:`\\lambda` an eigenvalue of the unit rigidity Laplacian (:func:`zoh_mode_matrix`).
-    The integral :math:`s_i` (m s, free coordinates only) is carried in the estimate state
-    ``theta``: sampled, :math:`s_{k+1} = \\mathrm{clip}(s_k + dt\\,(e_k - \\alpha v_k),
-    \\pm s_{max})` (the
-    held rate of :meth:`sampled` integrates to exactly that), with the anti-windup bound
+    linearised loop splits into modes :math:`\\ddot x = -\\lambda k_p x - k_d v + k_i s`,
+    :math:`\\dot s = -\\lambda x - \\alpha v`, :math:`\\lambda` an eigenvalue of the unit
+    rigidity Laplacian, 0 for a rigid motion (:func:`zoh_mode_matrix`). The integral
+    :math:`s_i` (m s, free coordinates only) is carried in the estimate state ``theta``:
+    sampled, :math:`s_{k+1} = \\mathrm{clip}(s_k + dt\\,(e_k - \\alpha v_k), \\pm s_{max})`
+    (the held rate of :meth:`sampled` integrates to exactly that), with the anti-windup bound
     :math:`s_{max} = a_{max} / k_i` so that the integral term never commands more than
     ``integral_limit`` per unit mass; in continuous time (:meth:`__call__`, privileged)
     :math:`\\dot s_i = e_i - \\alpha v_i` with conditional integration at the bound.
