@@ -107,7 +107,7 @@ def test_simulate_diverging_run_exits_1(tmp_path, capsys):
         (["--dt", "abc"], "--dt: expected a number > 0"),
         (["--t-final", "0"], "--t-final: must be a finite number > 0"),
         (["--dt", "2", "--t-final", "1"], "--dt (2 s) must not exceed --t-final (1 s)"),
-        (["--controller", "pid"], "invalid choice: 'pid'"),
+        (["--controller", "pd"], "invalid choice: 'pd'"),
         (["--seed", "1"], "--seed applies to random_<N> scenarios only"),
     ],
 )
