@@ -30,6 +30,7 @@ from typing import Annotated, Literal
 import numpy as np
 import tyro
 
+from formation_env.core.controllers import CONTROLLERS
 from formation_env.evaluation import EVAL_SEED_START
 from formation_env.registration import ENV_IDS
 from formation_env.saved import save_policy
@@ -76,9 +77,11 @@ TaskInt = Annotated[tyro.conf.DisallowNone[int | None], tyro.conf.arg(help_behav
 TaskFloat = Annotated[tyro.conf.DisallowNone[float | None],
                       tyro.conf.arg(help_behavior_hint=_TASKS)]
 """A number env option; unset (None): the task's value."""
-Reference = Annotated[tyro.conf.DisallowNone[Literal["adaptive", "ida-pbc", "gradient"] | None],
-                      tyro.conf.arg(help_behavior_hint=_TASKS)]
-"""A reference controller; unset (None): the task's value."""
+Reference = Annotated[
+    tyro.conf.DisallowNone[Literal[tuple(c for c in CONTROLLERS if c != "zero")] | None],
+    tyro.conf.arg(help_behavior_hint=_TASKS)]
+"""A reference controller of :data:`formation_env.core.controllers.CONTROLLERS` (the paper's
+laws and the sampled-data designs ``pid``, ``adaptive-zoh``); unset (None): the task's value."""
 EnvId = Annotated[tyro.conf.DisallowNone[Literal[tuple(ENV_IDS)] | None],
                   tyro.conf.arg(metavar="ID", help_behavior_hint="(default: unset)")]
 """A registered Gymnasium id of :data:`formation_env.registration.ENV_IDS`."""

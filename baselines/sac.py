@@ -74,7 +74,7 @@ class Args:
     residual: bool = False
     """learn a residual on the reference controller (action_mode='residual'; implied by a ...Residual-v0 --env)"""
     reference: Reference = None
-    """reference controller of the residual: adaptive, ida-pbc or gradient"""
+    """reference controller of the residual: adaptive, ida-pbc, gradient, pid or adaptive-zoh"""
     residual_scale: TaskFloat = None
     """residual force per unit action, N"""
     warmup_steps: int = 5_000
