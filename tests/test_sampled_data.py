@@ -399,7 +399,7 @@ def test_evaluate_and_sweep_run_the_sampled_designs():
     by = {r["policy"]: r for r in res.rows()}
     assert by["pid (sampled)"]["success_mean"] == 1.0
     assert by["pid (sampled)"]["final_max_mean"] < 1e-3
-    assert "privileged" in res.markdown() or PRIVILEGED in " ".join(r.note for r in res.runners)
+    assert [r.note == PRIVILEGED for r in res.runners] == [False, False, True]
     out = sweep("tetrahedron", "control_rate", [10, 20], ["sampled:pid"], n_seeds=2,
                 t_final=10.0)
     assert [r["value"] for r in out.rows] == [10.0, 20.0]
