@@ -189,7 +189,7 @@ def test_zero_residual_forms_the_tetrahedron_from_the_paper_start(name):
     env = formation_env.parallel_env("paper_tetrahedron", action_mode="residual", reference=name,
                                      reference_input="measured")
     infos, n = run(env)
-    assert n == 600 and next(iter(infos.values()))["reason"] == "time_limit"
+    assert n == 600 and next(iter(infos.values()))["reason"] == formation_env.REASONS.index("time_limit")
     assert final_max_error(infos) < (1e-4 if name == "pid" else 1e-3)
     q = env.state()[:12].reshape(4, 3)
     assert np.all(q[:3, 2] == 0.0)
@@ -315,9 +315,9 @@ def test_zero_residual_on_the_pid_base_succeeds_where_the_adaptive_base_blows_up
     residual ends non_finite within the first periods; on the PID it forms (30 s, 2 cm noise)."""
     kw = dict(action_mode="residual", reference_input="measured", obs_noise=obs_noise)
     infos, n = run(formation_env.parallel_env("tetrahedron", **kw))
-    assert next(iter(infos.values()))["reason"] == "non_finite" and n < 20
+    assert next(iter(infos.values()))["reason"] == formation_env.REASONS.index("non_finite") and n < 20
     infos, n = run(formation_env.parallel_env("tetrahedron", reference="pid", **kw))
-    assert n == 600 and next(iter(infos.values()))["reason"] == "time_limit"
+    assert n == 600 and next(iter(infos.values()))["reason"] == formation_env.REASONS.index("time_limit")
     assert final_max_error(infos) < 0.05
 
 
@@ -334,7 +334,7 @@ def test_v3_residual_ids_have_the_pid_base_on_the_agents_information(env_id):
         _, _, term, trunc, info = env.step(np.zeros(env.action_space.shape, np.float32))
         if term or trunc:
             break
-    assert trunc and not term and info["reason"] == "time_limit"
+    assert trunc and not term and info["reason"] == formation_env.REASONS.index("time_limit")
     assert np.abs(info["edge_errors"]).max() < 0.01
     # v2 keeps its meaning: the privileged continuous-time adaptive base
     old = gymnasium.make(env_id.replace("-v3", "-v2")).unwrapped.task.config
