@@ -10,7 +10,9 @@ CONTROLLERS`), in the states the student itself visits (Ross, Gordon & Bagnell, 
    in the first round, then ``beta_decay`` times the last);
 2. label every visited observation with the teacher's force there (``u_ref / u_max``, clipped
    to [-1, 1]: the student acts in ``action_mode="force"``);
-3. fit the student to everything gathered so far (``--fit-steps`` minibatches); validate it on ``--val-seeds``; repeat.
+3. fit the student to everything gathered so far (``--fit-steps`` minibatches); validate it
+   on ``--val-seeds``; repeat. The round with the best validation success (then the smallest
+   final error) is the one saved; the held-out seeds never choose.
 
 The teacher runs as the env's residual base (``action_mode="residual"`` with ``reference=
 --teacher``, ``obs_u_ref=True``), so its internal state (an integral, an estimate) follows the
@@ -202,7 +204,7 @@ def main(args: Args) -> dict:
           flush=True)
     obs, _ = env.reset(seed=args.seed * 100_003)
     steps, train_wall, beta = 0, 0.0, 1.0
-    hit = None
+    hit, best = None, None  # best: (success, -final max error, round, networks)
     per_round = max(1, args.steps_per_round // B)
     for rnd in range(args.rounds):
         t0 = time.perf_counter()
@@ -250,6 +252,8 @@ def main(args: Args) -> dict:
                    float(ep.metrics["return"].mean()))
             if hit is None and row[0] >= args.target:
                 hit = (steps, train_wall)
+            if best is None or (row[0], -row[1]) > best[:2]:
+                best = (row[0], -row[1], rnd, layers())
         curve.writerow([rnd, steps, f"{train_wall:.2f}", f"{beta:.4g}", samples, f"{loss:.4g}",
                         f"{row[0]:.4f}", f"{row[1]:.5g}", f"{row[2]:.3f}"])
         curve_f.flush()
@@ -263,18 +267,21 @@ def main(args: Args) -> dict:
     env.close()
     from formation_env.saved import save_mlp_policy
 
-    save_mlp_policy(layers(), out, task=task_name, options=options, algo="dagger",
+    # the round that did best on the validation seeds, else (no validation) the last
+    kept, kept_round = (layers(), rnd) if best is None else (best[3], best[2])
+    save_mlp_policy(kept, out, task=task_name, options=options, algo="dagger",
                     view="grouped", total_timesteps=steps,
                     extra={"args": asdict(args), "teacher": args.teacher,
                            "teacher_input": args.teacher_input, "privileged_teacher": privileged,
-                           "train_wall_s": train_wall, "label": label})
+                           "train_wall_s": train_wall, "label": label,
+                           "kept_round": kept_round})
     summary = {"task": task_name, "algo": "dagger", "label": label, "teacher": args.teacher,
                "teacher_input": args.teacher_input, "privileged_teacher": privileged,
                "options": options, "seed": args.seed, "env_steps": steps,
                "train_wall_s": train_wall, "target": args.target,
                "steps_to_target": None if hit is None else hit[0],
                "wall_s_to_target": None if hit is None else hit[1], "run_dir": str(out),
-               "success_tol": SUCCESS_TOL}
+               "success_tol": SUCCESS_TOL, "kept_round": kept_round}
     if args.eval_seeds:
         from formation_env.evaluation import plan_evaluation, run_plan, task_horizon
 

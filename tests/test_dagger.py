@@ -51,6 +51,25 @@ def test_run_saves_a_policy_that_evaluate_loads_and_labels_the_teacher(dagger_ru
     assert not dagger_run["privileged_teacher"] and "privileged" not in dagger_run["label"]
 
 
+def test_the_saved_networks_are_the_best_validation_round(dagger_run):
+    """The saved policy is the round with the best validation success (then final error): its
+    validation row is reproduced by evaluating the saved policy on the same seeds."""
+    from formation_env.evaluation import rollout
+
+    run = Path(dagger_run["run_dir"])
+    curve = list(csv.DictReader(open(run / "curve.csv")))
+    kept = dagger_run["kept_round"]
+    key = [(float(r["val_success"]), -float(r["val_final_max"])) for r in curve]
+    assert key[kept] == max(key)
+    policy = load_policy(run)
+    runner = dagger.NetRunner("x", "grouped", {k: v for k, v in policy.env_options.items()
+                                               if k != "max_steps"}, policy.model)
+    ep = rollout(runner, "tetrahedron", list(range(dagger.VAL_SEED_START,
+                                                   dagger.VAL_SEED_START + 2)), 30.0)
+    assert float(ep.metrics["final_max"].mean()) == pytest.approx(
+        float(curve[kept]["val_final_max"]), rel=1e-4)
+
+
 def test_privileged_teacher_is_labelled_so(tmp_path):
     s = dagger.main(dagger.Args(task="tetrahedron", teacher="adaptive", teacher_input="true",
                                 runs=str(tmp_path), **{**TINY, "rounds": 1, "val_seeds": 0}))
