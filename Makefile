@@ -64,12 +64,13 @@ baselines-sb3: $(STAMP)
 	    $$(ls -d runs/baseline_rppo/*/ | tail -1)model.zip --labels zero adaptive ida-pbc gradient "residual SAC" \
 	    "residual PPO" --out-dir results/hard_tetrahedron --markdown baselines/RESULTS.md
 
-# Decentralized PPO from scratch on tetrahedron (one network per agent kind, own observations,
-# 4M formation-steps: ~8 min on 2 cores), then the held-out comparison (100 seeds) against the
-# sampled and the privileged analytic controllers: results/quick/.
+# The agents' information on tetrahedron, 3 training seeds each: residual PPO on the sampled PID
+# base (300k formation-steps) and DAgger from the sampled PID (6 rounds of 25k); each learner's
+# time to 90% validation success (steps and seconds), then every learned and analytic row
+# (privileged, paper-sampled, sampled-data designs) on 100 held-out seeds: results/quick/
+# (~9 min on 2 cores).
 baselines-quick: $(STAMP)
-	$(PY) baselines/vec_ppo.py --env formation_env/Tetrahedron-v1 --seed 0 --runs runs/quick \
-	    --results-dir $(OUT)/quick
+	$(PY) -m baselines.quick --runs runs/quick --out-dir $(OUT)/quick
 
 # README "Where analytic control breaks": sampled-data analytic controllers (the agents'
 # information) against the privileged continuous-time ones, 50 held-out seeds per value.
