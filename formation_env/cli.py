@@ -105,6 +105,20 @@ nonnegative_int = _int_at_least(0)
 """argparse type: an integer >= 0."""
 
 
+def seed_arg(text: str) -> int:
+    """argparse type: a seed, an integer in [0, 2**64 - 1] (:data:`~formation_env.core.checks.MAX_SEED`)."""
+    from .core.checks import MAX_SEED
+
+    try:
+        x = int(text)
+    except ValueError:  # also an integer of more than 4300 digits
+        x = None
+    if x is None or not 0 <= x <= MAX_SEED:
+        shown = text if len(text) <= 40 else f"{text[:37]}..."
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**64 - 1], got {shown!r}")
+    return x
+
+
 def path_arg(text: str) -> Path:
     """argparse type: a non-empty path."""
     if not text.strip():
@@ -235,7 +249,7 @@ def _add_simulate(sub) -> None:
                    help="a task (`formation-env tasks` lists them): its geometry, agents and "
                         "initial condition; env options such as randomisation do not apply "
                         "(default: %(default)s)")
-    p.add_argument("--seed", type=nonnegative_int, default=None,
+    p.add_argument("--seed", type=seed_arg, default=None,
                    help="seed of a random_<N> scenario (default 0); only for random_<N>")
     p.add_argument("--controller", choices=CONTROLLERS, default="ida-pbc",
                    help="default: %(default)s")
@@ -496,15 +510,25 @@ def parse_overrides(args: argparse.Namespace) -> dict:
             val = json.loads(value)
         except json.JSONDecodeError:
             val = value
+        except RecursionError:
+            args.parser.error(f"argument --set: {key}: the value is nested too deeply")
+        except ValueError as exc:  # an integer of more than 4300 digits
+            args.parser.error(f"argument --set: {key}: {str(exc).split(';')[0]}")
         options[key] = tuple(val) if isinstance(val, list) else val
     return options
 
 
 def _check_evaluate(args: argparse.Namespace) -> None:
-    from .evaluation import EvalInputError, plan_evaluation
+    from .evaluation import EvalInputError, output_files, plan_evaluation
 
     options = check_rollout_args(args)
     check_writable(args, "--markdown", args.markdown)
+    if args.markdown is not None:
+        clash = [f for f in output_files(args.out_dir, args.plots)
+                 if f.resolve() == args.markdown.resolve()]
+        if clash:
+            args.parser.error(f"argument --markdown: {args.markdown} is also written as "
+                              f"{clash[0].name} of --out-dir {args.out_dir}; give another path")
     try:
         args.plan = plan_evaluation(args.policies, args.scenario, n_seeds=args.seeds,
                                     seed_start=args.seed_start, tol=args.tol, options=options,

@@ -58,6 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .core.checks import MAX_OPTION_DEPTH, nesting_depth, short_repr
 from .saved import INTERFACE_OPTIONS  # how a learned policy acts and observes
 from .task_registry import get_task
 
@@ -179,15 +180,36 @@ class SavedRunner(Runner):
         self.policy.load()
 
     def check(self, task) -> None:
+        """The policy fits ``task`` and acts finitely on a sampled episode's observations."""
         self.policy.check_task(task)
+        self.act(task, task.observe(task.sample(_check_rng(), 1), None))
 
     def act(self, task, observations):
-        return self.policy.act_batch(task, observations)
+        return finite_actions(self.spec, task, self.policy.act_batch(task, observations))
 
 
 class PolicyError(ValueError):
-    """A policy of the user's (``module:function``) failed while it was being evaluated: its
-    factory or ``act`` raised, or it returned a bad action. The message names the policy spec."""
+    """A policy of the user's (``module:function`` or a saved one) failed while it was being
+    evaluated: its factory or ``act`` raised, or it returned a bad (e.g. non-finite) action. The
+    message names the policy spec."""
+
+
+def finite_actions(spec: str, task, out: np.ndarray) -> np.ndarray:
+    """``out`` (actions (B, N, 3) of policy ``spec`` on ``task``); :class:`PolicyError` naming the
+    policy and the agent if one is not finite (a NaN action would end every episode as a
+    collision, silently)."""
+    if not np.isfinite(out).all():
+        b, i = (int(x) for x in np.argwhere(~np.isfinite(out))[0][:2])
+        raise PolicyError(f"policy {spec!r}: agent {task.names[i]!r} got a non-finite "
+                          f"action {out[b, i, :int(task.n_free[i])].tolist()}")
+    return out
+
+
+def _check_rng():
+    """The generator of the observations a policy is checked on: the first held-out seed's."""
+    from gymnasium.utils import seeding
+
+    return seeding.np_random(EVAL_SEED_START)[0]
 
 
 CALLABLE_SPEC = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*")
@@ -241,10 +263,7 @@ class CallableRunner(DistributedRunner):
 
     def check(self, task) -> None:
         """Make one policy and act once on a sampled episode's observations."""
-        from gymnasium.utils import seeding
-
-        rng = seeding.np_random(EVAL_SEED_START)[0]
-        obs = task.observe(task.sample(rng, 1), None)
+        obs = task.observe(task.sample(_check_rng(), 1), None)
         self.policies = [self._make(self._env(task))]
         self.act(task, obs)
 
@@ -263,11 +282,7 @@ class CallableRunner(DistributedRunner):
                 out[b] = pack_actions(acts, task)[0]
             except ValueError as exc:
                 raise PolicyError(f"policy {self.spec!r}: {exc}") from None
-        if not np.isfinite(out).all():
-            b, i = (int(x) for x in np.argwhere(~np.isfinite(out))[0][:2])
-            raise PolicyError(f"policy {self.spec!r}: agent {task.names[i]!r} got a non-finite "
-                              f"action {out[b, i, :int(task.n_free[i])].tolist()}")
-        return np.clip(out, -1.0, 1.0)
+        return np.clip(finite_actions(self.spec, task, out), -1.0, 1.0)
 
 
 def _takes_argument(fn) -> bool:
@@ -714,6 +729,18 @@ def _cell(name: str, stat) -> str:
     return f"{_fmt(mu)} ± {_fmt((hi - lo) / 2)}"
 
 
+RESULT_FILES = ("results.md", "results.csv", "episodes.csv")
+"""The tables :meth:`EvalResult.write` writes to its directory."""
+
+PLOT_FILES = ("error_vs_time.png", "trajectories.png")
+"""The plots :func:`plot` writes to its directory."""
+
+
+def output_files(out_dir: str | Path, plots: bool = True) -> list[Path]:
+    """The files :meth:`EvalResult.write` writes to ``out_dir``."""
+    return [Path(out_dir) / name for name in (*RESULT_FILES, *(PLOT_FILES if plots else ()))]
+
+
 @dataclass
 class EvalResult:
     """Everything an evaluation produced."""
@@ -798,10 +825,11 @@ class EvalResult:
         return out
 
     def write(self, out_dir: str | Path, plots: bool = True) -> list[Path]:
-        """Write ``results.md``, ``results.csv``, ``episodes.csv`` and (optionally) the plots."""
+        """Write ``results.md``, ``results.csv``, ``episodes.csv`` and (optionally) the plots
+        (:func:`output_files`)."""
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        files = [out_dir / "results.md", out_dir / "results.csv", out_dir / "episodes.csv"]
+        files = [out_dir / name for name in RESULT_FILES]
         files[0].write_text(self.markdown())
         rows = self.rows()
         with open(files[1], "w", newline="") as fh:
@@ -846,6 +874,53 @@ class EvalPlan:
     runners: list
 
 
+def unique_labels(labels: list[str]) -> list[str]:
+    """``labels`` with each repeat of a label suffixed ``#2``, ``#3``, ... so that no two are
+    equal, also when a given label already looks like a suffixed one (``["a#2", "a", "a"]`` ->
+    ``["a#2", "a", "a#3"]``)."""
+    taken, out = set(labels), []
+    count: dict[str, int] = {}
+    for label in labels:
+        if label not in out:
+            out.append(label)
+            continue
+        k = count.get(label, 1)
+        while f"{label}#{k}" in taken or k == 1:
+            k += 1
+        count[label] = k
+        taken.add(f"{label}#{k}")
+        out.append(f"{label}#{k}")
+    return out
+
+
+def check_options(options) -> dict:
+    """``options`` (env options given on top of a task's) as a dict; :class:`EvalInputError`
+    (argument ``options``) for a key that is not an env option of its own (``scenario``: the
+    task is an argument of its own) or a value nested deeper than :data:`MAX_OPTION_DEPTH`."""
+    options = dict(options or {})
+    if "scenario" in options:
+        raise EvalInputError("options", "scenario is not an env option: the task is chosen by "
+                                        f"the scenario argument (got scenario="
+                                        f"{short_repr(options['scenario'])})")
+    for key, value in options.items():
+        if nesting_depth(value) > MAX_OPTION_DEPTH:
+            raise EvalInputError("options", f"env option {key}: nested more than "
+                                            f"{MAX_OPTION_DEPTH} levels deep")
+    return options
+
+
+def check_sampling(task, seed: int) -> None:
+    """ValueError unless ``task`` (a FormationTask) can sample an initial condition: one is
+    drawn from ``np_random(seed)`` (e.g. a ``collision_dist`` that no random placement keeps
+    apart fails here, before any rollout, not during one)."""
+    from gymnasium.utils import seeding
+
+    try:
+        task.sample(seeding.np_random(int(seed))[0], 1)
+    except RuntimeError as exc:
+        raise ValueError(str(exc)) from None
+
+
 def _is_int(x) -> bool:
     return isinstance(x, int | np.integer) and not isinstance(x, bool)
 
@@ -876,14 +951,14 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
         raise EvalInputError("seed_start", f"seeds must be integers >= 0, got a first seed of "
                                            f"{seed_start!r}")
     n_seeds, seed_start = int(n_seeds), int(seed_start)
-    if seed_start + n_seeds - 1 > MAX_EVAL_SEED:
-        raise EvalInputError("seed_start", f"seeds must be <= 2**63 - 1: {n_seeds} seeds from "
-                                           f"{seed_start} end at {seed_start + n_seeds - 1}")
     from .envs.batched import MAX_NUM_ENVS
 
     if n_seeds > MAX_NUM_ENVS:  # a policy's seeds are rolled out as one batch
         raise EvalInputError("n_seeds", f"at most {MAX_NUM_ENVS} seeds (one batch of episodes), "
                                         f"got {n_seeds}")
+    if seed_start + n_seeds - 1 > MAX_EVAL_SEED:
+        raise EvalInputError("seed_start", f"seeds must be <= 2**63 - 1: {n_seeds} seeds from "
+                                           f"{seed_start} end at {seed_start + n_seeds - 1}")
     if not (isinstance(tol, int | float) and math.isfinite(tol) and tol > 0):
         raise EvalInputError("tol", f"tol must be a finite number > 0, got {tol!r}")
     if t_final is not None and not (isinstance(t_final, int | float) and math.isfinite(t_final)
@@ -901,18 +976,19 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
         FormationTask(EnvConfig.make(env_scenario, **opts))
     except (ValueError, TypeError) as exc:
         raise EvalInputError("scenario", f"scenario {scenario!r}: {exc}") from None
-    options = dict(options or {})
+    options = check_options(options)
     for key, value in options.items():
         try:
             check_option(env_scenario, opts, key, value)
         except (ValueError, TypeError) as exc:
-            raise EvalInputError("options", f"env option {key}={value!r}: {exc}") from None
+            raise EvalInputError("options", f"env option {key}={short_repr(value)}: {exc}") from None
     opts.update(options)
     try:
         cfg = EnvConfig.make(env_scenario, **opts)
-        FormationTask(cfg)
+        check_sampling(FormationTask(cfg), seed_start)
     except (ValueError, TypeError) as exc:
-        raise EvalInputError("options", f"env options {options} on {scenario!r}: {exc}") from None
+        raise EvalInputError("options", f"env options {short_repr(options)} on {scenario!r}: "
+                                        f"{exc}") from None
     t_final = float(cfg.max_steps * cfg.dt) if t_final is None else float(t_final)
 
     runners = []
@@ -926,7 +1002,12 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
             dt = float(EnvConfig.make(env_scenario, **ropts).dt)
         except (ValueError, TypeError) as exc:
             raise EvalInputError("policies", f"policy {spec!r} on {scenario!r}: {exc}") from None
-        n_steps = int(round(t_final / dt))
+        periods = t_final / dt
+        if not periods <= MAX_EVAL_SAMPLES:  # also inf: t_final = 1e308 at a small dt
+            raise EvalInputError("t_final", f"t_final = {t_final:g} s at dt = {dt:g} s (policy "
+                                            f"{spec!r}) is more than {MAX_EVAL_SAMPLES:.0e} "
+                                            "control periods")
+        n_steps = int(round(periods))
         if n_steps < 1:
             raise EvalInputError("t_final", f"t_final = {t_final:g} s is less than half the "
                                             f"control period dt = {dt:g} s of policy {spec!r}")
@@ -946,11 +1027,8 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
             raise EvalInputError("policies", str(exc)) from None
         r.integrator = integrator_label(task.config)
         runners.append(r)
-    seen: dict[str, int] = {}
-    for r in runners:
-        seen[r.label] = seen.get(r.label, 0) + 1
-        if seen[r.label] > 1:
-            r.label = f"{r.label}#{seen[r.label]}"
+    for r, label in zip(runners, unique_labels([r.label for r in runners]), strict=True):
+        r.label = label
     seeds = eval_seeds(n_seeds, seed_start)  # after every bound on their number
     return EvalPlan(scenario, env_scenario, opts, seeds, float(tol), t_final, runners)
 
@@ -1007,7 +1085,7 @@ def plot(res: EvalResult, out_dir: Path) -> list[Path]:
     ax.set_ylabel(r"max$_k$ |$\|z_k\| - d_k$| (m)")
     ax.set_title(f"{res.scenario}: mean and 10-90% band over {len(res.seeds)} seeds")
     ax.legend(fontsize=8)
-    files.append(out_dir / "error_vs_time.png")
+    files.append(out_dir / PLOT_FILES[0])
     fig.savefig(files[-1], dpi=120)
     plt.close(fig)
 
@@ -1024,7 +1102,7 @@ def plot(res: EvalResult, out_dir: Path) -> list[Path]:
         ax.set_xlabel("x")
         ax.set_ylabel("y")
         ax.set_zlabel("z")
-    files.append(out_dir / "trajectories.png")
+    files.append(out_dir / PLOT_FILES[1])
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
     return files

@@ -294,13 +294,24 @@ def _mlp_fit(view: str, networks: dict, task) -> str | None:
             f"{want}" + (" (observation widths at least)" if view == "grouped" else ""))
 
 
-def _check_weights(w: np.ndarray, b: np.ndarray, where: str) -> None:
-    """Real numeric, finite weights (a NaN weight makes every action NaN)."""
-    for name, x in (("W", w), ("b", b)):
-        if x.dtype.kind not in "fiu":
-            raise ValueError(f"{where}: {name} must be real numbers, got dtype {x.dtype}")
-        if not np.isfinite(x).all():
-            raise ValueError(f"{where}: {name} has non-finite entries")
+def _weights(x, key: str, where: str) -> np.ndarray:
+    """Weights ``x`` (the npz member ``key``) as float32: ValueError naming ``where`` and
+    ``key`` unless they are an array of real numbers that is finite as float32 (a weight that
+    is finite as float64 but beyond float32's range, 3.4e38, would be inf and make every action
+    NaN)."""
+    if not isinstance(x, np.ndarray):
+        raise ValueError(f"{where}: {key} must be an array, got {type(x).__name__}")
+    if x.dtype.kind not in "fiu":
+        raise ValueError(f"{where}: {key} must be real numbers, got dtype {x.dtype}")
+    if not np.isfinite(x).all():
+        raise ValueError(f"{where}: {key} has non-finite entries")
+    with np.errstate(over="ignore"):
+        w = x.astype(np.float32)
+    if not np.isfinite(w).all():
+        raise ValueError(f"{where}: {key} has entries beyond the float32 range (largest |entry| "
+                         f"{float(np.max(np.abs(x))):.3g}; float32 holds up to "
+                         f"{float(np.finfo(np.float32).max):.3g})")
+    return w
 
 
 def save_mlp_policy(networks: dict, run_dir, *, task: str, options: dict | None = None,
@@ -326,9 +337,8 @@ def save_mlp_policy(networks: dict, run_dir, *, task: str, options: dict | None 
     if total_timesteps is not None:
         checks.integer("total_timesteps", total_timesteps, 0, 10**15)
     for net, layers in networks.items():
-        for i, (w, b) in enumerate(layers):
-            _check_weights(np.asarray(w), np.asarray(b), f"network {net!r} layer {i}")
-        layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in layers]
+        layers = [tuple(_weights(np.asarray(x), f"{net}/{i}/{k}", f"network {net!r} layer {i}")
+                        for k, x in (("W", w), ("b", b))) for i, (w, b) in enumerate(layers)]
         for i, (w, b) in enumerate(layers):
             if w.ndim != 2 or b.shape != (w.shape[1],) or (
                     i and w.shape[0] != layers[i - 1][0].shape[1]):
@@ -428,6 +438,8 @@ def _option_error(key: str, value) -> str | None:
     """Why env option ``key=value`` is invalid on its own (None: it is valid)."""
     from .envs.task import EnvConfig
 
+    if checks.nesting_depth(value) > checks.MAX_OPTION_DEPTH:
+        return f"{key} is nested more than {checks.MAX_OPTION_DEPTH} levels deep"
     if not _finite(value):
         return f"{key} must be finite, got {value!r}"
     try:
@@ -462,6 +474,9 @@ def read_meta(meta_path) -> dict:
         raise ValueError(f"{where}: cannot read it ({exc.strerror or exc})") from None
     except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
         raise ValueError(f"{where}: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise ValueError(f"{where}: not a model.json (its JSON is nested too deeply to read)") \
+            from None
     if not isinstance(meta, dict):
         raise ValueError(f"{where}: must hold a JSON object, got {_json_type(meta)}")
 
@@ -477,7 +492,8 @@ def read_meta(meta_path) -> dict:
     def check_options(key, options, names=None):
         for name in names if names is not None else options:
             if name in options and (why := _option_error(name, options[name])):
-                raise ValueError(f"{where}: key '{key}.{name}' = {options[name]!r}: {why}")
+                raise ValueError(f"{where}: key '{key}.{name}' = "
+                                 f"{checks.short_repr(options[name])}: {why}")
 
     def is_shape(v):
         return (isinstance(v, list) and len(v) >= 1
@@ -596,7 +612,7 @@ def _paths(path) -> tuple[Path, Path]:
         backend = "sb3"
         try:
             backend = json.loads(path.read_text()).get("backend", "sb3")
-        except (OSError, ValueError, AttributeError):
+        except (OSError, ValueError, AttributeError, RecursionError):
             pass  # read_meta says what is wrong with it
         return (path.with_name(NPZ) if backend == "mlp" else path.with_suffix(".zip")), path
     if path.suffix != ".zip":
@@ -723,13 +739,16 @@ class SavedPolicy:
         for name, spec in self.networks.items():
             layers = []
             for i in range(spec["layers"]):
-                w, b = arrays.get(f"{name}/{i}/W"), arrays.get(f"{name}/{i}/b")
-                if w is None or b is None or w.ndim != 2 or b.shape != (w.shape[1],) or (
+                where = f"model {self.path}: network {name!r} layer {i}"
+                w, b = (arrays.get(f"{name}/{i}/{k}") for k in ("W", "b"))
+                if w is None or b is None:
+                    raise ValueError(f"{where}: missing weights ({name}/{i}/W, {name}/{i}/b)")
+                w, b = _weights(w, f"{name}/{i}/W", where), _weights(b, f"{name}/{i}/b", where)
+                if w.ndim != 2 or b.shape != (w.shape[1],) or (
                         layers and w.shape[0] != layers[-1][0].shape[1]):
-                    raise ValueError(f"model {self.path}: network {name!r} layer {i}: missing "
-                                     f"or misshapen weights ({name}/{i}/W, {name}/{i}/b)")
-                _check_weights(w, b, f"model {self.path}: network {name!r} layer {i}")
-                layers.append((w.astype(np.float32), b.astype(np.float32)))
+                    raise ValueError(f"{where}: misshapen weights ({name}/{i}/W {w.shape}, "
+                                     f"{name}/{i}/b {b.shape})")
+                layers.append((w, b))
             got = ((layers[0][0].shape[0],), (layers[-1][0].shape[1],))
             want = (tuple(spec["observation_shape"]), tuple(spec["action_shape"]))
             if got != want:

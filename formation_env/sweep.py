@@ -152,7 +152,7 @@ def plan_sweep(task: str, axis: str, values, policies, n_seeds: int = 50,
                labels=None, t_final=None) -> SweepPlan:
     """Check every value and policy (models loaded, options validated) before any rollout;
     ``EvalInputError`` names the argument (``axis``/``values`` for the sweep's own)."""
-    from .evaluation import EVAL_SEED_START, EvalInputError, plan_evaluation
+    from .evaluation import EVAL_SEED_START, EvalInputError, check_options, plan_evaluation
 
     if axis not in AXES:
         raise EvalInputError("axis", f"must be one of {', '.join(AXES)}, got {axis!r}")
@@ -169,7 +169,7 @@ def plan_sweep(task: str, axis: str, values, policies, n_seeds: int = 50,
                                        "more than once")
     from .envs.task import EnvConfig
 
-    options = dict(options or {})
+    options = check_options(options)
     try:  # the options alone first, so that an error below is the value's
         cfg = EnvConfig.make(task, **options)
     except (TypeError, ValueError) as exc:

@@ -79,9 +79,23 @@ def test_reset_options_must_be_a_dict(options):
 
 
 def test_unknown_reset_options_are_ignored():
-    """PettingZoo's API test passes ``{"options": 1}``: keys the env does not read are ignored."""
-    formation_env.parallel_env().reset(seed=0, options={"options": 1})
-    FormationVectorEnv(2).reset(seed=0, options={"options": 1})
+    """PettingZoo's API test passes ``{"options": 1}``: keys the env does not read are ignored,
+    the reset is exactly the one without options (observations, infos and state)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # ignored silently, not with a warning either
+        plain, odd = formation_env.parallel_env(), formation_env.parallel_env()
+        (o1, i1), (o2, i2) = plain.reset(seed=0), odd.reset(seed=0, options={"options": 1})
+        assert list(o1) == list(o2) and all(np.array_equal(o1[a], o2[a]) for a in o1)
+        assert i1.keys() == i2.keys()
+        np.testing.assert_array_equal(plain.state(), odd.state())
+        plain_vec, odd_vec = FormationVectorEnv(2), FormationVectorEnv(2)
+        v1, _ = plain_vec.reset(seed=0)
+        v2, _ = odd_vec.reset(seed=0, options={"options": 1})
+        np.testing.assert_array_equal(v1, v2)
+        a = np.zeros(plain_vec.action_space.shape, dtype=np.float32)  # and so is what follows
+        np.testing.assert_array_equal(plain_vec.step(a)[0], odd_vec.step(a)[0])
 
 
 def _cli(capsys, argv):
@@ -425,7 +439,7 @@ def test_mlp_weights_must_be_finite_numbers(tmp_path):
                      (arrays["team/1/W"], arrays["team/1/b"])]}
     bad = {"team": [(arrays["team/0/W"].copy(), arrays["team/0/b"]), nets["team"][1]]}
     bad["team"][0][0][0, 0] = np.nan
-    with pytest.raises(ValueError, match=r"network 'team' layer 0: W has non-finite entries"):
+    with pytest.raises(ValueError, match=r"network 'team' layer 0: team/0/W has non-finite "):
         save_mlp_policy(bad, tmp_path / "bad", task="tetrahedron", algo="ppo",
                         view="centralized")
     assert not (tmp_path / "bad").exists()
@@ -436,9 +450,168 @@ def test_mlp_weights_must_be_finite_numbers(tmp_path):
                         view="centralized", total_timesteps=-5)
     arrays["team/1/b"] = np.full_like(arrays["team/1/b"], np.inf)
     np.savez(path, **arrays)
-    with pytest.raises(ValueError, match=r"layer 1: b has non-finite entries"):
+    with pytest.raises(ValueError, match=r"layer 1: team/1/b has non-finite entries"):
         load_policy(tmp_path / "ok").load()
     arrays["team/1/b"] = np.array(["a"] * arrays["team/1/b"].size)
     np.savez(path, **arrays)
-    with pytest.raises(ValueError, match=r"policy.npz: network 'team' layer 1: b must be real"):
+    with pytest.raises(ValueError, match=r"policy.npz: network 'team' layer 1: team/1/b must be "
+                                         r"real"):
         load_policy(tmp_path / "ok").load()
+
+
+# --- issue 34: saved MLP weights, the CLI's last tracebacks, labels, --markdown ------------------
+
+
+def _mlp_arrays(tmp_path):
+    path = _mlp_run(tmp_path / "ok")
+    with np.load(path) as z:
+        return path, {k: z[k] for k in z.files}
+
+
+def test_float32_overflowing_weights_are_refused_at_save_and_at_load(tmp_path, capsys):
+    """Weights finite as float64 but beyond float32 (1e300) used to load (checked before the
+    cast), act NaN and evaluate as every episode a collision, exit 0; save_mlp_policy wrote
+    them as inf. Now: one line naming the file and the array, at save and at load."""
+    from formation_env.saved import load_policy, save_mlp_policy
+
+    path, arrays = _mlp_arrays(tmp_path)
+    big = {k: v.astype(np.float64) for k, v in arrays.items()}
+    big["team/0/W"][1, 2] = 1e300
+    nets = {"team": [(big["team/0/W"], big["team/0/b"]), (big["team/1/W"], big["team/1/b"])]}
+    with pytest.raises(ValueError, match=r"network 'team' layer 0: team/0/W has entries beyond "
+                                         r"the float32 range \(largest \|entry\| 1e\+300"):
+        save_mlp_policy(nets, tmp_path / "bad", task="tetrahedron", algo="ppo",
+                        view="centralized")
+    assert not (tmp_path / "bad").exists()
+    np.savez(path, **big)  # written by hand, as float64
+    with pytest.raises(ValueError, match=r"policy.npz: network 'team' layer 0: team/0/W has "
+                                         r"entries beyond the float32 range"):
+        load_policy(tmp_path / "ok").load()
+    code, err = _cli(capsys, ["evaluate", "--scenario", "tetrahedron", "--policies",
+                              str(tmp_path / "ok"), "--seeds", "1", "--t-final", "0.1",
+                              "--no-plots", "--out-dir", str(tmp_path / "out")])
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "argument --policies" in err and "team/0/W" in err and "policy.npz" in err
+
+
+def test_saved_policy_acting_non_finite_is_refused_before_the_rollout(tmp_path, capsys):
+    """Finite float32 weights whose products overflow (3e38 on both layers) act NaN: evaluate
+    checks a saved policy's actions as it checks module:function ones, naming the agent."""
+    path, arrays = _mlp_arrays(tmp_path)
+    arrays["team/0/W"][:] = 3e38
+    arrays["team/1/W"][:] = 3e38
+    arrays["team/1/W"][:, ::2] = -3e38  # inf - inf in the output layer: NaN
+    np.savez(path, **arrays)
+    code, err = _cli(capsys, ["evaluate", "--scenario", "tetrahedron", "--policies",
+                              str(tmp_path / "ok"), "--seeds", "1", "--t-final", "0.1",
+                              "--no-plots", "--out-dir", str(tmp_path / "out")])
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "argument --policies" in err and "got a non-finite action" in err
+    assert not (tmp_path / "out" / "episodes.csv").exists()
+
+
+def test_npz_member_that_is_not_an_array_is_one_line(tmp_path, capsys):
+    """An npz member that is not a .npy file (np.load gives its bytes) used to be an
+    AttributeError traceback in _load_mlp."""
+    import zipfile
+
+    from formation_env.saved import load_policy
+
+    path, arrays = _mlp_arrays(tmp_path)
+    del arrays["team/1/b"]
+    np.savez(path, **arrays)
+    with zipfile.ZipFile(path, "a") as z:
+        z.writestr("team/1/b", b"not an array")
+    with pytest.raises(ValueError, match=r"policy.npz: network 'team' layer 1: team/1/b must be "
+                                         r"an array, got bytes"):
+        load_policy(tmp_path / "ok").load()
+    code, err = _cli(capsys, ["evaluate", "--scenario", "tetrahedron", "--policies",
+                              str(tmp_path / "ok"), "--seeds", "1", "--t-final", "0.1",
+                              "--no-plots", "--out-dir", str(tmp_path / "out")])
+    assert code == 2 and "argument --policies" in err and "team/1/b" in err
+
+
+@pytest.mark.parametrize("where", ["option", "value", "env_options"])
+def test_deeply_nested_json_is_one_line(tmp_path, capsys, where):
+    """JSON nested 100,000 deep (in --set, or in model.json) used to be a RecursionError; so
+    was JSON that loads but nests deeper than any option (it recursed in the checks)."""
+    deep, loadable = "[" * 100_000 + "]" * 100_000, "[" * 500 + "1" + "]" * 500
+    argv = ["evaluate", "--scenario", "tetrahedron", "--seeds", "1", "--t-final", "0.1",
+            "--no-plots", "--out-dir", str(tmp_path / "out")]
+    if where == "env_options":
+        import json
+
+        _mlp_run(tmp_path / "run")
+        meta = json.loads((tmp_path / "run" / "model.json").read_text())
+        meta["env_options"]["mass_range"] = "@"
+        text = json.dumps(meta).replace('"@"', loadable)
+        (tmp_path / "run" / "model.json").write_text(text)
+        code, err = _cli(capsys, [*argv, "--policies", str(tmp_path / "run")])
+        assert code == 2 and "model.json" in err and "env_options.mass_range" in err
+        (tmp_path / "run" / "model.json").write_text(text.replace(loadable, deep))
+        code, err = _cli(capsys, [*argv, "--policies", str(tmp_path / "run")])
+        assert code == 2 and "model.json" in err and "nested too deeply" in err
+        return
+    value = deep if where == "option" else loadable
+    code, err = _cli(capsys, [*argv, "--policies", "zero", "--set", f"mass_range={value}"])
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "argument --set" in err and "mass_range" in err and "nested" in err
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--t-final", "1e308"], "argument --t-final: t_final = 1e+308 s at dt = 0.05 s"),
+    (["--scenario", "hard_tetrahedron", "--set", "collision_dist=100"],
+     "argument --set: env options {'collision_dist': 100} on 'hard_tetrahedron': could not "
+     "sample an initial condition"),
+    (["--set", "dt=" + "1" * 5000], "argument --set: dt: Exceeds the limit (4300 digits)"),
+    (["--set", "scenario=tetrahedron"], "argument --set: scenario is not an env option"),
+    (["--seeds", str(10**23)], "argument --seeds: at most 1048576 seeds"),
+])
+def test_cli_refuses_before_any_work_in_one_line(capsys, tmp_path, argv, message):
+    """Each used to be a traceback (OverflowError, RuntimeError during the rollout), a message
+    without the option (or naming another one: --seed-start for --seeds)."""
+    code, err = _cli(capsys, ["evaluate", "--policies", "zero", "--seeds", "1", "--t-final",
+                              "0.1", "--no-plots", "--out-dir", str(tmp_path), *argv])
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert message in err
+    assert not (tmp_path / "episodes.csv").exists()
+
+
+def test_sweep_refuses_a_scenario_option_too(capsys, tmp_path):
+    code, err = _cli(capsys, ["sweep", "--axis", "obs_noise", "--values", "0", "--policies",
+                              "zero", "--seeds", "1", "--t-final", "0.1", "--no-plots",
+                              "--out-dir", str(tmp_path), "--set", "scenario=tetrahedron"])
+    assert code == 2 and "argument --set: scenario is not an env option" in err
+
+
+@pytest.mark.parametrize("seed", [str(2**64), str(2**70), "1" * 5000])
+def test_simulate_seed_is_within_the_documented_range(capsys, tmp_path, seed):
+    """Seeds are documented in [0, 2**64 - 1]; simulate --seed 2**70 used to run."""
+    code, err = _cli(capsys, ["simulate", "--scenario", "random_4", "--seed", seed, "--t-final",
+                              "0.1", "--out", str(tmp_path / "r.npz")])
+    assert code == 2 and "argument --seed: must be an integer in [0, 2**64 - 1]" in err
+    assert len(err) < 300 and not (tmp_path / "r.npz").exists()
+
+
+def test_labels_with_a_suffix_of_their_own_stay_unique(capsys, tmp_path):
+    """--labels 'a#2' a a gave two rows labelled a#2."""
+    import csv
+
+    code, _ = _cli(capsys, ["evaluate", "--policies", "zero", "zero", "zero", "--labels", "a#2",
+                            "a", "a", "--seeds", "1", "--t-final", "0.1", "--no-plots",
+                            "--out-dir", str(tmp_path)])
+    assert code == 0
+    with open(tmp_path / "episodes.csv") as fh:
+        labels = [row["policy"] for row in csv.DictReader(fh)]
+    assert labels == ["a#2", "a", "a#3"]
+
+
+@pytest.mark.parametrize("name", ["episodes.csv", "results.md", "results.csv",
+                                  "error_vs_time.png"])
+def test_markdown_path_written_by_another_output_is_refused(capsys, tmp_path, name):
+    """--markdown <out-dir>/episodes.csv overwrote the per-episode CSV with the table."""
+    code, err = _cli(capsys, ["evaluate", "--policies", "zero", "--seeds", "1", "--t-final",
+                              "0.1", "--out-dir", str(tmp_path / "out"), "--markdown",
+                              str(tmp_path / "out" / ".." / "out" / name)])
+    assert code == 2 and "argument --markdown" in err and f"written as {name}" in err
+    assert not (tmp_path / "out").exists()

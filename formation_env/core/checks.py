@@ -114,3 +114,33 @@ def indices(value, n: int) -> list[int]:
         if not -n <= i < n:
             raise IndexError(f"env index {i} out of range for {n} envs")
     return [int(i) % n for i in items]
+
+
+MAX_OPTION_DEPTH = 8
+"""Deepest nesting of lists/tuples/dicts an env option value may have (the deepest options,
+the ranges, have 1): deeper values are refused before anything recurses into them."""
+
+
+def nesting_depth(value, limit: int = MAX_OPTION_DEPTH) -> int:
+    """How deeply ``value`` nests lists, tuples and dicts (0 for a scalar), without recursion:
+    a value nested a million levels deep is measured, not a ``RecursionError``. Measuring
+    stops beyond ``limit`` (the result is then ``limit + 1``)."""
+    depth, level = 0, [(value, 0)]
+    while level:
+        x, d = level.pop()
+        if isinstance(x, (list, tuple, dict)):
+            depth = max(depth, d + 1)
+            if depth > limit:  # deep enough to refuse: stop measuring
+                return depth
+            level.extend((v, d + 1) for v in (x.values() if isinstance(x, dict) else x))
+    return depth
+
+
+def short_repr(value, width: int = 80) -> str:
+    """``repr(value)`` cut to ``width`` characters, for an error message about a value that may
+    be huge (a repr that fails, e.g. of an int of more than 4300 digits, gives its type)."""
+    try:
+        text = repr(value)
+    except (RecursionError, ValueError):
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= width else text[:width - 3] + "..."
