@@ -9,7 +9,7 @@ env it was trained on:
     runs/<task>__<algo>__<seed>__<time>/
         model.zip            the SB3 model
         model.json           formation_env.saved format: task, env options, interface, view, ...
-        vecnormalize.pkl     observation statistics (when trained with --normalize)
+        vecnormalize.npz     observation statistics, as arrays (when trained with --normalize)
         checkpoints/         periodic checkpoints (each a run directory of its own)
         events.out.tfevents* tensorboard logs
 
@@ -407,7 +407,7 @@ def Checkpoints(every: int, save, root: Path):
     """Callback: every ``every`` env steps call ``save(root / "<steps>")``.
 
     ``save`` is the script's own :func:`save_run` closure, so that each checkpoint directory holds
-    a ``model.zip`` with its ``model.json`` (and ``vecnormalize.pkl``) and evaluates directly.
+    a ``model.zip`` with its ``model.json`` (and ``vecnormalize.npz``) and evaluates directly.
     """
     from stable_baselines3.common.callbacks import BaseCallback
 

@@ -11,12 +11,12 @@ the first ``warmup_steps`` only the value function learns (Silver et al. 2018).
     # residual PPO on the hard task, from its registered Gymnasium id
     python baselines/ppo.py --env formation_env/HardTetrahedronResidual-v0
     # evaluate on held-out seeds
-    formation-env evaluate --scenario hard_tetrahedron --policies adaptive runs/<run>
+    formation-env evaluate --scenario hard_tetrahedron --policies adaptive runs/<run> --trust-pickle
 
 The env is the task's own (``--task`` or ``--env``: a registered id's task and options) unless a
 flag says otherwise; ``python baselines/ppo.py --help`` lists every flag. Outputs go to
 ``runs/<task>__<algo>__<seed>__<time>/`` (tensorboard events, progress.csv, checkpoints/,
-model.zip + model.json in the :mod:`formation_env.saved` format, vecnormalize.pkl).
+model.zip + model.json in the :mod:`formation_env.saved` format, vecnormalize.npz).
 """
 
 from __future__ import annotations

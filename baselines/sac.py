@@ -14,12 +14,12 @@ mean layer starts at zero, so the untrained policy *is* the adaptive controller,
     python baselines/sac.py --shared --task tetrahedron
     # evaluate on 100 held-out seeds against the analytic controllers
     formation-env evaluate --scenario hard_tetrahedron --seeds 100 \
-        --policies adaptive ida-pbc runs/<run>
+        --policies adaptive ida-pbc runs/<run> --trust-pickle  # model.zip unpickles
 
 The env is the task's own (``--task`` or ``--env``: a registered id's task and options) unless a
 flag says otherwise; ``python baselines/sac.py --help`` lists every flag. Outputs go to
 ``runs/<task>__<algo>__<seed>__<time>/`` (tensorboard events, progress.csv, checkpoints/,
-model.zip + model.json in the :mod:`formation_env.saved` format, vecnormalize.pkl).
+model.zip + model.json in the :mod:`formation_env.saved` format, vecnormalize.npz).
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """One PPO policy shared by every agent (SuperSuit-style parameter sharing), seeded.
 
     python examples/parameter_sharing.py --total-timesteps 8192 --seed 0 --save
-    formation-env evaluate --scenario tetrahedron --policies adaptive runs/tetrahedron__ppo_shared__0__<time>
+    formation-env evaluate --scenario tetrahedron --trust-pickle \
+        --policies adaptive runs/tetrahedron__ppo_shared__0__<time>
 
 Each agent of each game is one entry of a Stable-Baselines3 ``VecEnv``: observations are
 zero-padded to the largest agent's (the planar agents' 14 entries become 15) and each agent uses
@@ -115,7 +116,7 @@ def main(argv=None) -> dict:
         out["model"] = save_policy(model, run, task=args.task, options=options, algo="ppo_shared",
                                    view="shared", extra={"args": asdict(args)})
         print(f"saved {out['model']} (formation-env evaluate --scenario {args.task} "
-              f"--policies {run})")
+              f"--policies {run} --trust-pickle)")
     venv.close()
     return out
 

@@ -425,6 +425,10 @@ def add_rollout_args(p: argparse.ArgumentParser, *, seeds: int) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override an env option of the task (VALUE parsed as JSON, e.g. "
                         "u_sat=60 or mass_range=[0.8,1.2]); repeatable")
+    p.add_argument("--trust-pickle", action="store_true",
+                   help="allow loading saved SB3 models (model.zip, vecnormalize.pkl): they are "
+                        "unpickled, which runs any code they hold; only for files from a source "
+                        "you trust (MLP policy.npz runs never need it)")
 
 
 def check_rollout_args(args: argparse.Namespace) -> dict:
@@ -532,7 +536,8 @@ def _check_evaluate(args: argparse.Namespace) -> None:
     try:
         args.plan = plan_evaluation(args.policies, args.scenario, n_seeds=args.seeds,
                                     seed_start=args.seed_start, tol=args.tol, options=options,
-                                    t_final=args.t_final, labels=args.labels)
+                                    t_final=args.t_final, labels=args.labels,
+                                    trust=args.trust_pickle)
     except EvalInputError as exc:
         args.parser.error(f"argument {EVAL_FLAGS.get(exc.argument, exc.argument)}: {exc}")
     except ImportError as exc:  # a saved model without stable-baselines3
@@ -555,6 +560,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     cmd += ["--labels", *args.labels] if args.labels else []
     cmd += [f"--set={item}" for item in args.overrides]
     cmd += ["--t-final", f"{args.t_final:g}"] if args.t_final is not None else []
+    cmd += ["--trust-pickle"] if args.trust_pickle else []
     result.command = f"{PROG} " + shlex.join(cmd)
     try:
         files = result.write(args.out_dir, plots=args.plots)
@@ -614,7 +620,8 @@ def _check_sweep(args: argparse.Namespace) -> None:
     try:
         args.plan = plan_sweep(args.scenario, args.axis, args.values, args.policies,
                                n_seeds=args.seeds, seed_start=args.seed_start, tol=args.tol,
-                               options=options, labels=args.labels, t_final=args.t_final)
+                               options=options, labels=args.labels, t_final=args.t_final,
+                               trust=args.trust_pickle)
     except EvalInputError as exc:
         args.parser.error(f"argument {flags.get(exc.argument, exc.argument)}: {exc}")
     except ImportError as exc:

@@ -12,10 +12,11 @@ A *policy spec* names what drives the env:
 - ``policy:<name>[@<dt>]``: a distributed policy of :mod:`formation_env.policies` in
   ``action_mode="force"`` (zero-order hold over the control period; with ``@<dt>``: ``dt=<dt>``,
   ``substeps=1``), ``u_max`` = :data:`DISTRIBUTED_U_MAX`;
-- ``path/to/run_dir`` (or its ``model.zip`` / ``model.json``): a saved SB3 model
+- ``path/to/run_dir`` (or its ``model.zip`` / ``policy.npz`` / ``model.json``): a saved model
   (:mod:`formation_env.saved`, written by every training script)'s deterministic action, in the
   env it was trained with: the interface options of ``model.json`` (:data:`INTERFACE_OPTIONS`)
-  on the evaluation scenario's physics;
+  on the evaluation scenario's physics; an SB3 ``model.zip`` unpickles when loaded and needs
+  ``trust=True`` (``--trust-pickle``), an MLP ``policy.npz`` does not;
 - ``module:function`` (e.g. ``mypkg.policies:make_policy``; dotted attributes allowed): any
   other policy (RLlib, TorchRL, your own). ``module`` is imported and ``function(env)`` (or
   ``function()``, if it takes no argument) is called once per episode, with ``env`` a
@@ -350,11 +351,12 @@ def _differs(policy, eval_scenario: str | None, base: dict) -> list[str]:
 
 
 def make_runner(spec: str, scenario_opts: dict, label: str | None = None,
-                scenario: str | None = None) -> Runner:
+                scenario: str | None = None, trust: bool = False) -> Runner:
     """The :class:`Runner` of a policy spec (see the module docstring) on a scenario's options.
 
     ``scenario`` (the evaluated task) only serves the note of a saved model that was trained on
-    different physics (default: the task it was trained on).
+    different physics (default: the task it was trained on). ``trust``: a saved model whose
+    files unpickle (SB3) may be loaded (:func:`formation_env.saved.load_policy`).
     """
     base = {k: v for k, v in scenario_opts.items()}
     if spec == "zero":
@@ -392,7 +394,7 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None,
     if path.suffix in (".zip", ".json", ".npz") or path.is_dir():
         from .saved import load_policy
 
-        policy = load_policy(path)  # checks model.json: ValueError names the file and the key
+        policy = load_policy(path, trust=trust)  # checks model.json: ValueError names the file
         policy.load()  # a missing or corrupt file fails here, before any rollout
         differs = _differs(policy, scenario, base)
         r = SavedRunner(label or policy.algo, spec, {**base, **policy.interface}, policy)
@@ -928,7 +930,7 @@ def _is_int(x) -> bool:
 def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int = 100,
                     seed_start: int = EVAL_SEED_START, tol: float = 0.05,
                     options: dict | None = None, t_final: float | None = None,
-                    labels: list[str] | None = None) -> EvalPlan:
+                    labels: list[str] | None = None, trust: bool = False) -> EvalPlan:
     """Check the arguments of :func:`evaluate` and load its policies, before any rollout.
 
     Raises :class:`EvalInputError` (a ValueError) naming the bad argument in ``argument``:
@@ -994,7 +996,8 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
     runners = []
     for i, spec in enumerate(policies):
         try:
-            r = make_runner(spec, opts, labels[i] if i < len(labels) else None, env_scenario)
+            r = make_runner(spec, opts, labels[i] if i < len(labels) else None, env_scenario,
+                            trust=trust)
         except (ValueError, TypeError) as exc:
             raise EvalInputError("policies", str(exc)) from None
         ropts = dict(r.options)
@@ -1046,14 +1049,17 @@ def run_plan(plan: EvalPlan, progress: bool = False) -> EvalResult:
 def evaluate(policies, scenario: str = "paper_tetrahedron", n_seeds: int = 100,
              seed_start: int = EVAL_SEED_START, tol: float = 0.05, options: dict | None = None,
              t_final: float | None = None, progress: bool = False,
-             labels: list[str] | None = None) -> EvalResult:
+             labels: list[str] | None = None, trust: bool = False) -> EvalResult:
     """Evaluate policy specs on ``n_seeds`` held-out seeds of a named scenario.
 
     ``options`` override the scenario's env options; ``t_final`` (s) defaults to the scenario's
     ``max_steps * dt`` (30 s). See the module docstring for the specs and metrics. Every argument
-    is checked (:func:`plan_evaluation`) before the first rollout.
+    is checked (:func:`plan_evaluation`) before the first rollout. ``trust``: saved SB3 models
+    (which unpickle) may be loaded; without it they are refused
+    (:class:`~formation_env.saved.UntrustedPickleError`).
     """
-    plan = plan_evaluation(policies, scenario, n_seeds, seed_start, tol, options, t_final, labels)
+    plan = plan_evaluation(policies, scenario, n_seeds, seed_start, tol, options, t_final, labels,
+                           trust)
     return run_plan(plan, progress)
 
 

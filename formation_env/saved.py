@@ -7,7 +7,10 @@ Every script that trains a model (``baselines/ppo.py``, ``baselines/sac.py``,
     <run_dir>/
         model.zip           the Stable-Baselines3 model (``model.save``)
         model.json          everything needed to act with it (below)
-        vecnormalize.pkl    observation statistics, when ``"normalize": true``
+        vecnormalize.npz    observation statistics, when ``"normalize": true``: arrays
+                            ``mean``, ``var`` (the observation's shape) and scalars ``count``,
+                            ``clip_obs``, ``epsilon`` (:class:`ObsNormalization`); runs saved
+                            before it hold them pickled in ``vecnormalize.pkl``
 
 ``model.json`` (``format_version`` 1; every key is required unless marked optional)::
 
@@ -32,7 +35,7 @@ Every script that trains a model (``baselines/ppo.py``, ``baselines/sac.py``,
       "view": "centralized",               "centralized" or "shared" (below)
       "observation_shape": [64],           the model's observation shape
       "action_shape": [11],                the model's action shape
-      "normalize": true,                   observations go through vecnormalize.pkl
+      "normalize": true,                   observations go through vecnormalize.npz
       "total_timesteps": 800000,           optional: env steps trained
       "extra": {...}                       optional: free-form (trainer arguments, wall time)
     }
@@ -60,13 +63,20 @@ out) and ``<name>/<l>/b`` of the npz, tanh between layers, linear output). Their
   network's action (2 or 3 entries), as :class:`~formation_env.envs.vector.FormationVectorEnv`
   with ``view="grouped"`` gives them.
 
+Trust: an SB3 ``model.zip`` and a ``vecnormalize.pkl`` are unpickled when loaded, and
+unpickling a file runs whatever code it holds. They load only with ``trust=True``
+(:func:`load_policy`; ``--trust-pickle`` on the command line): ``UntrustedPickleError``
+otherwise. ``model.json``, ``policy.npz`` and ``vecnormalize.npz`` are read without unpickling
+(``np.load(..., allow_pickle=False)``): an MLP policy loads without trust
+(``docs/saved_policies.md``).
+
 Actions are in [-1, 1] (clipped, exactly as the envs clip a float32 action). A ``model.json``
 without ``format_version`` (written by the training scripts before this module existed: keys
 ``interface`` = the view, ``env_scenario`` and ``env_options`` = the overrides only) is read as
 format 0 and converted; nothing writes it any more.
 
     from formation_env.saved import load_policy
-    policy = load_policy("runs/hard_tetrahedron__rsac__0__1797125401")
+    policy = load_policy("runs/hard_tetrahedron__rsac__0__1797125401", trust=True)  # SB3
     env = policy.make_env()              # the env it was trained on (shared: a ParallelEnv)
     obs, _ = env.reset(seed=10_000)
     obs, *_ = env.step(policy.act(obs))  # deterministic actions
@@ -78,7 +88,7 @@ import json
 import math
 import pickle
 from collections.abc import Iterable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -91,7 +101,9 @@ __all__ = [
     "FORMAT_VERSION",
     "INTERFACE_OPTIONS",
     "VIEWS",
+    "ObsNormalization",
     "SavedPolicy",
+    "UntrustedPickleError",
     "load_policy",
     "mlp_act",
     "read_meta",
@@ -120,7 +132,110 @@ initial states, sensor noise, horizon) belongs to the task it is evaluated on.""
 
 _NOT_RECORDED = ("scenario", "render_mode")  # EnvConfig fields that are not env_options
 
-MODEL, META, VECNORM, NPZ = "model.zip", "model.json", "vecnormalize.pkl", "policy.npz"
+MODEL, META, NPZ = "model.zip", "model.json", "policy.npz"
+VECNORM, VECNORM_PICKLE = "vecnormalize.npz", "vecnormalize.pkl"  # the latter: older runs
+
+
+class UntrustedPickleError(ValueError):
+    """A file that loads by unpickling (an SB3 ``model.zip``, a ``vecnormalize.pkl``) was to be
+    loaded without ``trust=True``: unpickling runs whatever code the file holds."""
+
+
+def _untrusted(path, what: str) -> UntrustedPickleError:
+    return UntrustedPickleError(
+        f"model {path}: {what} is loaded by unpickling, which runs any code the file holds; "
+        "load it only from a source you trust: load_policy(..., trust=True), or --trust-pickle "
+        "on the command line (see docs/saved_policies.md)")
+
+
+@dataclass(frozen=True, eq=False)
+class ObsNormalization:
+    """Running observation statistics of SB3's ``VecNormalize``, as arrays (``vecnormalize.npz``).
+
+    .. math:: \\tilde o = \\mathrm{clip}\\big((o - \\mu) / \\sqrt{\\sigma^2 + \\epsilon},
+              -c, c\\big)
+
+    Attributes
+    ----------
+    mean, var : ndarray
+        :math:`\\mu` and :math:`\\sigma^2`, per observation entry (observation units, squared).
+    count : float
+        Number of observations the statistics were computed from.
+    clip_obs : float
+        :math:`c`, bound of a normalised entry.
+    epsilon : float
+        :math:`\\epsilon` (squared observation units).
+    """
+
+    mean: np.ndarray
+    var: np.ndarray
+    count: float
+    clip_obs: float
+    epsilon: float
+
+    @classmethod
+    def from_vecnormalize(cls, vecnormalize) -> ObsNormalization:
+        """The statistics of an SB3 ``VecNormalize`` (ValueError unless they are arrays)."""
+        rms = getattr(vecnormalize, "obs_rms", None)
+        if not getattr(vecnormalize, "norm_obs", True):
+            raise ValueError("vecnormalize: norm_obs=False (observations are not normalised): "
+                             "save without vecnormalize")
+        if not isinstance(getattr(rms, "mean", None), np.ndarray):
+            raise ValueError(f"vecnormalize: expected a VecNormalize of a Box observation space "
+                             f"(obs_rms with array mean and var), got {type(vecnormalize).__name__}")
+        return cls.checked(rms.mean, rms.var, rms.count, vecnormalize.clip_obs,
+                           vecnormalize.epsilon, "vecnormalize")
+
+    @classmethod
+    def checked(cls, mean, var, count, clip_obs, epsilon, where: str) -> ObsNormalization:
+        """Statistics checked (ValueError naming ``where`` and the array): real, finite,
+        ``var >= 0`` of ``mean``'s shape, ``count >= 0``, ``clip_obs > 0``, ``epsilon > 0``."""
+        arrays = {"mean": mean, "var": var}
+        for name, x in arrays.items():
+            if not (isinstance(x, np.ndarray) and x.dtype.kind in "fiu" and x.ndim >= 1):
+                raise ValueError(f"{where}: {name} must be an array of real numbers, got "
+                                 f"{checks.short_repr(x)}")
+            if not np.isfinite(x).all():
+                raise ValueError(f"{where}: {name} has non-finite entries")
+        if var.shape != mean.shape or (var < 0).any():
+            raise ValueError(f"{where}: var must be >= 0 of mean's shape {mean.shape}, got shape "
+                             f"{var.shape}")
+        scalars = {}
+        for name, x, lo in (("count", count, 0.0), ("clip_obs", clip_obs, None),
+                            ("epsilon", epsilon, None)):
+            x = np.asarray(x)
+            if x.shape != () or x.dtype.kind not in "fiu" or not np.isfinite(x) or (
+                    x < lo if lo is not None else x <= 0):
+                raise ValueError(f"{where}: {name} must be a finite number "
+                                 f"{'>= 0' if lo is not None else '> 0'}, got "
+                                 f"{checks.short_repr(x)}")
+            scalars[name] = float(x)
+        return cls(np.asarray(mean, np.float64), np.asarray(var, np.float64), **scalars)
+
+    def save(self, path) -> None:
+        """Write the arrays to the npz ``path``."""
+        np.savez(path, mean=self.mean, var=self.var, count=self.count, clip_obs=self.clip_obs,
+                 epsilon=self.epsilon)
+
+    @classmethod
+    def load(cls, path) -> ObsNormalization:
+        """Read an npz written by :meth:`save` (no unpickling; ValueError naming the file)."""
+        names = ("mean", "var", "count", "clip_obs", "epsilon")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = [k for k in names if k not in z.files]
+                data = {k: z[k] for k in names if k not in missing}
+        except Exception as exc:  # a corrupt or foreign file can fail in any way: say which
+            raise ValueError(f"{path}: cannot read it as an npz of observation statistics "
+                             f"({type(exc).__name__}: {exc})") from None
+        if missing:
+            raise ValueError(f"{path}: missing arrays {missing} (it must hold {list(names)})")
+        return cls.checked(*data.values(), where=str(path))
+
+    def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
+        """Normalised observations (what ``VecNormalize.normalize_obs`` gives)."""
+        return np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs,
+                       self.clip_obs)
 
 
 # --- writing ---------------------------------------------------------------------------------
@@ -204,7 +319,8 @@ def save_policy(model, run_dir, *, task: str, options: dict | None = None,
     view : str
         ``"centralized"`` or ``"shared"`` (see the module docstring).
     vecnormalize : VecNormalize, optional
-        Observation statistics, written to ``vecnormalize.pkl``.
+        Observation statistics, written as arrays to ``vecnormalize.npz``
+        (:class:`ObsNormalization`; nothing is pickled).
     extra : dict, optional
         Free-form JSON-serialisable information (trainer arguments, wall time, ...).
 
@@ -228,6 +344,10 @@ def save_policy(model, run_dir, *, task: str, options: dict | None = None,
     why = _fit(view, obs, act, FormationTask(cfg), exact=True)
     if why:
         raise ValueError(f"model of task {name!r} with options {options}: {why}")
+    stats = None if vecnormalize is None else ObsNormalization.from_vecnormalize(vecnormalize)
+    if stats is not None and stats.mean.shape != obs:
+        raise ValueError(f"vecnormalize: its statistics have shape {stats.mean.shape}, the "
+                         f"model's observations {obs}")
     resolved = {k: v for k, v in asdict(cfg).items() if k not in _NOT_RECORDED}
     try:
         import stable_baselines3
@@ -256,8 +376,8 @@ def save_policy(model, run_dir, *, task: str, options: dict | None = None,
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     model.save(run_dir / MODEL)
-    if vecnormalize is not None:
-        vecnormalize.save(str(run_dir / VECNORM))
+    if stats is not None:
+        stats.save(run_dir / VECNORM)
     (run_dir / META).write_text(text + "\n")
     return run_dir / MODEL
 
@@ -621,12 +741,15 @@ def _paths(path) -> tuple[Path, Path]:
     return path, path.with_suffix(".json")
 
 
-def load_policy(path) -> SavedPolicy:
-    """The :class:`SavedPolicy` saved at ``path`` (run directory, ``model.zip`` or
-    ``model.json``).
+def load_policy(path, *, trust: bool = False) -> SavedPolicy:
+    """The :class:`SavedPolicy` saved at ``path`` (run directory, ``model.zip``, ``policy.npz``
+    or ``model.json``).
 
-    ``model.json`` is read and checked now (ValueError naming the file and the key); the SB3
-    model is loaded on first use (or by :meth:`SavedPolicy.load`).
+    ``model.json`` is read and checked now (ValueError naming the file and the key); the model
+    is loaded on first use (or by :meth:`SavedPolicy.load`). ``trust``: allow loading the
+    files that unpickle (an SB3 ``model.zip``, a ``vecnormalize.pkl``), which can run any code
+    they hold; without it they raise :class:`UntrustedPickleError` (a ValueError) when loaded.
+    MLP policies never need it.
     """
     model_path, meta_path = _paths(path)
     if not meta_path.exists():
@@ -636,7 +759,7 @@ def load_policy(path) -> SavedPolicy:
     if not model_path.is_file():
         raise ValueError(f"model {model_path}: no such file (next to {meta_path.name}, whose "
                          f"backend is {meta.get('backend', 'sb3')!r})")
-    return SavedPolicy(model_path, meta_path, meta)
+    return SavedPolicy(model_path, meta_path, meta, trust=trust)
 
 
 class SavedPolicy:
@@ -645,11 +768,13 @@ class SavedPolicy:
     Attributes mirror ``model.json``: ``task``, ``env_options``, ``interface``, ``view``,
     ``algo``, ``sb3_class``, ``observation_shape``, ``action_shape``, ``normalize`` and
     ``meta`` (the whole dict, converted to the current keys), ``backend`` and ``networks`` (MLP
-    policies). ``path`` is the ``model.zip`` (or ``policy.npz``).
+    policies). ``path`` is the ``model.zip`` (or ``policy.npz``); ``trust``: whether the files
+    that unpickle may be loaded (see :func:`load_policy`).
     """
 
-    def __init__(self, path: Path, meta_path: Path, meta: dict):
+    def __init__(self, path: Path, meta_path: Path, meta: dict, *, trust: bool = False):
         self.path, self.meta_path, self.meta = Path(path), Path(meta_path), meta
+        self.trust = bool(trust)
         self.task: str = meta["task"]
         self.env_options: dict = _tupled(meta["env_options"])
         self.interface: dict = _tupled(meta["interface"])
@@ -681,18 +806,21 @@ class SavedPolicy:
         return self._model
 
     @property
-    def vecnormalize(self):
-        """The observation statistics (``VecNormalize``) or None."""
+    def vecnormalize(self) -> ObsNormalization | None:
+        """The observation statistics (:class:`ObsNormalization`) or None."""
         if self._model is None:
             self.load()
         return self._vecnorm
 
     def load(self) -> SavedPolicy:
-        """Load the model (and its statistics) now; ValueError names a bad file. Returns self."""
+        """Load the model (and its statistics) now; ValueError names a bad file,
+        :class:`UntrustedPickleError` a file that unpickles without ``trust``. Returns self."""
         if self._model is not None:
             return self
         if self.backend == "mlp":
             return self._load_mlp()
+        if not self.trust:  # SB3 deserialises parts of model.zip with cloudpickle
+            raise _untrusted(self.path, "an SB3 model.zip")
         import stable_baselines3
 
         cls = getattr(stable_baselines3, self.sb3_class, None)
@@ -711,26 +839,39 @@ class SavedPolicy:
                 raise ValueError(f"model {self.path}: its {key.split('_')[0]} shape {got} is not "
                                  f"{self.meta_path.name}'s {key} {list(want)}")
         self.observation_shape, self.action_shape = obs, act
-        vn = self.path.with_name(VECNORM)
         if self.normalize:
-            if not vn.is_file():
-                raise ValueError(f"model {self.path}: {self.meta_path.name} says normalize=true "
-                                 f"but {vn} does not exist")
-            try:
-                with open(vn, "rb") as fh:
-                    vecnorm = pickle.load(fh)
-                vecnorm.training = False
-                vecnorm.normalize_obs  # noqa: B018 - must be a VecNormalize
-            except Exception as exc:
-                raise ValueError(f"model {self.path}: cannot load {vn} "
-                                 f"({type(exc).__name__}: {exc})") from exc
-            self._vecnorm = vecnorm
+            self._vecnorm = self._load_stats(obs)
         self._model = model
         return self
 
+    def _load_stats(self, obs: tuple) -> ObsNormalization:
+        """The observation statistics next to the model: ``vecnormalize.npz``, or the pickled
+        ``vecnormalize.pkl`` of an older run (only with ``trust``)."""
+        vn, old = self.path.with_name(VECNORM), self.path.with_name(VECNORM_PICKLE)
+        src = vn if vn.is_file() else old
+        if vn.is_file():
+            stats = ObsNormalization.load(vn)
+        elif old.is_file():
+            if not self.trust:
+                raise _untrusted(self.path, f"the pickled statistics {old.name}")
+            try:
+                with open(old, "rb") as fh:
+                    vecnorm = pickle.load(fh)
+                stats = ObsNormalization.from_vecnormalize(vecnorm)
+            except Exception as exc:
+                raise ValueError(f"model {self.path}: cannot load {old} "
+                                 f"({type(exc).__name__}: {exc})") from exc
+        else:
+            raise ValueError(f"model {self.path}: {self.meta_path.name} says normalize=true "
+                             f"but neither {vn} nor {old.name} exists")
+        if stats.mean.shape != obs:
+            raise ValueError(f"model {self.path}: {src.name} holds statistics of shape "
+                             f"{stats.mean.shape}, the model's observations are {obs}")
+        return stats
+
     def _load_mlp(self) -> SavedPolicy:
         try:
-            with np.load(self.path) as z:
+            with np.load(self.path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
         except Exception as exc:
             raise ValueError(f"model {self.path}: cannot load it as an npz of MLP weights "

@@ -149,9 +149,10 @@ class SweepPlan:
 
 def plan_sweep(task: str, axis: str, values, policies, n_seeds: int = 50,
                seed_start: int | None = None, tol: float = 0.05, options: dict | None = None,
-               labels=None, t_final=None) -> SweepPlan:
+               labels=None, t_final=None, trust: bool = False) -> SweepPlan:
     """Check every value and policy (models loaded, options validated) before any rollout;
-    ``EvalInputError`` names the argument (``axis``/``values`` for the sweep's own)."""
+    ``EvalInputError`` names the argument (``axis``/``values`` for the sweep's own); ``trust``
+    as for :func:`~formation_env.evaluation.plan_evaluation`."""
     from .evaluation import EVAL_SEED_START, EvalInputError, check_options, plan_evaluation
 
     if axis not in AXES:
@@ -194,7 +195,7 @@ def plan_sweep(task: str, axis: str, values, policies, n_seeds: int = 50,
         plans.append(plan_evaluation(
             policies, task, n_seeds=n_seeds,
             seed_start=EVAL_SEED_START if seed_start is None else seed_start, tol=tol,
-            options={**options, **extra}, t_final=t_final, labels=labels))
+            options={**options, **extra}, t_final=t_final, labels=labels, trust=trust))
     return SweepPlan(task, axis, numbers, plans)
 
 

@@ -41,7 +41,8 @@ PPO_TINY = [*TINY, "--n-steps", "64", "--batch-size", "64", "--n-epochs", "1"]
 
 def _evaluates(model_zip: Path, scenario: str) -> None:
     base, opts = scenario_options(scenario)
-    ep = rollout(make_runner(str(model_zip), opts), base, [EVAL_SEED_START], t_final=1.0)
+    ep = rollout(make_runner(str(model_zip), opts, trust=True), base, [EVAL_SEED_START],
+                 t_final=1.0)
     assert ep.t.size == 21
     assert all(np.all(np.isfinite(ep.metrics[m])) for m in METRICS)
 
@@ -60,7 +61,8 @@ def test_sac_script_smoke(argv, scenario, algo, tmp_path):
     meta = json.loads((run / "model.json").read_text())
     assert meta["algo"] == algo and meta["total_timesteps"] >= 200
     assert meta["format_version"] == 1 and meta["task"] == scenario
-    assert (run / "vecnormalize.pkl").exists() and (run / "progress.csv").exists()
+    assert (run / "vecnormalize.npz").exists() and (run / "progress.csv").exists()
+    assert not list(run.rglob("*.pkl"))  # the statistics are arrays, checkpoints' too
     assert list(run.glob("events.out.tfevents*"))
     _evaluates(out, scenario)
     ckpt = run / "checkpoints" / "00000100"  # a checkpoint directory evaluates as it is
@@ -88,7 +90,8 @@ def _cli_evaluates(run: Path, scenario: str, tmp_path: Path, capsys) -> str:
     """``formation-env evaluate --seeds 2 --t-final 1`` on a saved run directory; its table."""
     code = cli_main(["evaluate", "--scenario", scenario, "--seeds", "2", "--t-final", "1",
                      "--policies", "adaptive", str(run), "--labels", "adaptive", "learned",
-                     "--no-plots", "--no-progress", "--out-dir", str(tmp_path / "ev")])
+                     "--no-plots", "--no-progress", "--out-dir", str(tmp_path / "ev"),
+                     "--trust-pickle"])  # an SB3 model.zip, trained here
     out = capsys.readouterr().out
     assert code == 0
     row = next(line for line in out.splitlines() if line.startswith("| learned |"))
@@ -141,7 +144,7 @@ def test_untrained_residual_sac_is_exactly_the_adaptive_controller(tmp_path):
 
     base, opts = scenario_options("hard_tetrahedron")
     seeds = [EVAL_SEED_START, EVAL_SEED_START + 1]
-    learned = rollout(make_runner(str(out), opts), base, seeds, t_final=3.0)
+    learned = rollout(make_runner(str(out), opts, trust=True), base, seeds, t_final=3.0)
     adaptive = rollout(make_runner("adaptive", opts), base, seeds, t_final=3.0)
     np.testing.assert_array_equal(learned.max_err, adaptive.max_err)
     for m in METRICS:

@@ -203,7 +203,8 @@ def _model_copy(saved_model, dest, zip_bytes=None, meta=None):
     return dest / "model.zip"
 
 
-EVAL = ["evaluate", "--seeds", "1", "--t-final", "0.2", "--no-plots", "--no-progress"]
+EVAL = ["evaluate", "--seeds", "1", "--t-final", "0.2", "--no-plots", "--no-progress",
+        "--trust-pickle"]  # an SB3 model.zip unpickles: the tests' own models are trusted
 
 
 def evaluate_args(tmp_path, *args):
@@ -215,6 +216,17 @@ def test_evaluate_saved_model_fixture_runs(saved_model, tmp_path, capsys):
                          capsys)
     assert code == 0, err
     assert "| ppo |" in out
+    assert "--trust-pickle" in out  # the table's command line reruns it as it ran
+
+
+def test_evaluate_saved_sb3_model_needs_trust(saved_model, tmp_path, capsys):
+    """An SB3 model.zip is unpickled when loaded: without --trust-pickle it is refused, in one
+    line that says how to opt in, before anything is written."""
+    argv = [a for a in evaluate_args(tmp_path, "--policies", str(saved_model)) if a !=
+            "--trust-pickle"]
+    code, _, err = run(argv, capsys)
+    usage_error(code, err, "--policies", "model.zip", "unpickling", "--trust-pickle")
+    assert not (tmp_path / "ev").exists()
 
 
 def _empty_zip() -> bytes:
@@ -255,7 +267,7 @@ def _meta(saved_model, **changes):
     ({"interface": KeyError}, ["'interface'", "missing"]),
     ({"interface": "decentralized"}, ["'interface'", "'decentralized'"]),
     ({"normalize": "yes"}, ["'normalize'", "'yes'"]),
-    ({"normalize": True}, ["vecnormalize.pkl"]),
+    ({"normalize": True}, ["vecnormalize.npz", "vecnormalize.pkl"]),
     ({"sb3_class": "NoSuchAlgo"}, ["'sb3_class'", "'NoSuchAlgo'"]),
     ({"sb3_class": KeyError, "algo": "mystery"}, ["'mystery'"]),
     ("[1, 2, 3]", ["JSON object", "array"]),

@@ -1,8 +1,10 @@
 """Saved policies (formation_env.saved) and ``module:function`` policies of the evaluation.
 
-One format: :func:`save_policy` writes ``model.zip`` + ``model.json`` (+ ``vecnormalize.pkl``),
+One format: :func:`save_policy` writes ``model.zip`` + ``model.json`` (+ ``vecnormalize.npz``),
 :func:`load_policy` checks it (errors name the file and the key, one line from the CLI) and acts
 deterministically; ``formation-env evaluate`` reads it, and drives any importable policy factory.
+An SB3 ``model.zip`` (and an older run's ``vecnormalize.pkl``) unpickles: it loads only with
+``trust=True`` / ``--trust-pickle``.
 """
 
 from __future__ import annotations
@@ -40,7 +42,8 @@ def one_line_error(code, err, *names) -> str:
     return lines[0]
 
 
-EVAL = ["evaluate", "--seeds", "2", "--t-final", "1", "--no-plots", "--no-progress"]
+EVAL = ["evaluate", "--seeds", "2", "--t-final", "1", "--no-plots", "--no-progress",
+        "--trust-pickle"]
 
 
 def _ppo(env):
@@ -94,13 +97,14 @@ def test_model_json_records_the_format(centralized):
     env = FormationGymEnv("tetrahedron", **OPTIONS)
     assert meta["observation_shape"] == list(env.observation_space.shape)
     assert meta["action_shape"] == list(env.action_space.shape)
-    assert meta["normalize"] is True and (centralized / "vecnormalize.pkl").is_file()
+    assert meta["normalize"] is True and (centralized / "vecnormalize.npz").is_file()
+    assert not (centralized / "vecnormalize.pkl").exists()  # nothing pickled
     assert meta["extra"] == {"note": "test"} and meta["total_timesteps"] == 0
 
 
 @pytest.mark.parametrize("where", ["", "model.zip", "model.json"])
 def test_load_policy_is_lazy_and_acts_deterministically(centralized, where):
-    policy = load_policy(centralized / where if where else centralized)
+    policy = load_policy(centralized / where if where else centralized, trust=True)
     assert isinstance(policy, SavedPolicy) and policy._model is None  # json only, so far
     assert policy.task == "tetrahedron" and policy.view == "centralized"
     assert policy.env_options["mass_range"] == (0.9, 1.1)  # tuples again
@@ -115,7 +119,7 @@ def test_load_policy_is_lazy_and_acts_deterministically(centralized, where):
 
 
 def test_act_takes_per_agent_dicts(centralized, shared):
-    central = load_policy(centralized)
+    central = load_policy(centralized, trust=True)
     penv = parallel_env("tetrahedron", **central.env_options)
     obs, _ = penv.reset(seed=EVAL_SEED_START)
     with pytest.raises(ValueError, match=r"observations must have shape \(66,\)"):
@@ -127,7 +131,7 @@ def test_act_takes_per_agent_dicts(centralized, shared):
     np.testing.assert_allclose(np.concatenate([acts[a] for a in penv.possible_agents]), flat,
                                rtol=1e-6)
 
-    policy = load_policy(shared)
+    policy = load_policy(shared, trust=True)
     env = policy.make_env()  # a ParallelEnv: act pads each agent's observation itself
     obs, _ = env.reset(seed=EVAL_SEED_START)
     acts = policy.act(obs)
@@ -157,13 +161,13 @@ def test_saved_policy_evaluates_like_its_runner(centralized, shared, tmp_path, c
 def test_legacy_model_json_is_read_as_format_0(centralized, tmp_path):
     run_dir = tmp_path / "legacy"
     run_dir.mkdir()
-    for name in ("model.zip", "vecnormalize.pkl"):
+    for name in ("model.zip", "vecnormalize.npz"):
         (run_dir / name).write_bytes((centralized / name).read_bytes())
     (run_dir / "model.json").write_text(json.dumps({
         "algo": "rppo", "sb3_class": "PPO", "interface": "centralized", "scenario": "tetrahedron",
         "env_scenario": "tetrahedron", "env_options": OPTIONS, "normalize": True,
         "total_timesteps": 0}))
-    old, new = load_policy(run_dir), load_policy(centralized)
+    old, new = load_policy(run_dir, trust=True), load_policy(centralized, trust=True)
     assert old.meta["format_version"] == 0 and old.view == "centralized"
     # format 0 predates the v2 ids: its defaults are those of v1 (5 substeps on every task)
     assert new.env_options["substeps"] == 7
@@ -193,7 +197,7 @@ def test_save_policy_rejects_bad_input_and_writes_nothing(tmp_path):
 
 def _copy(src: Path, dest: Path, meta) -> Path:
     dest.mkdir()
-    for name in ("model.zip", "vecnormalize.pkl"):
+    for name in ("model.zip", "vecnormalize.npz", "vecnormalize.pkl"):
         if (src / name).exists():
             (dest / name).write_bytes((src / name).read_bytes())
     (dest / "model.json").write_text(meta if isinstance(meta, str) else json.dumps(meta))
@@ -241,10 +245,10 @@ def test_bad_model_json_is_one_line_naming_file_and_key(changes, names, centrali
 
 def test_missing_vecnormalize(centralized, tmp_path, capsys):
     run_dir = _copy(centralized, tmp_path / "run", _changed(centralized))
-    (run_dir / "vecnormalize.pkl").unlink()
+    (run_dir / "vecnormalize.npz").unlink()
     code, _, err = run([*EVAL, "--out-dir", str(tmp_path / "ev"), "--policies",
                         str(run_dir / "model.zip")], capsys)
-    one_line_error(code, err, "--policies", "vecnormalize.pkl")
+    one_line_error(code, err, "--policies", "vecnormalize.npz", "vecnormalize.pkl")
 
 
 # --- module:function policies -------------------------------------------------------------------
@@ -280,9 +284,9 @@ def test_a_saved_policy_is_a_callable_policy_too(centralized):
     """load_policy(path).act takes and gives per-agent dicts: the callable runner drives it."""
     from formation_env.evaluation import CallableRunner
 
-    policy = load_policy(centralized)
+    policy = load_policy(centralized, trust=True)
     seeds = [EVAL_SEED_START, EVAL_SEED_START + 1]
-    as_model = make_runner(str(centralized), {})
+    as_model = make_runner(str(centralized), {}, trust=True)
     as_callable = CallableRunner("c", "x:y", as_model.options, lambda env: policy)
     a = rollout(as_model, "tetrahedron", seeds, t_final=1.0)
     b = rollout(as_callable, "tetrahedron", seeds, t_final=1.0)
@@ -312,3 +316,95 @@ def test_evaluate_help_documents_callable_policies(capsys):
     code, out, _ = run(["evaluate", "--help"], capsys)
     text = " ".join(out.split())
     assert code == 0 and "module:function" in text and "act(observations) -> actions" in text
+
+
+# --- trust: files that unpickle load only when asked to -----------------------------------------
+
+
+class _Touch:
+    """Unpickles into ``Path(path).touch()``: a harmless stand-in for a command a crafted pickle
+    would run."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+
+    def __reduce__(self):
+        return (Path.touch, (self.path,))
+
+
+def _crafted_zip(path: Path, marker: Path) -> None:
+    """A model.zip whose ``data`` holds a serialized (cloudpickled) object, as SB3 writes them."""
+    import base64
+    import pickle
+    import zipfile
+
+    blob = base64.b64encode(pickle.dumps(_Touch(marker))).decode()
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("data", json.dumps({"policy_class": {":type:": "<class 'type'>",
+                                                        ":serialized:": blob}}))
+
+
+@pytest.mark.parametrize("crafted", ["vecnormalize.pkl", "model.zip"])
+def test_a_crafted_pickle_is_refused_without_trust(centralized, tmp_path, capsys, crafted):
+    """`evaluate --policies <run>` used to unpickle vecnormalize.pkl (and SB3 model.zip): a
+    crafted file ran a command. Without trust nothing is unpickled: one line saying how to opt
+    in; with trust the same file does run (it is the opt-in that protects)."""
+    import pickle
+
+    from formation_env.saved import UntrustedPickleError
+
+    marker = tmp_path / "ran"
+    run_dir = _copy(centralized, tmp_path / "run", _changed(centralized))
+    if crafted == "vecnormalize.pkl":  # an older run's statistics, pickled
+        (run_dir / "vecnormalize.npz").unlink()
+        (run_dir / "vecnormalize.pkl").write_bytes(pickle.dumps(_Touch(marker)))
+    else:
+        _crafted_zip(run_dir / "model.zip", marker)
+    with pytest.raises(UntrustedPickleError, match=r"trust=True.*--trust-pickle"):
+        load_policy(run_dir).load()
+    ev = [a for a in EVAL if a != "--trust-pickle"]
+    code, _, err = run([*ev, "--scenario", "tetrahedron", "--out-dir", str(tmp_path / "ev"),
+                        "--policies", str(run_dir)], capsys)
+    one_line_error(code, err, "--policies", "unpickling", "--trust-pickle")
+    assert not marker.exists() and not (tmp_path / "ev").exists()
+    with pytest.raises(ValueError):  # trusted: unpickled (it runs), then it is no model
+        load_policy(run_dir, trust=True).load()
+    assert marker.exists()
+
+
+def test_pickled_statistics_of_an_older_run_load_with_trust_and_act_the_same(centralized,
+                                                                              tmp_path):
+    """A run saved before vecnormalize.npz holds vecnormalize.pkl: read with trust, converted to
+    the same arrays, the same actions."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    new = load_policy(centralized, trust=True)
+    venv = VecNormalize(DummyVecEnv([lambda: FormationGymEnv("tetrahedron", **OPTIONS)]))
+    venv.obs_rms.mean, venv.obs_rms.var = new.vecnormalize.mean, new.vecnormalize.var
+    venv.obs_rms.count = new.vecnormalize.count
+    run_dir = _copy(centralized, tmp_path / "old", _changed(centralized))
+    (run_dir / "vecnormalize.npz").unlink()
+    venv.save(str(run_dir / "vecnormalize.pkl"))
+    old = load_policy(run_dir, trust=True)
+    obs = np.random.default_rng(1).normal(size=(5, *new.observation_shape)).astype(np.float32)
+    np.testing.assert_array_equal(old.act(obs), new.act(obs))
+    np.testing.assert_array_equal(venv.normalize_obs(obs), new.vecnormalize.normalize_obs(obs)
+                                  .astype(np.float32))
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"var": -np.ones(66)}, "var must be >= 0"),
+    ({"mean": np.full(66, np.nan)}, "mean has non-finite entries"),
+    ({"mean": np.zeros(5), "var": np.ones(5)}, "statistics of shape (5,)"),
+    ({"clip_obs": np.array(0.0)}, "clip_obs must be a finite number > 0"),
+    ({"count": None}, "missing arrays ['count']"),
+])
+def test_bad_statistics_npz_is_named(centralized, tmp_path, change, message):
+    run_dir = _copy(centralized, tmp_path / "run", _changed(centralized))
+    with np.load(centralized / "vecnormalize.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(change)
+    np.savez(run_dir / "vecnormalize.npz", **{k: v for k, v in arrays.items() if v is not None})
+    with pytest.raises(ValueError, match="vecnormalize.npz") as info:
+        load_policy(run_dir, trust=True).load()
+    assert message in str(info.value)
