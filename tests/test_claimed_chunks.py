@@ -21,6 +21,13 @@ from formation_env.core import kernels, specialise
 pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
 
 
+@pytest.fixture(autouse=True)
+def _cpus_for_every_thread_count(monkeypatch):
+    """These tests ask for up to 3 threads whatever the machine: kernels.n_threads caps the
+    thread count at the CPUs the process may use, which here are said to be plenty."""
+    monkeypatch.setattr(kernels, "_usable_cpus", lambda: 64)
+
+
 def _grab_fn():
     import numba
 
@@ -268,7 +275,8 @@ def test_run_claimed_joins_pool_threads_spinning_or_blocking(monkeypatch, thread
     on the futures; a pool thread's error reaches it either way, and its writes are visible."""
     if not blocks and not kernels._JIT:
         pytest.skip("NUMBA_DISABLE_JIT: the join blocks on the futures")
-    monkeypatch.setenv(kernels.THREADS_VAR, str(threads))
+    monkeypatch.setattr(kernels, "n_threads", lambda: threads)  # not capped at cpus: the
+    # affinity may shrink after the thread count was read
     monkeypatch.setattr(kernels, "JOIN_SPINS", spins)  # ~30 s of spinning, or none
     monkeypatch.setattr(kernels, "_usable_cpus", lambda: cpus)
     blocked, released, lock = [], threading.Event(), threading.Lock()

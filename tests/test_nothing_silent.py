@@ -161,6 +161,29 @@ def test_malformed_thread_count_warns_once_and_changes_nothing(monkeypatch, raw)
     assert got == expected
 
 
+@pytest.mark.parametrize("raw", ["99999", "3", "-3", "1e3", "9" * 5000])
+def test_thread_count_is_capped_at_the_usable_cpus_with_one_warning(monkeypatch, raw):
+    """FORMATION_ENV_THREADS=99999 was taken as it was: ~2,000 threads, 3 steps of 1,024
+    formations in 16-42 s. Now it is capped at the CPUs this process may use (its affinity),
+    with one warning; a value that is no integer >= 1 warns once and uses them too."""
+    monkeypatch.setattr(kernels, "_usable_cpus", lambda: 2)
+    monkeypatch.setattr(kernels, "_parsed", {})
+    monkeypatch.delenv(kernels.THREADS_VAR, raising=False)
+    expected = _vec_rollout()
+    monkeypatch.setenv(kernels.THREADS_VAR, raw)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert kernels.n_threads() == 2
+        got = _vec_rollout()
+        assert kernels.n_threads() == 2
+    msgs = [str(w.message) for w in caught if kernels.THREADS_VAR in str(w.message)]
+    assert len(msgs) == 1 and "2" in msgs[0] and len(msgs[0]) < 200, msgs
+    assert ("more than the 2 CPUs" if raw in ("99999", "3") else "must be an integer >= 1") \
+        in msgs[0]
+    assert kernels._POOL is None or kernels._POOL._max_workers <= 2
+    assert got == expected
+
+
 # -------------------------------------------------------------------------------------------------
 # 7. one clip warning per env, counted in the infos
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -1072,33 +1072,41 @@ _POOL = None
 
 
 THREADS_VAR = "FORMATION_ENV_THREADS"
-_parsed: dict[str | None, int] = {}
+_parsed: dict[tuple[str | None, int], int] = {}  # (variable, usable CPUs) -> threads
 
 
 def n_threads() -> int:
-    """Threads for large batches: ``FORMATION_ENV_THREADS`` (an integer >= 1) or the CPU count.
+    """Threads for large batches: ``FORMATION_ENV_THREADS`` (an integer >= 1) or the CPUs this
+    process may run on (:func:`_usable_cpus`), and never more than those.
 
     Read at every call (a change takes effect at the next step). A value that is not an integer
-    >= 1 is ignored with one warning naming the variable, and the CPU count is used.
+    >= 1 is ignored with one warning naming the variable, and the usable CPUs are used; a value
+    above them is capped at them with one warning (99999 threads used to be spawned: a step
+    of 1024 episodes took seconds instead of milliseconds).
     """
-    raw = os.environ.get(THREADS_VAR)
-    k = _parsed.get(raw)
+    raw, cpus = os.environ.get(THREADS_VAR), _usable_cpus()
+    k = _parsed.get((raw, cpus))
     if k is None:
-        default = os.cpu_count() or 1
         if raw is None:
-            k = default
+            k = cpus
         else:
+            import warnings
+
             try:
                 k = int(raw.strip())
-            except ValueError:
+            except ValueError:  # not an integer (or one of more than 4300 digits)
                 k = 0
+            shown = raw if len(raw) <= 40 else f"{raw[:37]}..."
             if k < 1:
-                import warnings
-
-                warnings.warn(f"{THREADS_VAR} must be an integer >= 1, got {raw!r}; using "
-                              f"{default} (the CPU count)", RuntimeWarning, stacklevel=2)
-                k = default
-        _parsed[raw] = k
+                warnings.warn(f"{THREADS_VAR} must be an integer >= 1, got {shown!r}; using "
+                              f"{cpus} (the CPUs this process may use)", RuntimeWarning,
+                              stacklevel=2)
+                k = cpus
+            elif k > cpus:
+                warnings.warn(f"{THREADS_VAR}={shown} is more than the {cpus} CPUs this process "
+                              f"may use; using {cpus}", RuntimeWarning, stacklevel=2)
+                k = cpus
+        _parsed[raw, cpus] = k
     return k
 
 
