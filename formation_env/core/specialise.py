@@ -725,8 +725,94 @@ def module_source(st: Structure) -> str:
     return "".join(parts)
 
 
+class CacheError(OSError):
+    """A file of the cache directory is corrupt (a truncated or garbled numba index or data file,
+    a generated module that is not the one it should be). The file is repaired (removed or
+    written again) for the next process; this one keeps the generic kernels."""
+
+
+def _sound_numba_file(f: Path, data: bytes) -> bool:
+    """Whether numba can read its cache file ``f`` (contents ``data``) as it will at the first
+    call: an index (``.nbi``) is numba's version, then ``(stamp, overloads)``; a data file
+    (``.nbc``) the tuple of a compile result. They are unpickled here as numba unpickles them (the
+    package's own cache, not a file given by anyone: see docs/saved_policies.md for those)."""
+    import io
+    import pickle
+
+    try:
+        if f.suffix == ".nbi":
+            stream = io.BytesIO(data)
+            version = pickle.load(stream)
+            import numba
+
+            if version != numba.__version__:  # another numba's: it does not read on
+                return True
+            stamp, overloads = pickle.loads(stream.read())
+            return isinstance(overloads, dict)
+        payload = pickle.loads(data)
+        from numba.core.compiler import CompileResult
+
+        return isinstance(payload, tuple) and len(payload) == _rebuild_args(CompileResult)
+    except Exception:  # truncated, garbled: UnpicklingError, EOFError, ValueError, ...
+        return False
+
+
+def _rebuild_args(cls) -> int:
+    """How many items numba's ``CompileResult._rebuild`` takes after the target context (the
+    length of a cache data file's tuple)."""
+    import inspect
+
+    return len(inspect.signature(cls._rebuild).parameters) - 1
+
+
+def _numba_cache_files(path: Path) -> list[Path]:
+    """numba's index (``.nbi``) and data (``.nbc``) files of the generated module ``path``: in
+    its ``__pycache__``, or under ``NUMBA_CACHE_DIR`` when that is set."""
+    pattern = f"{path.stem}.*.nb[ic]"
+    files = sorted((path.parent / "__pycache__").glob(pattern))
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        files += sorted(Path(os.environ["NUMBA_CACHE_DIR"]).rglob(pattern))
+    return files
+
+
+def _check_numba_cache(path: Path) -> None:
+    """:class:`CacheError` if a numba cache file of the module ``path`` is corrupt (numba would
+    fail to read it at the first call: ``UnpicklingError``, ``EOFError``, ``TypeError``); the
+    corrupt files are removed first, so that the next process compiles them again."""
+    bad = []
+    for f in _numba_cache_files(path):
+        try:
+            data = f.read_bytes()
+        except FileNotFoundError:  # removed meanwhile (numba replaces its files)
+            continue
+        if not _sound_numba_file(f, data):
+            bad.append(f)
+    if bad:
+        for f in bad:
+            f.unlink(missing_ok=True)
+        raise CacheError(f"corrupt numba cache file {bad[0]} (truncated or garbled"
+                         f"{f', and {len(bad) - 1} more' if len(bad) > 1 else ''}); removed, "
+                         "the next process compiles it again")
+
+
+def _write_module(path: Path, src: str) -> None:
+    """Write ``src`` to ``path`` atomically (another process may import it meanwhile)."""
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    try:
+        tmp.write_bytes(src.encode())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def load(st: Structure):
-    """The generated module of ``st`` (written and imported on first use, then kept)."""
+    """The generated module of ``st`` (written and imported on first use, then kept).
+
+    Raises :class:`CacheError` (an OSError: the task keeps the generic kernels, with one
+    warning) if the module's file in the cache holds something else than its source (garbled,
+    truncated, not UTF-8: it is written again) or one of numba's cache files of it is corrupt
+    (it is removed); either way the next process finds a sound cache. The module is compiled
+    from its source text (no ``.pyc`` is read)."""
     src = module_source(st)
     digest = hashlib.sha256((src + _imported_sources()).encode()).hexdigest()[:20]
     with _LOCK:
@@ -736,16 +822,23 @@ def load(st: Structure):
             directory = cache_dir()
             directory.mkdir(parents=True, exist_ok=True)
             path = directory / f"{name}.py"
-            if not path.exists() or path.read_text() != src:
-                tmp = path.with_suffix(f".{os.getpid()}.tmp")
-                try:
-                    tmp.write_text(src)
-                    os.replace(tmp, path)  # atomic: another process may import it meanwhile
-                finally:
-                    tmp.unlink(missing_ok=True)
+            if not path.exists():
+                _write_module(path, src)
+            elif path.read_bytes() != src.encode():  # its name is its content's hash
+                _write_module(path, src)
+                for f in _numba_cache_files(path):  # compiled from what the file held
+                    f.unlink(missing_ok=True)
+                raise CacheError(f"the generated module {path} did not hold its source "
+                                 "(garbled or truncated); written again, the next process "
+                                 "compiles it")
             spec = importlib.util.spec_from_file_location(name, path)
             mod = importlib.util.module_from_spec(spec)
             sys.modules[name] = mod
-            spec.loader.exec_module(mod)
+            try:
+                exec(compile(src, str(path), "exec"), mod.__dict__)
+                _check_numba_cache(path)  # its data files refer to the module: imported first
+            except BaseException:
+                del sys.modules[name]
+                raise
             _LOADED[digest] = mod
         return mod
