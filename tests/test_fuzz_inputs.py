@@ -19,6 +19,7 @@ import io
 import math
 import os
 import shutil
+import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -328,6 +329,7 @@ def _cache_copy(module: Path):
         for f in (module.parent / "__pycache__").glob(f"{module.stem}.*.nb[ic]"):
             shutil.copy(f, cache / "__pycache__" / f.name)
         old, loaded = os.environ.get(specialise.CACHE_VAR), dict(specialise._LOADED)
+        imported = sys.modules.get(module.stem)  # the session's: numba's data files import it
         os.environ[specialise.CACHE_VAR] = str(cache)
         specialise._LOADED.clear()
         try:
@@ -335,6 +337,8 @@ def _cache_copy(module: Path):
         finally:
             specialise._LOADED.clear()
             specialise._LOADED.update(loaded)
+            if imported is not None:
+                sys.modules[module.stem] = imported
             if old is None:
                 os.environ.pop(specialise.CACHE_VAR, None)
             else:
@@ -371,6 +375,8 @@ def test_a_corrupt_cache_warns_once_and_falls_back(warm_entry, kind, how):
         f.write_bytes({"truncate": data[: len(data) // 2], "non-utf8": b"\xff\xfe" + data,
                        "garble": data.replace(b"def ", b"dfe ", 1)}[how])
         _step_warns_once_and_falls_back(cache, ref)
+        # the module already imported from the session's cache is still the one imported
+        assert sys.modules[module.stem].__file__ == str(module)
         if kind == "py":
             assert f.read_bytes() == module.read_bytes()  # written again
         else:

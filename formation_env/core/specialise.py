@@ -833,12 +833,16 @@ def load(st: Structure):
                                  "compiles it")
             spec = importlib.util.spec_from_file_location(name, path)
             mod = importlib.util.module_from_spec(spec)
+            before = sys.modules.get(name)  # the same module from another cache directory
             sys.modules[name] = mod
             try:
                 exec(compile(src, str(path), "exec"), mod.__dict__)
                 _check_numba_cache(path)  # its data files refer to the module: imported first
             except BaseException:
-                del sys.modules[name]
+                if before is None:
+                    del sys.modules[name]
+                else:
+                    sys.modules[name] = before
                 raise
             _LOADED[digest] = mod
         return mod
