@@ -352,14 +352,21 @@ def _entry_files(cache: Path, module: Path) -> dict[str, list[Path]]:
             "nbc": sorted(pyc.glob(f"{module.stem}.*.nbc"))}
 
 
-def _step_warns_once_and_falls_back(cache: Path, ref: np.ndarray) -> None:
+def _step_warns_once_and_falls_back(cache: Path, ref: np.ndarray, *, or_reads_it=False) -> None:
+    """The first step warns once and runs the generic kernels, the same numbers; with
+    ``or_reads_it``, a file that numba still reads as before (a garbled byte it skips, e.g. a
+    pickle opcode that pushes a value nobody pops) may also give the specialised kernel, with
+    no warning and the same numbers."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         env, obs = _first_step()
     msgs = [str(w.message) for w in caught if "specialised kernel" in str(w.message)]
+    np.testing.assert_array_equal(obs, ref)  # the same numbers
+    if or_reads_it and env.task._period_call._specialised:
+        assert not msgs, msgs
+        return
     assert len(msgs) == 1 and "CacheError" in msgs[0], [str(w.message) for w in caught]
     assert env.task._period_call._specialised is False  # the generic kernels
-    np.testing.assert_array_equal(obs, ref)  # the same numbers
 
 
 @pytest.mark.parametrize(("kind", "how"), [("nbi", "truncate"), ("nbc", "truncate"),
@@ -398,4 +405,4 @@ def test_any_truncated_or_garbled_cache_file_warns_once(warm_entry, kind, which,
         if bad == data:
             return
         f.write_bytes(bad)
-        _step_warns_once_and_falls_back(cache, ref)
+        _step_warns_once_and_falls_back(cache, ref, or_reads_it=kind != "py" and how == "prefix")
