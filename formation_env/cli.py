@@ -105,6 +105,20 @@ nonnegative_int = _int_at_least(0)
 """argparse type: an integer >= 0."""
 
 
+def seed_arg(text: str) -> int:
+    """argparse type: a seed, an integer in [0, 2**64 - 1] (:data:`~formation_env.core.checks.MAX_SEED`)."""
+    from .core.checks import MAX_SEED
+
+    try:
+        x = int(text)
+    except ValueError:  # also an integer of more than 4300 digits
+        x = None
+    if x is None or not 0 <= x <= MAX_SEED:
+        shown = text if len(text) <= 40 else f"{text[:37]}..."
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**64 - 1], got {shown!r}")
+    return x
+
+
 def path_arg(text: str) -> Path:
     """argparse type: a non-empty path."""
     if not text.strip():
@@ -235,7 +249,7 @@ def _add_simulate(sub) -> None:
                    help="a task (`formation-env tasks` lists them): its geometry, agents and "
                         "initial condition; env options such as randomisation do not apply "
                         "(default: %(default)s)")
-    p.add_argument("--seed", type=nonnegative_int, default=None,
+    p.add_argument("--seed", type=seed_arg, default=None,
                    help="seed of a random_<N> scenario (default 0); only for random_<N>")
     p.add_argument("--controller", choices=CONTROLLERS, default="ida-pbc",
                    help="default: %(default)s")
@@ -411,6 +425,10 @@ def add_rollout_args(p: argparse.ArgumentParser, *, seeds: int) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override an env option of the task (VALUE parsed as JSON, e.g. "
                         "u_sat=60 or mass_range=[0.8,1.2]); repeatable")
+    p.add_argument("--trust-pickle", action="store_true",
+                   help="allow loading saved SB3 models (model.zip, vecnormalize.pkl): they are "
+                        "unpickled, which runs any code they hold; only for files from a source "
+                        "you trust (MLP policy.npz runs never need it)")
 
 
 def check_rollout_args(args: argparse.Namespace) -> dict:
@@ -444,7 +462,8 @@ def _add_evaluate(sub) -> None:
                     "intervals) and plots. Policies: zero, adaptive, ida-pbc, gradient "
                     "(continuous-time, inside the integrator), policy:<name>[@<dt>] (distributed "
                     "force-mode policies), a saved model (formation_env.saved: a run directory, "
-                    "or its model.zip with model.json next to it), or module:function (e.g. "
+                    "or its model.zip with model.json next to it; an SB3 model.zip unpickles and "
+                    "needs --trust-pickle), or module:function (e.g. "
                     "mypkg.policies:make_policy; any other policy: RLlib, TorchRL, your own): "
                     "function(env) is called once per episode with a FormationParallelEnv of "
                     "the scenario and returns a policy with act(observations) -> actions, or a "
@@ -499,6 +518,10 @@ def parse_overrides(args: argparse.Namespace) -> dict:
             val = json.loads(value)
         except json.JSONDecodeError:
             val = value
+        except RecursionError:
+            args.parser.error(f"argument --set: {key}: the value is nested too deeply")
+        except ValueError as exc:  # an integer of more than 4300 digits
+            args.parser.error(f"argument --set: {key}: {str(exc).split(';')[0]}")
         options[key] = tuple(val) if isinstance(val, list) else val
     return options
 
@@ -523,15 +546,22 @@ def resolve_task(args: argparse.Namespace, fallback: str, flag: str = "--task") 
 
 
 def _check_evaluate(args: argparse.Namespace) -> None:
-    from .evaluation import DEFAULT_TASK, EvalInputError, plan_evaluation
+    from .evaluation import DEFAULT_TASK, EvalInputError, output_files, plan_evaluation
 
     resolve_task(args, DEFAULT_TASK, "--scenario")
     options = check_rollout_args(args)
     check_writable(args, "--markdown", args.markdown)
+    if args.markdown is not None:
+        clash = [f for f in output_files(args.out_dir, args.plots)
+                 if f.resolve() == args.markdown.resolve()]
+        if clash:
+            args.parser.error(f"argument --markdown: {args.markdown} is also written as "
+                              f"{clash[0].name} of --out-dir {args.out_dir}; give another path")
     try:
         args.plan = plan_evaluation(args.policies, args.scenario, n_seeds=args.seeds,
                                     seed_start=args.seed_start, tol=args.tol, options=options,
-                                    t_final=args.t_final, labels=args.labels)
+                                    t_final=args.t_final, labels=args.labels,
+                                    trust=args.trust_pickle)
     except EvalInputError as exc:
         args.parser.error(f"argument {EVAL_FLAGS.get(exc.argument, exc.argument)}: {exc}")
     except ImportError as exc:  # a saved model without stable-baselines3
@@ -554,6 +584,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     cmd += ["--labels", *args.labels] if args.labels else []
     cmd += [f"--set={item}" for item in args.overrides]
     cmd += ["--t-final", f"{args.t_final:g}"] if args.t_final is not None else []
+    cmd += ["--trust-pickle"] if args.trust_pickle else []
     result.command = f"{PROG} " + shlex.join(cmd)
     try:
         files = result.write(args.out_dir, plots=args.plots)
@@ -621,7 +652,8 @@ def _check_sweep(args: argparse.Namespace) -> None:
     try:
         args.plan = plan_sweep(args.scenario, args.axis, args.values, args.policies,
                                n_seeds=args.seeds, seed_start=args.seed_start, tol=args.tol,
-                               options=options, labels=args.labels, t_final=args.t_final)
+                               options=options, labels=args.labels, t_final=args.t_final,
+                               trust=args.trust_pickle)
     except EvalInputError as exc:
         args.parser.error(f"argument {flags.get(exc.argument, exc.argument)}: {exc}")
     except ImportError as exc:
