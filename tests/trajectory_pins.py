@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+import formation_env
+
 PIN_FILE = Path(__file__).with_name("trajectory_hashes.json")
 STEPS = 600
 BACKENDS = ("numba", "numpy")
@@ -56,6 +58,8 @@ def _feed(h, x) -> None:
     if isinstance(x, dict):
         if "edge_errors" in x:  # one agent's info
             x = {k: v for k, v in x.items() if k in PINNED_INFO_KEYS}
+            if "reason" in x:  # the pins hold the reason by name (None or a str), as it was
+                x["reason"] = formation_env.reason_name(x["reason"])
         for k in sorted(x):
             h.update(f"<{k}>".encode())
             _feed(h, x[k])
