@@ -193,11 +193,12 @@ def test_unknown_scenario_name():
 # controllers and simulate
 # ------------------------------------------------------------------------------------------
 def test_unknown_controller(scenario):
-    match = r"controller must be one of \('ida-pbc', 'adaptive', 'gradient', 'zero'\), got 'pid'"
+    match = (r"controller must be one of \('ida-pbc', 'adaptive', 'gradient', 'zero', 'pid', "
+             r"'adaptive-zoh'\), got 'pd'")
     with pytest.raises(ValueError, match=match):
-        make_controller("pid", scenario.formation, scenario.agents)
+        make_controller("pd", scenario.formation, scenario.agents)
     with pytest.raises(ValueError, match=match):
-        simulate(scenario, "pid", t_final=0.01, dt=1e-3)
+        simulate(scenario, "pd", t_final=0.01, dt=1e-3)
 
 
 @pytest.mark.parametrize(("kw", "match"), [
