@@ -283,16 +283,23 @@ def main(args: Args) -> dict:
                "wall_s_to_target": None if hit is None else hit[1], "run_dir": str(out),
                "success_tol": SUCCESS_TOL, "kept_round": kept_round}
     if args.eval_seeds:
-        from formation_env.evaluation import plan_evaluation, run_plan, task_horizon
+        from formation_env.evaluation import (
+            plan_evaluation,
+            run_plan,
+            task_horizon,
+            trained_integrator,
+        )
 
+        # the teacher integrates as the student does (the setting it recorded)
         teacher_spec = args.teacher if privileged else f"sampled:{args.teacher}"
         plan = plan_evaluation([teacher_spec, str(out)], task_name, n_seeds=args.eval_seeds,
-                               t_final=task_horizon(task_name))
+                               t_final=task_horizon(task_name),
+                               options=trained_integrator([out]))
         plan.runners[-1].label = label
         res = run_plan(plan)
         s = res.summaries[-1]
         summary["eval"] = {m: s[m] for m in ("success", "final_max", "settling", "return",
-                                             "energy", "collisions")}
+                                             "energy", "collisions", "diverged")}
         print(res.markdown())
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     print(f"time to {args.target:.0%} validation success: "

@@ -70,13 +70,16 @@ class Args:
     """where the tables go"""
 
 
-def first_crossing(curve: Path, target: float) -> tuple[int | None, float | None]:
+def first_crossing(curve: Path, target: float) -> tuple[int | None, float | None, float | None]:
     """(formation-steps, training seconds) of the first validation point at or above ``target``
-    in a run's ``curve.csv``, or (None, None)."""
-    for row in csv.DictReader(open(curve)):
+    in a run's ``curve.csv`` (or None, None), and the validation success before any training
+    (the row at step 0, None when the curve has none)."""
+    rows = list(csv.DictReader(open(curve)))
+    start = next((float(r["val_success"]) for r in rows if int(r["env_steps"]) == 0), None)
+    for row in rows:
         if float(row["val_success"]) >= target:
-            return int(row["env_steps"]), float(row["wall_s"])
-    return None, None
+            return int(row["env_steps"]), float(row["wall_s"]), start
+    return None, None, start
 
 
 def train(args: Args) -> list[dict]:
@@ -96,10 +99,11 @@ def train(args: Args) -> list[dict]:
                     task=TASK, teacher="pid", seed=seed, rounds=args.dagger_rounds,
                     val_seeds=args.val_seeds, eval_seeds=0, target=args.target, runs=str(root),
                     label=LEARNERS[learner]))
-            steps, wall = first_crossing(Path(s["run_dir"]) / "curve.csv", args.target)
+            steps, wall, start = first_crossing(Path(s["run_dir"]) / "curve.csv", args.target)
             runs.append({"learner": learner, "label": LEARNERS[learner], "seed": seed,
                          "run_dir": s["run_dir"], "env_steps": s["env_steps"],
                          "train_wall_s": round(s["train_wall_s"], 2),
+                         "val_success_untrained": start,
                          "steps_to_target": steps, "wall_s_to_target": wall,
                          "total_wall_s": round(time.perf_counter() - t0, 2)})
     return runs
@@ -121,6 +125,10 @@ def report_time(runs: list[dict], target: float, out: Path) -> None:
                f"median {statistics.median(r['steps_to_target'] for r in hit):,.0f} steps, "
                f"{statistics.median(r['wall_s_to_target'] for r in hit):.1f} s")
         print(f"  {mine[0]['label']}: {per} ({med})")
+        if all(r["steps_to_target"] == 0 for r in mine):
+            print(f"    (reached before any update: the untrained policy is its base, at "
+                  f"{statistics.median(r['val_success_untrained'] for r in mine):.0%} validation "
+                  "success; this measures the base, not the learning)")
 
 
 def main(args: Args) -> None:

@@ -38,8 +38,10 @@ sys.path.insert(0, str(ROOT))
 
 from baselines.suite import CONFIGS, REGIMES  # noqa: E402
 
-ANALYTIC_ROWS = ("zero", "sampled:adaptive", "sampled:ida-pbc", "sampled:gradient", "adaptive",
-                 "ida-pbc", "gradient")
+ANALYTIC_ROWS = ("zero", "sampled:pid", "sampled:adaptive-zoh", "sampled:adaptive",
+                 "sampled:ida-pbc", "sampled:gradient", "pid", "adaptive", "ida-pbc", "gradient")
+"""The analytic rows beside every learned one: the sampled-data designs and the paper's laws on the
+agents' observations (``sampled:``), and the privileged continuous-time laws (plain names)."""
 THRESHOLD = 0.9
 """Validation success rate of the time-to-threshold columns."""
 BOOTSTRAP_REPS = 2000
@@ -189,7 +191,8 @@ def regime_report(regime: str, args: Args, out: Path) -> tuple[list[str], list[d
         reached = [t for t in tts if math.isfinite(t[0])]
         rows.append({
             "regime": regime, "policy": CONFIGS[c][0],
-            "information": ("agents' observations" if c in ("ippo", "rippo_measured") else
+            "information": ("agents' observations" if c in ("ippo", "rippo_measured",
+                                                            "rippo_pid") else
                             "team's observations" if c == "ppo" else
                             "own observations + privileged base"),
             "integrator": "; ".join(integrators),

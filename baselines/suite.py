@@ -37,6 +37,8 @@ CONFIGS = {
     "rippo_measured": ("residual PPO (measured base)",
                        lambda g: ["--env", f"formation_env/{g}Residual-v1",
                                   "--env-kwargs", "reference_input", "measured"]),
+    "rippo_pid": ("residual PPO (sampled PID base)",
+                  lambda g: ["--env", f"formation_env/{g}Residual-v3"]),
 }
 """Configuration -> (label, vec_ppo.py arguments for a regime's Gymnasium name)."""
 
@@ -46,7 +48,7 @@ class Args:
     regimes: tuple[str, ...] = tuple(REGIMES)
     """regimes (tasks) to train and report on"""
     configs: tuple[str, ...] = tuple(CONFIGS)
-    """configurations (ippo, ppo, rippo_true, rippo_measured)"""
+    """configurations (ippo, ppo, rippo_true, rippo_measured, rippo_pid)"""
     seeds: tuple[int, ...] = (0, 1, 2)
     """training seeds"""
     jobs: int = 2

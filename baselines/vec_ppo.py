@@ -128,8 +128,9 @@ class Args:
     """validation seeds (5000 and up) of each learning-curve point; 0: no curve"""
     eval_seeds: int = 100
     """held-out seeds (10000 and up) of the final evaluation; 0 skips it"""
-    compare: tuple[str, ...] = ("zero", "sampled:adaptive", "sampled:ida-pbc", "sampled:gradient",
-                                "adaptive", "ida-pbc", "gradient")
+    compare: tuple[str, ...] = ("zero", "sampled:pid", "sampled:adaptive-zoh", "sampled:adaptive",
+                                "sampled:ida-pbc", "sampled:gradient", "pid", "adaptive",
+                                "ida-pbc", "gradient")
     """policy specs evaluated on the same seeds beside the trained policy (formation-env
     evaluate's specs; the plain analytic names are privileged)"""
     results_dir: str | None = None
@@ -146,7 +147,8 @@ class Args:
     init_from: str | None = None
     """a saved grouped MLP policy (run directory, e.g. of baselines/dagger.py) whose networks
     start the actors (PPO fine-tuning); its task's observations and its hidden layers must
-    match"""
+    match. Unless set, the log std then starts at -3 and the first 5 updates train the critic
+    only"""
 
 
 DEFAULTS = dict(total_timesteps=1_000_000, num_envs=64, num_steps=128, learning_rate="lin_3e-4",
@@ -505,8 +507,10 @@ def main(args: Args) -> dict:
         cfg = EnvConfig.make(task, **options)
     except (ValueError, TypeError) as exc:
         raise ValueError(f"--env-kwargs: {exc}") from None
-    if hp["log_std_init"] is None:
-        hp["log_std_init"] = -2.0 if residual else -1.0
+    if hp["log_std_init"] is None:  # fine-tuning starts close to the policy it loads
+        hp["log_std_init"] = -2.0 if residual else -3.0 if args.init_from else -1.0
+    if args.init_from is not None and args.warmup_updates is None and not hp["warmup_updates"]:
+        hp["warmup_updates"] = 5  # the critic learns the loaded policy's values first
     seed_everything(args.seed, args.torch_threads)
     B, T = int(hp["num_envs"]), int(hp["num_steps"])
     env = FormationVectorEnv(B, task, view=args.view, autoreset_mode="SameStep", **options)

@@ -134,6 +134,9 @@ def test_quick_reports_time_to_target_and_every_row(tmp_path):
                           out_dir=str(tmp_path / "out")))
     times = list(csv.DictReader(open(tmp_path / "out" / "time_to_target.csv")))
     assert {r["learner"] for r in times} == {"rippo", "dagger"}
+    by = {r["learner"]: r for r in times}  # residual PPO's curve starts at its base, DAgger's not
+    assert 0.0 <= float(by["rippo"]["val_success_untrained"]) <= 1.0
+    assert by["dagger"]["val_success_untrained"] == ""
     rows = {r["policy"] for r in csv.DictReader(open(tmp_path / "out" / "results.csv"))}
     assert {"pid (sampled)", "adaptive", "residual PPO (sampled PID base) #0",
             "DAgger (sampled PID teacher) #0"} <= rows
