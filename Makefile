@@ -42,11 +42,12 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/throughput.py
 
-# The learned-controller benchmark (README "Learned controllers"): decentralized, centralized and
-# residual PPO (true-state and measured base) on tetrahedron and digital_tetrahedron, 3 training
-# seeds each (baselines/hyperparams/*.yml), 2 runs at a time; then every trained policy and the
-# analytic controllers on 100 held-out seeds per regime, intervals over training seeds, learning
-# curves and time-to-threshold: results/baselines/ (96 min measured on 2 cores, shared).
+# The learned-controller benchmark (docs/baselines.md): decentralized, centralized and residual
+# PPO (true-state, paper's measured and sampled PID base) on tetrahedron and digital_tetrahedron,
+# 3 training seeds each (baselines/hyperparams/*.yml), 2 runs at a time; then every trained policy
+# and the analytic controllers on 100 held-out seeds per regime, intervals over training seeds,
+# learning curves and time-to-threshold: results/baselines/ (96 min measured on 2 cores without
+# the sampled PID base's runs, which add 6 of 1M steps).
 baselines: $(STAMP)
 	$(PY) baselines/suite.py --runs runs/baselines --out-dir $(OUT)/baselines --jobs 2
 
@@ -72,8 +73,8 @@ baselines-sb3: $(STAMP)
 baselines-quick: $(STAMP)
 	$(PY) -m baselines.quick --runs runs/quick --out-dir $(OUT)/quick
 
-# README "Where analytic control breaks": sampled-data analytic controllers (the agents'
-# information) against the privileged continuous-time ones, 50 held-out seeds per value.
+# docs/analytic-limits.md: sampled-data analytic controllers (the agents' information) against
+# the privileged continuous-time ones, 50 held-out seeds per value.
 SWEEP = $(VENV)/bin/formation-env sweep --task tetrahedron --seeds 50 --no-progress \
 	--policies sampled:pid sampled:adaptive-zoh sampled:adaptive sampled:ida-pbc \
 	sampled:gradient adaptive ida-pbc gradient
