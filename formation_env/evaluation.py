@@ -18,7 +18,10 @@ A *policy spec* names what drives the env:
   (:mod:`formation_env.saved`, written by every training script)'s deterministic action, in the
   env it was trained with: the interface options of ``model.json`` (:data:`INTERFACE_OPTIONS`)
   on the evaluation scenario's physics; an SB3 ``model.zip`` unpickles when loaded and needs
-  ``trust=True`` (``--trust-pickle``), an MLP ``policy.npz`` does not;
+  ``trust=True`` (``--trust-pickle``), an MLP ``policy.npz`` does not. A residual model on a
+  base that reads the true state (``reference_input="true"``), or one distilled from a
+  privileged teacher (``extra.privileged_teacher`` of its ``model.json``), is labelled
+  privileged like the analytic controllers (:attr:`formation_env.saved.SavedPolicy.privileged`);
 - ``module:function`` (e.g. ``mypkg.policies:make_policy``; dotted attributes allowed): any
   other policy (RLlib, TorchRL, your own). ``module`` is imported and ``function(env)`` (or
   ``function()``, if it takes no argument) is called once per episode, with ``env`` a
@@ -47,6 +50,9 @@ Metrics per episode (e_k = ||z_k|| - d_k, T = max_steps * dt):
 - ``peak_lambda``: max over time and agents of the constraint force ``|lambda_i|`` (N);
 - ``success``: final_max < tol and no collision / non-finite state.
 
+``results.csv`` ends with each row's ``information`` (:data:`INFORMATION`): ``privileged``,
+``agents`` or ``none``.
+
 Each is reported as the mean over seeds with a 95% interval (Student t for means, Wilson for the
 success rate). Heavy dependencies (torch/SB3, matplotlib) are imported only when needed.
 """
@@ -62,7 +68,7 @@ from pathlib import Path
 import numpy as np
 
 from .core.checks import MAX_OPTION_DEPTH, nesting_depth, short_repr
-from .saved import INTERFACE_OPTIONS  # how a learned policy acts and observes
+from .saved import INTERFACE_OPTIONS, privileged_base  # how a learned policy acts, observes
 from .task_registry import get_task
 
 EVAL_SEED_START = 10_000
@@ -100,21 +106,34 @@ DEFAULT_TASK = "paper_tetrahedron"
 names its training task."""
 
 
-def is_saved_model_spec(spec: str) -> bool:
-    """Whether a policy spec names a saved model (a run directory, ``.zip``, ``.json``, ``.npz``)."""
+def is_builtin_spec(spec: str) -> bool:
+    """Whether a policy spec is one of the built-in forms (``zero``, :data:`ANALYTIC`,
+    ``sampled:<name>``, ``policy:<name>[@<dt>]``), which :func:`make_runner` reads before any
+    path: a file or directory of that name is not a saved model."""
+    return spec == "zero" or spec in ANALYTIC or spec.startswith(("sampled:", "policy:"))
+
+
+def _looks_saved(spec: str) -> bool:
     path = Path(spec)
     return path.suffix in (".zip", ".json", ".npz") or path.is_dir()
 
 
-def saved_model_task(policies) -> str | None:
-    """The training task of the saved models among the policy specs (read from their
-    ``model.json``), or None if there is none.
+def is_saved_model_spec(spec: str) -> bool:
+    """Whether a policy spec names a saved model (a run directory, ``.zip``, ``.json``,
+    ``.npz``), as :func:`make_runner` reads it: the built-in specs (:func:`is_builtin_spec`)
+    come first, so a directory named ``adaptive`` or ``sampled:pid`` is not one."""
+    return not is_builtin_spec(spec) and _looks_saved(spec)
+
+
+def saved_model_tasks(policies) -> dict[str, str]:
+    """The training tasks of the saved models among the policy specs (read from their
+    ``model.json``), each with the first spec trained on it: ``{task: spec}``, in the order of
+    ``policies`` (empty if there is no saved model).
 
     Raises
     ------
     EvalInputError
-        ``argument="policies"``: a model's ``model.json`` is bad (names the file), or the saved
-        models were trained on different tasks (then a task must be given).
+        ``argument="policies"``: a model's ``model.json`` is bad (names the file).
     """
     from .saved import load_policy
 
@@ -125,6 +144,21 @@ def saved_model_task(policies) -> str | None:
                 tasks.setdefault(load_policy(spec).task, spec)
             except ValueError as exc:
                 raise EvalInputError("policies", str(exc)) from None
+    return tasks
+
+
+def saved_model_task(policies) -> str | None:
+    """The training task of the saved models among the policy specs (read from their
+    ``model.json``), or None if there is none.
+
+    Raises
+    ------
+    EvalInputError
+        ``argument="policies"``: a model's ``model.json`` is bad (names the file);
+        ``argument="scenario"``: the saved models were trained on different tasks (then a
+        task must be given).
+    """
+    tasks = saved_model_tasks(policies)
     if len(tasks) > 1:
         raise EvalInputError("scenario", "the saved models were trained on different tasks ("
                              + ", ".join(f"{spec}: {t}" for t, spec in tasks.items())
@@ -152,6 +186,17 @@ def eval_seeds(n: int, start: int = EVAL_SEED_START) -> list[int]:
 PRIVILEGED = "privileged: acts on the true state inside every integrator stage"
 """The note of the continuous-time analytic controllers, wherever results are reported."""
 
+PRIVILEGED_TEACHER = "privileged: trained to imitate a teacher that acts on the true state"
+"""The note of a saved policy distilled from a privileged teacher (``extra.privileged_teacher``
+of its ``model.json``): it acts on the agents' observations, but what it learned came from
+the true state."""
+
+INFORMATION = ("privileged", "agents", "none")
+"""What a policy acts on, the ``information`` column of ``results.csv``: ``privileged`` (the
+true state: the analytic controllers by their plain names, a residual policy whose base reads
+the true state, a policy distilled from a privileged teacher), ``agents`` (the agents'
+observations only) or ``none`` (``zero``: no input)."""
+
 DISTRIBUTED_U_MAX = 2000.0
 """Action scale (N) of ``policy:<name>@<dt>`` runs: large, so that only ``u_sat`` limits them."""
 
@@ -165,12 +210,22 @@ class Runner:
     """
 
     kind = "constant"
+    information = "agents"
+    """What this runner acts on, one of :data:`INFORMATION`."""
     integrator = ""
     """How this runner's env integrates (:func:`integrator_label`; set by
     :func:`plan_evaluation`, which builds that env)."""
 
     def __init__(self, label: str, spec: str, options: dict, note: str = ""):
         self.label, self.spec, self.options, self.note = label, spec, options, note
+        if privileged_base(options):
+            self.information = "privileged"
+            self.note = "; ".join(n for n in (PRIVILEGED, note) if n)
+
+    @property
+    def privileged(self) -> bool:
+        """Whether this runner uses the true state (:data:`INFORMATION`)."""
+        return self.information == "privileged"
 
     def reset(self, task, n: int) -> None:
         """Start n episodes."""
@@ -213,10 +268,13 @@ class SavedRunner(Runner):
 
     kind = "saved"
 
-    def __init__(self, label, spec, options, policy):
-        super().__init__(label, spec, options)
+    def __init__(self, label, spec, options, policy, note: str = ""):
+        super().__init__(label, spec, options, note)
         self.policy = policy
         self.path = policy.path
+        if policy.privileged == "privileged teacher":
+            self.information = "privileged"
+            self.note = "; ".join(n for n in (PRIVILEGED_TEACHER, note) if n)
 
     @property
     def meta(self) -> dict:
@@ -407,12 +465,12 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None,
     """
     base = {k: v for k, v in scenario_opts.items()}
     if spec == "zero":
-        return Runner(label or "zero", spec, {**base, "action_mode": "force"})
-    if spec in ANALYTIC:
-        r = Runner(label or spec, spec, {**base, "action_mode": "residual", "reference": spec,
-                                         "reference_input": "true"})
-        r.note = PRIVILEGED
+        r = Runner(label or "zero", spec, {**base, "action_mode": "force"})
+        r.information = "none"
         return r
+    if spec in ANALYTIC:
+        return Runner(label or spec, spec, {**base, "action_mode": "residual", "reference": spec,
+                                            "reference_input": "true"})
     if spec.startswith("sampled:"):
         name = spec[len("sampled:"):]
         if name not in ANALYTIC:
@@ -437,21 +495,20 @@ def make_runner(spec: str, scenario_opts: dict, label: str | None = None,
             except ValueError:
                 raise ValueError(f"policy spec {spec!r}: dt must be a number, got {dt!r}") from None
         return DistributedRunner(label or spec[len("policy:"):], spec, opts, name)
-    path = Path(spec)
-    if path.suffix in (".zip", ".json", ".npz") or path.is_dir():
+    if _looks_saved(spec):
         from .saved import load_policy
 
-        policy = load_policy(path, trust=trust)  # checks model.json: ValueError names the file
+        policy = load_policy(Path(spec), trust=trust)  # checks model.json: names the file
         policy.load()  # a missing or corrupt file fails here, before any rollout
         differs = _differs(policy, scenario, base)
-        r = SavedRunner(label or policy.algo, spec, {**base, **policy.interface}, policy)
-        r.note = f"trained with different {', '.join(differs)}" if differs else ""
-        return r
+        return SavedRunner(label or policy.algo, spec, {**base, **policy.interface}, policy,
+                           f"trained with different {', '.join(differs)}" if differs else "")
     if CALLABLE_SPEC.fullmatch(spec):
         return _callable_runner(spec, base, label)
     raise ValueError(
-        f"unknown policy spec {spec!r}: use zero, {', '.join(ANALYTIC)}, policy:<name>[@<dt>], "
-        "module:function (a policy factory) or the path of a saved model (its run directory, "
+        f"unknown policy spec {spec!r}: use zero, {', '.join(ANALYTIC)}, sampled:<name> (name "
+        f"one of {', '.join(ANALYTIC)}), policy:<name>[@<dt>], module:function (a policy "
+        "factory) or the path of a saved model (its run directory, "
         "or a .zip with a .json next to it)"
     )
 
@@ -841,7 +898,9 @@ class EvalResult:
             "of all agents. The analytic controllers by their plain names run in continuous "
             "time on the true state (inside the integrator, residual mode with zero residual): "
             "privileged; `(sampled)` ones act on the agents' observations at the control rate; "
-            "`zero` applies no force. Integrator: the method, substeps per control period and "
+            "`zero` applies no force; a saved model is privileged when its residual base acts "
+            "on the true state or its teacher did (its note says so; results.csv: column "
+            "`information`). Integrator: the method, substeps per control period and "
             "step h of each row's env (the analytic rows take the task's default for their "
             "reference; a saved model keeps the interface it was trained with, its "
             "`model.json`).",
@@ -867,8 +926,9 @@ class EvalResult:
         return "\n".join(lines)
 
     def rows(self) -> list[dict]:
-        """One flat dict per policy: its label, spec and integrator, ``<metric>_mean/_lo/_hi``,
-        counts."""
+        """One flat dict per policy: its label, spec and integrator, counts,
+        ``<metric>_mean/_lo/_hi`` and last its ``information`` (:data:`INFORMATION`:
+        ``privileged`` rows use the true state)."""
         out = []
         for r, s in zip(self.runners, self.summaries, strict=True):
             row = {"policy": r.label, "spec": r.spec, "integrator": r.integrator, "n": s["n"],
@@ -876,6 +936,7 @@ class EvalResult:
                    "diverged": s["diverged"]}
             for n in METRICS:
                 row[f"{n}_mean"], row[f"{n}_lo"], row[f"{n}_hi"] = s[n]
+            row["information"] = r.information
             out.append(row)
         return out
 

@@ -106,6 +106,7 @@ __all__ = [
     "UntrustedPickleError",
     "load_policy",
     "mlp_act",
+    "privileged_base",
     "read_meta",
     "save_mlp_policy",
     "save_policy",
@@ -762,6 +763,14 @@ def load_policy(path, *, trust: bool = False) -> SavedPolicy:
     return SavedPolicy(model_path, meta_path, meta, trust=trust)
 
 
+def privileged_base(options: dict) -> bool:
+    """Whether env ``options`` embed a reference controller on the true state (residual mode
+    with ``reference_input="true"``, the env's default): every action then adds to a force
+    computed from the true state, inside every integrator stage."""
+    return (options.get("action_mode") == "residual"
+            and options.get("reference_input", "true") == "true")
+
+
 class SavedPolicy:
     """A saved policy (SB3 or MLP): its ``model.json`` (checked) and its model (loaded lazily).
 
@@ -790,6 +799,20 @@ class SavedPolicy:
         self._model = None
         self._vecnorm = None
         self._layout = None
+
+    @property
+    def privileged(self) -> str | None:
+        """Why this policy uses the true state (privileged information), or None if it acts
+        on the agents' observations alone: its interface embeds a reference controller on the
+        true state (``action_mode="residual"`` with ``reference_input="true"``: ``"privileged
+        base"``), or it was trained by imitating a teacher that read the true state
+        (``extra.privileged_teacher`` of ``model.json``, as ``baselines/dagger.py`` writes it:
+        ``"privileged teacher"``)."""
+        if privileged_base(self.interface):
+            return "privileged base"
+        if (self.meta.get("extra") or {}).get("privileged_teacher") is True:
+            return "privileged teacher"
+        return None
 
     def __repr__(self) -> str:
         return (f"SavedPolicy({str(self.path)!r}, algo={self.algo!r}, task={self.task!r}, "

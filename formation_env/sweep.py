@@ -24,7 +24,10 @@ Every value runs for the same time (``t_final``, default: the task's ``max_steps
 
 The continuous-time analytic controllers (``adaptive``, ``ida-pbc``, ``gradient``) are privileged
 (true state, inside every integrator stage): they are the reference line, labelled so. Their
-sampled-data forms (``sampled:<name>``) get exactly the agents' information.
+sampled-data forms (``sampled:<name>``) get exactly the agents' information. The
+``privileged`` column marks every row that uses the true state
+(:attr:`formation_env.evaluation.Runner.privileged`: also a saved residual model on a
+privileged base, or one distilled from a privileged teacher).
 """
 
 from __future__ import annotations
@@ -202,7 +205,7 @@ def plan_sweep(task: str, axis: str, values, policies, n_seeds: int = 50,
 
 def run_sweep(plan: SweepPlan, progress: bool = False) -> SweepResult:
     """Run a checked :class:`SweepPlan`: one batched evaluation per value."""
-    from .evaluation import PRIVILEGED, run_plan
+    from .evaluation import run_plan
 
     rows = []
     pairs = list(zip(plan.values, plan.plans, strict=True))
@@ -214,7 +217,7 @@ def run_sweep(plan: SweepPlan, progress: bool = False) -> SweepResult:
         res = run_plan(ev, progress=progress)
         for runner, s in zip(res.runners, res.summaries, strict=True):
             row = {"policy": runner.label, "spec": runner.spec,
-                   "privileged": runner.note == PRIVILEGED, "axis": plan.axis, "value": v,
+                   "privileged": runner.privileged, "axis": plan.axis, "value": v,
                    "n": s["n"], "collisions": s["collisions"], "diverged": s["diverged"]}
             for m in ("success", "final_max", "settling", "energy"):
                 row[m], row[f"{m}_lo"], row[f"{m}_hi"] = s[m]

@@ -292,7 +292,7 @@ def test_learned_policy_gif_from_a_trained_run(tmp_path):
     assert frames.shape[0] >= 2 and frames.shape[1:3] == gen_tasks.GIF_SIZE[::-1]
     assert "seed 10000" in note
     page = gen_tasks.task_page("tetrahedron", DOCS, gen_tasks.env_sections(), "n",
-                               ("runs/x", note))
+                               ("runs/x", note, gen_tasks.learned_note(runs["tetrahedron"])))
     assert "tetrahedron-learned.gif" in page and "No trained run" not in page
     assert "No trained run" in gen_tasks.task_page("tetrahedron", DOCS,
                                                    gen_tasks.env_sections(), "n")

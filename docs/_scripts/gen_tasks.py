@@ -70,8 +70,9 @@ def render_gif(name: str, path: Path, policy=None, seed: int = 0) -> str:
     """Render one episode of task ``name`` into the GIF ``path``; a one-line summary.
 
     ``policy=None``: the privileged adaptive controller (residual mode, zero residual, the
-    reference on the true state); otherwise a saved policy (:func:`formation_env.saved.load_policy`
-    of a grouped or shared run) in the env it was trained on."""
+    reference on the true state); otherwise a saved MLP policy (:func:`trained_runs`) in the
+    env it was trained on. The summary names the episode's end by
+    :func:`formation_env.reason_name`."""
     import imageio.v3 as iio
 
     import formation_env
@@ -109,12 +110,15 @@ def render_gif(name: str, path: Path, policy=None, seed: int = 0) -> str:
     path.parent.mkdir(parents=True, exist_ok=True)
     iio.imwrite(path, np.stack(frames), duration=1000.0 / GIF_FPS, loop=0)
     return (f"{len(frames)} frames, seed {seed}, after {step * env.config.dt:.1f} s the largest "
-            f"distance error is {err:.2g} m ({infos[env.possible_agents[0]]['reason']})")
+            f"distance error is {err:.2g} m "
+            f"({formation_env.reason_name(infos[env.possible_agents[0]]['reason'])})")
 
 
 def trained_runs(runs_dir: Path) -> dict:
-    """The newest saved run per task under ``runs_dir`` whose policy acts on a ParallelEnv
-    (the grouped and shared views), as ``{task: SavedPolicy}``."""
+    """The newest saved run per task under ``runs_dir`` whose policy is an MLP in the package's
+    format (``backend == "mlp"``: plain arrays, nothing is unpickled, so a run directory of
+    unknown origin cannot run code at build time) acting on a ParallelEnv (the grouped and
+    shared views), as ``{task: SavedPolicy}``."""
     from formation_env.saved import load_policy
 
     found = {}
@@ -122,12 +126,26 @@ def trained_runs(runs_dir: Path) -> dict:
         if runs_dir.is_dir() else []
     for meta in metas:
         try:
-            policy = load_policy(meta.parent)
+            policy = load_policy(meta.parent, trust=False)
         except (ValueError, OSError):
             continue
-        if policy.view in ("shared", "grouped"):
+        if policy.backend == "mlp" and policy.view in ("shared", "grouped"):
             found[policy.task] = policy  # the newest wins
     return found
+
+
+def learned_note(policy) -> str:
+    """What the learned GIF's caption says of the information a saved policy used: that it
+    is privileged (:attr:`formation_env.saved.SavedPolicy.privileged`: a residual base on the
+    true state, or a privileged teacher), or that it acts on the agents' observations."""
+    why = policy.privileged
+    if why == "privileged base":
+        return ("**privileged**: a residual policy on a reference controller that acts on the "
+                "true state inside every integrator stage")
+    if why == "privileged teacher":
+        return ("**privileged**: distilled from a teacher that acts on the true state (the "
+                "policy itself acts on the agents' observations)")
+    return "it acts on the agents' observations only"
 
 
 def _stale(target: Path, sources: list[Path]) -> bool:
@@ -135,8 +153,9 @@ def _stale(target: Path, sources: list[Path]) -> bool:
 
 
 def task_page(name: str, docs: Path, sections: dict[str, str], gif_note: str | None,
-              learned: tuple[str, str] | None = None) -> str:
-    """The Markdown (MyST) page of task ``name``; ``learned``: (run, note) of its learned GIF."""
+              learned: tuple[str, str, str] | None = None) -> str:
+    """The Markdown (MyST) page of task ``name``; ``learned``: (run, note, information) of its
+    learned GIF (:func:`learned_note`)."""
     import formation_env
     from formation_env.task_registry import describe, get_task
 
@@ -197,10 +216,10 @@ def task_page(name: str, docs: Path, sections: dict[str, str], gif_note: str | N
                   f"continuous-time). Rendered at build time ({gif_note}).", ""]
     lines += ["## A learned policy", ""]
     if learned:
-        path, note = learned
+        path, note, information = learned
         lines += [f"![A learned policy on {name}](../_static/tasks/{name}-learned.gif)", "",
-                  f"The saved run `{path}` on a held-out seed, rendered at build time ({note}).",
-                  ""]
+                  f"The saved run `{path}` on a held-out seed, rendered at build time ({note}); "
+                  f"{information}.", ""]
     else:
         lines += ["No trained run was found at build time (`make docs` looks under `runs/`, "
                   "or `FORMATION_ENV_DOCS_RUNS`). To train a decentralized PPO policy on this "
@@ -251,7 +270,7 @@ def generate(docs: Path, gifs: bool = True) -> list[Path]:
                     or not note_file.read_text().startswith(key)):
                 note_file.write_text(key + render_gif(name, gif, policy, seed=10_000))
             learned = (str(policy.path.parent if policy.path.is_file() else policy.path),
-                       note_file.read_text().split("\n", 1)[1])
+                       note_file.read_text().split("\n", 1)[1], learned_note(policy))
         page = out / f"{name}.md"
         text = task_page(name, docs, sections, note, learned)
         if not page.exists() or page.read_text() != text:
