@@ -425,6 +425,11 @@ def add_rollout_args(p: argparse.ArgumentParser, *, seeds: int) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override an env option of the task (VALUE parsed as JSON, e.g. "
                         "u_sat=60 or mass_range=[0.8,1.2]); repeatable")
+    add_trust_arg(p)
+
+
+def add_trust_arg(p: argparse.ArgumentParser) -> None:
+    """``--trust-pickle``: saved SB3 models may be unpickled (evaluate, sweep, replay)."""
     p.add_argument("--trust-pickle", action="store_true",
                    help="allow loading saved SB3 models (model.zip, vecnormalize.pkl): they are "
                         "unpickled, which runs any code they hold; only for files from a source "
@@ -450,8 +455,10 @@ def check_rollout_args(args: argparse.Namespace) -> dict:
 
 
 def _add_evaluate(sub) -> None:
+    from .evaluation import ANALYTIC
     from .task_registry import task_names
 
+    names = ", ".join(ANALYTIC)
     p = sub.add_parser(
         "evaluate",
         help="evaluate policies (analytic controllers, saved SB3 models, your own) on held-out "
@@ -459,8 +466,10 @@ def _add_evaluate(sub) -> None:
         description="Run each policy on the same held-out seeds of a scenario and write a "
                     "markdown and CSV table (final RMS/max distance error, 2% settling time, "
                     "control energy, peak constraint force, success rate; means with 95% "
-                    "intervals) and plots. Policies: zero, adaptive, ida-pbc, gradient "
-                    "(continuous-time, inside the integrator), policy:<name>[@<dt>] (distributed "
+                    f"intervals) and plots. Policies: zero, {names} (continuous-time, inside "
+                    "the integrator, on the true state: privileged), sampled:<name> (the same "
+                    "controller sampled at the control rate from the agents' observations), "
+                    "policy:<name>[@<dt>] (distributed "
                     "force-mode policies), a saved model (formation_env.saved: a run directory, "
                     "or its model.zip with model.json next to it; an SB3 model.zip unpickles and "
                     "needs --trust-pickle), or module:function (e.g. "
@@ -479,10 +488,10 @@ def _add_evaluate(sub) -> None:
                         "model evaluated on another task is reported on stderr)")
     p.add_argument("--policies", nargs="+", default=["zero", "adaptive", "ida-pbc", "gradient"],
                    metavar="SPEC",
-                   help="policy specs: zero, adaptive, ida-pbc, gradient (privileged "
-                        "continuous-time controllers), sampled:<name> (the same controller "
-                        "sampled at the control rate from the agents' observations; name one of "
-                        "adaptive, ida-pbc, gradient), policy:<name>[@<dt>], a saved model's run "
+                   help=f"policy specs: zero, {names} (privileged continuous-time "
+                        "controllers), sampled:<name> (the same controller sampled at the "
+                        f"control rate from the agents' observations; name one of {names}), "
+                        "policy:<name>[@<dt>], a saved model's run "
                         "directory or model.zip, or module:function (default: %(default)s)")
     add_rollout_args(p, seeds=100)
     p.add_argument("--out-dir", type=path_arg, default=Path("results/eval"),
@@ -527,22 +536,26 @@ def parse_overrides(args: argparse.Namespace) -> dict:
 
 
 def resolve_task(args: argparse.Namespace, fallback: str, flag: str = "--task") -> None:
-    """Set ``args.scenario`` when not given: the saved models' training task, else ``fallback``.
-    A saved model on another task than its training task sets ``args.note``, the line
+    """Set ``args.scenario`` when not given: the saved models' training task, else ``fallback``
+    (an error naming ``flag`` if the saved models were trained on different tasks). Each saved
+    model evaluated on another task than its training task adds a line to ``args.note``, which
     :func:`main` prints on stderr once every argument has been checked."""
-    from .evaluation import EvalInputError, saved_model_task
+    from .evaluation import EvalInputError, saved_model_task, saved_model_tasks
 
     policies = args.policies if isinstance(args.policies, list) else [args.policies]
     try:
-        trained = saved_model_task(policies)
+        if args.scenario is None:
+            args.scenario = saved_model_task(policies) or fallback
+            return
+        trained = saved_model_tasks(policies)
     except EvalInputError as exc:
         args.parser.error(f"argument {flag if exc.argument == 'scenario' else '--policies'}: "
                           f"{exc}")
-    if args.scenario is None:
-        args.scenario = trained or fallback
-    elif trained is not None and trained != args.scenario:
-        args.note = (f"{args.parser.prog}: note: the saved model was trained on {trained!r}, "
-                     f"evaluated on {args.scenario!r}")
+    notes = [f"{args.parser.prog}: note: the saved model {spec} was trained on {task!r}, "
+             f"evaluated on {args.scenario!r}"
+             for task, spec in trained.items() if task != args.scenario]
+    if notes:
+        args.note = "\n".join(notes)
 
 
 def _check_evaluate(args: argparse.Namespace) -> None:
@@ -605,6 +618,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _add_sweep(sub) -> None:
+    from .evaluation import ANALYTIC
     from .sweep import AXES
 
     p = sub.add_parser(
@@ -628,7 +642,10 @@ def _add_sweep(sub) -> None:
                    help="the axis values, in the axis' unit (see formation_env.sweep)")
     p.add_argument("--policies", nargs="+", metavar="SPEC",
                    default=["sampled:adaptive", "sampled:ida-pbc", "sampled:gradient",
-                            "adaptive"], help="policy specs (default: %(default)s)")
+                            "adaptive"],
+                   help=f"policy specs as for evaluate: zero, {', '.join(ANALYTIC)}, "
+                        "sampled:<name>, policy:<name>[@<dt>], a saved model or module:function "
+                        "(default: %(default)s)")
     add_rollout_args(p, seeds=50)
     p.add_argument("--out-dir", type=path_arg, default=Path("results/sweep"),
                    help="directory for sweep.csv and the plots (default: %(default)s)")
@@ -697,7 +714,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _add_replay(sub) -> None:
-    from .evaluation import EVAL_SEED_START
+    from .evaluation import ANALYTIC, EVAL_SEED_START
     from .replay import MAX_FRAMES
 
     p = sub.add_parser(
@@ -714,9 +731,9 @@ def _add_replay(sub) -> None:
     p.add_argument("npz", nargs="?", type=path_arg, default=None,
                    help="an .npz written by formation-env simulate (or give --policy)")
     p.add_argument("--policy", default=None, metavar="SPEC",
-                   help="a policy spec as for evaluate: zero, adaptive, ida-pbc, gradient, "
+                   help=f"a policy spec as for evaluate: zero, {', '.join(ANALYTIC)}, "
                         "sampled:<name>, policy:<name>[@<dt>], a saved model's run directory or "
-                        "model.zip, or module:function")
+                        "model.zip (an SB3 one needs --trust-pickle), or module:function")
     p.add_argument("--task", "--scenario", dest="scenario", type=scenario_name, default=None,
                    help="the task of --policy (default: a saved model's training task, else "
                         "paper_tetrahedron)")
@@ -732,6 +749,7 @@ def _add_replay(sub) -> None:
                         "(default: %(default)s)")
     p.add_argument("--out", type=path_arg, default=None,
                    help="the HTML file (default: the .npz with .html, or episode.html)")
+    add_trust_arg(p)
     p.set_defaults(func=_cmd_replay, check=_check_replay, parser=p)
 
 
@@ -745,7 +763,8 @@ def _check_replay(args: argparse.Namespace) -> None:
                              f"{args.policy}"))
     if args.npz is not None:
         for flag, given in (("--task", args.scenario is not None), ("--set", args.overrides),
-                            ("--t-final", args.t_final is not None)):
+                            ("--t-final", args.t_final is not None),
+                            ("--trust-pickle", args.trust_pickle)):
             if given:
                 args.parser.error(f"argument {flag}: applies to --policy only; a simulate .npz "
                                   "holds its own scenario and horizon")
@@ -767,7 +786,7 @@ def _check_replay(args: argparse.Namespace) -> None:
     flags = {**EVAL_FLAGS, "policies": "--policy", "seed_start": "--seed", "scenario": "--task"}
     try:
         args.recording = record_episode(args.policy, scenario, args.seed, options=options,
-                                        t_final=args.t_final)
+                                        t_final=args.t_final, trust=args.trust_pickle)
     except EvalInputError as exc:
         args.parser.error(f"argument {flags.get(exc.argument, exc.argument)}: {exc}")
     except ImportError as exc:

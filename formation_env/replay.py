@@ -177,21 +177,23 @@ def from_simulation(path: str | Path) -> Recording:
 
 
 def record_episode(policy: str, task: str, seed: int, options: dict | None = None,
-                   t_final: float | None = None) -> Recording:
+                   t_final: float | None = None, trust: bool = False) -> Recording:
     """One episode of ``policy`` (a spec of :func:`formation_env.evaluation.evaluate`) on
     ``task`` from ``reset(seed=seed)``, every control period recorded.
 
     The arguments are checked by :func:`~formation_env.evaluation.plan_evaluation` (its
     :class:`~formation_env.evaluation.EvalInputError` names the bad one); the episode is stepped
     as an evaluation steps it (same stepper, same seed), until it ends or ``t_final`` s (default:
-    the task's ``max_steps * dt``).
+    the task's ``max_steps * dt``). ``trust``: a saved SB3 model (which unpickles) may be
+    loaded (:func:`formation_env.saved.load_policy`); without it, its
+    :class:`~formation_env.saved.UntrustedPickleError` says how to opt in.
     """
     from .envs.batched import BatchedEpisodes
     from .envs.task import EnvConfig, FormationTask, reason_name
     from .evaluation import plan_evaluation
 
     plan = plan_evaluation([policy], task, n_seeds=1, seed_start=seed, options=options,
-                           t_final=t_final)
+                           t_final=t_final, trust=trust)
     runner = plan.runners[0]
     opts = dict(runner.options)
     dt = float(EnvConfig.make(plan.env_scenario, **opts).dt)

@@ -54,8 +54,8 @@ def test_evaluate_on_another_task_says_so_in_one_line(tmp_path, capsys):
                  "--out-dir", str(tmp_path / "out")]) == 0
     captured = capsys.readouterr()
     assert "### Evaluation on `paper_tetrahedron`" in captured.out
-    assert captured.err == ("formation-env evaluate: note: the saved model was trained on "
-                            "'tetrahedron', evaluated on 'paper_tetrahedron'\n")
+    assert captured.err == (f"formation-env evaluate: note: the saved model {run} was trained "
+                            "on 'tetrahedron', evaluated on 'paper_tetrahedron'\n")
 
 
 def test_models_of_different_tasks_need_a_task(tmp_path, capsys):
@@ -70,6 +70,43 @@ def test_models_of_different_tasks_need_a_task(tmp_path, capsys):
     assert "argument --scenario" in err
     assert saved_model_task(["zero", "sampled:adaptive"]) is None
     assert saved_model_task(["zero", str(b)]) == "triangle"
+
+
+def test_models_of_different_tasks_evaluate_on_a_given_task(tmp_path, capsys):
+    """With --task given, models trained on different tasks are evaluated on it (the
+    mismatch was raised even then): one note per model not trained on it."""
+    a, b = mlp_run(tmp_path / "a"), mlp_run(tmp_path / "b", "paper_tetrahedron")
+    c = mlp_run(tmp_path / "c", "hard_tetrahedron")
+    for flag in ("--task", "--scenario"):
+        assert main(["evaluate", "--policies", str(a), str(b), str(c), flag, "tetrahedron",
+                     *EVAL, "--out-dir", str(tmp_path / "out")]) == 0
+        captured = capsys.readouterr()
+        assert "### Evaluation on `tetrahedron`" in captured.out
+        assert captured.err.splitlines() == [
+            f"formation-env evaluate: note: the saved model {b} was trained on "
+            "'paper_tetrahedron', evaluated on 'tetrahedron'",
+            f"formation-env evaluate: note: the saved model {c} was trained on "
+            "'hard_tetrahedron', evaluated on 'tetrahedron'"]
+    assert main(["sweep", "--axis", "u_sat", "--values", "50", "--policies", str(a), str(b),
+                 "--task", "tetrahedron", *EVAL, "--out-dir", str(tmp_path / "sweep")]) == 0
+    assert capsys.readouterr().err.count("note:") == 1
+
+
+@pytest.mark.parametrize("name", ["adaptive", "zero", "pid", "adaptive-zoh", "sampled:pid",
+                                  "policy:gradient"])
+def test_a_directory_named_like_a_builtin_spec_is_not_a_saved_model(name, tmp_path, capsys,
+                                                                    monkeypatch):
+    """``is_saved_model_spec`` took any directory for a saved model: a directory ``adaptive``
+    in the working directory (say, results of an earlier run) broke ``--policies adaptive``."""
+    from formation_env.evaluation import is_saved_model_spec, saved_model_task
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / name).mkdir()
+    assert not is_saved_model_spec(name)
+    assert saved_model_task([name]) is None
+    assert main(["evaluate", "--policies", name, *EVAL, "--out-dir", str(tmp_path / "out")]) == 0
+    assert "### Evaluation on `paper_tetrahedron`" in capsys.readouterr().out
+    assert is_saved_model_spec(str(mlp_run(tmp_path / "run")))
 
 
 def test_sweep_and_replay_default_to_the_saved_models_task(tmp_path, capsys):
@@ -127,6 +164,24 @@ def test_evaluate_help_lists_every_policy_spec():
     for spec in ("zero", "adaptive", "ida-pbc", "gradient", "sampled:<name>",
                  "policy:<name>[@<dt>]", "module:function"):
         assert spec in text, spec
+
+
+def test_help_and_the_spec_error_list_every_registered_analytic_name(capsys):
+    """The help and the unknown-spec error listed adaptive, ida-pbc, gradient only (not pid,
+    adaptive-zoh) and the error left out sampled:<name>."""
+    from formation_env.evaluation import ANALYTIC, make_runner
+
+    assert {"pid", "adaptive-zoh"} <= set(ANALYTIC)
+    sub = build_parser()._subparsers._group_actions[0].choices
+    names = ", ".join(ANALYTIC)
+    packed = names.replace(" ", "")  # argparse wraps lines at spaces and after hyphens
+    evaluate_help = "".join(sub["evaluate"].format_help().split())
+    assert evaluate_help.count(packed) >= 3, evaluate_help  # description, --policies twice
+    for cmd in ("sweep", "replay"):
+        assert packed in "".join(sub[cmd].format_help().split()), cmd
+    with pytest.raises(ValueError) as exc:
+        make_runner("nonsense", {})
+    assert names in str(exc.value) and "sampled:<name>" in str(exc.value)
 
 
 def test_tasks_help_promises_only_what_it_prints(capsys):

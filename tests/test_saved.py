@@ -18,6 +18,7 @@ import pytest
 from helpers import run_cli as run
 
 from formation_env import EnvConfig, FormationGymEnv, __version__, parallel_env
+from formation_env.cli import build_parser
 from formation_env.evaluation import EVAL_SEED_START, METRICS, make_runner, rollout
 from formation_env.saved import (
     FORMAT,
@@ -408,3 +409,27 @@ def test_bad_statistics_npz_is_named(centralized, tmp_path, change, message):
     with pytest.raises(ValueError, match="vecnormalize.npz") as info:
         load_policy(run_dir, trust=True).load()
     assert message in str(info.value)
+
+
+def test_replay_loads_an_sb3_model_with_trust_pickle_only(centralized, tmp_path, capsys):
+    """``replay`` had no --trust-pickle: an SB3 run could not be replayed at all."""
+    argv = ["replay", "--policy", str(centralized), "--t-final", "0.5",
+            "--out", str(tmp_path / "ep.html")]
+    code, _, err = run(argv, capsys)
+    one_line_error(code, err, "--policy", "unpickling", "--trust-pickle")
+    assert not (tmp_path / "ep.html").exists()
+    code, out, err = run([*argv, "--trust-pickle"], capsys)
+    assert code == 0, err
+    assert out.startswith("tetrahedron / rppo / seed") and (tmp_path / "ep.html").is_file()
+    assert "--trust-pickle" in " ".join(
+        build_parser()._subparsers._group_actions[0].choices["replay"].format_help().split())
+
+
+def test_a_residual_sb3_model_on_the_true_state_is_privileged(centralized):
+    """The fixture's interface is residual with the default reference_input="true": the
+    reference it adds to reads the true state."""
+    from formation_env.evaluation import PRIVILEGED
+
+    r = make_runner(str(centralized), {}, trust=True)
+    assert r.information == "privileged" and r.note == PRIVILEGED
+    assert load_policy(centralized).privileged == "privileged base"
