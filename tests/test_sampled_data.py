@@ -119,16 +119,18 @@ def test_bad_options_name_the_controller_and_the_option():
 
 
 # -- the agents' information only --------------------------------------------------------------
-def _hidden_twin(task, b, rng):
+def _hidden_twin(task, b, rng, shift: bool = True):
     """A copy of batch ``b`` that differs in everything the observations cannot show: the true
     masses (with the momenta scaled so that the velocities stay), the damping coefficients, and
-    the absolute positions (a common horizontal shift: the neighbour blocks are relative)."""
+    (``shift``) the absolute positions (a common horizontal shift: the neighbour blocks are
+    relative)."""
     t = b.take(np.arange(b.q.shape[0]))
     scale = rng.uniform(0.5, 2.0, size=t.m.shape)
     t.m = t.m * scale
     t.p = t.p * scale[..., None]
     t.c = t.c * rng.uniform(0.2, 5.0, size=t.c.shape)
-    t.q = t.q + np.array([rng.uniform(-50, 50), rng.uniform(-50, 50), 0.0])
+    if shift:
+        t.q = t.q + np.array([rng.uniform(-50, 50), rng.uniform(-50, 50), 0.0])
     return t
 
 
@@ -169,15 +171,33 @@ def test_sampled_force_is_unchanged_by_what_the_observations_cannot_show(backend
     assert not np.allclose(b.q, twin.q - (twin.q - b.q).mean(axis=(0, 1)), atol=1e-6)
 
 
-def test_the_privileged_forms_do_read_the_true_state():
-    """The check above can fail: the continuous-time forms (privileged) see the true state."""
-    for name in SAMPLED:
-        task = FormationTask(EnvConfig.make("tetrahedron", reference=name, backend="numpy",
-                                            action_mode="residual"))
-        b = task.sample(seeding.np_random(3)[0], 4)
-        twin = _hidden_twin(task, b, np.random.default_rng(7))
-        twin.q[...] = b.q + np.random.default_rng(8).normal(0, 0.1, b.q.shape) * task.free_mask
-        assert not np.allclose(task.reference_force(b), task.reference_force(twin))
+@pytest.mark.parametrize("name", SAMPLED)
+def test_the_privileged_forms_do_read_the_true_state(name):
+    """The check above can fail: a twin that differs only in what no observation shows (the
+    true masses m and damping c; positions and velocities are the same) gets the same
+    observations, yet the continuous-time form (privileged) acts differently on it. Its force
+    is a function of the true positions and velocities, evaluated inside every integrator
+    stage: equal at the start of the period (to rounding), it differs inside it as the two
+    plants respond differently, and so do the end-of-period force and the integral /
+    estimate ``theta`` that the check above requires to be equal bit for bit."""
+    task = FormationTask(EnvConfig.make("tetrahedron", reference=name, backend="numpy",
+                                        action_mode="residual", reference_input="true"))
+    n = 4
+    b = task.sample(seeding.np_random(3)[0], n)
+    twin = _hidden_twin(task, b, np.random.default_rng(7), shift=False)
+    np.testing.assert_array_equal(twin.q, b.q)
+    assert not np.allclose(b.m, twin.m) and not np.allclose(b.c, twin.c)
+    raw = task.summarize(b, [seeding.np_random(s)[0] for s in range(n)])
+    raw_twin = task.summarize(twin, [seeding.np_random(s)[0] for s in range(n)])
+    np.testing.assert_allclose(raw_twin.obs, raw.obs, rtol=0, atol=2e-6)
+    np.testing.assert_allclose(task.reference_force(twin), task.reference_force(b),
+                               rtol=0, atol=1e-9)
+    act = np.zeros((n, task.n_agents, 3))
+    task.transition(b, act, [seeding.np_random(s)[0] for s in range(n)])
+    task.transition(twin, act, [seeding.np_random(s)[0] for s in range(n)])
+    assert not np.allclose(b.theta, twin.theta, rtol=0, atol=1e-6)
+    assert not np.allclose(task.reference_force(b), task.reference_force(twin), rtol=0,
+                           atol=1e-6)
 
 
 # -- physics -----------------------------------------------------------------------------------
