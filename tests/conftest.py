@@ -1,7 +1,7 @@
-"""Shared fixtures of the physics tests: the paper's Section V runs, computed once per session.
+"""Shared fixtures of the physics tests: the paper's Section V runs, computed once per test run.
 
 Under pytest-xdist the two 30 s runs are computed by the first worker that needs them and shared
-through the session's temporary directory (guarded by a file lock when ``filelock`` is
+through the test run's temporary directory (guarded by a file lock when ``filelock`` is
 installed; without it each worker computes its own copy).
 """
 
@@ -22,9 +22,9 @@ except ImportError:  # pragma: no cover - optional
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _sb3_logs_in_the_session_tmpdir(tmp_path_factory):
+def _sb3_logs_in_the_test_run_tmpdir(tmp_path_factory):
     """Stable-Baselines3 logs without a folder to $SB3_LOGDIR, else a new /tmp/SB3-<time> per
-    model: keep them in the session's temporary directory."""
+    model: keep them in the test run's temporary directory."""
     import os
 
     old = os.environ.get("SB3_LOGDIR")

@@ -310,11 +310,11 @@ def _first_step(nb: int = specialise.MIN_BATCH):
 @pytest.fixture(scope="module")
 def warm_entry():
     """(generated module, its first step's observations): tetrahedron's specialised kernel,
-    compiled in the session's cache (about 30 s the first time on a new cache, then loaded)."""
+    compiled in the test run's cache (about 30 s the first time on a new cache, then loaded)."""
     os.environ.pop(specialise.ENV_VAR, None)
     env, obs = _first_step()
     mod = env.task._period_call._specialised
-    assert mod, "the specialised kernel did not load from the session's cache"
+    assert mod, "the specialised kernel did not load from the test run's cache"
     return Path(mod.__file__), obs
 
 
@@ -329,7 +329,7 @@ def _cache_copy(module: Path):
         for f in (module.parent / "__pycache__").glob(f"{module.stem}.*.nb[ic]"):
             shutil.copy(f, cache / "__pycache__" / f.name)
         old, loaded = os.environ.get(specialise.CACHE_VAR), dict(specialise._LOADED)
-        imported = sys.modules.get(module.stem)  # the session's: numba's data files import it
+        imported = sys.modules.get(module.stem)  # the test run's: numba's data files import it
         os.environ[specialise.CACHE_VAR] = str(cache)
         specialise._LOADED.clear()
         try:
@@ -382,7 +382,7 @@ def test_a_corrupt_cache_warns_once_and_falls_back(warm_entry, kind, how):
         f.write_bytes({"truncate": data[: len(data) // 2], "non-utf8": b"\xff\xfe" + data,
                        "garble": data.replace(b"def ", b"dfe ", 1)}[how])
         _step_warns_once_and_falls_back(cache, ref)
-        # the module already imported from the session's cache is still the one imported
+        # the module already imported from the test run's cache is still the one imported
         assert sys.modules[module.stem].__file__ == str(module)
         if kind == "py":
             assert f.read_bytes() == module.read_bytes()  # written again
