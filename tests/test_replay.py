@@ -136,6 +136,7 @@ def test_cli_replay_of_a_simulation_and_of_an_episode(sim_npz, tmp_path, capsys)
     ([], r"give either a simulate \.npz or --policy SPEC \(not both\), got neither"),
     (["x.npz", "--policy", "zero"], "not both"),
     (["{npz}", "--task", "triangle"], "argument --task: applies to --policy only"),
+    (["{npz}", "--trust-pickle"], "argument --trust-pickle: applies to --policy only"),
     (["--policy", "nonsense"], "argument --policy: unknown policy spec 'nonsense'"),
     (["--policy", "zero", "--seed", "-1"], "argument --seed"),
     (["--policy", "zero", "--set", "u_sat=-3"], "argument --set: env option u_sat=-3"),
