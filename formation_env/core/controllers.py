@@ -140,8 +140,8 @@ class Controller:
     @property
     def law_formation(self) -> Formation:
         """The formation whose spring force :math:`-\\nabla_{q_i} H_s` enters this law (its
-        ``K`` and ``ell``; the same edges and distances as :attr:`formation`): the task's own
-        here, another gain or exponent in the sampled-data designs. :meth:`__call__` and the
+        ``K`` and ``ell``; the same edges and distances as ``formation``): the task's own
+        here, another gain or exponent in the sampled-data designs. ``__call__`` and the
         env's sampled form (``spring`` of :meth:`sampled`) both use it."""
         return self.formation
 
@@ -377,7 +377,7 @@ class Pid(Controller):
         \\qquad u_i = \\hat m_i g_i + \\hat m_i (k_p e_i + k_i s_i - k_d v_i),
 
     :math:`e_i` is the spring force of the paper's :math:`H_s` with :math:`\\ell = 1` and unit
-    gains (:attr:`law_formation`): its stiffness along an edge is 1 N/m whatever the distance, so
+    gains (:attr:`~Controller.law_formation`): its stiffness along an edge is 1 N/m whatever the distance, so
     poles placed for the sampled linearisation hold over the whole workspace (the paper's
     :math:`\\ell = 2` stiffness grows with the squared distance). Gains scale with the nominal
     mass :math:`\\hat m_i`, so every agent has the same closed loop per unit mass and the
@@ -386,9 +386,9 @@ class Pid(Controller):
     rigidity Laplacian, 0 for a rigid motion (:func:`zoh_mode_matrix`). The integral
     :math:`s_i` (m s, free coordinates only) is carried in the estimate state ``theta``:
     sampled, :math:`s_{k+1} = \\mathrm{clip}(s_k + dt\\,(e_k - \\alpha v_k), \\pm s_{max})`
-    (the held rate of :meth:`sampled` integrates to exactly that), with the anti-windup bound
+    (the held rate of :meth:`~Controller.sampled` integrates to exactly that), with the anti-windup bound
     :math:`s_{max} = a_{max} / k_i` so that the integral term never commands more than
-    ``integral_limit`` per unit mass; in continuous time (:meth:`__call__`, privileged)
+    ``integral_limit`` per unit mass; in continuous time (``__call__``, privileged)
     :math:`\\dot s_i = e_i - \\alpha v_i` with conditional integration at the bound.
 
     The bandwidth is limited by the sensor noise :math:`\\sigma` (``obs_noise``): the noise

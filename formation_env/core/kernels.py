@@ -1078,7 +1078,7 @@ _parsed: dict[tuple[str | None, int], int] = {}  # (variable, usable CPUs) -> th
 
 def n_threads() -> int:
     """Threads for large batches: ``FORMATION_ENV_THREADS`` (an integer >= 1) or the CPUs this
-    process may run on (:func:`_usable_cpus`), and never more than those.
+    process may run on (``_usable_cpus()``), and never more than those.
 
     Read at every call (a change takes effect at the next step). A value that is not an integer
     >= 1 is ignored with one warning naming the variable, and the usable CPUs are used; a value
