@@ -219,8 +219,13 @@ class Runner:
     def __init__(self, label: str, spec: str, options: dict, note: str = ""):
         self.label, self.spec, self.options, self.note = label, spec, options, note
         if privileged_base(options):
-            self.information = "privileged"
-            self.note = "; ".join(n for n in (PRIVILEGED, note) if n)
+            self.mark_privileged(PRIVILEGED)
+
+    def mark_privileged(self, why: str) -> None:
+        """Label this runner privileged, with ``why`` first in its note (once)."""
+        self.information = "privileged"
+        if why not in self.note:
+            self.note = "; ".join(n for n in (why, self.note) if n)
 
     @property
     def privileged(self) -> bool:
@@ -273,8 +278,7 @@ class SavedRunner(Runner):
         self.policy = policy
         self.path = policy.path
         if policy.privileged == "privileged teacher":
-            self.information = "privileged"
-            self.note = "; ".join(n for n in (PRIVILEGED_TEACHER, note) if n)
+            self.mark_privileged(PRIVILEGED_TEACHER)
 
     @property
     def meta(self) -> dict:
@@ -1143,6 +1147,15 @@ def plan_evaluation(policies, scenario: str = "paper_tetrahedron", n_seeds: int 
         except ValueError as exc:
             raise EvalInputError("policies", str(exc)) from None
         r.integrator = integrator_label(task.config)
+        # what the env it runs in resolves (a task's own reference_input included) decides
+        cfg = task.config
+        base_true = cfg.action_mode == "residual" and cfg.reference_input == "true"
+        if base_true:
+            r.mark_privileged(PRIVILEGED)
+        elif r.note.startswith(PRIVILEGED) and r.information == "privileged":
+            # options that left reference_input to a task whose default is "measured"
+            r.information = "agents"
+            r.note = r.note[len(PRIVILEGED):].removeprefix("; ")
         runners.append(r)
     for r, label in zip(runners, unique_labels([r.label for r in runners]), strict=True):
         r.label = label

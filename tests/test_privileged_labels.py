@@ -161,3 +161,17 @@ def test_docs_gif_labels_privileged_runs_and_names_the_reason(runs, tmp_path):
     page = gen_tasks.task_page("tetrahedron", ROOT / "docs", gen_tasks.env_sections(), "n",
                                ("runs/x", note, gen_tasks.learned_note(base)))
     assert "**privileged**" in page
+
+
+def test_the_label_follows_the_env_the_policy_runs_in():
+    """A residual ``module:function`` policy is privileged exactly when the env it runs in puts
+    its base on the true state: on ``tetrahedron`` (default input "true") it is; on
+    ``digital_tetrahedron``, whose own default is ``reference_input="measured"``, it is not,
+    though its options do not say so."""
+    spec = "callable_policy_fixture:zero_residual"
+    on_true = evaluate([spec], "tetrahedron", n_seeds=1, t_final=0.5)
+    on_measured = evaluate([spec], "digital_tetrahedron", n_seeds=1, t_final=0.5)
+    assert [r["information"] for r in on_true.rows()] == ["privileged"]
+    assert on_true.runners[0].note.startswith(PRIVILEGED)
+    assert [r["information"] for r in on_measured.rows()] == ["agents"]
+    assert PRIVILEGED not in on_measured.runners[0].note
