@@ -60,6 +60,7 @@ __all__ = [
     "make_shared_vec_env",
     "make_vec_env",
     "resolve_task",
+    "run_cli",
     "run_dir",
     "save_run",
     "seed_everything",
@@ -101,6 +102,18 @@ OptStr = Annotated[tyro.conf.DisallowNone[str | None], _SAID]
 
 
 # --- seeding ---------------------------------------------------------------------------------------
+
+
+def run_cli(main, args_type, prog: str):
+    """``main(tyro.cli(args_type))`` as a script's entry point: a ``ValueError`` (bad input)
+    becomes one line ``<prog>: error: ...`` on stderr and exit status 2, no traceback."""
+    import sys
+
+    try:
+        return main(tyro.cli(args_type))
+    except ValueError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def seed_everything(seed: int, torch_threads: int = 1) -> None:

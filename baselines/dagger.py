@@ -38,15 +38,20 @@ from __future__ import annotations
 
 import csv
 import json
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 import numpy as np
-import tyro
 
-from baselines.common import EnvId, TaskName, resolve_task, run_dir, seed_everything
+from baselines.common import (
+    EnvId,
+    TaskName,
+    resolve_task,
+    run_cli,
+    run_dir,
+    seed_everything,
+)
 from baselines.vec_ppo import (
     SUCCESS_TOL,
     VAL_SEED_START,
@@ -308,8 +313,4 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    try:
-        main(tyro.cli(Args))
-    except ValueError as exc:  # bad input: one line naming it, no traceback
-        print(f"dagger.py: error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+    run_cli(main, Args, "dagger.py")

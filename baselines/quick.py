@@ -30,9 +30,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
-
 from baselines import dagger, vec_ppo
+from baselines.common import run_cli
 
 TASK = "tetrahedron"
 LEARNERS = {
@@ -163,8 +162,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main(tyro.cli(Args))
-    except ValueError as exc:  # bad input: one line naming it, no traceback
-        print(f"quick.py: error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+    run_cli(main, Args, "quick.py")

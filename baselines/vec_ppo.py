@@ -46,7 +46,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -54,6 +53,7 @@ from baselines.common import (
     EnvId,
     TaskName,
     resolve_task,
+    run_cli,
     run_dir,
     seed_everything,
     show_progress,
@@ -713,8 +713,4 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    try:
-        main(tyro.cli(Args))
-    except ValueError as exc:  # bad input: one line naming it, no traceback
-        print(f"vec_ppo.py: error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+    run_cli(main, Args, "vec_ppo.py")
