@@ -620,6 +620,30 @@ def _task(cfg):
     return task
 
 
+def start_episodes(runner: Runner, scenario: str, seeds, t_final: float):
+    """``(task, episodes, summary, dt, n_steps)``: the episodes of ``runner`` on ``scenario``
+    from ``reset(seed=s)`` for every seed (the stepper of the vector envs, one batch), reset, with
+    ``max_steps`` the control periods of ``t_final`` s, and ``runner`` reset for them."""
+    from .envs.batched import BatchedEpisodes
+    from .envs.task import EnvConfig
+
+    opts = dict(runner.options)
+    dt = float(EnvConfig.make(scenario, **opts).dt)
+    n_steps = int(round(t_final / dt))
+    opts["max_steps"] = n_steps
+    task = _task(EnvConfig.make(scenario, **opts))
+    episodes = BatchedEpisodes(task, len(seeds))
+    episodes.seed([int(s) for s in seeds])
+    summary = episodes.reset()
+    runner.reset(task, len(seeds))
+    return task, episodes, summary, dt, n_steps
+
+
+def split_observations(task, obs) -> list:
+    """The batch's flat observations (B, total) as the per-agent list runners act on."""
+    return [obs[:, o:o + d] for o, d in zip(task.obs_off, task.obs_dims, strict=True)]
+
+
 def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0.05,
             progress: bool = False, compiled: bool | None = None) -> Episodes:
     """Run ``runner`` on every seed (one batch) for ``t_final`` s and compute the metrics.
@@ -633,24 +657,9 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
     the step that needs Python); ``None`` (default) does so whenever it can, ``False`` always
     steps the batch from Python, ``True`` raises ``ValueError`` when it cannot.
     """
-    from .envs.batched import BatchedEpisodes
-    from .envs.task import EnvConfig
-
     seeds = np.asarray(list(seeds), dtype=int)
-    opts = dict(runner.options)
-    dt = float(EnvConfig.make(scenario, **opts).dt)
-    n_steps = int(round(t_final / dt))
-    opts["max_steps"] = n_steps
-    task = _task(EnvConfig.make(scenario, **opts))
+    task, episodes, summary, dt, n_steps = start_episodes(runner, scenario, seeds, t_final)
     m = len(seeds)
-    episodes = BatchedEpisodes(task, m)  # the stepper of the vector envs: seed s = reset(seed=s)
-    episodes.seed([int(s) for s in seeds])
-    summary = episodes.reset()
-    runner.reset(task, m)
-
-    def split(obs):
-        return [obs[:, o:o + d] for o, d in zip(task.obs_off, task.obs_dims, strict=True)]
-
     max_err = np.empty((n_steps + 1, m))
     rms_err = np.empty((n_steps + 1, m))
     q_first = np.empty((n_steps + 1, task.n_agents, 3))
@@ -662,7 +671,7 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
     peak_lam = np.zeros(m)
     effort = np.zeros(m)
     ep_return = np.zeros(m)
-    obs = split(summary.obs)
+    obs = split_observations(task, summary.obs)
     fast = compiled is not False and compiled_rollout_ok(task, runner)
     if compiled and not fast:
         raise ValueError(f"rollout(compiled=True): {runner.label!r} on {scenario!r} cannot run "
@@ -693,7 +702,7 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
             max_err[k + 2:], rms_err[k + 2:], q_first[k + 2:] = max_err[k + 1], rms_err[k + 1], \
                 q_first[k + 1]
             break
-        obs = split(tr.summary.obs)
+        obs = split_observations(task, tr.summary.obs)
     t = dt * np.arange(n_steps + 1)
     from .envs.task import REASONS
 

@@ -188,26 +188,14 @@ def record_episode(policy: str, task: str, seed: int, options: dict | None = Non
     loaded (:func:`formation_env.saved.load_policy`); without it, its
     :class:`~formation_env.saved.UntrustedPickleError` says how to opt in.
     """
-    from .envs.batched import BatchedEpisodes
-    from .envs.task import EnvConfig, FormationTask, reason_name
-    from .evaluation import plan_evaluation
+    from .envs.task import reason_name
+    from .evaluation import plan_evaluation, split_observations, start_episodes
 
     plan = plan_evaluation([policy], task, n_seeds=1, seed_start=seed, options=options,
                            t_final=t_final, trust=trust)
     runner = plan.runners[0]
-    opts = dict(runner.options)
-    dt = float(EnvConfig.make(plan.env_scenario, **opts).dt)
-    n_steps = int(round(plan.t_final / dt))
-    opts["max_steps"] = n_steps
-    ft = FormationTask(EnvConfig.make(plan.env_scenario, **opts))
-    episodes = BatchedEpisodes(ft, 1)
-    episodes.seed([int(plan.seeds[0])])
-    summary = episodes.reset()
-    runner.reset(ft, 1)
-
-    def split(obs):
-        return [obs[:, o:o + d] for o, d in zip(ft.obs_off, ft.obs_dims, strict=True)]
-
+    ft, episodes, summary, dt, n_steps = start_episodes(runner, plan.env_scenario,
+                                                        plan.seeds[:1], plan.t_final)
     qs, errs, vs, hs = [], [], [], []
 
     def keep(summary):
@@ -221,7 +209,7 @@ def record_episode(policy: str, task: str, seed: int, options: dict | None = Non
     keep(summary)
     end = None
     for _ in range(n_steps):
-        tr = episodes.step(runner.act(ft, split(summary.obs)))
+        tr = episodes.step(runner.act(ft, split_observations(ft, summary.obs)))
         summary = tr.summary
         keep(summary)
         if tr.terminated[0] or tr.truncated[0]:
