@@ -57,6 +57,7 @@ from baselines.vec_ppo import (
     VAL_SEED_START,
     NetRunner,
     _env_value,
+    export_net,
     make_net,
 )
 
@@ -174,8 +175,8 @@ def main(args: Args) -> dict:
     force_task = FormationTask(EnvConfig.make(task_name, **options))
     cols = _student_columns(task, force_task.layout)
     groups = dict(env.groups)
-    u_at = {k: np.array([task.layout.find(i, "u_ref").offset for i in idx[:1]])[0]
-            for k, idx in groups.items()}
+    # (every agent of a kind has the same layout: checked by _student_columns)
+    u_at = {k: task.layout.find(int(idx[0]), "u_ref").offset for k, idx in groups.items()}
     act_dim = {k: env.single_action_space[k].shape[1] for k in groups}
     obs_dim = {k: cols[k].size for k in groups}
     u_max, scale = cfg.u_max, task.config.residual_scale
@@ -195,10 +196,7 @@ def main(args: Args) -> dict:
     rng = np.random.default_rng(args.seed)
 
     def layers():
-        from torch import nn
-
-        return {k: [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
-                    for m in n if isinstance(m, nn.Linear)] for k, n in nets.items()}
+        return {k: export_net(n) for k, n in nets.items()}
 
     def student(obs_k: dict) -> dict:
         with torch.no_grad():

@@ -362,12 +362,18 @@ def make_agent(obs_dim: int, act_dim: int, hidden: tuple[int, ...], log_std_init
     return Agent()
 
 
-def export_layers(agent) -> list:
-    """The actor as ``[(W (in, out), b), ...]`` numpy float32 (formation_env.saved's MLP)."""
+def export_net(net) -> list:
+    """A tanh MLP (:func:`make_net`) as ``[(W (in, out), b), ...]`` numpy float32
+    (formation_env.saved's MLP)."""
     from torch import nn
 
     return [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
-            for m in agent.actor if isinstance(m, nn.Linear)]
+            for m in net if isinstance(m, nn.Linear)]
+
+
+def export_layers(agent) -> list:
+    """The actor as ``[(W (in, out), b), ...]`` numpy float32 (formation_env.saved's MLP)."""
+    return export_net(agent.actor)
 
 
 def load_actors(agents: dict, path: str, task, view: str, residual: bool) -> None:
