@@ -198,7 +198,8 @@ NumpyDocstring._consume_inline_attribute = _no_inline_type
 autosummary_context = {"exports": {
     m: [(n, _canonical(f"{m}.{n}")) for n in importlib.import_module(m).__all__
         if not n.startswith("_")]
-    for m in ("formation_env", "formation_env.envs", "formation_env.core")}}
+    for m in ("formation_env", "formation_env.envs", "formation_env.core",
+              "formation_env.evaluation")}}
 
 
 def setup(app):

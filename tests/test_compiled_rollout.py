@@ -13,10 +13,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from formation_env import evaluation
 from formation_env.core import kernels
 from formation_env.envs.task import EnvConfig, FormationTask
-from formation_env.evaluation import compiled_rollout_ok, make_runner, rollout
+from formation_env.evaluation import compiled_rollout_ok, make_runner, rollout, rollouts
 
 pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
 
@@ -124,7 +123,7 @@ def test_ineligible_runs_the_python_loop(spec, scenario, options, monkeypatch):
     def fail(*args, **kwargs):
         raise AssertionError("the compiled rollout ran")
 
-    monkeypatch.setattr(evaluation, "_compiled_periods", fail)
+    monkeypatch.setattr(rollouts, "_compiled_periods", fail)
     got = rollout(make_runner(spec, options), scenario, range(3), 3.0)  # silently Python
     assert_same(got, want)
     assert np.isfinite(got.max_err).all()
@@ -132,7 +131,7 @@ def test_ineligible_runs_the_python_loop(spec, scenario, options, monkeypatch):
 
 def test_subclassed_runner_is_not_constant():
     """A Runner subclass with its own act (whatever its kind says) acts from Python."""
-    class Half(evaluation.Runner):
+    class Half(rollouts.Runner):
         def act(self, task, observations):
             return np.full((observations[0].shape[0], task.n_agents, 3), 0.5)
 
