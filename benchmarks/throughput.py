@@ -6,7 +6,7 @@ Peers are optional (``pip install -e ".[peers]"``, with a CPU torch first); a mi
 reported and skipped. Same as ``formation-env benchmark``.
 """
 
-from formation_env.benchmark import main
+from formation_env.lab.benchmark import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

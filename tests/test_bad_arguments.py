@@ -313,13 +313,13 @@ def test_vec_ppo_hyperparameters_name_their_source(tmp_path):
 def test_benchmark_json_that_cannot_be_written_is_one_line(monkeypatch, tmp_path, capsys):
     """The path check cannot foresee everything (as root, /proc passes it): the write after the
     run is one line naming --json, exit status 2, the tables already printed."""
-    from formation_env import benchmark
+    from formation_env.lab import benchmark
 
     monkeypatch.setattr(benchmark, "run_all", lambda **kw: {"rows": []})
     monkeypatch.setattr(benchmark, "format_tables", lambda res: "the tables")
-    import formation_env.cli as cli
+    import formation_env._cli_common as cli_common
 
-    monkeypatch.setattr(cli, "unwritable", lambda path: None)  # main imports it from cli
+    monkeypatch.setattr(cli_common, "unwritable", lambda path: None)  # main imports it from there
     code = benchmark.main(["--no-peers", "--json", str(tmp_path / "missing" / "b.json")])
     out, err = capsys.readouterr()
     assert code == 2 and "the tables" in out and "Traceback" not in err
@@ -327,7 +327,7 @@ def test_benchmark_json_that_cannot_be_written_is_one_line(monkeypatch, tmp_path
 
 
 def test_benchmark_repeats_are_bounded(capsys):
-    from formation_env import benchmark
+    from formation_env.lab import benchmark
 
     with pytest.raises(SystemExit) as info:
         benchmark.main(["--repeats", "1000"])

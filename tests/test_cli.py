@@ -365,8 +365,8 @@ def test_benchmark_repeats_must_be_positive(capsys):
 def test_benchmark_reports_the_batched_env_per_core(monkeypatch):
     """From STEP_PARALLEL_MIN_BATCH formations the batched env also runs on one thread, beside
     VMAS's one thread; FORMATION_ENV_THREADS is restored afterwards."""
-    from formation_env import benchmark
     from formation_env.core import kernels
+    from formation_env.lab import benchmark
 
     monkeypatch.setenv(kernels.THREADS_VAR, "2")
     seen = []
@@ -396,7 +396,7 @@ def test_benchmark_rollouts_time_the_same_count_on_both_sides(monkeypatch):
     lax.scan is asked for the same number of rollouts of the same length."""
     import types
 
-    from formation_env import benchmark
+    from formation_env.lab import benchmark
 
     assert [benchmark.rollouts_per_repeat(b) for b in (1, 2, 32, 64, 1024)] == [64, 32, 2, 1, 1]
     calls = []
@@ -417,10 +417,10 @@ def test_benchmark_rollouts_time_the_same_count_on_both_sides(monkeypatch):
 
     fake = types.SimpleNamespace(jaxmarl_simple_spread=jaxmarl, mpe2_simple_spread_parallel=None,
                                  vmas_navigation=None)
-    import formation_env
+    import formation_env.lab
 
-    monkeypatch.setitem(sys.modules, "formation_env.peers", fake)
-    monkeypatch.setattr(formation_env, "peers", fake, raising=False)
+    monkeypatch.setitem(sys.modules, "formation_env.lab.peers", fake)
+    monkeypatch.setattr(formation_env.lab, "peers", fake, raising=False)
     monkeypatch.setattr(benchmark, "parallel_env_step", lambda **k: {"steps_per_s": 1.0})
     monkeypatch.setattr(benchmark, "_peer", lambda fn, *a, **k: (fn(*a, **k), None)
                         if fn is jaxmarl and k.get("scan_length") else (None, "skipped"))
@@ -497,7 +497,7 @@ def test_benchmark_scaling_interleaves_the_sizes(monkeypatch):
     """Every env is built before the first timed step; each round makes SCALING_SLICES passes
     over the sizes, each with its share of the round's steps, in an order that alternates from
     pass to pass, and sums them; the ratios are reported of the medians and round by round."""
-    from formation_env import benchmark
+    from formation_env.lab import benchmark
 
     order, walls = [], []
     real = benchmark._scaling_run
@@ -544,8 +544,8 @@ def test_benchmark_single_env_alternates_with_mpe2(monkeypatch):
     its median round, and the ratio round by round."""
     import types
 
-    import formation_env
-    from formation_env import benchmark
+    import formation_env.lab
+    from formation_env.lab import benchmark
 
     calls = []
     rates = iter([30.0, 2.0, 10.0, 4.0, 20.0, 1.0])
@@ -562,8 +562,8 @@ def test_benchmark_single_env_alternates_with_mpe2(monkeypatch):
 
     fake = types.SimpleNamespace(mpe2_simple_spread_parallel=mpe, vmas_navigation=None,
                                  jaxmarl_simple_spread=None)
-    monkeypatch.setitem(sys.modules, "formation_env.peers", fake)
-    monkeypatch.setattr(formation_env, "peers", fake, raising=False)
+    monkeypatch.setitem(sys.modules, "formation_env.lab.peers", fake)
+    monkeypatch.setattr(formation_env.lab, "peers", fake, raising=False)
     monkeypatch.setattr(benchmark, "parallel_env_step", ours)
     monkeypatch.setattr(benchmark, "_peer", lambda fn, *a, **k: (fn(*a, **k), None)
                         if fn is mpe else (None, "skipped"))
@@ -586,7 +586,7 @@ def test_benchmark_single_env_alternates_with_mpe2(monkeypatch):
 def test_benchmark_reports_cpu_steal(tmp_path):
     """The machine line carries the share of CPU time a virtual machine's host took away
     (/proc/stat's steal column), which explains a run slower than its neighbours."""
-    from formation_env import benchmark
+    from formation_env.lab import benchmark
 
     stat = tmp_path / "stat"
     stat.write_text("cpu  100 0 50 800 10 0 5 35 0 0\ncpu0 1 2 3 4 5 6 7 8 9 10\n")
@@ -604,9 +604,9 @@ def test_benchmark_batched_rows_alternate_with_vmas(monkeypatch):
     timed repeat each per round, each reported by its median round, the ratio round by round."""
     import types
 
-    import formation_env
-    from formation_env import benchmark
+    import formation_env.lab
     from formation_env.core import kernels
+    from formation_env.lab import benchmark
 
     monkeypatch.setenv(kernels.THREADS_VAR, "2")
     calls = []
@@ -622,8 +622,8 @@ def test_benchmark_batched_rows_alternate_with_vmas(monkeypatch):
 
     fake = types.SimpleNamespace(mpe2_simple_spread_parallel=None, vmas_navigation=vmas,
                                  jaxmarl_simple_spread=None)
-    monkeypatch.setitem(sys.modules, "formation_env.peers", fake)
-    monkeypatch.setattr(formation_env, "peers", fake, raising=False)
+    monkeypatch.setitem(sys.modules, "formation_env.lab.peers", fake)
+    monkeypatch.setattr(formation_env.lab, "peers", fake, raising=False)
     monkeypatch.setattr(benchmark, "vec_env_step", ours)
     monkeypatch.setattr(benchmark, "parallel_env_step",
                         lambda **k: {"steps_per_s": 1.0, "cpu_steps_per_s": 1.0})

@@ -49,7 +49,7 @@ class Block:
 
 sys.meta_path.insert(0, Block())
 
-from formation_env import benchmark, peers
+from formation_env.lab import benchmark, peers
 from formation_env.cli import main
 
 out = {}
@@ -95,5 +95,5 @@ def test_benchmark_and_peers_need_no_optional_extras(tmp_path):
 
 
 def test_benchmark_does_not_load_files_by_path():
-    src = (ROOT / "formation_env" / "benchmark.py").read_text()
+    src = (ROOT / "formation_env" / "lab" / "benchmark.py").read_text()
     assert "spec_from_file_location" not in src and "benchmarks/peers.py" not in src

@@ -2,7 +2,7 @@
 
 Run ``formation-env benchmark`` or ``python benchmarks/throughput.py``. Every number is the
 median of ``repeats`` timed repeats after a warm-up; the peer benchmarks are
-:mod:`formation_env.peers`, the peers themselves come from the optional ``peers`` extra and are
+:mod:`formation_env.lab.peers`, the peers themselves come from the optional ``peers`` extra and are
 skipped (with a note) when missing. Only the core dependencies are needed (the batched env is the
 Gymnasium-native :class:`~formation_env.envs.vector.FormationVectorEnv`, no SB3). The machine is
 shared: read the ratios, which are measured side by side, rather than the absolute numbers.
@@ -104,8 +104,8 @@ def rollout_steps(num_envs: int, scenario="paper_tetrahedron", t_final=30.0, rep
     the integrator (residual mode, zero residual), metrics included: what ``formation-env
     evaluate`` does per policy. Each repeat runs ``calls`` rollouts (default
     :func:`rollouts_per_repeat`)."""
-    from .envs.task import EnvConfig
-    from .evaluation import make_runner, rollout
+    from ..envs.task import EnvConfig
+    from ..evaluation import make_runner, rollout
 
     runner = make_runner(reference, {})
     seeds = list(range(seed, seed + num_envs))
@@ -304,7 +304,7 @@ def _peer(fn, *args, **kwargs):
 def integrator(scenario="paper_tetrahedron") -> dict:
     """The integrator setting the rows run with: the task's default for its adaptive reference
     (``TaskSpec.substeps``); ``random_<N>`` (the scaling rows) has none and takes 5."""
-    from .envs.task import EnvConfig
+    from ..envs.task import EnvConfig
 
     cfg = EnvConfig.make(scenario, action_mode="residual")
     scaling = EnvConfig.make(f"random_{SCALING_N[0]}", action_mode="residual")
@@ -435,19 +435,19 @@ def _cores():
 def _specialised() -> bool:
     """Whether batches of >= 256 episodes run the kernels of :mod:`formation_env.core.specialise`
     (``FORMATION_ENV_SPECIALISE``)."""
-    from .core import specialise
+    from ..core import specialise
 
     return specialise.enabled()
 
 
 def _threads():
-    from .core import kernels
+    from ..core import kernels
 
     return kernels.n_threads()
 
 
 def _step_parallel_min_batch() -> int:
-    from .core import kernels
+    from ..core import kernels
 
     return kernels.STEP_PARALLEL_MIN_BATCH
 
@@ -457,7 +457,7 @@ def _one_thread():
     import os
     from unittest import mock
 
-    from .core import kernels
+    from ..core import kernels
 
     return mock.patch.dict(os.environ, {kernels.THREADS_VAR: "1"})
 
@@ -563,7 +563,7 @@ def main(argv=None) -> int:
     """``python benchmarks/throughput.py``: every argument is checked before the first timing."""
     import argparse
 
-    from .cli import BENCH_MAX_REPEATS, bench_repeats, path_arg, unwritable
+    from .._cli_common import BENCH_MAX_REPEATS, bench_repeats, path_arg, unwritable
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="few steps, for a smoke run")

@@ -25,7 +25,7 @@ Peers:
 * ``jaxmarl_simple_spread``  JaxMARL ``MPE_simple_spread_v3``, jax,
   ``jit(vmap(step))`` per call, and a ``lax.scan`` rollout inside one jit.
 
-Run ``python -m formation_env.peers --help`` (or ``python benchmarks/peers.py --help``) for the
+Run ``python -m formation_env.lab.peers --help`` (or ``python benchmarks/peers.py --help``) for the
 peers-only CLI.
 """
 
