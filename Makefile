@@ -49,15 +49,15 @@ bench: $(STAMP)
 # learning curves and time-to-threshold: results/baselines/ (96 min measured on 2 cores without
 # the sampled PID base's runs, which add 6 of 1M steps).
 baselines: $(STAMP)
-	$(PY) baselines/suite.py --runs runs/baselines --out-dir $(OUT)/baselines --jobs 2
+	$(PY) -m baselines.suite --runs runs/baselines --out-dir $(OUT)/baselines --jobs 2
 
 # SB3 residual SAC (~33 min) and residual PPO (~20 min) on hard_tetrahedron, then the 100-seed
 # evaluation against the privileged analytic controllers: baselines/RESULTS.md.
 baselines-sb3: $(STAMP)
-	$(PY) baselines/sac.py --residual --task hard_tetrahedron --reward abs --obs-u-ref --obs-theta \
+	$(PY) -m baselines.sac --residual --task hard_tetrahedron --reward abs --obs-u-ref --obs-theta \
 	    --max-steps 300 --total-timesteps 150000 \
 	    --time-limit-min 33 --seed 0 --no-progress --runs runs/baseline_rsac
-	$(PY) baselines/ppo.py --residual --task hard_tetrahedron --reward log --obs-u-ref --obs-theta \
+	$(PY) -m baselines.ppo --residual --task hard_tetrahedron --reward log --obs-u-ref --obs-theta \
 	    --max-steps 300 --total-timesteps 800000 --time-limit-min 20 --n-envs 8 --n-steps 256 \
 	    --warmup-steps 20000 --seed 1 --no-progress --runs runs/baseline_rppo
 	$(VENV)/bin/formation-env evaluate --scenario hard_tetrahedron --seeds 100 \

@@ -105,12 +105,13 @@ OptStr = Annotated[tyro.conf.DisallowNone[str | None], _SAID]
 
 
 def run_cli(main, args_type, prog: str):
-    """``main(tyro.cli(args_type))`` as a script's entry point: a ``ValueError`` (bad input)
-    becomes one line ``<prog>: error: ...`` on stderr and exit status 2, no traceback."""
+    """``main(tyro.cli(args_type))`` as a script's entry point, its usage line naming ``prog``
+    (``python -m baselines.<script>``): a ``ValueError`` (bad input) becomes one line
+    ``<prog>: error: ...`` on stderr and exit status 2, no traceback."""
     import sys
 
     try:
-        return main(tyro.cli(args_type))
+        return main(tyro.cli(args_type, prog=prog))
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

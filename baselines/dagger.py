@@ -38,11 +38,15 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 import numpy as np
+
+if not __package__:  # run as a file: the imports below are the package's
+    sys.exit("run it as a module, from the repository root: python -m baselines.dagger")
 
 from baselines.common import (
     EnvId,
@@ -311,4 +315,4 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    run_cli(main, Args, "dagger.py")
+    run_cli(main, Args, "python -m baselines.dagger")

@@ -1,6 +1,6 @@
 """Evaluate policies on held-out seeds: the same as ``formation-env evaluate``.
 
-    python baselines/evaluate.py --scenario hard_tetrahedron --seeds 100 \\
+    python -m baselines.evaluate --scenario hard_tetrahedron --seeds 100 \\
         --policies zero adaptive ida-pbc gradient runs/<run>/model.zip \\
         --out-dir results/hard --markdown baselines/RESULTS.md
 

@@ -7,14 +7,14 @@ starts at zero, so the untrained policy's deterministic action *is* the adaptive
 the first ``warmup_steps`` only the value function learns (Silver et al. 2018).
 
     # PPO with parameter sharing: one policy, every agent a sub-env (SuperSuit)
-    python baselines/ppo.py --shared --task tetrahedron --total-timesteps 200000
+    python -m baselines.ppo --shared --task tetrahedron --total-timesteps 200000
     # residual PPO on the hard task, from its registered Gymnasium id
-    python baselines/ppo.py --env formation_env/HardTetrahedronResidual-v0
+    python -m baselines.ppo --env formation_env/HardTetrahedronResidual-v0
     # evaluate on held-out seeds
     formation-env evaluate --scenario hard_tetrahedron --policies adaptive runs/<run> --trust-pickle
 
 The env is the task's own (``--task`` or ``--env``: a registered id's task and options) unless a
-flag says otherwise; ``python baselines/ppo.py --help`` lists every flag. Outputs go to
+flag says otherwise; ``python -m baselines.ppo --help`` lists every flag. Outputs go to
 ``runs/<task>__<algo>__<seed>__<time>/`` (tensorboard events, progress.csv, checkpoints/,
 model.zip + model.json in the :mod:`formation_env.saved` format, vecnormalize.npz).
 """
@@ -29,7 +29,8 @@ from typing import Literal
 
 import tyro
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if not __package__:  # run as a file: the imports below are the package's
+    sys.exit("run it as a module, from the repository root: python -m baselines.ppo")
 
 from baselines.common import (
     ActorWarmup,
@@ -128,7 +129,7 @@ class Args:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = tyro.cli(Args, args=argv)
+    args = tyro.cli(Args, args=argv, prog="python -m baselines.ppo")
     task, options, args.residual = trainer_env(args, DEFAULT_TASK)
     if args.shared and args.reward != "env":
         raise ValueError(f"--reward {args.reward}: parameter sharing (--shared) trains on the "

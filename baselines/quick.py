@@ -30,6 +30,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+if not __package__:  # run as a file: the imports below are the package's
+    sys.exit("run it as a module, from the repository root: python -m baselines.quick")
+
 from baselines import dagger, vec_ppo
 from baselines.common import run_cli
 
@@ -162,4 +165,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    run_cli(main, Args, "quick.py")
+    run_cli(main, Args, "python -m baselines.quick")

@@ -1,6 +1,6 @@
-"""The learned-vs-analytic report over regimes, from the runs of ``baselines/suite.py``.
+"""The learned-vs-analytic report over regimes, from the runs of :mod:`baselines.suite`.
 
-    python baselines/report.py --runs runs/baselines --out-dir results/baselines
+    python -m baselines.report --runs runs/baselines --out-dir results/baselines
 
 For every regime (a task), on the same held-out seeds (10000 and up): ``zero``, every analytic
 controller privileged (continuous time, true state) and sampled-data (the agents' observations at
@@ -33,10 +33,10 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run as a file: the imports below are the package's
+    sys.exit("run it as a module, from the repository root: python -m baselines.report")
 
-from baselines.suite import CONFIGS, REGIMES  # noqa: E402
+from baselines.runs import CONFIGS, REGIMES
 
 ANALYTIC_ROWS = ("zero", "sampled:pid", "sampled:adaptive-zoh", "sampled:adaptive",
                  "sampled:ida-pbc", "sampled:gradient", "pid", "adaptive", "ida-pbc", "gradient")
@@ -302,8 +302,8 @@ def main(args: Args) -> Path:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     md = ["## Learned controllers against the analytic ones", "",
-          "Command: `make baselines` (= `python baselines/suite.py`; report only: "
-          "`python baselines/report.py`)."]
+          "Command: `make baselines` (= `python -m baselines.suite`; report only: "
+          "`python -m baselines.report`)."]
     if args.training_wall_s:
         md.append(f"Training wall time of this run: {args.training_wall_s / 60:.0f} min.")
     md += [""]
@@ -350,4 +350,4 @@ def main(args: Args) -> Path:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(tyro.cli(Args, prog="python -m baselines.report"))

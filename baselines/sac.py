@@ -7,17 +7,17 @@ mean layer starts at zero, so the untrained policy *is* the adaptive controller,
 ``warmup_steps`` only the critic learns (Silver et al. 2018, Residual Policy Learning).
 
     # residual SAC on the hard task (saturation, mass/damping uncertainty, sensor noise)
-    python baselines/sac.py --residual --task hard_tetrahedron --total-timesteps 100000
+    python -m baselines.sac --residual --task hard_tetrahedron --total-timesteps 100000
     # the same from its registered Gymnasium id
-    python baselines/sac.py --env formation_env/HardTetrahedronResidual-v0
+    python -m baselines.sac --env formation_env/HardTetrahedronResidual-v0
     # plain SAC with parameter sharing (one policy for every agent, SuperSuit)
-    python baselines/sac.py --shared --task tetrahedron
+    python -m baselines.sac --shared --task tetrahedron
     # evaluate on 100 held-out seeds against the analytic controllers
     formation-env evaluate --scenario hard_tetrahedron --seeds 100 \
         --policies adaptive ida-pbc runs/<run> --trust-pickle  # model.zip unpickles
 
 The env is the task's own (``--task`` or ``--env``: a registered id's task and options) unless a
-flag says otherwise; ``python baselines/sac.py --help`` lists every flag. Outputs go to
+flag says otherwise; ``python -m baselines.sac --help`` lists every flag. Outputs go to
 ``runs/<task>__<algo>__<seed>__<time>/`` (tensorboard events, progress.csv, checkpoints/,
 model.zip + model.json in the :mod:`formation_env.saved` format, vecnormalize.npz).
 """
@@ -32,7 +32,8 @@ from typing import Literal
 
 import tyro
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if not __package__:  # run as a file: the imports below are the package's
+    sys.exit("run it as a module, from the repository root: python -m baselines.sac")
 
 from baselines.common import (
     ActorWarmup,
@@ -133,7 +134,7 @@ class Args:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    args = tyro.cli(Args, args=argv)
+    args = tyro.cli(Args, args=argv, prog="python -m baselines.sac")
     task, options, args.residual = trainer_env(args, DEFAULT_TASK)
     if args.shared and args.reward != "env":
         raise ValueError(f"--reward {args.reward}: parameter sharing (--shared) trains on the "

@@ -1,14 +1,14 @@
 """The learned-controller benchmark, end to end: train every configuration on every regime with
 several training seeds, then evaluate and report (``make baselines``).
 
-    python baselines/suite.py                      # train what is missing, then report
-    python baselines/suite.py --skip-training      # report from the runs there are
-    python baselines/suite.py --regimes tetrahedron --configs ippo --seeds 0
+    python -m baselines.suite                      # train what is missing, then report
+    python -m baselines.suite --skip-training      # report from the runs there are
+    python -m baselines.suite --regimes tetrahedron --configs ippo --seeds 0
 
-Training: ``baselines/vec_ppo.py`` with the hyperparameters of ``baselines/hyperparams/``, one
-run per (regime, configuration, seed) in ``<runs>/<regime>/<config>/``, ``--jobs`` at a time
-(each on one core); a run directory with a ``summary.json`` counts as done and is not
-retrained. The report (:mod:`baselines.report`) is written to ``--out-dir``.
+Training: ``python -m baselines.vec_ppo`` with the hyperparameters of
+``baselines/hyperparams/``, one run per (regime, configuration, seed) in
+``<runs>/<regime>/<config>/``, ``--jobs`` at a time (each on one core); a run directory with a
+``summary.json`` counts as done and is not retrained. The report (:mod:`baselines.report`) is written to ``--out-dir``.
 """
 
 from __future__ import annotations
@@ -21,26 +21,13 @@ from pathlib import Path
 
 import tyro
 
+if not __package__:  # run as a file: the imports below are the package's
+    sys.exit("run it as a module, from the repository root: python -m baselines.suite")
+
+from baselines.runs import CONFIGS, REGIMES, done_runs
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-REGIMES = {"tetrahedron": "Tetrahedron", "digital_tetrahedron": "DigitalTetrahedron"}
-"""Regime task -> its Gymnasium name."""
-
-CONFIGS = {
-    "ippo": ("decentralized PPO", lambda g: ["--env", f"formation_env/{g}-v1"]),
-    "ppo": ("centralized PPO", lambda g: ["--env", f"formation_env/{g}-v1",
-                                          "--view", "centralized"]),
-    "rippo_true": ("residual PPO (true-state base)",
-                   lambda g: ["--env", f"formation_env/{g}Residual-v1",
-                              "--env-kwargs", "reference_input", "true"]),
-    "rippo_measured": ("residual PPO (measured base)",
-                       lambda g: ["--env", f"formation_env/{g}Residual-v1",
-                                  "--env-kwargs", "reference_input", "measured"]),
-    "rippo_pid": ("residual PPO (sampled PID base)",
-                  lambda g: ["--env", f"formation_env/{g}Residual-v3"]),
-}
-"""Configuration -> (label, vec_ppo.py arguments for a regime's Gymnasium name)."""
+"""The repository root: the training runs are started there, as ``python -m baselines.vec_ppo``."""
 
 
 @dataclass
@@ -63,10 +50,6 @@ class Args:
     """held-out seeds per regime"""
 
 
-def done_runs(root: Path) -> list[Path]:
-    return sorted(p.parent for p in root.glob("*/summary.json"))
-
-
 def train(args: Args) -> float:
     todo = []
     for regime in args.regimes:
@@ -75,9 +58,9 @@ def train(args: Args) -> float:
             have = {int(p.name.split("__")[2]) for p in done_runs(root)}
             for seed in args.seeds:
                 if seed not in have:
-                    cmd = [sys.executable, str(ROOT / "baselines" / "vec_ppo.py"),
+                    cmd = [sys.executable, "-m", "baselines.vec_ppo",
                            *CONFIGS[config][1](REGIMES[regime]), "--seed", str(seed),
-                           "--eval-seeds", "0", "--runs", str(root)]
+                           "--eval-seeds", "0", "--runs", str(root.absolute())]
                     todo.append((f"{regime}/{config}/seed {seed}", root, cmd))
     t0, running = time.perf_counter(), []
     print(f"{len(todo)} training runs to do, {args.jobs} at a time", flush=True)
@@ -86,7 +69,8 @@ def train(args: Args) -> float:
             name, root, cmd = todo.pop(0)
             root.mkdir(parents=True, exist_ok=True)
             log = open(root / f"train_seed{cmd[cmd.index('--seed') + 1]}.log", "w")
-            running.append((name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT),
+            running.append((name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                                   cwd=ROOT),
                             log, time.perf_counter()))
             print(f"started  {name}", flush=True)
         time.sleep(2)
@@ -117,4 +101,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(tyro.cli(Args, prog="python -m baselines.suite"))

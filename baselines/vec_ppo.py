@@ -19,10 +19,10 @@ Hyperparameters come from an rl-zoo3-style yaml (``--hyperparams``, default
 ``baselines/hyperparams/<algo>.yml`` with algo ``ippo`` for the grouped view and ``ppo`` for the
 centralized one), keyed by Gymnasium id; flags given on the command line override it.
 
-    python baselines/vec_ppo.py --env formation_env/Tetrahedron-v1 --seed 0
-    python baselines/vec_ppo.py --env formation_env/DigitalTetrahedronResidual-v1 \\
+    python -m baselines.vec_ppo --env formation_env/Tetrahedron-v1 --seed 0
+    python -m baselines.vec_ppo --env formation_env/DigitalTetrahedronResidual-v1 \\
         --env-kwargs reference_input true
-    python baselines/vec_ppo.py --view centralized --task tetrahedron --total-timesteps 200000
+    python -m baselines.vec_ppo --view centralized --task tetrahedron --total-timesteps 200000
 
 Outputs in ``runs/<task>__<algo>__<seed>__<time>/``: ``progress.csv`` (training episodes as they
 end, from the env's own final infos: return, length, final max error, reason), ``curve.csv``
@@ -47,7 +47,8 @@ from typing import Literal
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if not __package__:  # run as a file: the imports below are the package's
+    sys.exit("run it as a module, from the repository root: python -m baselines.vec_ppo")
 
 from baselines.common import (
     EnvId,
@@ -699,7 +700,7 @@ def main(args: Args) -> dict:
                                options=trained_integrator([out]), t_final=task_horizon(task))
         plan.runners[-1].label = label
         res = run_plan(plan)
-        res.command = ("python baselines/vec_ppo.py " + " ".join(sys.argv[1:])).strip()
+        res.command = ("python -m baselines.vec_ppo " + " ".join(sys.argv[1:])).strip()
         s = res.summaries[-1]
         summary["eval"] = {m: s[m] for m in ("success", "final_max", "settling", "return",
                                              "energy")}
@@ -719,4 +720,4 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    run_cli(main, Args, "vec_ppo.py")
+    run_cli(main, Args, "python -m baselines.vec_ppo")

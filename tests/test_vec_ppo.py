@@ -173,11 +173,22 @@ def test_hyperparameter_files(tmp_path):
     (["--hyperparams", "/nonexistent.yml"], ["--hyperparams", "no such file"]),
 ])
 def test_trainer_bad_input_is_one_line(tmp_path, argv, words):
-    p = subprocess.run([sys.executable, str(ROOT / "baselines" / "vec_ppo.py"), *argv,
-                        "--runs", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "baselines.vec_ppo", *argv,
+                        "--runs", str(tmp_path)], capture_output=True, text=True, timeout=120,
+                       cwd=ROOT)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert all(w in p.stderr for w in words), p.stderr
     assert not list(tmp_path.iterdir())  # checked before any work
+
+
+@pytest.mark.parametrize("script", ["vec_ppo", "dagger", "quick", "ppo", "sac", "suite", "report"])
+def test_a_script_run_as_a_file_says_how_to_run_it(script):
+    """The scripts import the baselines package: run as a file, each says so in one line."""
+    p = subprocess.run([sys.executable, str(ROOT / "baselines" / f"{script}.py"), "--help"],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert p.returncode == 1 and "Traceback" not in p.stderr
+    assert p.stderr.strip() == ("run it as a module, from the repository root: "
+                                f"python -m baselines.{script}")
 
 
 def test_summary_and_model_json_record_the_run(tmp_path):

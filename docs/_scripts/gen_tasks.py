@@ -225,7 +225,7 @@ def task_page(name: str, docs: Path, sections: dict[str, str], gif_note: str | N
                   "or `FORMATION_ENV_DOCS_RUNS`). To train a decentralized PPO policy on this "
                   "task, evaluate it against the analytic controllers and render it here:", ""]
     lines += ["<!-- docs-test: shell-only -->", "```bash",
-              f"python baselines/vec_ppo.py --env formation_env/{spec.gym_name or 'Tetrahedron'}"
+              f"python -m baselines.vec_ppo --env formation_env/{spec.gym_name or 'Tetrahedron'}"
               f"-v1 --seed 0 --runs runs/{name}",
               f"formation-env evaluate --scenario {name} --seeds 100 --policies adaptive "
               f"sampled:adaptive runs/{name}/<run>",
