@@ -70,10 +70,13 @@ otherwise. ``model.json``, ``policy.npz`` and ``vecnormalize.npz`` are read with
 (``np.load(..., allow_pickle=False)``): an MLP policy loads without trust
 (``docs/saved_policies.md``).
 
-Actions are in [-1, 1] (clipped, exactly as the envs clip a float32 action). A ``model.json``
-without ``format_version`` (written by the training scripts before this module existed: keys
-``interface`` = the view, ``env_scenario`` and ``env_options`` = the overrides only) is read as
-format 0 and converted; nothing writes it any more. For example::
+In memory, a ``model.json`` is one dataclass per format: :class:`SB3Meta` (``format_version``
+1, an SB3 ``model.zip``) and :class:`MLPMeta` (``format_version`` 2, ``"backend": "mlp"``, a
+``policy.npz``); :func:`read_model_json` reads and checks one, the writers write them. A
+``model.json`` without ``format_version`` (format 0, written by the training scripts before this
+module existed) is no longer read: the error says so and how to save the model again.
+
+Actions are in [-1, 1] (clipped, exactly as the envs clip a float32 action). For example::
 
     from formation_env.saved import load_policy
     policy = load_policy("runs/hard_tetrahedron__rsac__0__1797125401", trust=True)  # SB3
@@ -87,27 +90,37 @@ from __future__ import annotations
 import json
 import math
 import pickle
-from collections.abc import Iterable
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar, TypeAlias
 
 import numpy as np
 
 from .core import checks
 from .envs.layout import OBS_OPTIONS
 
+if TYPE_CHECKING:
+    from .envs.gym_env import FormationGymEnv
+    from .envs.parallel import FormationParallelEnv
+    from .envs.task import EnvConfig, FormationTask
+
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "INTERFACE_OPTIONS",
     "VIEWS",
+    "MLPMeta",
+    "NetworkShape",
     "ObsNormalization",
+    "SB3Meta",
     "SavedPolicy",
     "UntrustedPickleError",
     "load_policy",
     "mlp_act",
     "privileged_base",
     "read_meta",
+    "read_model_json",
     "save_mlp_policy",
     "save_policy",
 ]
@@ -142,7 +155,7 @@ class UntrustedPickleError(ValueError):
     loaded without ``trust=True``: unpickling runs whatever code the file holds."""
 
 
-def _untrusted(path, what: str) -> UntrustedPickleError:
+def _untrusted(path: str | Path, what: str) -> UntrustedPickleError:
     return UntrustedPickleError(
         f"model {path}: {what} is loaded by unpickling, which runs any code the file holds; "
         "load it only from a source you trust: load_policy(..., trust=True), or --trust-pickle "
@@ -175,9 +188,9 @@ class ObsNormalization:
     epsilon: float
 
     @classmethod
-    def from_vecnormalize(cls, vecnormalize) -> ObsNormalization:
+    def from_vecnormalize(cls, vecnormalize: Any) -> ObsNormalization:
         """The statistics of an SB3 ``VecNormalize`` (ValueError unless they are arrays)."""
-        rms = getattr(vecnormalize, "obs_rms", None)
+        rms: Any = getattr(vecnormalize, "obs_rms", None)
         if not getattr(vecnormalize, "norm_obs", True):
             raise ValueError("vecnormalize: norm_obs=False (observations are not normalised): "
                              "save without vecnormalize")
@@ -188,7 +201,8 @@ class ObsNormalization:
                            vecnormalize.epsilon, "vecnormalize")
 
     @classmethod
-    def checked(cls, mean, var, count, clip_obs, epsilon, where: str) -> ObsNormalization:
+    def checked(cls, mean: Any, var: Any, count: Any, clip_obs: Any, epsilon: Any,
+                where: str) -> ObsNormalization:
         """Statistics checked (ValueError naming ``where`` and the array): real, finite,
         ``var >= 0`` of ``mean``'s shape, ``count >= 0``, ``clip_obs > 0``, ``epsilon > 0``."""
         arrays = {"mean": mean, "var": var}
@@ -213,13 +227,13 @@ class ObsNormalization:
             scalars[name] = float(x)
         return cls(np.asarray(mean, np.float64), np.asarray(var, np.float64), **scalars)
 
-    def save(self, path) -> None:
+    def save(self, path: str | Path) -> None:
         """Write the arrays to the npz ``path``."""
         np.savez(path, mean=self.mean, var=self.var, count=self.count, clip_obs=self.clip_obs,
                  epsilon=self.epsilon)
 
     @classmethod
-    def load(cls, path) -> ObsNormalization:
+    def load(cls, path: str | Path) -> ObsNormalization:
         """Read an npz written by :meth:`save` (no unpickling; ValueError naming the file)."""
         names = ("mean", "var", "count", "clip_obs", "epsilon")
         try:
@@ -231,7 +245,8 @@ class ObsNormalization:
                              f"({type(exc).__name__}: {exc})") from None
         if missing:
             raise ValueError(f"{path}: missing arrays {missing} (it must hold {list(names)})")
-        return cls.checked(*data.values(), where=str(path))
+        return cls.checked(data["mean"], data["var"], data["count"], data["clip_obs"],
+                           data["epsilon"], where=str(path))
 
     def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
         """Normalised observations (what ``VecNormalize.normalize_obs`` gives)."""
@@ -239,10 +254,112 @@ class ObsNormalization:
                        self.clip_obs)
 
 
+# --- the formats of model.json -------------------------------------------------------------
+
+Shape: TypeAlias = tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class SB3Meta:
+    """The ``model.json`` of a Stable-Baselines3 model (``format_version`` 1; the model is the
+    ``model.zip`` beside it). The keys are those of the module docstring, checked."""
+
+    sb3_class: str
+    """The stable_baselines3 class that loads ``model.zip`` (``"PPO"``, ``"SAC"``, ...)."""
+    algo: str
+    task: str
+    """A task of :mod:`formation_env.task_registry` (its canonical name)."""
+    env_options: dict[str, Any]
+    """Every EnvConfig option of the training env, resolved."""
+    interface: dict[str, Any]
+    """The options the policy needs to act (keys of :data:`INTERFACE_OPTIONS`)."""
+    view: str
+    """``"centralized"`` or ``"shared"``."""
+    observation_shape: Shape
+    action_shape: Shape
+    normalize: bool
+    """Observations go through ``vecnormalize.npz`` (or an older run's ``vecnormalize.pkl``)."""
+    total_timesteps: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+    package_version: str | None = None
+    sb3_version: str | None = None
+    format_version: int = 1
+
+    backend: ClassVar[str] = "sb3"
+    views: ClassVar[tuple[str, ...]] = ("centralized", "shared")
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``model.json`` object (the keys in the order they are written)."""
+        return {
+            "format": FORMAT, "format_version": self.format_version,
+            "package_version": self.package_version, "sb3_version": self.sb3_version,
+            "sb3_class": self.sb3_class, "algo": self.algo, "task": self.task,
+            "env_options": self.env_options, "interface": self.interface, "view": self.view,
+            "observation_shape": list(self.observation_shape),
+            "action_shape": list(self.action_shape), "normalize": self.normalize,
+            "total_timesteps": self.total_timesteps, "extra": self.extra,
+        }
+
+
+@dataclass(frozen=True)
+class NetworkShape:
+    """One network of an MLP policy: its input and output widths and its number of layers
+    (weights ``<name>/<l>/W`` and ``<name>/<l>/b`` of ``policy.npz``, l < ``layers``)."""
+
+    observation_shape: Shape
+    action_shape: Shape
+    layers: int
+
+
+@dataclass(frozen=True)
+class MLPMeta:
+    """The ``model.json`` of a tanh MLP policy (``format_version`` 2, ``"backend": "mlp"``; the
+    weights are the ``policy.npz`` beside it). The keys are those of the module docstring,
+    checked; MLP policies see raw observations (``"normalize": false``)."""
+
+    algo: str
+    task: str
+    """A task of :mod:`formation_env.task_registry` (its canonical name)."""
+    env_options: dict[str, Any]
+    """Every EnvConfig option of the training env, resolved."""
+    interface: dict[str, Any]
+    """The options the policy needs to act (keys of :data:`INTERFACE_OPTIONS`)."""
+    view: str
+    """``"centralized"`` (one network ``"team"``) or ``"grouped"`` (one per agent kind)."""
+    networks: dict[str, NetworkShape]
+    total_timesteps: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+    package_version: str | None = None
+    format_version: int = 2
+
+    backend: ClassVar[str] = "mlp"
+    views: ClassVar[tuple[str, ...]] = ("centralized", "grouped")
+    normalize: ClassVar[bool] = False
+    sb3_class: ClassVar[None] = None
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``model.json`` object (the keys in the order they are written)."""
+        return {
+            "format": FORMAT, "format_version": self.format_version,
+            "package_version": self.package_version, "backend": self.backend,
+            "algo": self.algo, "task": self.task, "env_options": self.env_options,
+            "interface": self.interface, "view": self.view,
+            "networks": {k: {"observation_shape": list(n.observation_shape),
+                             "action_shape": list(n.action_shape), "layers": n.layers}
+                         for k, n in self.networks.items()},
+            "normalize": self.normalize, "total_timesteps": self.total_timesteps,
+            "extra": self.extra,
+        }
+
+
+ModelMeta: TypeAlias = SB3Meta | MLPMeta
+"""A checked ``model.json``, one dataclass per format."""
+
+
 # --- writing ---------------------------------------------------------------------------------
 
 
-def _jsonable(x):
+def _jsonable(x: Any) -> Any:
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
@@ -256,7 +373,7 @@ def _jsonable(x):
     return x
 
 
-def _resolve(task: str, options: dict):
+def _resolve(task: str, options: dict[str, Any]) -> tuple[str, EnvConfig]:
     """(task name, EnvConfig) of ``task`` with ``options``; ValueError for a bad one."""
     from .envs.task import EnvConfig
     from .task_registry import get_task
@@ -270,13 +387,13 @@ def _resolve(task: str, options: dict):
     return name, EnvConfig.make(name, **options)
 
 
-def _spaces(model) -> tuple[tuple[int, ...], tuple[int, ...]]:
+def _spaces(model: Any) -> tuple[Shape, Shape]:
     obs = tuple(int(x) for x in (getattr(model.observation_space, "shape", None) or ()))
     act = tuple(int(x) for x in (getattr(model.action_space, "shape", None) or ()))
     return obs, act
 
 
-def _fit(view: str, obs: tuple, act: tuple, task, exact: bool = False) -> str | None:
+def _fit(view: str, obs: Shape, act: Shape, task: FormationTask, exact: bool = False) -> str | None:
     """Why a model with spaces ``obs``/``act`` cannot drive ``task`` in ``view`` (None: it can).
 
     Shared view: the padded spaces must be at least the task's widest (``exact``: equal to them,
@@ -297,9 +414,10 @@ def _fit(view: str, obs: tuple, act: tuple, task, exact: bool = False) -> str | 
             f"this task, which needs {want}")
 
 
-def save_policy(model, run_dir, *, task: str, options: dict | None = None,
+def save_policy(model: Any, run_dir: str | Path, *, task: str,
+                options: dict[str, Any] | None = None,
                 interface: Iterable[str] | None = None, algo: str, view: str,
-                vecnormalize=None, extra: dict | None = None) -> Path:
+                vecnormalize: Any = None, extra: dict[str, Any] | None = None) -> Path:
     """Save an SB3 ``model`` in the format of this module; return the path of ``model.zip``.
 
     Parameters
@@ -356,24 +474,13 @@ def save_policy(model, run_dir, *, task: str, options: dict | None = None,
         sb3_version = stable_baselines3.__version__
     except ImportError:  # pragma: no cover - a model without SB3 installed cannot exist
         sb3_version = None
-    meta = {
-        "format": FORMAT,
-        "format_version": 1,  # unchanged for SB3 models by version 2
-        "package_version": formation_env.__version__,
-        "sb3_version": sb3_version,
-        "sb3_class": type(model).__name__,
-        "algo": str(algo),
-        "task": name,
-        "env_options": resolved,
-        "interface": {k: resolved[k] for k in keys},
-        "view": view,
-        "observation_shape": list(obs),
-        "action_shape": list(act),
-        "normalize": vecnormalize is not None,
-        "total_timesteps": int(getattr(model, "num_timesteps", 0)),
-        "extra": dict(extra or {}),
-    }
-    text = json.dumps(_jsonable(meta), indent=2)  # a TypeError here: before writing anything
+    meta = SB3Meta(  # format_version 1: unchanged for SB3 models by version 2
+        sb3_class=type(model).__name__, algo=str(algo), task=name, env_options=resolved,
+        interface={k: resolved[k] for k in keys}, view=view, observation_shape=obs,
+        action_shape=act, normalize=vecnormalize is not None,
+        total_timesteps=int(getattr(model, "num_timesteps", 0)), extra=dict(extra or {}),
+        package_version=formation_env.__version__, sb3_version=sb3_version)
+    text = json.dumps(_jsonable(meta.to_json()), indent=2)  # a TypeError: before writing anything
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     model.save(run_dir / MODEL)
@@ -383,14 +490,14 @@ def save_policy(model, run_dir, *, task: str, options: dict | None = None,
     return run_dir / MODEL
 
 
-def _kind_groups(task) -> dict[str, np.ndarray]:
+def _kind_groups(task: FormationTask) -> dict[str, np.ndarray]:
     """Agent indices per kind (``planar``, ``free``) of a FormationTask, kinds it has only."""
     planar = np.asarray(task.agents.planar, dtype=bool)
     groups = {"planar": np.flatnonzero(planar), "free": np.flatnonzero(~planar)}
     return {k: v for k, v in groups.items() if v.size}
 
 
-def mlp_shapes(view: str, task) -> dict[str, tuple[tuple[int], tuple[int]]]:
+def mlp_shapes(view: str, task: FormationTask) -> dict[str, tuple[tuple[int], tuple[int]]]:
     """``{network: (observation_shape, action_shape)}`` an MLP policy needs for ``task``."""
     if view == "centralized":
         return {"team": ((int(task.obs_total),), (int(np.sum(task.n_free)),))}
@@ -400,7 +507,8 @@ def mlp_shapes(view: str, task) -> dict[str, tuple[tuple[int], tuple[int]]]:
     raise ValueError(f"an MLP policy's view must be 'centralized' or 'grouped', got {view!r}")
 
 
-def _mlp_fit(view: str, networks: dict, task) -> str | None:
+def _mlp_fit(view: str, networks: dict[str, tuple[Sequence[int], Sequence[int]]],
+             task: FormationTask) -> str | None:
     """Why MLP ``networks`` ({name: (obs_shape, act_shape)}) cannot drive ``task``."""
     want = mlp_shapes(view, task)
     got = {k: (tuple(v[0]), tuple(v[1])) for k, v in networks.items()}
@@ -415,7 +523,7 @@ def _mlp_fit(view: str, networks: dict, task) -> str | None:
             f"{want}" + (" (observation widths at least)" if view == "grouped" else ""))
 
 
-def _weights(x, key: str, where: str) -> np.ndarray:
+def _weights(x: object, key: str, where: str) -> np.ndarray:
     """Weights ``x`` (the npz member ``key``) as float32: ValueError naming ``where`` and
     ``key`` unless they are an array of real numbers that is finite as float32 (a weight that
     is finite as float64 but beyond float32's range, 3.4e38, would be inf and make every action
@@ -435,7 +543,8 @@ def _weights(x, key: str, where: str) -> np.ndarray:
     return w
 
 
-def save_mlp_policy(networks: dict, run_dir, *, task: str, options: dict | None = None,
+def save_mlp_policy(networks: dict[str, Sequence[tuple[Any, Any]]], run_dir: str | Path, *,
+                    task: str, options: dict[str, Any] | None = None,
                     algo: str, view: str, total_timesteps: int | None = None,
                     extra: dict | None = None) -> Path:
     """Save a tanh MLP policy (``format_version`` 2); return the path of ``policy.npz``.
@@ -452,14 +561,15 @@ def save_mlp_policy(networks: dict, run_dir, *, task: str, options: dict | None 
 
     options = dict(options or {})
     name, cfg = _resolve(task, options)
-    arrays, shapes = {}, {}
+    arrays: dict[str, Any] = {}
+    shapes: dict[str, tuple[Shape, Shape, int]] = {}
     if not isinstance(algo, str) or not algo:
         raise ValueError(f"algo must be a non-empty string, got {algo!r}")
     if total_timesteps is not None:
         checks.integer("total_timesteps", total_timesteps, 0, 10**15)
-    for net, layers in networks.items():
+    for net, given in networks.items():
         layers = [tuple(_weights(np.asarray(x), f"{net}/{i}/{k}", f"network {net!r} layer {i}")
-                        for k, x in (("W", w), ("b", b))) for i, (w, b) in enumerate(layers)]
+                        for k, x in (("W", w), ("b", b))) for i, (w, b) in enumerate(given)]
         for i, (w, b) in enumerate(layers):
             if w.ndim != 2 or b.shape != (w.shape[1],) or (
                     i and w.shape[0] != layers[i - 1][0].shape[1]):
@@ -473,23 +583,13 @@ def save_mlp_policy(networks: dict, run_dir, *, task: str, options: dict | None 
     if why:
         raise ValueError(f"MLP policy of task {name!r} with options {options}: {why}")
     resolved = {k: v for k, v in asdict(cfg).items() if k not in _NOT_RECORDED}
-    meta = {
-        "format": FORMAT,
-        "format_version": 2,
-        "package_version": formation_env.__version__,
-        "backend": "mlp",
-        "algo": str(algo),
-        "task": name,
-        "env_options": resolved,
-        "interface": {k: resolved[k] for k in INTERFACE_OPTIONS},
-        "view": view,
-        "networks": {k: {"observation_shape": list(o), "action_shape": list(a), "layers": n}
-                     for k, (o, a, n) in shapes.items()},
-        "normalize": False,
-        "total_timesteps": None if total_timesteps is None else int(total_timesteps),
-        "extra": dict(extra or {}),
-    }
-    text = json.dumps(_jsonable(meta), indent=2)
+    meta = MLPMeta(
+        algo=str(algo), task=name, env_options=resolved,
+        interface={k: resolved[k] for k in INTERFACE_OPTIONS}, view=view,
+        networks={k: NetworkShape(o, a, n) for k, (o, a, n) in shapes.items()},
+        total_timesteps=None if total_timesteps is None else int(total_timesteps),
+        extra=dict(extra or {}), package_version=formation_env.__version__)
+    text = json.dumps(_jsonable(meta.to_json()), indent=2)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     np.savez(run_dir / NPZ, **arrays)
@@ -497,7 +597,7 @@ def save_mlp_policy(networks: dict, run_dir, *, task: str, options: dict | None 
     return run_dir / NPZ
 
 
-def mlp_forward(layers, x: np.ndarray) -> np.ndarray:
+def mlp_forward(layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
     """The MLP's output for inputs ``x`` (..., in): tanh hidden layers, linear output."""
     h = np.asarray(x, dtype=np.float32)
     for w, b in layers[:-1]:
@@ -506,7 +606,8 @@ def mlp_forward(layers, x: np.ndarray) -> np.ndarray:
     return h @ w + b
 
 
-def mlp_act(view: str, networks: dict, task, observations: list) -> np.ndarray:
+def mlp_act(view: str, networks: dict[str, Sequence[tuple[np.ndarray, np.ndarray]]],
+            task: FormationTask, observations: Sequence[np.ndarray]) -> np.ndarray:
     """Deterministic actions (B, N, 3) in [-1, 1] of MLP ``networks`` ({name: layers}) in
     ``view`` for every agent of ``task`` (a FormationTask) from the per-agent observations (a list
     of N arrays (B, obs_dim_i)), zero-padded as the vector env pads them."""
@@ -526,7 +627,7 @@ def mlp_act(view: str, networks: dict, task, observations: list) -> np.ndarray:
     return _spread(a, task, out)
 
 
-def _spread(a: np.ndarray, task, out: np.ndarray) -> np.ndarray:
+def _spread(a: np.ndarray, task: FormationTask, out: np.ndarray) -> np.ndarray:
     """Concatenated team actions (B, sum n_i) into ``out`` (B, N, 3), agent by agent."""
     k = 0
     for i in range(task.n_agents):
@@ -539,7 +640,7 @@ def _spread(a: np.ndarray, task, out: np.ndarray) -> np.ndarray:
 # --- reading ---------------------------------------------------------------------------------
 
 
-def _json_type(v) -> str:
+def _json_type(v: object) -> str:
     for types, name in ((bool, "a boolean"), ((int, float), "a number"), (str, "a string"),
                         (list, "an array"), (dict, "an object"), (type(None), "null")):
         if isinstance(v, types):
@@ -547,7 +648,7 @@ def _json_type(v) -> str:
     return type(v).__name__
 
 
-def _finite(v) -> bool:
+def _finite(v: object) -> bool:
     if isinstance(v, float):
         return math.isfinite(v)
     if isinstance(v, (list, tuple)):
@@ -555,7 +656,7 @@ def _finite(v) -> bool:
     return True
 
 
-def _option_error(key: str, value) -> str | None:
+def _option_error(key: str, value: object) -> str | None:
     """Why env option ``key=value`` is invalid on its own (None: it is valid)."""
     from .envs.task import EnvConfig
 
@@ -570,23 +671,31 @@ def _option_error(key: str, value) -> str | None:
     return None
 
 
-def _guess_class(algo) -> str:
-    for key, name in (("sac", "SAC"), ("td3", "TD3"), ("ppo", "PPO")):
-        if key in str(algo):
-            return name
-    raise ValueError(f"cannot tell the SB3 class of algo {algo!r}; add 'sb3_class' to model.json")
-
-
 def _tupled(options: dict) -> dict:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()}
 
 
-def read_meta(meta_path) -> dict:
-    """Read and check a ``model.json``; return it converted to format 1.
+def read_meta(meta_path: str | Path) -> dict[str, Any]:
+    """Read and check a ``model.json`` (:func:`read_model_json`); return it as the JSON object
+    of its format, every optional key filled in."""
+    return read_model_json(meta_path).to_json()
+
+
+def _format_0(where: str, meta: dict[str, Any]) -> ValueError:
+    return ValueError(
+        f"{where}: a format-0 model.json (no 'format' and 'format_version' keys; it has "
+        f"{sorted(meta)}), as the training scripts wrote before formation_env.saved existed; "
+        "formation_env no longer reads it: save the model again with "
+        "formation_env.saved.save_policy (load model.zip with stable_baselines3, pass the task "
+        "and options it was trained with), or retrain it")
+
+
+def read_model_json(meta_path: str | Path) -> ModelMeta:
+    """Read and check a ``model.json``: an :class:`SB3Meta` or an :class:`MLPMeta`.
 
     Raises ValueError naming the file and the offending key: unreadable, not JSON, not an
-    object, a missing key, a wrong type or value, an option the env would reject, or a format
-    newer than this module reads.
+    object, a missing key, a wrong type or value, an option the env would reject, a format
+    newer than this module reads, or format 0 (no ``format_version``), which it no longer reads.
     """
     where = str(meta_path)
     try:
@@ -601,7 +710,7 @@ def read_meta(meta_path) -> dict:
     if not isinstance(meta, dict):
         raise ValueError(f"{where}: must hold a JSON object, got {_json_type(meta)}")
 
-    def need(key, ok, expected, required=True):
+    def need(key: str, ok: Callable[[Any], bool], expected: str, required: bool = True) -> None:
         if key not in meta:
             if required:
                 raise ValueError(f"{where}: missing key {key!r} ({expected}); save models with "
@@ -610,72 +719,42 @@ def read_meta(meta_path) -> dict:
         if not ok(meta[key]):
             raise ValueError(f"{where}: key {key!r} must be {expected}, got {meta[key]!r}")
 
-    def check_options(key, options, names=None):
-        for name in names if names is not None else options:
-            if name in options and (why := _option_error(name, options[name])):
+    def check_options(key: str, options: dict[str, Any]) -> None:
+        for name in options:
+            if why := _option_error(name, options[name]):
                 raise ValueError(f"{where}: key '{key}.{name}' = "
                                  f"{checks.short_repr(options[name])}: {why}")
 
-    def is_shape(v):
+    def is_shape(v: object) -> bool:
         return (isinstance(v, list) and len(v) >= 1
                 and all(isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in v))
 
-    is_class = (lambda v: isinstance(v, str) and v.isidentifier(),
-                "the name of a stable_baselines3 class (e.g. 'PPO')")
-    if "format_version" not in meta:  # format 0: the training scripts' json before format 1
-        need("interface", lambda v: v in VIEWS, " or ".join(map(repr, VIEWS)))
-        need("env_options", lambda v: isinstance(v, dict), "an object of env options")
-        need("algo", lambda v: isinstance(v, str), "a string", required=False)
-        need("sb3_class", lambda v: v is None or is_class[0](v), is_class[1], required=False)
-        need("normalize", lambda v: isinstance(v, bool), "true or false", required=False)
-        need("env_scenario", lambda v: isinstance(v, str), "a task name", required=False)
-        sb3_class = meta.get("sb3_class")
-        if not sb3_class:
-            try:
-                sb3_class = _guess_class(meta.get("algo", ""))
-            except ValueError as exc:
-                raise ValueError(f"{where}: {exc}") from None
-        trained = meta["env_options"]
-        check_options("env_options", trained, INTERFACE_OPTIONS)
-        task = meta.get("env_scenario") or meta.get("scenario") or "paper_tetrahedron"
-        try:  # saved before the v2 ids, whose defaults were 5 substeps on every task
-            task, cfg = _resolve(task, _tupled({"substeps": 5, **trained}))
-        except (ValueError, TypeError) as exc:
-            raise ValueError(f"{where}: key 'env_options': {exc}") from None
-        resolved = {k: v for k, v in asdict(cfg).items() if k not in _NOT_RECORDED}
-        extra = {k: v for k, v in meta.items()
-                 if k not in ("algo", "sb3_class", "interface", "env_scenario", "env_options",
-                              "normalize", "total_timesteps")}
-        return {"format": FORMAT, "format_version": 0, "package_version": None,
-                "sb3_class": sb3_class, "algo": meta.get("algo") or sb3_class.lower(),
-                "task": task, "env_options": resolved,
-                "interface": {k: resolved[k] for k in INTERFACE_OPTIONS},
-                "view": meta["interface"], "observation_shape": None, "action_shape": None,
-                "normalize": bool(meta.get("normalize", False)),
-                "total_timesteps": meta.get("total_timesteps"), "extra": extra}
-
+    if "format_version" not in meta and "format" not in meta:
+        raise _format_0(where, meta)
     need("format", lambda v: v == FORMAT, repr(FORMAT))
     need("format_version", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
          "an integer")
+    if meta["format_version"] == 0:
+        raise _format_0(where, meta)
     if meta["format_version"] > FORMAT_VERSION:
         raise ValueError(f"{where}: key 'format_version' is {meta['format_version']}, written by "
                          f"a newer formation_env (package_version "
                          f"{meta.get('package_version')!r}); this one reads up to "
                          f"{FORMAT_VERSION}: upgrade formation_env")
     need("backend", lambda v: v in BACKENDS, " or ".join(map(repr, BACKENDS)), required=False)
-    mlp = meta.get("backend", "sb3") == "mlp"
-    if not mlp:
-        need("sb3_class", *is_class)
+    fmt: type[SB3Meta] | type[MLPMeta] = MLPMeta if meta.get("backend") == "mlp" else SB3Meta
+    if fmt is SB3Meta:
+        need("sb3_class", lambda v: isinstance(v, str) and v.isidentifier(),
+             "the name of a stable_baselines3 class (e.g. 'PPO')")
     need("algo", lambda v: isinstance(v, str) and v != "", "a non-empty string")
     need("task", lambda v: isinstance(v, str), "a task name")
     need("env_options", lambda v: isinstance(v, dict), "an object of env options")
     need("interface", lambda v: isinstance(v, dict)
          and all(k in INTERFACE_OPTIONS for k in v),
          f"an object of interface options (keys among {list(INTERFACE_OPTIONS)})")
-    if mlp:
-        need("view", lambda v: v in ("centralized", "grouped"), "'centralized' or 'grouped'")
-
-        def is_networks(v):
+    need("view", lambda v: v in fmt.views, " or ".join(map(repr, fmt.views)))
+    if fmt is MLPMeta:
+        def is_networks(v: object) -> bool:
             return isinstance(v, dict) and len(v) >= 1 and all(
                 isinstance(n, dict) and is_shape(n.get("observation_shape"))
                 and is_shape(n.get("action_shape")) and isinstance(n.get("layers"), int)
@@ -686,13 +765,14 @@ def read_meta(meta_path) -> dict:
                                       "layers}}")
         need("normalize", lambda v: v is False, "false (MLP policies see raw observations)")
     else:
-        need("view", lambda v: v in ("centralized", "shared"), "'centralized' or 'shared'")
         need("observation_shape", is_shape, "an array of integers >= 1")
         need("action_shape", is_shape, "an array of integers >= 1")
         need("normalize", lambda v: isinstance(v, bool), "true or false")
     need("total_timesteps", lambda v: v is None or (isinstance(v, int) and v >= 0),
          "an integer >= 0", required=False)
     need("extra", lambda v: isinstance(v, dict), "an object", required=False)
+    need("package_version", lambda v: v is None or isinstance(v, str), "a version string",
+         required=False)
     check_options("interface", meta["interface"])
     check_options("env_options", meta["env_options"])
     for key, value in meta["interface"].items():
@@ -710,18 +790,23 @@ def read_meta(meta_path) -> dict:
         task, _ = _resolve(meta["task"], _tupled(meta["env_options"]))
     except (ValueError, TypeError) as exc:
         raise ValueError(f"{where}: key 'env_options': {exc}") from None
-    out = dict(meta)
-    out["task"] = task
-    out.setdefault("backend", "sb3")
-    out.setdefault("sb3_class", None)
-    out.setdefault("observation_shape", None)
-    out.setdefault("action_shape", None)
-    out.setdefault("total_timesteps", None)
-    out.setdefault("extra", {})
-    return out
+    common: dict[str, Any] = dict(
+        algo=meta["algo"], task=task, env_options=meta["env_options"],
+        interface=meta["interface"], view=meta["view"],
+        total_timesteps=meta.get("total_timesteps"), extra=meta.get("extra", {}),
+        package_version=meta.get("package_version"), format_version=meta["format_version"])
+    if fmt is MLPMeta:
+        return MLPMeta(**common, networks={
+            k: NetworkShape(tuple(n["observation_shape"]), tuple(n["action_shape"]), n["layers"])
+            for k, n in meta["networks"].items()})
+    sb3_version = meta.get("sb3_version")
+    return SB3Meta(**common, sb3_class=meta["sb3_class"],
+                   observation_shape=tuple(meta["observation_shape"]),
+                   action_shape=tuple(meta["action_shape"]), normalize=meta["normalize"],
+                   sb3_version=sb3_version if isinstance(sb3_version, str) else None)
 
 
-def _paths(path) -> tuple[Path, Path]:
+def _paths(path: str | Path) -> tuple[Path, Path]:
     """(model file, model.json) of a run directory, a model.zip / policy.npz or a model.json
     (the model file of a run directory or a json is read from the json's ``backend``)."""
     path = Path(path)
@@ -742,7 +827,7 @@ def _paths(path) -> tuple[Path, Path]:
     return path, path.with_suffix(".json")
 
 
-def load_policy(path, *, trust: bool = False) -> SavedPolicy:
+def load_policy(path: str | Path, *, trust: bool = False) -> SavedPolicy:
     """The :class:`SavedPolicy` saved at ``path`` (run directory, ``model.zip``, ``policy.npz``
     or ``model.json``).
 
@@ -756,10 +841,10 @@ def load_policy(path, *, trust: bool = False) -> SavedPolicy:
     if not meta_path.exists():
         raise ValueError(f"model {model_path}: no {meta_path.name} next to it (the env options "
                          "it was trained with); save models with formation_env.saved.save_policy")
-    meta = read_meta(meta_path)  # first: a bad json is named as such, not as a missing model
+    meta = read_model_json(meta_path)  # first: a bad json is named as such, not a missing model
     if not model_path.is_file():
         raise ValueError(f"model {model_path}: no such file (next to {meta_path.name}, whose "
-                         f"backend is {meta.get('backend', 'sb3')!r})")
+                         f"backend is {meta.backend!r})")
     return SavedPolicy(model_path, meta_path, meta, trust=trust)
 
 
@@ -774,31 +859,39 @@ def privileged_base(options: dict) -> bool:
 class SavedPolicy:
     """A saved policy (SB3 or MLP): its ``model.json`` (checked) and its model (loaded lazily).
 
-    Attributes mirror ``model.json``: ``task``, ``env_options``, ``interface``, ``view``,
-    ``algo``, ``sb3_class``, ``observation_shape``, ``action_shape``, ``normalize`` and
-    ``meta`` (the whole dict, converted to the current keys), ``backend`` and ``networks`` (MLP
-    policies). ``path`` is the ``model.zip`` (or ``policy.npz``); ``trust``: whether the files
-    that unpickle may be loaded (see :func:`load_policy`).
+    ``format`` is the checked ``model.json`` (:class:`SB3Meta` or :class:`MLPMeta`); the
+    attributes mirror it: ``task``, ``env_options``, ``interface``, ``view``, ``algo``,
+    ``sb3_class``, ``observation_shape``, ``action_shape``, ``normalize``, ``backend`` and
+    ``networks`` (MLP policies), and ``meta`` is its JSON object. ``path`` is the ``model.zip``
+    (or ``policy.npz``); ``trust``: whether the files that unpickle may be loaded (see
+    :func:`load_policy`).
     """
 
-    def __init__(self, path: Path, meta_path: Path, meta: dict, *, trust: bool = False):
-        self.path, self.meta_path, self.meta = Path(path), Path(meta_path), meta
+    def __init__(self, path: Path, meta_path: Path, meta: ModelMeta, *,
+                 trust: bool = False) -> None:
+        self.path, self.meta_path, self.format = Path(path), Path(meta_path), meta
         self.trust = bool(trust)
-        self.task: str = meta["task"]
-        self.env_options: dict = _tupled(meta["env_options"])
-        self.interface: dict = _tupled(meta["interface"])
-        self.view: str = meta["view"]
-        self.algo: str = meta["algo"]
-        self.sb3_class: str | None = meta["sb3_class"]
-        self.backend: str = meta.get("backend", "sb3")
-        self.networks: dict | None = meta.get("networks")
-        self.normalize: bool = meta["normalize"]
-        self.observation_shape = (tuple(meta["observation_shape"])
-                                  if meta["observation_shape"] else None)
-        self.action_shape = tuple(meta["action_shape"]) if meta["action_shape"] else None
-        self._model = None
-        self._vecnorm = None
-        self._layout = None
+        self.task: str = meta.task
+        self.env_options: dict[str, Any] = _tupled(meta.env_options)
+        self.interface: dict[str, Any] = _tupled(meta.interface)
+        self.view: str = meta.view
+        self.algo: str = meta.algo
+        self.sb3_class: str | None = meta.sb3_class
+        self.backend: str = meta.backend
+        self.networks: dict[str, NetworkShape] | None = (
+            meta.networks if isinstance(meta, MLPMeta) else None)
+        self.normalize: bool = meta.normalize
+        self.observation_shape: Shape | None = (
+            meta.observation_shape if isinstance(meta, SB3Meta) else None)
+        self.action_shape: Shape | None = meta.action_shape if isinstance(meta, SB3Meta) else None
+        self._model: Any = None
+        self._vecnorm: ObsNormalization | None = None
+        self._layout: tuple[FormationTask, list[str], list[int], list[int]] | None = None
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        """The ``model.json`` object (:attr:`format` as JSON, every optional key filled in)."""
+        return self.format.to_json()
 
     @property
     def privileged(self) -> str | None:
@@ -810,7 +903,7 @@ class SavedPolicy:
         ``"privileged teacher"``)."""
         if privileged_base(self.interface):
             return "privileged base"
-        if (self.meta.get("extra") or {}).get("privileged_teacher") is True:
+        if self.format.extra.get("privileged_teacher") is True:
             return "privileged teacher"
         return None
 
@@ -821,7 +914,7 @@ class SavedPolicy:
     # --- loading -------------------------------------------------------------------------------
 
     @property
-    def model(self):
+    def model(self) -> Any:
         """The SB3 model, or for an MLP policy ``{network: [(W, b), ...]}`` (loaded on first
         access)."""
         if self._model is None:
@@ -846,7 +939,7 @@ class SavedPolicy:
             raise _untrusted(self.path, "an SB3 model.zip")
         import stable_baselines3
 
-        cls = getattr(stable_baselines3, self.sb3_class, None)
+        cls = getattr(stable_baselines3, self.sb3_class or "", None)
         if not (isinstance(cls, type) and hasattr(cls, "load")):
             raise ValueError(f"{self.meta_path}: key 'sb3_class' must name a stable_baselines3 "
                              f"algorithm (PPO, SAC, TD3, ...), got {self.sb3_class!r}")
@@ -900,9 +993,10 @@ class SavedPolicy:
             raise ValueError(f"model {self.path}: cannot load it as an npz of MLP weights "
                              f"({type(exc).__name__}: {exc})") from exc
         nets = {}
+        assert self.networks is not None  # an MLP policy's
         for name, spec in self.networks.items():
-            layers = []
-            for i in range(spec["layers"]):
+            layers: list[tuple[np.ndarray, np.ndarray]] = []
+            for i in range(spec.layers):
                 where = f"model {self.path}: network {name!r} layer {i}"
                 w, b = (arrays.get(f"{name}/{i}/{k}") for k in ("W", "b"))
                 if w is None or b is None:
@@ -914,7 +1008,7 @@ class SavedPolicy:
                                      f"{name}/{i}/b {b.shape})")
                 layers.append((w, b))
             got = ((layers[0][0].shape[0],), (layers[-1][0].shape[1],))
-            want = (tuple(spec["observation_shape"]), tuple(spec["action_shape"]))
+            want = (spec.observation_shape, spec.action_shape)
             if got != want:
                 raise ValueError(f"model {self.path}: network {name!r} maps {got[0]} to {got[1]}, "
                                  f"not {self.meta_path.name}'s {want[0]} to {want[1]}")
@@ -924,10 +1018,11 @@ class SavedPolicy:
 
     # --- acting --------------------------------------------------------------------------------
 
-    def check_task(self, task) -> None:
+    def check_task(self, task: FormationTask) -> None:
         """ValueError unless this policy can drive ``task`` (a FormationTask) in its view."""
         if self.backend == "mlp":
-            why = _mlp_fit(self.view, {k: (v["observation_shape"], v["action_shape"])
+            assert self.networks is not None  # an MLP policy's
+            why = _mlp_fit(self.view, {k: (v.observation_shape, v.action_shape)
                                        for k, v in self.networks.items()}, task)
         else:
             obs, act = _spaces(self.model)
@@ -935,7 +1030,7 @@ class SavedPolicy:
         if why:
             raise ValueError(f"model {self.path}: {why} (trained on {self.task!r})")
 
-    def act_batch(self, task, observations: list) -> np.ndarray:
+    def act_batch(self, task: FormationTask, observations: Sequence[np.ndarray]) -> np.ndarray:
         """Deterministic actions (B, N, 3) in [-1, 1] (zero-padded) of every agent of ``task``
         (a FormationTask the policy fits) from the per-agent observations, a list of N arrays
         (B, obs_dim_i): what :mod:`formation_env.evaluation` calls."""
@@ -944,6 +1039,7 @@ class SavedPolicy:
         n = observations[0].shape[0]
         out = np.zeros((n, task.n_agents, 3))
         if self.view == "shared":
+            assert self.observation_shape is not None  # an SB3 model.json's
             width = int(self.observation_shape[0])
             obs = np.zeros((n, task.n_agents, width), dtype=np.float32)
             for i, o in enumerate(observations):
@@ -955,7 +1051,7 @@ class SavedPolicy:
             return out
         return _spread(self.predict(np.concatenate(observations, axis=-1)), task, out)
 
-    def predict(self, obs) -> np.ndarray:
+    def predict(self, obs: Any) -> np.ndarray:
         """Deterministic action(s) for observation(s) of the model's own shape: one observation
         (``observation_shape``) or a batch (B, ``*observation_shape``); float64 in [-1, 1]."""
         obs = np.asarray(obs, dtype=np.float32)
@@ -973,13 +1069,13 @@ class SavedPolicy:
         if obs.shape[obs.ndim - len(shape):] != shape or obs.ndim > len(shape) + 1:
             raise ValueError(f"model {self.path}: observations must have shape {shape} or a "
                              f"batch of them {('B', *shape)}, got {obs.shape}")
-        if self.vecnormalize is not None:
-            obs = self._vecnorm.normalize_obs(obs).astype(np.float32)
+        if (stats := self.vecnormalize) is not None:
+            obs = stats.normalize_obs(obs).astype(np.float32)
         a, _ = self.model.predict(obs, deterministic=True)
         # exactly what FormationGymEnv.step does with a float32 action: float64, clip to [-1, 1]
         return np.clip(np.asarray(a, dtype=np.float32).astype(np.float64), -1.0, 1.0)
 
-    def _agents(self):
+    def _agents(self) -> tuple[FormationTask, list[str], list[int], list[int]]:
         """(FormationTask, names, obs dims, action dims) of the training task (built once)."""
         if self._layout is None:
             from .envs.task import FormationTask
@@ -990,7 +1086,7 @@ class SavedPolicy:
                             [int(n) for n in t.n_free])
         return self._layout
 
-    def act(self, observations):
+    def act(self, observations: Any) -> np.ndarray | dict[str, np.ndarray]:
         """Deterministic actions in [-1, 1].
 
         ``observations`` is either what the model sees (an array of ``observation_shape``, or a
@@ -1008,12 +1104,13 @@ class SavedPolicy:
                              f"{sorted(observations)}")
         per = [np.asarray(observations[a], dtype=np.float32) for a in names]
         single = per[0].ndim == 1
-        width = self.observation_shape[0] if self.view == "shared" else None
-        for a, p, d in zip(names, per, obs_dims, strict=True):
+        width = (self.observation_shape[0] if self.view == "shared" and self.observation_shape
+                 else None)
+        for agent, p, d in zip(names, per, obs_dims, strict=True):
             ok = p.ndim == per[0].ndim and p.ndim in (1, 2) and p.shape[:-1] == per[0].shape[:-1]
             # shared: the agent's own observation, or one already padded to the model's width
             if not (ok and (p.shape[-1] == d or (width is not None and p.shape[-1] == width))):
-                raise ValueError(f"agent {a!r}: observation must have shape ({d},) or (B, {d}) "
+                raise ValueError(f"agent {agent!r}: observation must have shape ({d},) or (B, {d}) "
                                  f"like every other agent's, got {p.shape}")
         per = [p[None] if single else p for p in per]
         n = per[0].shape[0]
@@ -1021,6 +1118,7 @@ class SavedPolicy:
             a = self.act_batch(trained, per)
             out = {nm: a[:, i, : act_dims[i]] for i, nm in enumerate(names)}
         elif self.view == "shared":
+            assert width is not None  # an SB3 model.json's observation_shape
             padded = np.zeros((n, len(names), width), dtype=np.float32)
             for i, p in enumerate(per):
                 padded[:, i, : p.shape[1]] = p
@@ -1034,7 +1132,7 @@ class SavedPolicy:
 
     __call__ = act
 
-    def make_env(self, **overrides):
+    def make_env(self, **overrides: Any) -> FormationGymEnv | FormationParallelEnv:
         """The env the policy was trained on (``overrides`` replace env options): a
         :class:`~formation_env.FormationGymEnv` for the centralized view (``act`` takes its
         observation), a :class:`~formation_env.FormationParallelEnv` for the shared and grouped views

@@ -180,16 +180,14 @@ def saved_model(tmp_path_factory):
     from stable_baselines3 import PPO
 
     from formation_env import FormationGymEnv
+    from formation_env.saved import save_policy
 
     opts = {"action_mode": "residual"}
     model = PPO("MlpPolicy", FormationGymEnv("paper_tetrahedron", **opts), n_steps=16,
                 batch_size=16, policy_kwargs={"net_arch": [8]}, device="cpu")
     run_dir = tmp_path_factory.mktemp("model")
-    model.save(run_dir / "model.zip")
-    meta = {"algo": "ppo", "sb3_class": "PPO", "interface": "centralized",
-            "scenario": "paper_tetrahedron", "env_scenario": "paper_tetrahedron",
-            "env_options": opts, "normalize": False}
-    (run_dir / "model.json").write_text(json.dumps(meta))
+    save_policy(model, run_dir, task="paper_tetrahedron", options=opts, algo="ppo",
+                view="centralized")
     return run_dir
 
 
@@ -269,7 +267,8 @@ def _meta(saved_model, **changes):
     ({"normalize": "yes"}, ["'normalize'", "'yes'"]),
     ({"normalize": True}, ["vecnormalize.npz", "vecnormalize.pkl"]),
     ({"sb3_class": "NoSuchAlgo"}, ["'sb3_class'", "'NoSuchAlgo'"]),
-    ({"sb3_class": KeyError, "algo": "mystery"}, ["'mystery'"]),
+    ({"sb3_class": KeyError}, ["missing key 'sb3_class'"]),
+    ({"format": KeyError, "format_version": KeyError}, ["format-0 model.json", "save_policy"]),
     ("[1, 2, 3]", ["JSON object", "array"]),
     ("{not json", ["not valid JSON"]),
 ])

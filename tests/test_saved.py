@@ -159,23 +159,29 @@ def test_saved_policy_evaluates_like_its_runner(centralized, shared, tmp_path, c
         assert "trained with different mass_range, obs_noise, u_sat" in out
 
 
-def test_legacy_model_json_is_read_as_format_0(centralized, tmp_path):
+@pytest.mark.parametrize("version", [None, 0])
+def test_format_0_model_json_is_one_clear_error(centralized, tmp_path, version, capsys):
+    """A model.json of format 0 (the training scripts' before format 1: no format keys, the
+    view under "interface") is no longer read: one error naming the file, what it holds and
+    how to save the model again, from load_policy and from the command line."""
     run_dir = tmp_path / "legacy"
     run_dir.mkdir()
     for name in ("model.zip", "vecnormalize.npz"):
         (run_dir / name).write_bytes((centralized / name).read_bytes())
-    (run_dir / "model.json").write_text(json.dumps({
-        "algo": "rppo", "sb3_class": "PPO", "interface": "centralized", "scenario": "tetrahedron",
-        "env_scenario": "tetrahedron", "env_options": OPTIONS, "normalize": True,
-        "total_timesteps": 0}))
-    old, new = load_policy(run_dir, trust=True), load_policy(centralized, trust=True)
-    assert old.meta["format_version"] == 0 and old.view == "centralized"
-    # format 0 predates the v2 ids: its defaults are those of v1 (5 substeps on every task)
-    assert new.env_options["substeps"] == 7
-    assert old.env_options == {**new.env_options, "substeps": 5}
-    assert old.interface == {**new.interface, "substeps": 5}
-    obs = np.random.default_rng(0).normal(size=(4, *new.observation_shape)).astype(np.float32)
-    np.testing.assert_array_equal(old.act(obs), new.act(obs))
+    meta = {"algo": "rppo", "sb3_class": "PPO", "interface": "centralized",
+            "scenario": "tetrahedron", "env_scenario": "tetrahedron", "env_options": OPTIONS,
+            "normalize": True, "total_timesteps": 0}
+    if version is not None:
+        meta.update(format="formation_env.saved_policy", format_version=version)
+    (run_dir / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError) as info:
+        load_policy(run_dir, trust=True)
+    message = str(info.value)
+    assert message.startswith(f"{run_dir / 'model.json'}: a format-0 model.json")
+    assert "'env_scenario'" in message and "save_policy" in message
+    code, _, err = run([*EVAL, "--scenario", "tetrahedron", "--out-dir", str(tmp_path / "ev"),
+                        "--policies", str(run_dir)], capsys)
+    assert code == 2 and "a format-0 model.json" in err and "Traceback" not in err
 
 
 def test_save_policy_rejects_bad_input_and_writes_nothing(tmp_path):

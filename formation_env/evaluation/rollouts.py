@@ -114,7 +114,7 @@ class SavedRunner(Runner):
 
     @property
     def meta(self) -> dict[str, Any]:
-        """The model's ``model.json`` (converted to the current format)."""
+        """The model's ``model.json`` as JSON (:attr:`formation_env.saved.SavedPolicy.meta`)."""
         return self.policy.meta
 
     def _load(self) -> None:
