@@ -352,10 +352,6 @@ class MLPMeta:
         }
 
 
-ModelMeta: TypeAlias = SB3Meta | MLPMeta
-"""A checked ``model.json``, one dataclass per format."""
-
-
 # --- writing ---------------------------------------------------------------------------------
 
 
@@ -690,7 +686,7 @@ def _format_0(where: str, meta: dict[str, Any]) -> ValueError:
         "and options it was trained with), or retrain it")
 
 
-def read_model_json(meta_path: str | Path) -> ModelMeta:
+def read_model_json(meta_path: str | Path) -> SB3Meta | MLPMeta:
     """Read and check a ``model.json``: an :class:`SB3Meta` or an :class:`MLPMeta`.
 
     Raises ValueError naming the file and the offending key: unreadable, not JSON, not an
@@ -867,7 +863,7 @@ class SavedPolicy:
     :func:`load_policy`).
     """
 
-    def __init__(self, path: Path, meta_path: Path, meta: ModelMeta, *,
+    def __init__(self, path: Path, meta_path: Path, meta: SB3Meta | MLPMeta, *,
                  trust: bool = False) -> None:
         self.path, self.meta_path, self.format = Path(path), Path(meta_path), meta
         self.trust = bool(trust)
@@ -890,7 +886,7 @@ class SavedPolicy:
 
     @property
     def meta(self) -> dict[str, Any]:
-        """The ``model.json`` object (:attr:`format` as JSON, every optional key filled in)."""
+        """The ``model.json`` object (``format`` as JSON, every optional key filled in)."""
         return self.format.to_json()
 
     @property

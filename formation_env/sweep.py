@@ -26,7 +26,7 @@ The continuous-time analytic controllers (``adaptive``, ``ida-pbc``, ``gradient`
 (true state, inside every integrator stage): they are the reference line, labelled so. Their
 sampled-data forms (``sampled:<name>``) get exactly the agents' information. The
 ``privileged`` column marks every row that uses the true state
-(:attr:`formation_env.evaluation.Runner.privileged`: also a saved residual model on a
+(:attr:`formation_env.evaluation.rollouts.Runner.privileged`: also a saved residual model on a
 privileged base, or one distilled from a privileged teacher).
 """
 

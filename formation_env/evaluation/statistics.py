@@ -10,6 +10,8 @@ from typing import Any
 import numpy as np
 
 METRICS = ("success", "final_rms", "final_max", "settling", "return", "energy", "peak_lambda")
+"""The per-episode metrics of an evaluation (see :mod:`formation_env.evaluation`), in the order
+of its tables."""
 METRIC_LABELS = {
     "success": "success",
     "final_rms": "final RMS err (m)",
@@ -19,6 +21,7 @@ METRIC_LABELS = {
     "energy": "∫‖u‖² dt (N² s)",
     "peak_lambda": "peak |λ| (N)",
 }
+"""The column heading of each metric in ``results.md``."""
 
 
 @dataclass
