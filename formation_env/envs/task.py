@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from enum import IntEnum
 from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
@@ -23,6 +24,17 @@ from ..core.presets import validate_scenario
 from ..task_registry import get_task
 from .compiled import PAIRWISE_BLOCK, CompiledPeriod
 from .layout import LINK_SIZE, NBR_SIZE, OBS_OPTIONS, OPTIONAL_BLOCKS, ObsLayout
+from .options import (
+    ActuationOptions,
+    Episode,
+    Initial,
+    Integration,
+    Plant,
+    Reference,
+    RewardOptions,
+    SensingOptions,
+    build_groups,
+)
 from .rewards import ERROR_SCALE, R_MIN, REWARDS, bounded
 
 ACTION_MODES = ("force", "residual")
@@ -67,6 +79,17 @@ class EnvConfig:
     """Options of the formation environments (all documented in the env docstrings).
 
     Times in s, forces in N, lengths in m.
+
+    The flat fields are the source of truth: every env, id, ``--set`` and saved ``env_options``
+    names them, and they are validated here. The validated fields are then grouped by the part
+    of :class:`FormationTask` that reads them (:mod:`formation_env.envs.options`), as frozen
+    read-only attributes rebuilt with every config: ``integration`` (dt, substeps, method,
+    backend), ``plant`` (damping, damping_range, mass_range), ``initial`` (init, init_noise,
+    init_speed), ``controller`` (reference, gamma, reference_input), ``sensing`` (obs_noise,
+    obs_delay, dropout, sense_radius and the optional blocks), ``actuation`` (action_mode,
+    u_max, residual_scale, u_sat, act_delay, actuator_tau, on_invalid_action), ``rewards``
+    (reward, effort_coef, local_ratio, collision_penalty) and ``episode`` (max_steps,
+    collision_dist). ``dataclasses.replace(config, **changes)`` validates and groups again.
     """
 
     scenario: str | Scenario = "paper_tetrahedron"
@@ -107,6 +130,16 @@ class EnvConfig:
     backend: str = "auto"
     render_mode: str | None = None
 
+    if TYPE_CHECKING:  # the groups: not fields, built in __post_init__ from the fields above
+        integration: Integration
+        plant: Plant
+        initial: Initial
+        controller: Reference
+        sensing: SensingOptions
+        actuation: ActuationOptions
+        rewards: RewardOptions
+        episode: Episode
+
     def __post_init__(self) -> None:
         def put(name, value):
             object.__setattr__(self, name, value)
@@ -145,6 +178,8 @@ class EnvConfig:
         checks.choice("on_invalid_action", self.on_invalid_action, ON_INVALID)
         checks.choice("backend", self.backend, ("auto", "numba", "numpy"))
         checks.choice("render_mode", self.render_mode, ("rgb_array", "human"), allow_none=True)
+        for attr, group in build_groups(self).items():  # built from the validated options
+            put(attr, group)
 
     @classmethod
     def make(cls, scenario="paper_tetrahedron", **options) -> EnvConfig:
