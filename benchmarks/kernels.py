@@ -27,8 +27,8 @@ SETTINGS = (("rk4", 5), ("rk5", 2))
 
 def _period_args(task, b, u):
     nb, n = b.q.shape[:2]
-    nv, nr, cy, sy = task._kernel_inputs(b, None)
-    obs, err, stats = task._summary_arrays(nb)
+    nv, nr, cy, sy = task.kernel_inputs(b, None)
+    obs, err, stats = task.summary_arrays(nb)
     state = (b.q.copy(), b.p.copy(), b.theta.copy(), b.acc.copy())
     outs = (np.empty((nb, n, 3)), np.empty((nb, n, 3)), np.empty((nb, n)))
     judged = (np.empty(nb, np.int64), np.empty(nb, bool), np.empty(nb, bool), np.empty((nb, n)))
@@ -58,9 +58,9 @@ def period(batch: int, task_name: str, method: str, substeps: int, rounds: int) 
     for _ in range(3):
         env.step(zero)
     task, b = env.task, env.episodes.batch
-    plan = task._period_call.plan
+    plan = task.period.kernel.plan
     spec = specialise.load(specialise.structure(
-        plan, noiseless=task._period_call.noiseless)).control_period
+        plan, noiseless=task.period.kernel.noiseless)).control_period
     u = np.ascontiguousarray(task.action_to_force(np.zeros((batch, task.n_agents, 3)), b))
     fns = {"generic": compiled.control_period, "specialised": spec}
     outs = {}

@@ -81,8 +81,8 @@ def test_claimed_period_has_the_bits_of_one_call(case, monkeypatch):
     from formation_env.envs import compiled
 
     task = period_task(case)
-    plan = task._period_call.plan
-    mod = specialise.load(specialise.structure(plan, noiseless=task._period_call.noiseless))
+    plan = task.period.kernel.plan
+    mod = specialise.load(specialise.structure(plan, noiseless=task.period.kernel.noiseless))
     rng = np.random.default_rng(11)
     nb = kernels.PARALLEL_MIN_BATCH + 2 * kernels.LANES + 5
     b = troubled_batch(task, rng, nb, (1, 200, 3, 290))
@@ -110,7 +110,7 @@ def test_period_call_uses_the_claimed_driver_of_its_module(monkeypatch):
     from formation_env.envs.vector import FormationVectorEnv
 
     env = FormationVectorEnv(kernels.PARALLEL_MIN_BATCH, "tetrahedron", action_mode="residual")
-    call = env.task._period_call
+    call = env.task.period.kernel
     generic = (compiled.control_period_claimed, compiled.rollout_periods_claimed)
     spec = call.claimed_for(kernels.PARALLEL_MIN_BATCH)  # loads the specialised module
     mod = call._specialised
@@ -127,7 +127,7 @@ def _vector_hash(monkeypatch, threads: str, nb: int, fused: bool = True, **optio
     monkeypatch.setenv(kernels.THREADS_VAR, threads)
     env = FormationVectorEnv(nb, "tetrahedron", action_mode="residual", max_steps=12,
                              u_sat=50.0, obs_noise=0.01, **options)
-    assert env.task._fused == fused
+    assert env.task.fused == fused
     h = hashlib.sha256(env.reset(seed=4)[0].tobytes())
     rng = np.random.default_rng(1)
     for _ in range(20):  # autoresets included (max_steps=12)

@@ -70,7 +70,7 @@ def _rollout(scenario, options, backend, n_steps=60):
                          ids=[f"{s}-{'-'.join(o) or 'default'}" for s, o in CASES])
 def test_compiled_period_equals_numpy_path(scenario, options):
     env, fast = _rollout(scenario, options, "numba")
-    assert env.task._fused == (options.get("reference_input", "true") == "true")
+    assert env.task.fused == (options.get("reference_input", "true") == "true")
     _, slow = _rollout(scenario, options, "numpy")
     reasons = set()
     for (o1, r1, te1, tu1, i1, s1), (o2, r2, te2, tu2, i2, s2) in zip(fast, slow, strict=True):
@@ -95,7 +95,7 @@ def test_scored_rewards_are_the_reward_function(scenario):
     from formation_env.envs.task import EnvConfig, FormationTask
 
     task = FormationTask(EnvConfig.make(scenario, backend="numba", action_mode="residual"))
-    assert task._period_call.scored
+    assert task.period.kernel.scored
     rng = np.random.default_rng(1)
     b = task.sample(rng, 5)
     for _ in range(10):

@@ -313,7 +313,7 @@ def warm_entry():
     compiled in the test run's cache (about 30 s the first time on a new cache, then loaded)."""
     os.environ.pop(specialise.ENV_VAR, None)
     env, obs = _first_step()
-    mod = env.task._period_call._specialised
+    mod = env.task.period.kernel._specialised
     assert mod, "the specialised kernel did not load from the test run's cache"
     return Path(mod.__file__), obs
 
@@ -362,11 +362,11 @@ def _step_warns_once_and_falls_back(cache: Path, ref: np.ndarray, *, or_reads_it
         env, obs = _first_step()
     msgs = [str(w.message) for w in caught if "specialised kernel" in str(w.message)]
     np.testing.assert_array_equal(obs, ref)  # the same numbers
-    if or_reads_it and env.task._period_call._specialised:
+    if or_reads_it and env.task.period.kernel._specialised:
         assert not msgs, msgs
         return
     assert len(msgs) == 1 and "CacheError" in msgs[0], [str(w.message) for w in caught]
-    assert env.task._period_call._specialised is False  # the generic kernels
+    assert env.task.period.kernel._specialised is False  # the generic kernels
 
 
 @pytest.mark.parametrize(("kind", "how"), [("nbi", "truncate"), ("nbc", "truncate"),

@@ -87,7 +87,7 @@ def _vec_run(monkeypatch, on: str, B: int):
                         lambda driver, *a: drivers.append(driver) or real(driver, *a))
     env = FormationVectorEnv(B, "tetrahedron", action_mode="residual", max_steps=15, u_sat=50.0,
                              obs_noise=0.01)
-    call = env.task._period_call
+    call = env.task.period.kernel
     fns = (*call.kernels_for(B), *call.claimed_for(B))
     picked = []  # the kernels a step on one thread asks for
     real_for = call.kernels_for
@@ -139,7 +139,7 @@ def test_evaluation_rollout_the_same_specialised(monkeypatch):
         res[on] = rollout(runner, "paper_tetrahedron", seeds, 1.0, compiled=True)
     dt = EnvConfig.make("paper_tetrahedron", **runner.options).dt
     cfg = EnvConfig.make("paper_tetrahedron", **runner.options, max_steps=round(1.0 / dt))
-    period = _task(cfg)._period_call  # the task rollout() used
+    period = _task(cfg).period.kernel  # the task rollout() used
     from formation_env.envs import compiled
 
     # the specialised rollout ran with the switch on, the generic one with it off
@@ -185,9 +185,9 @@ def test_an_unwritable_cache_dir_falls_back_with_a_warning(tmp_path, monkeypatch
     task = FormationTask(EnvConfig.make("square", frame="local"))  # a structure loaded nowhere
     with pytest.warns(RuntimeWarning, match=r"no specialised kernel.*NotADirectoryError.*"
                                             "FORMATION_ENV_CACHE to a writable directory"):
-        fns = task._period_call.kernels_for(specialise.MIN_BATCH)
+        fns = task.period.kernel.kernels_for(specialise.MIN_BATCH)
     assert fns == (compiled.control_period, compiled.rollout_periods)
-    assert task._period_call._specialised is False
+    assert task.period.kernel._specialised is False
 
 
 def test_small_batches_keep_the_generic_kernels(monkeypatch):
@@ -196,9 +196,9 @@ def test_small_batches_keep_the_generic_kernels(monkeypatch):
 
     monkeypatch.setenv(specialise.ENV_VAR, "1")
     task = FormationTask(EnvConfig.make("triangle"))
-    assert task._period_call.kernels_for(specialise.MIN_BATCH - 1) == (
+    assert task.period.kernel.kernels_for(specialise.MIN_BATCH - 1) == (
         compiled.control_period, compiled.rollout_periods)
-    assert task._period_call._specialised is None  # nothing generated
+    assert task.period.kernel._specialised is None  # nothing generated
 
 
 def test_modules_are_written_to_the_cache_dir_by_content(tmp_path, monkeypatch):
@@ -240,9 +240,9 @@ def test_formations_off_the_lanes_kernel_are_not_specialised(monkeypatch):
     monkeypatch.setenv(specialise.ENV_VAR, "1")
     task = FormationTask(EnvConfig.make(f"random_{kernels.LANES_MAX_AGENTS + 2}"))
     assert task.loop.lanes_min > 10**6
-    assert task._period_call.kernels_for(10**4) == (compiled.control_period,
+    assert task.period.kernel.kernels_for(10**4) == (compiled.control_period,
                                                      compiled.rollout_periods)
-    assert task._period_call._specialised is None
+    assert task.period.kernel._specialised is None
 
 
 def test_a_large_batch_env_still_pickles(monkeypatch):
@@ -257,9 +257,9 @@ def test_a_large_batch_env_still_pickles(monkeypatch):
     env.reset(seed=1)
     a = np.zeros(env.action_space.shape, np.float32)
     env.step(a)
-    assert env.task._period_call._specialised  # loaded
+    assert env.task.period.kernel._specialised  # loaded
     copy = pickle.loads(pickle.dumps(env))
-    assert copy.task._period_call._specialised is None
+    assert copy.task.period.kernel._specialised is None
     np.testing.assert_array_equal(copy.step(a)[0], env.step(a)[0])
 
 
@@ -312,7 +312,7 @@ def _observe_fns(scenario, options, ell):
     if ell is not None:
         sc = dataclasses.replace(sc, formation=dataclasses.replace(sc.formation, ell=ell))
     task = FormationTask(EnvConfig.make(sc, action_mode="residual", **options))
-    plan = task._period_call.plan
+    plan = task.period.kernel.plan
     st = specialise.structure(plan)
     assert st.obs is not None and st.obs.ell == sc.formation.ell
     src = specialise.observe_source(st)
@@ -344,7 +344,7 @@ def test_written_out_observation_pass_has_the_generic_bits(case):
             p[7] = -0.0
         outs = []
         for fn in (kernels.observe_batch, written):
-            out = (np.full((nb, task.obs_total), 7.0, np.float32), np.empty((nb, task._n_edges)),
+            out = (np.full((nb, task.obs_total), 7.0, np.float32), np.empty((nb, task.n_edges)),
                    np.empty((nb, 7)))
             fn(q, p, th, c, m, cy, sy, nv, nr, *out, rot, *consts)
             outs.append(out)
@@ -380,7 +380,7 @@ def test_fused_period_runs_every_lane_and_stores_the_chunks_episodes(case):
     chunk are held to the generic period by test_fused_period_has_the_generic_bits."""
     task = period_task(case)
     noisy = task.config.obs_noise > 0
-    st = specialise.structure(task._period_call.plan, noiseless=not noisy)
+    st = specialise.structure(task.period.kernel.plan, noiseless=not noisy)
     src = specialise.period_lanes_source(st)
     per_episode = re.findall(r"for l in range\((\w+)\):\n\s+b = (.*)\n(.*)\n", src)
     stores = [after.strip() for bound, _, after in per_episode if bound == "nl"]
@@ -402,11 +402,11 @@ def test_large_formations_keep_the_generic_observation_pass():
     from formation_env.envs.task import EnvConfig, FormationTask
 
     task = FormationTask(EnvConfig.make("random_12", action_mode="residual"))
-    st = specialise.structure(task._period_call.plan)
+    st = specialise.structure(task.period.kernel.plan)
     assert len(st.planar) > specialise.MAX_AGENTS
     assert "def observe_batch" not in specialise.module_source(st)
     small = specialise.structure(FormationTask(EnvConfig.make(
-        "triangle", action_mode="residual"))._period_call.plan)
+        "triangle", action_mode="residual")).period.kernel.plan)
     assert "def observe_batch" in specialise.module_source(small)
 
 
@@ -429,8 +429,8 @@ PERIOD_CASES = {
 def _period_inputs(task, b, rng):
     """Every argument of ``control_period`` before the plan, for batch ``b`` (fresh outputs)."""
     nb, n = b.q.shape[:2]
-    nv, nr, cy, sy = task._kernel_inputs(b, [rng] * nb if task.needs_rng else None)
-    obs, err, stats = task._summary_arrays(nb)
+    nv, nr, cy, sy = task.kernel_inputs(b, [rng] * nb if task.needs_rng else None)
+    obs, err, stats = task.summary_arrays(nb)
     u = rng.uniform(-30, 30, (nb, n, 3))
     return [b.q.copy(), b.p.copy(), b.theta.copy(), b.acc.copy(), u, b.m, b.c, cy, sy,
             np.empty((nb, n, 3)), np.empty((nb, n, 3)), np.empty((nb, n)), b.u_lag, nv, nr,
@@ -461,7 +461,7 @@ def troubled_batch(task, rng, nb, rows=None):
         i, j, k, l = rows
         b.p[i, 0, 0] = np.nan
         b.q[j, 1, 1] = np.inf
-        b.theta[k, 2, 0] = 10 * task._period_call.plan[6]  # beyond state_limit: put back
+        b.theta[k, 2, 0] = 10 * task.period.kernel.plan[6]  # beyond state_limit: put back
         b.q[l, 0] = b.q[l, 1]  # a collision
     b.steps[:] = rng.integers(0, task.config.max_steps, nb)
     return b
@@ -475,8 +475,8 @@ def test_fused_period_has_the_generic_bits(case):
     from formation_env.envs import compiled
 
     task = period_task(case)
-    plan = task._period_call.plan
-    noiseless = task._period_call.noiseless
+    plan = task.period.kernel.plan
+    noiseless = task.period.kernel.noiseless
     assert noiseless == (task.config.obs_noise == 0)
     st = specialise.structure(plan, noiseless=noiseless)
     mod = specialise.load(st)
@@ -560,7 +560,7 @@ def test_lane_loops_access_memory_unconditionally(monkeypatch):
     for case in PERIOD_CASES:
         task = period_task(case)
         sources.append(specialise.module_source(specialise.structure(
-            task._period_call.plan, noiseless=task._period_call.noiseless)))
+            task.period.kernel.plan, noiseless=task.period.kernel.noiseless)))
     for src in sources:
         assert "def period_lanes(" in src or "def integrate_lanes(" in src
         assert conditional_lane_accesses(src) == []

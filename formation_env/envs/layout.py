@@ -15,9 +15,9 @@ reads observations (the compiled kernel and its numpy twin, the optional blocks,
 envs' spaces and ``obs_layout``) takes offsets from it.
 
 Adding an observation block: its entry in :data:`OPTIONAL_BLOCKS`, its option (a bool field of
-:class:`~formation_env.envs.task.EnvConfig`), its values in
-``FormationTask._optional_values``,
-and its test.
+:class:`~formation_env.envs.task.EnvConfig` and of its group
+:class:`~formation_env.envs.options.SensingOptions`), its values in
+:meth:`Sensing.own_values <formation_env.envs.sensing.Sensing.own_values>`, and its test.
 """
 
 from __future__ import annotations

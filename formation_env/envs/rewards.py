@@ -26,6 +26,9 @@ episode early can pay.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
+
+from .options import RewardOptions
 
 REWARDS = ("bounded", "quadratic")
 R_MIN, R_MAX = 0.0, 1.0
@@ -57,3 +60,76 @@ def bounded(err, d, incidence, action, free_mask, n_free, local_ratio, effort_co
         a2 = np.sum(np.where(free_mask, action, 0.0) ** 2, axis=-1) / n_free  # (B, N) in [0, 1]
         r = (1.0 - effort_coef) * r + effort_coef * (1.0 - a2.mean(axis=-1))[:, None]
     return r
+
+
+def incidence_rows(edges: np.ndarray, n: int, dense: bool) -> np.ndarray | sp.csr_matrix:
+    """The row-normalised incidence (N, E) ``|B|`` of ``edges`` (E, 2) over ``n`` agents, which
+    averages over each agent's edges (the local reward): dense, or sparse (``dense=False``: the
+    large formations, where the dense one would not fit, e.g. 1.8 GB for random_10000)."""
+    n_edges = edges.shape[0]
+    cols = np.concatenate([np.arange(n_edges)] * 2)
+    inc = sp.csr_matrix((np.ones(2 * n_edges), (edges.T.ravel(), cols)), shape=(n, n_edges))
+    inc = sp.diags(1.0 / np.maximum(np.asarray(inc.sum(axis=1)).ravel(), 1.0)) @ inc
+    return inc.toarray() if dense else inc.tocsr()
+
+
+class Reward:
+    """The reward of one task (``reward``, ``effort_coef``, ``local_ratio``,
+    ``collision_penalty``).
+
+    Parameters
+    ----------
+    options : RewardOptions
+        The config's ``rewards`` group.
+    d : ndarray (E,)
+        The edges' desired distances, m.
+    incidence : ndarray or sparse matrix (N, E)
+        :func:`incidence_rows` of the formation.
+    free_mask : ndarray (N, 3) of bool
+        Each agent's free coordinates.
+    n_free : ndarray (N,) of int
+        Each agent's number of free coordinates.
+    team_column : int
+        The column of a summary's ``stats`` with :math:`-\\overline{e^2}`
+        (:attr:`Stat.TEAM_REWARD <formation_env.envs.task.Stat>`).
+    """
+
+    def __init__(self, options: RewardOptions, d: np.ndarray,
+                 incidence: np.ndarray | sp.csr_matrix, free_mask: np.ndarray,
+                 n_free: np.ndarray, team_column: int) -> None:
+        self.options = options
+        self.bounded = options.reward == "bounded"
+        """Whether the reward is ``bounded`` (else ``quadratic``)."""
+        self.d = d
+        self.incidence = incidence
+        self.free_mask = free_mask
+        self.n_free = n_free
+        self.n_agents = int(free_mask.shape[0])
+        self.team_column = team_column
+
+    def __call__(self, err: np.ndarray, stats: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """Per-agent rewards (B, N) of a non-terminated step from a summary's edge errors ``err``
+        (B, E) and ``stats`` (B, 7), and the validated actions (B, N, 3)."""
+        opt = self.options
+        if self.bounded:
+            return bounded(err, self.d, self.incidence, action, self.free_mask, self.n_free,
+                           opt.local_ratio, opt.effort_coef)
+        team = stats[:, self.team_column]  # -mean_k e_k^2
+        r = np.empty((team.shape[0], self.n_agents))
+        r[...] = team[:, None]
+        if opt.local_ratio > 0:
+            local = -(self.incidence @ (err * err).T).T  # (B, N)
+            r = (1.0 - opt.local_ratio) * r + opt.local_ratio * local
+        if opt.effort_coef > 0:
+            eff = np.sum(np.where(self.free_mask, action, 0.0) ** 2, axis=(-2, -1)) / self.n_agents
+            r = r - opt.effort_coef * eff[:, None]
+        return r
+
+    def end(self, rewards: np.ndarray, terminated: np.ndarray) -> None:
+        """The reward of the steps that end their episode (``terminated``, (B,) bool), in place:
+        :data:`R_MIN` for ``bounded`` (ending an episode earns nothing more, ever), the step's
+        minus ``collision_penalty`` for ``quadratic``."""
+        if self.bounded:
+            rewards[terminated] = R_MIN
+        else:
+            rewards[terminated] -= self.options.collision_penalty

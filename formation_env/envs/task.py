@@ -13,7 +13,6 @@ from types import SimpleNamespace
 from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from ..core import checks, kernels
 from ..core.controllers import CONTROLLERS, Adaptive, make_controller
@@ -22,8 +21,8 @@ from ..core.integrate import METHODS, State, rates, step
 from ..core.params import DAMPING_MODELS, Scenario
 from ..core.presets import validate_scenario
 from ..task_registry import get_task
-from .compiled import PAIRWISE_BLOCK, CompiledPeriod
-from .layout import LINK_SIZE, NBR_SIZE, OBS_OPTIONS, OPTIONAL_BLOCKS, ObsLayout
+from .actuation import Actuation
+from .layout import NBR_SIZE, OBS_OPTIONS, ObsLayout
 from .options import (
     ActuationOptions,
     Episode,
@@ -35,7 +34,15 @@ from .options import (
     SensingOptions,
     build_groups,
 )
-from .rewards import ERROR_SCALE, R_MIN, REWARDS, bounded
+from .period import (
+    FusedPeriod,
+    Period,
+    SteppedPeriod,
+    fits_pairwise_block,
+    scores_default_reward,
+)
+from .rewards import ERROR_SCALE, REWARDS, Reward, incidence_rows
+from .sensing import Rng, Sensing
 
 ACTION_MODES = ("force", "residual")
 FRAMES = ("world", "local")
@@ -343,7 +350,25 @@ class Batch:
 
 
 class FormationTask:
-    """Observations, actions, rewards and terminations for batches of one formation problem."""
+    """Observations, actions, rewards and terminations for batches of one formation problem.
+
+    The task composes its parts, each built from its group of the config
+    (:mod:`formation_env.envs.options`):
+
+    - ``sensor`` (:class:`~formation_env.envs.sensing.Sensing`): sensor noise, the neighbour
+      model (dropout, sensing radius, link blocks), the observation delay, the own-state blocks;
+    - ``actuator`` (:class:`~formation_env.envs.actuation.Actuation`): action to force, action
+      delay, actuator lag (saturation is applied in the integrator);
+    - ``period`` (:class:`~formation_env.envs.period.Period`): one control period, step by step
+      (:class:`~formation_env.envs.period.SteppedPeriod`) or as one compiled call
+      (:class:`~formation_env.envs.period.FusedPeriod`);
+    - ``reward`` (:class:`~formation_env.envs.rewards.Reward`).
+
+    What stays here: the scenario and its reference controller, the observation layout, the
+    measurement of a state (:meth:`summarize`), sampling episodes (:meth:`sample`) and the
+    order in which a :meth:`transition` runs the parts (then the put-back of a state that
+    stopped being finite, then :meth:`sense`, then the reward).
+    """
 
     def __init__(self, config: EnvConfig):
         self.config = cfg = config
@@ -369,7 +394,7 @@ class FormationTask:
         self.ops = EdgeOps(f.edges, n)
         kw = {k: getattr(cfg, k) for k in CONTROLLERS[cfg.reference].env_options}
         self.reference = make_controller(cfg.reference, f, a, **kw)
-        self.h = cfg.dt / cfg.substeps
+        self.h = cfg.integration.h
         # reference_input="measured": the reference acts on the observations, sampled at the
         # control rate (FormationTask.sense); the integrator then carries no controller
         self.measured = cfg.reference_input == "measured"
@@ -379,8 +404,9 @@ class FormationTask:
         self.use_numba = kernels.use_compiled(cfg.backend, self._loop_controller, "reference")
         if self.use_numba:
             self.loop = kernels.CompiledLoop(a, f, self._loop_controller, cfg.u_sat)
-        self.sensing = bool(cfg.dropout > 0 or cfg.sense_radius is not None or cfg.obs_links)
-        self.needs_rng = bool(cfg.obs_noise > 0 or cfg.dropout > 0)
+        self.sensing = cfg.sensing.model
+        """Whether the neighbour blocks go through the sensing model (:meth:`sense`)."""
+        self.needs_rng = cfg.sensing.needs_rng
         """Whether the sensor model draws random numbers (noise, dropout) at every step."""
         self.rotate = cfg.frame == "local"
         # neighbour pairs (i, j) in observation order, and edge index of each pair
@@ -402,25 +428,19 @@ class FormationTask:
         self.obs_max = int(self.obs_dims.max())
         self.obs_off = np.array(lay.offset, dtype=np.int64)
         self.obs_total = lay.total
+        self.sensor = Sensing(cfg.sensing, lay, self.pair_i, self.pair_j, a.free_mask,
+                              self.rotate, cfg.max_steps)
+        """The sensing model (noise, neighbour model, delay, own-state blocks)."""
         self._v_scatter = lay.scatter("v")
         self._v_col = lay.starts("v")
         self._nbr_col = lay.neighbour_starts()  # (P,) in pair order
-        self._nbr_cols = self._nbr_col[:, None] + np.arange(NBR_SIZE)  # (P, 4)
-        self._link_cols = lay.link_starts()[:, None] + np.arange(LINK_SIZE)  # (P, 2) or (0, 2)
+        self._nbr_cols = self.sensor.nbr_cols  # (P, 4)
         self.pair_K = f.K[self.pair_edge]
         law = self.reference.law_formation  # the spring law of the sampled reference
         self._law_K, self._law_ell = law.K[self.pair_edge], law.ell
-        # optional blocks that are on: where their entries go
-        self._optional = {name: lay.scatter(name) for flag, name, _ in OPTIONAL_BLOCKS
-                          if getattr(cfg, flag)}
-        # incident edges per agent, for the local reward
-        # (N, E) |B| normalised per row; sparse above the size where EdgeOps goes sparse too
-        # (random_10000 would need 1.8 GB dense)
-        cols = np.concatenate([np.arange(f.n_edges)] * 2)
-        inc = sp.csr_matrix((np.ones(2 * f.n_edges), (f.edges.T.ravel(), cols)),
-                            shape=(n, f.n_edges))
-        inc = sp.diags(1.0 / np.maximum(np.asarray(inc.sum(axis=1)).ravel(), 1.0)) @ inc
-        self.incidence_abs = inc.toarray() if self.ops.dense else inc.tocsr()
+        # incident edges per agent, for the local reward; sparse above the size where EdgeOps
+        # goes sparse too
+        self.incidence_abs = incidence_rows(f.edges, n, self.ops.dense)
         # pairs checked for collisions: all pairs up to 64 agents, the edges above
         if n <= 64:
             self._pi, self._pj = (x.astype(np.int64) for x in np.triu_indices(n, 1))
@@ -441,48 +461,77 @@ class FormationTask:
         (1, N, 3) array."""
         self.action_flat_index.flags.writeable = False
         self.name_set = frozenset(self.names)
-        self._n_edges = f.n_edges
-        # force per unit action on each free coordinate, 0 on the others: a * (scale * mask)
-        # has the bits of scale * (a * mask) (the mask is 0 or 1)
-        scale = cfg.u_max if cfg.action_mode == "force" else cfg.residual_scale
-        self._action_scale = scale * self.free_mask.astype(np.float64)
+        self.n_edges = f.n_edges
+        """The formation's number of edges."""
+        self.actuator = Actuation(cfg.actuation, a.free_mask, self.rotate, cfg.dt)
+        """The actuation model (action to force, action delay, actuator lag)."""
+        self.reward = Reward(cfg.rewards, f.d, self.incidence_abs, self.free_mask, self.n_free,
+                             int(Stat.TEAM_REWARD))
+        """The reward (:mod:`formation_env.envs.rewards`)."""
         self.pair_start = self.pair_start.astype(np.int64)
-        self._zeros = {}
         if self.use_numba:
             self.observer = kernels.Observer(
                 a.planar, self.n_free, self._v_col, a.g, self._gamma, self._adaptive, self.pair_i,
                 self.pair_j, self._nbr_col, self.pair_d, self.pair_start, self.ops.i, self.ops.j,
                 f.d, f.K, f.ell, self._pi, self._pj)
-        # numba without a sampled reference: a control period is one compiled call (integrate,
-        # then observe the new state); a sampled reference updates theta in between
-        self._fused = self.use_numba and not self.measured
         self._apply = cfg.action_mode == "residual" and not self.measured
         """Whether the integrator adds the embedded reference to the input."""
-        if self._fused:  # the compiled period also scores the default reward
-            scored = (cfg.reward == "bounded" and not cfg.local_ratio and not cfg.effort_coef
-                      and f.n_edges <= PAIRWISE_BLOCK)
-            self._period_call = CompiledPeriod(
+        self.senses = self.sensing or bool(cfg.obs_delay) or self.measured
+        """Whether :meth:`sense` changes anything (sensing, a delay or a sampled reference)."""
+        self.period: Period = self._make_period()
+        """One control period (:mod:`formation_env.envs.period`): one compiled call with numba
+        and the reference inside the integrator, else step by step."""
+        self.fused = self.period.fused
+        """Whether a control period is one compiled call (:class:`~formation_env.envs.period.
+        FusedPeriod`)."""
+
+    def _make_period(self) -> Period:
+        """The period backend of this task: numba without a sampled reference runs a control
+        period as one compiled call (integrate, then observe the new state; it also scores the
+        default reward); a sampled reference updates theta in between, so it steps."""
+        cfg, f = self.config, self.formation
+        if self.use_numba and not self.measured:
+            scored = scores_default_reward(cfg.reward, cfg.local_ratio, cfg.effort_coef,
+                                           f.n_edges)
+            kernel = FusedPeriod.compile(
                 self.loop, self.observer, cfg.substeps, self.h, cfg.method, self.rotate,
                 self._apply, cfg.actuator_tau, STATE_LIMIT, cfg.collision_dist, cfg.max_steps,
                 ERROR_SCALE * f.d if scored else None, noiseless=not cfg.obs_noise > 0)
-        self._senses = self.sensing or bool(cfg.obs_delay) or self.measured
-        """Whether :meth:`sense` changes anything (sensing, a delay or a sampled reference)."""
+            own = self._fill_own_blocks_now if self.sensor.own_blocks else None
+            return FusedPeriod(kernel, self.sensor, self.actuator, self.summary_arrays, own)
+        theta_rate_dt = cfg.dt if self.measured and self.reference.adaptive else None
+        return SteppedPeriod(self.advance, self.summarize, self.actuator, cfg.episode,
+                             STATE_LIMIT, theta_rate_dt, self.use_numba)
 
-    def _kernel_inputs(self, b: Batch, rng):
+    def _fill_own_blocks_now(self, obs: np.ndarray, b: Batch) -> None:
+        """The own-state blocks of the current state into ``obs``, in place."""
+        self.sensor.fill_own_blocks(obs, b, self._u_ref_body(b))
+
+    def compiled_rollout_applies(self) -> bool:
+        """Whether the fused compiled period can run a whole rollout of this task under a
+        constant zero action in one compiled call
+        (:func:`~formation_env.envs.compiled.rollout_periods`): a fused period that scores the
+        default reward, and nothing on the step that needs Python (no sensor randomness, action
+        delay, actuator lag, optional observation blocks, sensing model or sampled reference), at
+        most :data:`~formation_env.envs.compiled.PAIRWISE_BLOCK` agents and edges. Then
+        :attr:`period` is a :class:`~formation_env.envs.period.FusedPeriod` (its ``kernel`` and
+        ``kernel_inputs`` are what the rollout calls)."""
+        cfg = self.config
+        period = self.period
+        return bool(
+            isinstance(period, FusedPeriod) and period.kernel.scored
+            and cfg.reward == "bounded" and not cfg.local_ratio and not cfg.effort_coef
+            and not self.needs_rng and not cfg.act_delay and cfg.actuator_tau == 0
+            and not self.sensor.own_blocks and not self.measured and not self.senses
+            and cfg.reference_input == "true" and fits_pairwise_block(self.n_agents)
+            and fits_pairwise_block(self.n_edges))
+
+    def kernel_inputs(self, b: Batch, rng: Rng = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The compiled kernels' sensor noise ``nv`` (B, N, 3), ``nr`` (B, P, 3) (drawn from
-        ``rng``, see :meth:`_noise`) and the frames' ``cos, sin`` of yaw (B, N); zeros for what is
-        off (cached per batch size: the kernels only read them)."""
-        nb = b.q.shape[0]
-        zeros = self._zeros.get(nb)
-        if zeros is None:
-            zeros = self._zeros[nb] = (np.zeros((nb, self.n_agents, 3)),
-                                       np.zeros((nb, self.pair_i.size, 3)),
-                                       np.zeros((nb, self.n_agents)))
-        noise = self._noise(nb, rng)
-        nv, nr = zeros[:2] if noise is None else noise
-        if self.rotate:
-            return nv, nr, np.cos(b.yaw), np.sin(b.yaw)
-        return nv, nr, zeros[2], zeros[2]
+        ``rng``) and the frames' ``cos, sin`` of yaw (B, N)
+        (:meth:`Sensing.kernel_inputs <formation_env.envs.sensing.Sensing.kernel_inputs>`)."""
+        return self.sensor.kernel_inputs(b.yaw, rng)
 
     # ----------------------------------------------------------------------------------------
     def obs_layout(self, i: int) -> list[tuple[str, int]]:
@@ -558,9 +607,9 @@ class FormationTask:
         return b.yaw if self.rotate else None
 
     def action_to_force(self, action: np.ndarray, b: Batch) -> np.ndarray:
-        """Scale (B, N, 3) actions in [-1, 1] (zero-padded) and turn them into the world frame."""
-        u = action * self._action_scale
-        return to_body(u, b.yaw, inverse=True) if self.rotate else u
+        """Scale (B, N, 3) actions in [-1, 1] (zero-padded) and turn them into the world frame
+        (:meth:`Actuation.to_force <formation_env.envs.actuation.Actuation.to_force>`)."""
+        return self.actuator.to_force(action, b.yaw)
 
     def advance(self, b: Batch, u_ext: np.ndarray):
         """Integrate one control period in place; returns ``(u, lam, u_ref)`` at its start.
@@ -591,65 +640,11 @@ class FormationTask:
         b.q[...], b.p[...], b.theta[...], b.acc[...] = st
         return info.u, info.lam, info.u_ref
 
-    def _summary_arrays(self, nb: int):
+    def summary_arrays(self, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Fresh ``(obs, err, stats)`` arrays of a summary of ``nb`` episodes: (B, total) float32,
+        (B, E), (B, 7)."""
         return (np.empty((nb, self.obs_total), dtype=np.float32),
-                np.empty((nb, self._n_edges)), np.empty((nb, N_STATS)))
-
-    def _control_period(self, b: Batch, u_ext: np.ndarray, rng):
-        """The control period on the compiled path, in one call
-        (:class:`~formation_env.envs.compiled.CompiledPeriod`): ``(u, lam, u_ref, summary,
-        (reason, terminated, truncated))`` as :meth:`_period` returns them, and the rewards of
-        the default reward (else None). The sensor noise is drawn first (nothing else draws in
-        between)."""
-        nv, nr, cy, sy = self._kernel_inputs(b, rng)
-        obs, err, stats = self._summary_arrays(b.q.shape[0])
-        u, lam, u_ref, outcome, rewards = self._period_call(
-            b.q, b.p, b.theta, b.acc, b.steps, np.ascontiguousarray(u_ext), b.m, b.c, cy, sy,
-            b.u_lag, nv, nr, obs, err, stats)
-        self._actuator_output(b, u_ext)
-        if self._optional:  # the own-state blocks of the new state (its step counted)
-            with np.errstate(over="ignore", invalid="ignore"):
-                self._fill_optional_blocks(obs, b, self._u_ref_body(b))
-        return u, lam, u_ref, Summary(obs, err, stats), outcome, rewards
-
-    def _period(self, b: Batch, u_ext: np.ndarray, rng):
-        """The control period step by step (the numpy path, and a sampled reference, which
-        updates the estimate between the integration and the summary): integrate, count the step,
-        summarise the new state and judge it; an episode whose state stopped being finite is put
-        back to its state at the start. Returns ``(u, lam, u_ref, summary, (reason, terminated,
-        truncated))`` (the summary of a put-back episode is still that of the state that blew
-        up)."""
-        cfg = self.config
-        before = (b.q.copy(), b.p.copy(), b.theta.copy(), b.acc.copy())
-        if self.use_numba:
-            u, lam, u_ref = self.advance(b, u_ext)
-        else:
-            with np.errstate(all="ignore"):
-                u, lam, u_ref = self.advance(b, u_ext)
-        self._actuator_output(b, u_ext)
-        if self.measured and self.reference.adaptive:  # the estimate, sampled and held
-            b.theta += cfg.dt * b.theta_dot_meas
-        b.steps += 1
-        # a state that blew up in this period may overflow float32 or a product while it is
-        # summarised; it is detected just below and rolled back, so those warnings are noise
-        with np.errstate(over="ignore", invalid="ignore"):
-            summary = self.summarize(b, rng)
-        bad = ~(summary.stats[:, Stat.MAX_ABS_STATE] < STATE_LIMIT)
-        if bad.any():
-            for dst, src in zip((b.q, b.p, b.theta, b.acc), before, strict=True):
-                dst[bad] = src[bad]
-        collided = summary.stats[:, Stat.MIN_DISTANCE] < cfg.collision_dist
-        reason = np.where(bad, 2, np.where(collided, 1, 0))
-        terminated = reason > 0
-        truncated = ~terminated & (b.steps >= cfg.max_steps)
-        reason[truncated] = 3
-        return u, lam, u_ref, summary, (reason, terminated, truncated)
-
-    def _actuator_output(self, b: Batch, u_ext: np.ndarray) -> None:
-        """The actuator's output at the end of the period (exact first-order lag), in place."""
-        tau = self.config.actuator_tau
-        if tau > 0:
-            b.u_lag[...] = u_ext + (b.u_lag - u_ext) * np.exp(-self.config.dt / tau)
+                np.empty((nb, self.n_edges)), np.empty((nb, N_STATS)))
 
     def reference_force(self, b: Batch) -> np.ndarray:
         """The reference controller's force (B, N, 3) at the current state (world frame); with
@@ -665,41 +660,21 @@ class FormationTask:
         return info.u_ref
 
     # ----------------------------------------------------------------------------------------
-    def _noise(self, nb: int, rng) -> tuple[np.ndarray, np.ndarray] | None:
-        """Sensor noise on velocities (B, N, 3) and relative positions (B, P, 3), world frame.
-
-        ``rng`` is one generator for the whole batch or a sequence of one per element (then
-        element b draws exactly what a single env with that generator draws).
-        """
-        sigma = self.config.obs_noise
-        if sigma <= 0 or rng is None:
-            return None
-        n, n_pairs = self.n_agents, self.pair_i.size
-        if isinstance(rng, np.random.Generator):
-            rngs, shape_v, shape_r = [rng], (nb, n, 3), (nb, n_pairs, 3)
-        else:
-            rngs, shape_v, shape_r = list(rng), (1, n, 3), (1, n_pairs, 3)
-        nv, nr = [], []
-        for g in rngs:
-            nv.append(sigma * g.standard_normal(shape_v) * self.free_mask)
-            nr.append(sigma * g.standard_normal(shape_r))
-        return np.concatenate(nv), np.concatenate(nr)
-
     def summarize(self, b: Batch, rng=None) -> Summary:
         """Observations (flat), edge errors and energies of a batch, in one pass.
 
         Agent i's observation is ``obs[:, obs_off[i]:obs_off[i] + obs_dims[i]]``.
         """
         nb = b.q.shape[0]
-        obs, err, stats = self._summary_arrays(nb)
+        obs, err, stats = self.summary_arrays(nb)
         if self.use_numba:
-            nv, nr, cy, sy = self._kernel_inputs(b, rng)
+            nv, nr, cy, sy = self.sensor.kernel_inputs(b.yaw, rng)
             self.observer.observe(b.q, b.p, b.theta, b.c, b.m, cy, sy, self.rotate, nv, nr, obs,
                                   err, stats)
         else:
-            self._summarize_numpy(b, self._noise(nb, rng), obs, err, stats)
-        if self._optional:
-            self._fill_optional_blocks(obs, b, self._u_ref_body(b))
+            self._summarize_numpy(b, self.sensor.noise(nb, rng), obs, err, stats)
+        if self.sensor.own_blocks:
+            self.sensor.fill_own_blocks(obs, b, self._u_ref_body(b))
         return Summary(obs, err, stats)
 
     def _u_ref_body(self, b: Batch):
@@ -707,29 +682,6 @@ class FormationTask:
         if not self.config.obs_u_ref:
             return None
         return to_body(self.reference_force(b), self._yaw(b))
-
-    def _optional_values(self, name: str, b: Batch, u_ref) -> np.ndarray:
-        """Per-agent values (B, N, k) of optional block ``name`` (the fill code of
-        :data:`~formation_env.envs.layout.OPTIONAL_BLOCKS`)."""
-        cfg = self.config
-        if name == "theta":
-            return b.theta
-        if name == "u_ref":  # the reference force in the agent's frame
-            return u_ref
-        if name == "time_left":
-            t_left = (cfg.max_steps - b.steps) / cfg.max_steps
-            return np.broadcast_to(t_left[:, None, None], (t_left.shape[0], self.n_agents, 1))
-        raise NotImplementedError(f"observation block {name!r} has no fill code in "
-                                  "FormationTask._optional_values")
-
-    def _fill_optional_blocks(self, obs, b: Batch, u_ref, skip=()) -> None:
-        """Write the optional own-state blocks that are on (but those named in ``skip``) into
-        ``obs`` (B, total), in place; ``u_ref`` is the u_ref block's values (agent frame)."""
-        # a state that is about to be rolled back (non_finite) may not fit in float32
-        with np.errstate(over="ignore", invalid="ignore"):
-            for name, (agent, entry, col) in self._optional.items():
-                if name not in skip:
-                    obs[:, col] = self._optional_values(name, b, u_ref)[:, agent, entry]
 
     def _summarize_numpy(self, b: Batch, noise, obs, err, stats) -> None:
         """The numpy twin of :func:`formation_env.core.kernels.observe_batch`."""
@@ -768,15 +720,6 @@ class FormationTask:
             stats[:, Stat.TEAM_REWARD] = -np.mean(err * err, axis=-1)
 
     # -- the sensing model ------------------------------------------------------------------------
-    def _uniform(self, nb: int, k: int, rng) -> np.ndarray:
-        """(B, k) uniform draws: from one generator, or one row from each of ``rng``'s."""
-        if rng is None:
-            raise RuntimeError("the sensor model draws random numbers: pass the episodes' "
-                               "generators")
-        if isinstance(rng, np.random.Generator):
-            return rng.random((nb, k))
-        return np.stack([g.random(k) for g in rng])
-
     def sense(self, b: Batch, summary: Summary, rng=None, first: bool = False) -> Summary:
         """Turn fresh measurements into what the agents observe, in place; returns ``summary``.
 
@@ -794,47 +737,22 @@ class FormationTask:
         """
         cfg = self.config
         obs = summary.obs
-        if self.sensing:
-            nb, n_pairs = obs.shape[0], self.pair_i.size
-            block = obs[:, self._nbr_cols].astype(np.float64)  # (B, P, 4)
-            if cfg.sense_radius is not None:
-                z = b.q[:, self.pair_j] - b.q[:, self.pair_i]
-                in_range = np.sum(z * z, axis=-1) <= cfg.sense_radius ** 2
-            else:
-                in_range = np.ones((nb, n_pairs), dtype=bool)
-            got = in_range
-            if cfg.dropout > 0:
-                got = in_range & (self._uniform(nb, n_pairs, rng) >= cfg.dropout)
-            if first:
-                b.age[...] = 0.0
-                b.valid[...] = got
-            else:
-                b.age += 1.0
-                b.age[got] = 0.0
-                b.valid[...] = in_range & (got | (b.valid > 0))
-            b.held[got] = block[got]
-            obs[:, self._nbr_cols] = np.where(b.valid[..., None] > 0, b.held, 0.0)
-            if cfg.obs_links:
-                obs[:, self._link_cols[:, 0]] = b.valid
-                obs[:, self._link_cols[:, 1]] = b.age
-        if cfg.obs_delay:
-            if first:
-                b.obs_hist[...] = obs[:, None]
-            delivered = b.obs_hist[:, 0].copy()
-            b.obs_hist[:, :-1] = b.obs_hist[:, 1:]
-            b.obs_hist[:, -1] = obs
-            obs[...] = delivered
-            if self._optional:  # own state: current (a sampled u_ref is filled just below)
+        sensor = self.sensor
+        if sensor.model:
+            sensor.links(b, obs, rng, first)
+        if sensor.delay_periods:
+            sensor.delay(b, obs, first)
+            if sensor.own_blocks:  # own state: current (a sampled u_ref is filled just below)
                 if self.measured:
-                    self._fill_optional_blocks(obs, b, None, skip=("u_ref",))
+                    sensor.fill_own_blocks(obs, b, None, skip=("u_ref",))
                 else:
-                    self._fill_optional_blocks(obs, b, self._u_ref_body(b))
+                    sensor.fill_own_blocks(obs, b, self._u_ref_body(b))
         if self.measured:
             u_body, theta_dot = self.sampled_reference(obs, b)
             b.u_meas[...] = to_body(u_body, b.yaw, inverse=True) if self.rotate else u_body
             b.theta_dot_meas[...] = 0.0 if theta_dot is None else theta_dot
             if cfg.obs_u_ref:
-                agent, entry, col = self._optional["u_ref"]
+                agent, entry, col = sensor.own_blocks["u_ref"]
                 obs[:, col] = u_body[:, agent, entry]
         return summary
 
@@ -876,20 +794,7 @@ class FormationTask:
 
     def rewards(self, summary: Summary, action: np.ndarray) -> np.ndarray:
         """Per-agent rewards (B, N) of a summarised state (:mod:`formation_env.envs.rewards`)."""
-        cfg = self.config
-        if cfg.reward == "bounded":
-            return bounded(summary.err, self.formation.d, self.incidence_abs, action,
-                           self.free_mask, self.n_free, cfg.local_ratio, cfg.effort_coef)
-        team = summary.stats[:, Stat.TEAM_REWARD]  # -mean_k e_k^2
-        r = np.empty((team.shape[0], self.n_agents))
-        r[...] = team[:, None]
-        if cfg.local_ratio > 0:
-            local = -(self.incidence_abs @ (summary.err * summary.err).T).T  # (B, N)
-            r = (1.0 - cfg.local_ratio) * r + cfg.local_ratio * local
-        if cfg.effort_coef > 0:
-            eff = np.sum(np.where(self.free_mask, action, 0.0) ** 2, axis=(-2, -1)) / self.n_agents
-            r = r - cfg.effort_coef * eff[:, None]
-        return r
+        return self.reward(summary.err, summary.stats, action)
 
     @staticmethod
     def energies(stats: np.ndarray, acc: np.ndarray) -> dict[str, np.ndarray]:
@@ -918,24 +823,17 @@ class FormationTask:
         (so observations stay finite) and terminated with reason ``non_finite``. ``rng`` draws the
         sensor noise of the new observations (see :meth:`summarize`).
         """
-        cfg = self.config
-        u_ext = self.action_to_force(action, b)
-        if self.measured:
+        u_ext = self.actuator.to_force(action, b.yaw)
+        measured = self.measured
+        if measured:
             u_ref_start = b.u_meas.copy()
-            if cfg.action_mode == "residual":
+            if self.actuator.residual:
                 u_ext = u_ext + u_ref_start
-        if cfg.act_delay:  # the command of act_delay periods ago acts now
-            cmd = u_ext
-            u_ext = b.cmd_hist[:, 0].copy()
-            b.cmd_hist[:, :-1] = b.cmd_hist[:, 1:]
-            b.cmd_hist[:, -1] = cmd
-        if self._fused:  # the whole period in one compiled call
-            u, lam, u_ref, summary, outcome, rewards = self._control_period(b, u_ext, rng)
-        else:
-            u, lam, u_ref, summary, outcome = self._period(b, u_ext, rng)
-            rewards = None
-            if self.measured:
-                u_ref = u_ref_start
+        if self.actuator.delay_periods:  # the command of act_delay periods ago acts now
+            u_ext = self.actuator.delay(b, u_ext)
+        u, lam, u_ref, summary, outcome, rewards = self.period(b, u_ext, rng)
+        if measured:
+            u_ref = u_ref_start
         reason, terminated, truncated = outcome
         # (np.count_nonzero: the cheapest "any" of a small bool array)
         ended = np.count_nonzero(terminated)
@@ -948,13 +846,10 @@ class FormationTask:
                 fix = self.summarize(b.take(idx), sub_rng)
                 summary.obs[idx], summary.err[idx], summary.stats[idx] = (fix.obs, fix.err,
                                                                           fix.stats)
-        if self._senses:
+        if self.senses:
             self.sense(b, summary, rng)
         if rewards is None:
-            rewards = self.rewards(summary, action)
+            rewards = self.reward(summary.err, summary.stats, action)
         if ended:
-            if cfg.reward == "bounded":  # ending an episode earns nothing more, ever
-                rewards[terminated] = R_MIN
-            else:
-                rewards[terminated] -= cfg.collision_penalty
+            self.reward.end(rewards, terminated)
         return Transition(rewards, terminated, truncated, reason, u, lam, u_ref, summary)
