@@ -723,22 +723,13 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
 
 
 def compiled_rollout_ok(task, runner: Runner) -> bool:
-    """Whether :func:`rollout` can run ``runner`` on ``task`` as one compiled call: the fused
-    compiled period (:class:`~formation_env.envs.compiled.CompiledPeriod`, which also scores the
-    default reward), a constant zero action (the plain :class:`Runner`: ``zero`` and the
-    privileged analytic controllers) and nothing on the step that needs Python (no sensor
-    randomness, action delay, actuator lag, optional observation blocks, sensing model or
-    sampled reference), at most :data:`~formation_env.envs.compiled.PAIRWISE_BLOCK` agents."""
-    from .envs.compiled import PAIRWISE_BLOCK
-
-    cfg = task.config
-    return bool(
-        getattr(task, "_fused", False) and type(runner).act is Runner.act
-        and runner.kind == "constant" and task._period_call.scored and cfg.reward == "bounded"
-        and not cfg.local_ratio and not cfg.effort_coef and not task.needs_rng
-        and not cfg.act_delay and cfg.actuator_tau == 0 and not task._optional
-        and not task.measured and not task._senses and cfg.reference_input == "true"
-        and task.n_agents <= PAIRWISE_BLOCK and task._n_edges <= PAIRWISE_BLOCK)
+    """Whether :func:`rollout` can run ``runner`` on ``task`` as one compiled call: the task's
+    fused compiled period can run a whole rollout under a constant zero action
+    (:meth:`FormationTask.compiled_rollout_applies
+    <formation_env.envs.task.FormationTask.compiled_rollout_applies>`), and ``runner`` gives one
+    (the plain :class:`Runner`: ``zero`` and the privileged analytic controllers)."""
+    return bool(task.compiled_rollout_applies() and type(runner).act is Runner.act
+                and runner.kind == "constant")
 
 
 def _compiled_periods(task, episodes, max_err0, rms_err0, q_first0, n_steps: int):
@@ -753,7 +744,8 @@ def _compiled_periods(task, episodes, max_err0, rms_err0, q_first0, n_steps: int
     m, n = b.q.shape[:2]
     # the action is zero at every period: its force (frames turned) is that of every period
     u_ext = np.ascontiguousarray(task.action_to_force(np.zeros((m, n, 3)), b))
-    nv, nr, cy, sy = task._kernel_inputs(b, None)
+    period = task.period  # a FusedPeriod: compiled_rollout_ok said so
+    nv, nr, cy, sy = period.kernel_inputs(b)
     max_err = np.empty((m, n_steps + 1))  # episode-major: each chunk writes its own rows
     rms_err = np.empty((m, n_steps + 1))
     max_err[:, 0], rms_err[:, 0] = max_err0, rms_err0
@@ -764,7 +756,7 @@ def _compiled_periods(task, episodes, max_err0, rms_err0, q_first0, n_steps: int
     alive = np.ones(m, dtype=bool)
     per_episode = (b.q, b.p, b.theta, b.acc, b.steps, u_ext, b.m, b.c, cy, sy, b.u_lag, nv, nr,
                    max_err, rms_err, peak_lam, effort, ep_return, reason, alive)
-    call = task._period_call
+    call = period.kernel
     if m < PARALLEL_MIN_BATCH or n_threads() <= 1:
         call.kernels_for(m)[1](*per_episode, q_first, True, n_steps, task.obs_total, R_MIN,
                                *call.plan)
