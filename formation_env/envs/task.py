@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from enum import IntEnum
 from types import SimpleNamespace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
@@ -137,15 +137,15 @@ class EnvConfig:
     backend: str = "auto"
     render_mode: str | None = None
 
-    if TYPE_CHECKING:  # the groups: not fields, built in __post_init__ from the fields above
-        integration: Integration
-        plant: Plant
-        initial: Initial
-        controller: Reference
-        sensing: SensingOptions
-        actuation: ActuationOptions
-        rewards: RewardOptions
-        episode: Episode
+    if TYPE_CHECKING:  # the groups: not fields (read-only per instance), built in __post_init__
+        integration: ClassVar[Integration]
+        plant: ClassVar[Plant]
+        initial: ClassVar[Initial]
+        controller: ClassVar[Reference]
+        sensing: ClassVar[SensingOptions]
+        actuation: ClassVar[ActuationOptions]
+        rewards: ClassVar[RewardOptions]
+        episode: ClassVar[Episode]
 
     def __post_init__(self) -> None:
         def put(name, value):
