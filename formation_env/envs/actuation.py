@@ -13,15 +13,11 @@ the loop, see :mod:`formation_env.core.integrate`).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from ..core.dynamics import to_body
+from .batch import Batch
 from .options import ActuationOptions
-
-if TYPE_CHECKING:
-    from .task import Batch
 
 
 class Actuation:

@@ -24,22 +24,19 @@ else stepped) and keeps it as :attr:`FormationTask.period
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
+from .actuation import Actuation
+from .batch import Batch, Stat, Summary
 from .compiled import PAIRWISE_BLOCK, CompiledPeriod
-
-if TYPE_CHECKING:
-    from .actuation import Actuation
-    from .options import Episode
-    from .sensing import Rng, Sensing
-    from .task import Batch, Summary
+from .options import Episode
+from .sensing import Rng, Sensing
 
 Outcome = tuple[np.ndarray, np.ndarray, np.ndarray]
 """``(reason, terminated, truncated)`` (B,) of a period."""
-PeriodResult = tuple[np.ndarray, np.ndarray, np.ndarray, "Summary", Outcome,
-                     np.ndarray | None]
+PeriodResult = tuple[np.ndarray, np.ndarray, np.ndarray, Summary, Outcome, np.ndarray | None]
 """``(u, lam, u_ref, summary, outcome, rewards)``: the applied force, the multipliers and the
 reference force at the period's start (B, N, 3), (B, N), (B, N, 3); the summary of the new state;
 the outcome; the default reward (B, N) when the backend scores it, else None."""
@@ -88,8 +85,6 @@ class SteppedPeriod:
                  summarize: Callable[[Batch, Rng], Summary], actuation: Actuation,
                  episode: Episode, state_limit: float, theta_rate_dt: float | None,
                  compiled_advance: bool) -> None:
-        from .task import Stat
-
         self.advance = advance
         self.summarize = summarize
         self.actuation = actuation
@@ -154,15 +149,12 @@ class FusedPeriod:
     def __init__(self, kernel: CompiledPeriod, sensing: Sensing, actuation: Actuation,
                  summary_arrays: Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]],
                  own_blocks: Callable[[np.ndarray, Batch], None] | None) -> None:
-        from .task import Summary
-
         self.kernel = kernel
         """The compiled period (its ``plan``, ``kernels_for``, ``claimed_for``)."""
         self.sensing = sensing
         self.actuation = actuation
         self.summary_arrays = summary_arrays
         self.own_blocks = own_blocks
-        self._summary = Summary
 
     @staticmethod
     def compile(loop: Any, observer: Any, n_steps: int, h: float, method: str, rot: bool,
@@ -192,7 +184,7 @@ class FusedPeriod:
         if self.own_blocks is not None:  # the own-state blocks of the new state
             with np.errstate(over="ignore", invalid="ignore"):
                 self.own_blocks(obs, b)
-        return u, lam, u_ref, self._summary(obs, err, stats), outcome, rewards
+        return u, lam, u_ref, Summary(obs, err, stats), outcome, rewards
 
 
 def scores_default_reward(reward: str, local_ratio: float, effort_coef: float,

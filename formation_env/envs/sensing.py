@@ -14,15 +14,12 @@ the own-state blocks that are not measurements (:meth:`Sensing.fill_own_blocks`:
 from __future__ import annotations
 
 from collections.abc import Collection, Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .batch import Batch
 from .layout import LINK_SIZE, NBR_SIZE, OPTIONAL_BLOCKS, ObsLayout
 from .options import SensingOptions
-
-if TYPE_CHECKING:
-    from .task import Batch
 
 Rng = np.random.Generator | Sequence[np.random.Generator] | None
 """One generator for a whole batch, one per episode, or None (no draws)."""
