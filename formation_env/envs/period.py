@@ -125,10 +125,11 @@ class SteppedPeriod:
 
 
 class FusedPeriod:
-    """The control period as one compiled call (:class:`~formation_env.envs.compiled.
-    CompiledPeriod`): the sensor noise is drawn first (nothing else draws in between), then the
-    call integrates, observes, judges and (``kernel.scored``) scores; the actuator's output and
-    the own-state blocks of the new state (its step counted) follow.
+    """The control period as one compiled call
+    (:class:`~formation_env.envs.compiled.CompiledPeriod`): the sensor noise is drawn first
+    (nothing else draws in between), then the call integrates, observes, judges and
+    (``kernel.scored``) scores; the actuator's output and the own-state blocks of the new state
+    (its step counted) follow.
 
     Parameters
     ----------

@@ -26,7 +26,7 @@ episode early can pay.
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
+import scipy.sparse
 
 from .options import RewardOptions
 
@@ -62,14 +62,14 @@ def bounded(err, d, incidence, action, free_mask, n_free, local_ratio, effort_co
     return r
 
 
-def incidence_rows(edges: np.ndarray, n: int, dense: bool) -> np.ndarray | sp.csr_matrix:
+def incidence_rows(edges: np.ndarray, n: int, dense: bool) -> np.ndarray | scipy.sparse.csr_matrix:
     """The row-normalised incidence (N, E) ``|B|`` of ``edges`` (E, 2) over ``n`` agents, which
     averages over each agent's edges (the local reward): dense, or sparse (``dense=False``: the
     large formations, where the dense one would not fit, e.g. 1.8 GB for random_10000)."""
     n_edges = edges.shape[0]
     cols = np.concatenate([np.arange(n_edges)] * 2)
-    inc = sp.csr_matrix((np.ones(2 * n_edges), (edges.T.ravel(), cols)), shape=(n, n_edges))
-    inc = sp.diags(1.0 / np.maximum(np.asarray(inc.sum(axis=1)).ravel(), 1.0)) @ inc
+    inc = scipy.sparse.csr_matrix((np.ones(2 * n_edges), (edges.T.ravel(), cols)), shape=(n, n_edges))
+    inc = scipy.sparse.diags(1.0 / np.maximum(np.asarray(inc.sum(axis=1)).ravel(), 1.0)) @ inc
     return inc.toarray() if dense else inc.tocsr()
 
 
@@ -91,11 +91,11 @@ class Reward:
         Each agent's number of free coordinates.
     team_column : int
         The column of a summary's ``stats`` with :math:`-\\overline{e^2}`
-        (:attr:`Stat.TEAM_REWARD <formation_env.envs.task.Stat>`).
+        (``TEAM_REWARD`` of :class:`~formation_env.envs.batch.Stat`).
     """
 
     def __init__(self, options: RewardOptions, d: np.ndarray,
-                 incidence: np.ndarray | sp.csr_matrix, free_mask: np.ndarray,
+                 incidence: np.ndarray | scipy.sparse.csr_matrix, free_mask: np.ndarray,
                  n_free: np.ndarray, team_column: int) -> None:
         self.options = options
         self.bounded = options.reward == "bounded"

@@ -396,8 +396,8 @@ class FormationTask:
         """One control period (:mod:`formation_env.envs.period`): one compiled call with numba
         and the reference inside the integrator, else step by step."""
         self.fused = self.period.fused
-        """Whether a control period is one compiled call (:class:`~formation_env.envs.period.
-        FusedPeriod`)."""
+        """Whether a control period is one compiled call
+        (:class:`~formation_env.envs.period.FusedPeriod`)."""
 
     def _make_period(self) -> Period:
         """The period backend of this task: numba without a sampled reference runs a control
