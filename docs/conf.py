@@ -65,7 +65,9 @@ nitpick_ignore_regex = [
     (r"py:.*", r"(numpy|np|gymnasium|gym|pettingzoo|torch|stable_baselines3|numba|scipy|"
                r"matplotlib|ray|torchrl|tensordict|supersuit)(\..*)?"),
     (r"py:.*", r"(NDArray|ArrayLike|DTypeLike|Box|Dict|Space|Env|VectorEnv|ParallelEnv|AECEnv|"
-               r"VecEnv|MappingProxyType|Path|Callable|Sequence|Mapping|Iterable|Iterator|Any)"),
+               r"VecEnv|MappingProxyType|Path|Callable|Sequence|Mapping|Iterable|Iterator|Any|"
+               # third-party names in annotations imported for type checking only
+               r"AutoresetMode|OrderEnforcingWrapper|VecEnvIndices|VecEnvObs|VecEnvStepReturn)"),
     # the standard library (no intersphinx inventory offline)
     (r"py:.*", r"(pathlib|collections|types|typing|os|dataclasses|enum|concurrent|threading|"
                r"argparse|io)\..*"),

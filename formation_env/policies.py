@@ -10,23 +10,49 @@ incident edges. That is what "distributed" means here. Forces are computed in th
 The policies are for ``action_mode="force"`` (action = force / u_max, clipped to [-1, 1]); in
 ``"residual"`` mode the env already applies the reference controller and :class:`ZeroPolicy`
 gives exactly that.
+
+.. py:type:: EnvLike
+
+   What a policy is built from (the type of its ``env`` argument): a
+   :class:`~formation_env.envs.task.FormationTask`, an env of this package, or a Gymnasium env,
+   wrapped or not, whose ``unwrapped`` has a ``task``.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from .core.controllers import adaptive_local, gradient_local, ida_pbc_local
 from .core.dynamics import damping_regressor
 
+if TYPE_CHECKING:
+    from typing import TypeAlias
 
-def _task_of(env):
+    import gymnasium
+
+    from .envs.layout import Block
+    from .envs.parallel import FormationParallelEnv
+    from .envs.task import FormationTask
+    from .envs.vector import FormationVectorEnv
+
+    EnvLike: TypeAlias = (FormationTask | FormationParallelEnv | FormationVectorEnv
+                          | gymnasium.Env[Any, Any])  # (documented in the module docstring)
+
+
+def _task_of(env: EnvLike) -> FormationTask:
     """The :class:`~formation_env.envs.task.FormationTask` of an env, a wrapped env or a task."""
     from .envs.task import FormationTask
 
     if isinstance(env, FormationTask):
         return env
-    return getattr(env, "task", None) or env.unwrapped.task
+    task: FormationTask | None = getattr(env, "task", None)
+    if not task:
+        unwrapped: Any = env.unwrapped
+        task = unwrapped.task
+    return task
 
 
 class Policy:
@@ -34,7 +60,7 @@ class Policy:
 
     needs_force_mode = True
 
-    def __init__(self, env):
+    def __init__(self, env: EnvLike) -> None:
         task = _task_of(env)
         self.task = task
         cfg = task.config
@@ -58,7 +84,7 @@ class Policy:
         self.model = a
         # where each agent's blocks sit in its observation (task.layout)
         lay = task.layout
-        self.v_at = [lay.find(i, "v").offset for i in range(a.n_agents)]
+        self.v_at = [cast("Block", lay.find(i, "v")).offset for i in range(a.n_agents)]
         # (k_i, 3) entries of r_ij of each neighbour block, in neighbour order
         self.r_at = [np.array([[blk.offset + x for x in range(3)]
                                for blk in lay.neighbour_blocks(i)], dtype=np.int64).reshape(-1, 3)
@@ -70,7 +96,7 @@ class Policy:
     def reset(self) -> None:
         """Forget any internal state (call at every episode start)."""
 
-    def _parse(self, i: int, obs_i: np.ndarray):
+    def _parse(self, i: int, obs_i: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Own velocity (3, agent frame) and neighbours' relative positions (k_i, 3)."""
         o = np.asarray(obs_i, dtype=np.float64)
         nf, k = self.n_free[i], self.v_at[i]
@@ -82,11 +108,11 @@ class Policy:
         """Agent i's force (3, agent frame) from its own observation."""
         raise NotImplementedError
 
-    def forces(self, observations: dict) -> dict:
+    def forces(self, observations: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Every agent's force (3, agent frame) from its own observation."""
         return {name: self.force(i, observations[name]) for i, name in enumerate(self.names)}
 
-    def act(self, observations: dict) -> dict:
+    def act(self, observations: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Actions in [-1, 1]: each agent's force / u_max (free coordinates), clipped."""
         out = {}
         for i, name in enumerate(self.names):
@@ -102,14 +128,14 @@ class ZeroPolicy(Policy):
 
     needs_force_mode = False
 
-    def force(self, i, obs_i):
+    def force(self, i: int, obs_i: np.ndarray) -> np.ndarray:
         return np.zeros(3)
 
 
 class GradientPolicy(Policy):
     """Distance gradient with damping injection k_v = R_d (does not cancel the plant damping)."""
 
-    def force(self, i, obs_i):
+    def force(self, i: int, obs_i: np.ndarray) -> np.ndarray:
         v, r = self._parse(i, obs_i)
         a = self.model
         return gradient_local(v, r, self.d[i], self.K[i], self.ell, a.m[i], a.g[i], a.R_d[i])
@@ -118,7 +144,7 @@ class GradientPolicy(Policy):
 class IdaPbcPolicy(Policy):
     """IDA-PBC with known (nominal) damping, paper eq. (5)."""
 
-    def force(self, i, obs_i):
+    def force(self, i: int, obs_i: np.ndarray) -> np.ndarray:
         v, r = self._parse(i, obs_i)
         a = self.model
         return ida_pbc_local(v, r, self.d[i], self.K[i], self.ell, a.m[i], a.g[i], a.c[i],
@@ -133,7 +159,7 @@ class AdaptivePolicy(Policy):
     estimate over the control period from its own velocity (explicit Euler at ``dt``).
     """
 
-    def __init__(self, env, gamma=None):
+    def __init__(self, env: EnvLike, gamma: float | None = None) -> None:
         task = _task_of(env)
         self.gamma = task.config.gamma if gamma is None else float(gamma)
         super().__init__(env)
@@ -141,17 +167,17 @@ class AdaptivePolicy(Policy):
     def reset(self) -> None:
         self.theta = np.zeros((len(self.names), 3))
 
-    def force(self, i, obs_i):
+    def force(self, i: int, obs_i: np.ndarray) -> np.ndarray:
         v, r = self._parse(i, obs_i)
         a = self.model
-        if self.theta_at[i] is not None:
-            k = self.theta_at[i]
+        k = self.theta_at[i]
+        if k is not None:
             self.theta[i] = np.asarray(obs_i[k:k + 3], dtype=np.float64)
         u, _ = adaptive_local(v, r, self.d[i], self.K[i], self.ell, a.m[i], a.g[i],
                               self.theta[i], a.R_d[i], a.damping, self.gamma)
         return u
 
-    def act(self, observations: dict) -> dict:
+    def act(self, observations: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         actions = super().act(observations)
         if self.theta_at[0] is None:
             for i, name in enumerate(self.names):
@@ -161,11 +187,11 @@ class AdaptivePolicy(Policy):
         return actions
 
 
-POLICIES = {"zero": ZeroPolicy, "gradient": GradientPolicy, "ida-pbc": IdaPbcPolicy,
+POLICIES: dict[str, type[Policy]] = {"zero": ZeroPolicy, "gradient": GradientPolicy, "ida-pbc": IdaPbcPolicy,
             "adaptive": AdaptivePolicy}
 
 
-def make_policy(name: str, env, **kwargs) -> Policy:
+def make_policy(name: str, env: EnvLike, **kwargs: Any) -> Policy:
     """A reference policy by name: zero, gradient, ida-pbc, adaptive."""
     if name not in POLICIES:
         raise ValueError(f"policy must be one of {sorted(POLICIES)}, got {name!r}")

@@ -16,6 +16,7 @@ Without importing the package first: ``gymnasium.make("formation_env:formation_e
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import gymnasium
 
@@ -25,7 +26,7 @@ ENTRY_POINT = "formation_env.envs.gym_env:FormationGymEnv"
 VECTOR_ENTRY_POINT = "formation_env.envs.vector:FormationVectorEnv"
 MAX_EPISODE_STEPS = 600
 
-ENV_IDS: dict[str, tuple[str, dict]] = {}
+ENV_IDS: dict[str, tuple[str, dict[str, Any]]] = {}
 """Every registered id -> (task name, options the id adds to the task's own)."""
 for _task in TASKS.values():
     if _task.gym_name is not None:

@@ -17,8 +17,10 @@ geometry also needs its preset function in :mod:`formation_env.core.presets`.
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
+from typing import Any
 
 from .core.params import Scenario
 from .core.presets import PRESETS, make_scenario
@@ -62,10 +64,10 @@ class TaskSpec:
 
     name: str
     scenario: str
-    options: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
+    options: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     doc: str = ""
     gym_name: str | None = None
-    substeps: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
+    substeps: Mapping[str, int] = field(default_factory=lambda: MappingProxyType({}))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
@@ -74,7 +76,7 @@ class TaskSpec:
             raise ValueError(f"task {self.name!r}: give the integrator's substeps in "
                              "TaskSpec.substeps (by reference), not in options")
 
-    def make_scenario(self, damping: str | None = None, **kwargs) -> Scenario:
+    def make_scenario(self, damping: str | None = None, **kwargs: Any) -> Scenario:
         """The task's scenario (geometry and agents) with an optional damping model."""
         return make_scenario(self.scenario, damping=damping, **kwargs)
 
@@ -89,7 +91,7 @@ class TaskSpec:
                   for mode in ("", "Residual")))
 
 
-VERSIONS: dict[str, dict] = {
+VERSIONS: dict[str, dict[str, Any]] = {
     "v2": {},
     "v1": {"substeps": 5},
     "v0": {"reward": "quadratic", "substeps": 5},
@@ -101,7 +103,7 @@ reference). v1: the bounded reward in [0, 1] where a termination earns nothing (
 and actuation options, off by default), 5 RK4 substeps on every task. v0: the first release
 (reward -mean e^2, collision penalty 100), kept by name for comparison."""
 
-RESIDUAL_VERSIONS: dict[str, dict] = {
+RESIDUAL_VERSIONS: dict[str, dict[str, Any]] = {
     "v3": {"reference": "pid", "reference_input": "measured"},
 }
 """Versions of the residual-mode ids only, newest first, above those of :data:`VERSIONS`, with
@@ -180,7 +182,7 @@ def task_names() -> list[str]:
     return [*TASKS, "random_<N>"]
 
 
-def get_task(name) -> TaskSpec:
+def get_task(name: str) -> TaskSpec:
     """The task called ``name`` (or ``random_<N>``); a ``ValueError`` lists every valid name."""
     if isinstance(name, str):
         if name in TASKS:
@@ -199,7 +201,7 @@ def tasks() -> dict[str, TaskSpec]:
     return dict(TASKS)
 
 
-def describe(name: str) -> dict:
+def describe(name: str) -> dict[str, Any]:
     """One row of ``formation-env tasks``: agents, dimensions, edges and options of a task."""
     spec = get_task(name)
     sc = spec.make_scenario()

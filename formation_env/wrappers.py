@@ -41,7 +41,7 @@ Needs the ``train`` extra (``pip install 'formation-env[train]'``: stable-baseli
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
@@ -59,6 +59,12 @@ except ImportError as exc:  # pragma: no cover - depends on the install
         "pip install 'formation-env[train]'"
     ) from exc
 
+if TYPE_CHECKING:
+    import gymnasium
+    from gymnasium import spaces
+    from pettingzoo import ParallelEnv
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
+
 __all__ = ["PaddedParallelEnv", "SharedPolicyVecEnv", "shared_policy_vec_env"]
 
 
@@ -73,7 +79,7 @@ class PaddedParallelEnv(BaseParallelWrapper):
     Only 1-D ``Box`` spaces are supported.
     """
 
-    def __init__(self, env):
+    def __init__(self, env: ParallelEnv) -> None:
         super().__init__(env)
         agents = list(env.possible_agents)
         obs = [env.observation_space(a) for a in agents]
@@ -81,28 +87,30 @@ class PaddedParallelEnv(BaseParallelWrapper):
         for sp in obs + act:
             if not (hasattr(sp, "shape") and len(sp.shape) == 1 and hasattr(sp, "low")):
                 raise ValueError(f"PaddedParallelEnv supports 1-D Box spaces only, got {sp}")
-        self._obs_space = homogenize_spaces(obs)
-        self._act_space = homogenize_spaces(act)
+        self._obs_space: spaces.Box = homogenize_spaces(obs)
+        self._act_space: spaces.Box = homogenize_spaces(act)
         self._obs_pad = {a: self._obs_space.shape[0] - sp.shape[0]
                          for a, sp in zip(agents, obs, strict=True)}
         self._act_dim = {a: sp.shape[0] for a, sp in zip(agents, act, strict=True)}
 
-    def observation_space(self, agent):
+    def observation_space(self, agent: str) -> spaces.Box:
         return self._obs_space
 
-    def action_space(self, agent):
+    def action_space(self, agent: str) -> spaces.Box:
         return self._act_space
 
-    def _pad(self, obs: dict) -> dict:
+    def _pad(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
         dt = self._obs_space.dtype
         return {a: np.concatenate([np.asarray(o, dtype=dt), np.zeros(self._obs_pad[a], dt)])
                 for a, o in obs.items()}
 
-    def reset(self, seed=None, options=None):
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         obs, infos = self.env.reset(seed=seed, options=options)
         return self._pad(obs), infos
 
-    def step(self, actions):
+    def step(self, actions: dict[str, Any]) -> tuple[
+            dict[str, np.ndarray], dict[str, Any], dict[str, Any], dict[str, Any], dict[str, Any]]:
         if isinstance(actions, dict):
             actions = {a: (np.asarray(x)[: self._act_dim[a]] if a in self._act_dim else x)
                        for a, x in actions.items()}
@@ -114,7 +122,7 @@ MAX_GAMES = 2**16
 """Most games of one :class:`SharedPolicyVecEnv` (each is a Python env of its own)."""
 
 
-def _own_dim(par, agent) -> int:
+def _own_dim(par: ParallelEnv, agent: str) -> int:
     """The size of ``agent``'s own action in the game ``par`` (before padding)."""
     dims = getattr(par, "_act_dim", None)
     return dims[agent] if dims is not None else int(np.prod(par.action_space(agent).shape))
@@ -150,11 +158,11 @@ class SharedPolicyVecEnv(VecEnv):
     the operating system, never from NumPy's global generator.
     """
 
-    def __init__(self, env_fn: Callable[[], Any], num_vec_envs: int = 1, seed: int | None = None,
-                 pad: bool = True):
+    def __init__(self, env_fn: Callable[[], ParallelEnv], num_vec_envs: int = 1,
+                 seed: int | None = None, pad: bool = True) -> None:
         num_vec_envs = checks.integer("num_vec_envs", num_vec_envs, 1, MAX_GAMES)
-        self.par_envs = []
-        self.games = []
+        self.par_envs: list[ParallelEnv] = []
+        self.games: list[Any] = []  # SuperSuit's MarkovVectorEnv, one per game
         for _ in range(num_vec_envs):
             par = env_fn()
             if pad:
@@ -190,7 +198,8 @@ class SharedPolicyVecEnv(VecEnv):
 
     def reset(self) -> np.ndarray:
         self._check_open("reset()")
-        obs, infos = [], []
+        obs: list[np.ndarray] = []
+        infos: list[dict[str, Any]] = []
         for k, game in enumerate(self.games):
             opts = self._options[k * self.agents_per_game] or None
             o, inf = game.reset(seed=self._game_seeds[k], options=opts)
@@ -210,7 +219,7 @@ class SharedPolicyVecEnv(VecEnv):
         self._actions = None
         self._check_open("step_async()")
         a = to_real_array(actions, "actions")
-        shape = (self.num_envs, *self.action_space.shape)
+        shape = (self.num_envs, *self.action_space.shape)  # type: ignore[misc]  # (a Box)
         if a.shape != shape:
             raise ValueError(f"actions must have shape {shape} (one row per agent of every "
                              f"game), got {a.shape}")
@@ -225,11 +234,14 @@ class SharedPolicyVecEnv(VecEnv):
                              f"got {a[r, :self._own_dim[r]].tolist()}")
         self._actions = a
 
-    def step_wait(self):
+    def step_wait(self) -> VecEnvStepReturn:
         if self._actions is None:
             raise RuntimeError("step_wait() called without step_async()")
         n = self.agents_per_game
-        obs, rews, dones, infos = [], [], [], []
+        obs: list[np.ndarray] = []
+        rews: list[np.ndarray] = []
+        dones: list[np.ndarray] = []
+        infos: list[dict[str, Any]] = []
         for k, game in enumerate(self.games):
             o, r, term, trunc, inf = game.step(self._actions[k * n:(k + 1) * n])
             term, trunc = np.asarray(term, dtype=bool), np.asarray(trunc, dtype=bool)
@@ -253,25 +265,27 @@ class SharedPolicyVecEnv(VecEnv):
             raise RuntimeError(f"{call} called after close(); build a new SharedPolicyVecEnv")
 
     # -- attribute access (per entry; the attribute of the entry's game, unwrapped) ------------
-    def _get_indices(self, indices) -> list[int]:
+    def _get_indices(self, indices: VecEnvIndices) -> list[int]:
         return checks.indices(indices, self.num_envs)
 
-    def _game_of(self, indices) -> list[Any]:
+    def _game_of(self, indices: VecEnvIndices) -> list[Any]:
         return [self.par_envs[i // self.agents_per_game].unwrapped
                 for i in self._get_indices(indices)]
 
-    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         return [getattr(e, attr_name) for e in self._game_of(indices)]
 
-    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         for e in {id(e): e for e in self._game_of(indices)}.values():
             setattr(e, attr_name, value)
 
-    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs):
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
         return [getattr(e, method_name)(*method_args, **method_kwargs)
                 for e in self._game_of(indices)]
 
-    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+    def env_is_wrapped(self, wrapper_class: type[gymnasium.Wrapper[Any, Any, Any, Any]],
+                       indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
 
     def get_images(self) -> Sequence[np.ndarray | None]:
@@ -279,7 +293,7 @@ class SharedPolicyVecEnv(VecEnv):
         return [par.render() for par in self.par_envs]
 
 
-def shared_policy_vec_env(env_fn: Callable[[], Any], num_vec_envs: int = 1,
+def shared_policy_vec_env(env_fn: Callable[[], ParallelEnv], num_vec_envs: int = 1,
                           seed: int | None = None, pad: bool = True) -> SharedPolicyVecEnv:
     """A seedable SB3 ``VecEnv`` over every agent of ``num_vec_envs`` games of ``env_fn()``.
 

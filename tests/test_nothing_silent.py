@@ -335,6 +335,13 @@ def test_render_before_reset_is_a_clear_runtime_error():
         env.render()
 
 
+@pytest.mark.parametrize("prop", ["positions", "momenta", "yaw"])
+def test_state_properties_before_reset_are_a_clear_runtime_error(prop):
+    env = formation_env.parallel_env("triangle")
+    with pytest.raises(RuntimeError, match=rf"{prop} read before reset\(\)"):
+        getattr(env, prop)
+
+
 def test_vec_env_state_before_reset_is_a_clear_runtime_error():
     vec = FormationVecEnv(2, "triangle")
     with pytest.raises(RuntimeError, match=r"reset\(\)"):

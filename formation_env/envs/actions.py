@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import sys
 import warnings
+from collections.abc import Iterable
+from types import FrameType
 
 import numpy as np
 
@@ -26,14 +28,15 @@ _LIBRARY_MODULES = ("formation_env", "gymnasium", "stable_baselines3", "pettingz
 
 def _caller_level() -> int:
     """``stacklevel`` of the first frame outside the env libraries: the line that called step()."""
-    frame, level = sys._getframe(1), 1
+    frame: FrameType | None = sys._getframe(1)
+    level = 1
     while frame is not None and frame.f_globals.get("__name__", "").split(".")[0] in \
             _LIBRARY_MODULES:
         frame, level = frame.f_back, level + 1
     return level
 
 
-def to_real_array(x, who: str, shape: tuple | None = None) -> np.ndarray:
+def to_real_array(x: object, who: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
     """``x`` as a real numeric numpy array (not copied when it already is one); ``shape`` is
     the expected shape, for the messages."""
     what = "a real numeric array" + (f" of shape {shape}" if shape is not None else "")
@@ -58,7 +61,7 @@ def to_real_array(x, who: str, shape: tuple | None = None) -> np.ndarray:
 class ActionCheck:
     """Finiteness and range checks of packed (B, N, 3) actions for one env; warns once."""
 
-    def __init__(self, names, n_free, on_invalid: str):
+    def __init__(self, names: Iterable[str], n_free: Iterable[int], on_invalid: str) -> None:
         self.names = list(names)
         self.n_free = [int(k) for k in n_free]
         self.on_invalid = on_invalid

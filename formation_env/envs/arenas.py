@@ -47,7 +47,7 @@ class ArenaReserve:
 
     __slots__ = ("_kept", "held", "n_bytes")
 
-    def __init__(self, n_bytes: int):
+    def __init__(self, n_bytes: int) -> None:
         if type(n_bytes) is not int or n_bytes < 0:
             raise ValueError(f"n_bytes must be an int >= 0, got {n_bytes!r}")
         self.n_bytes = n_bytes
@@ -55,7 +55,7 @@ class ArenaReserve:
         fill = [bytes(_FILLER) for _ in range(self.held // _FILLER_SIZE)]
         self._kept = fill[::_KEEP_EVERY]  # the rest is freed on return: every arena keeps some
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[type[ArenaReserve], tuple[int]]:
         return ArenaReserve, (self.n_bytes,)
 
     def __repr__(self) -> str:

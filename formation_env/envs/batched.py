@@ -9,6 +9,8 @@ env reset with seed ``s + b``, through any number of resets.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from gymnasium.utils import seeding
 
@@ -27,14 +29,15 @@ class BatchedEpisodes:
     edge errors and statistics of the current state of every episode.
     """
 
-    def __init__(self, task: FormationTask, num_envs: int):
+    def __init__(self, task: FormationTask, num_envs: int) -> None:
         self.task = task
         self.num_envs = checks.integer("num_envs", num_envs, 1, MAX_NUM_ENVS)
         self.rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
         self.batch: Batch | None = None
         self.summary: Summary | None = None
 
-    def seed(self, seeds, mask=None) -> None:
+    def seed(self, seeds: int | Sequence[int | None] | np.ndarray | None,
+             mask: np.ndarray | None = None) -> None:
         """New generators: ``seeds`` is one int (episode b gets ``seed + b``) or one per episode
         (``None`` keeps that episode's generator).
 
@@ -61,14 +64,15 @@ class BatchedEpisodes:
             if s is not None and (mask is None or mask[b]):
                 self.rngs[b] = seeding.np_random(s)[0]
 
-    def noise_rngs(self, idx=None):
+    def noise_rngs(self, idx: Sequence[int] | np.ndarray | None = None
+                   ) -> list[np.random.Generator] | None:
         """The generators that draw the sensor model's random numbers (noise, dropout) of
         episodes ``idx`` (None: when the sensor model draws none)."""
         if not self.task.needs_rng:
             return None
         return self.rngs if idx is None else [self.rngs[b] for b in idx]
 
-    def reset(self, mask=None) -> Summary:
+    def reset(self, mask: np.ndarray | None = None) -> Summary:
         """Start new episodes: all of them (``mask=None``) or those where ``mask`` (B,) is True.
 
         Returns the summary of the whole batch: a new one, with fresh rows for the reset
@@ -85,11 +89,11 @@ class BatchedEpisodes:
             fresh_batch = Batch.concat([task.sample(self.rngs[b], 1) for b in idx])
             fresh = task.reset_observation(fresh_batch, self.noise_rngs(idx))
             self.batch.put(idx, fresh_batch)
-            s = self.summary = _copy(self.summary)
+            s = self.summary = _copy(self.summary)  # type: ignore[arg-type]  # (set with batch)
             s.obs[idx], s.err[idx], s.stats[idx] = fresh.obs, fresh.err, fresh.stats
-        return self.summary
+        return self.summary  # type: ignore[return-value]
 
-    def step(self, actions: np.ndarray, active=None) -> Transition:
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> Transition:
         """One control period for every episode (or those where ``active`` (B,) is True; the
         others keep their state and draw nothing). ``actions`` (B, N, 3) are validated."""
         if self.batch is None:
@@ -105,11 +109,12 @@ class BatchedEpisodes:
             z3 = np.zeros((nb, n, 3))
             no = np.zeros(nb, dtype=bool)
             return Transition(np.zeros((nb, n)), no, no.copy(), np.zeros(nb, dtype=np.int64), z3,
-                              np.zeros((nb, n)), z3.copy(), _copy(self.summary))
+                              np.zeros((nb, n)), z3.copy(),
+                              _copy(self.summary))  # type: ignore[arg-type]  # (set with batch)
         sub = self.batch.take(idx)
         part = task.transition(sub, actions[idx], self.noise_rngs(idx))
         self.batch.put(idx, sub)
-        s = self.summary = _copy(self.summary)
+        s = self.summary = _copy(self.summary)  # type: ignore[arg-type]  # (set with batch)
         s.obs[idx], s.err[idx], s.stats[idx] = part.summary.obs, part.summary.err, \
             part.summary.stats
         return _expand(part, idx, nb, s)
@@ -119,9 +124,9 @@ def _copy(s: Summary) -> Summary:
     return Summary(s.obs.copy(), s.err.copy(), s.stats.copy())
 
 
-def _expand(part: Transition, idx, nb: int, summary: Summary) -> Transition:
+def _expand(part: Transition, idx: np.ndarray, nb: int, summary: Summary) -> Transition:
     """A transition of episodes ``idx`` spread over the whole batch (zeros elsewhere)."""
-    def put(x, fill=0):
+    def put(x: np.ndarray, fill: int = 0) -> np.ndarray:
         out = np.full((nb, *x.shape[1:]), fill, dtype=x.dtype)
         out[idx] = x
         return out

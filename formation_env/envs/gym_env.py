@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -10,8 +13,12 @@ from ..core import checks
 from .actions import to_real_array
 from .parallel import FormationParallelEnv
 
+if TYPE_CHECKING:
+    from ..core.params import Scenario
+    from .parallel import AgentInfos, AgentObs
 
-class FormationGymEnv(gym.Env):
+
+class FormationGymEnv(gym.Env[np.ndarray, np.ndarray]):
     """All agents' observations and actions concatenated, in agent order; team reward.
 
     The observation is ``concat(obs[a] for a in agents)`` and the action
@@ -32,9 +39,10 @@ class FormationGymEnv(gym.Env):
     - v0: initial release.
     """
 
-    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 20}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array", "human"], "render_fps": 20}
 
-    def __init__(self, scenario="paper_tetrahedron", render_mode=None, **options):
+    def __init__(self, scenario: str | Scenario = "paper_tetrahedron",
+                 render_mode: str | None = None, **options: Any) -> None:
         self.par = FormationParallelEnv(scenario, render_mode=render_mode, **options)
         self.task = self.par.task
         self.render_mode = render_mode
@@ -46,7 +54,8 @@ class FormationGymEnv(gym.Env):
         self.observation_space = spaces.Box(-np.inf, np.inf, (sum(obs_dims),), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (sum(act_dims),), np.float32)
 
-    def reset(self, *, seed=None, options=None):
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         self.par._check_open("reset()")
         seed = None if seed is None else checks.seed("seed", seed)  # numpy ints too
         super().reset(seed=seed)
@@ -55,7 +64,7 @@ class FormationGymEnv(gym.Env):
         obs, infos = self.par.reset(seed=seed, options=options)
         return self._flat_obs(obs), self._info(infos)
 
-    def step(self, action):
+    def step(self, action: object) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = to_real_array(action, "action")
         if a.shape != self.action_space.shape:
             raise ValueError(
@@ -68,14 +77,14 @@ class FormationGymEnv(gym.Env):
         ag0 = self.agent_names[0]
         return self._flat_obs(obs), reward, term[ag0], trunc[ag0], self._info(infos)
 
-    def _flat_obs(self, obs) -> np.ndarray:
+    def _flat_obs(self, obs: AgentObs) -> np.ndarray:
         return np.concatenate([obs[ag] for ag in self.agent_names]).astype(np.float32)
 
-    def _info(self, infos) -> dict:
+    def _info(self, infos: AgentInfos) -> dict[str, Any]:
         first = infos[self.agent_names[0]]
         out = {k: v for k, v in first.items()
                if k in ("V", "H", "dissipated", "damping_work", "effort", "reason")}
-        out["edge_errors"] = self.par._summary.err[0].copy()
+        out["edge_errors"] = self.par._summary.err[0].copy()  # type: ignore[union-attr]
         for key in ("lambda", "theta", "u_ref", "u"):
             out[key] = np.array([infos[ag][key] for ag in self.agent_names])
         return out
@@ -83,13 +92,13 @@ class FormationGymEnv(gym.Env):
     def state(self) -> np.ndarray:
         return self.par.state()
 
-    def render(self):
+    def render(self) -> np.ndarray | None:
         return self.par.render()
 
-    def close(self):
+    def close(self) -> None:
         self.par.close()
 
 
-def _slices(dims) -> list[slice]:
+def _slices(dims: Sequence[int]) -> list[slice]:
     ends = np.cumsum(dims)
     return [slice(int(e - d), int(e)) for d, e in zip(dims, ends, strict=True)]

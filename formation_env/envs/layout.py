@@ -24,8 +24,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .task import EnvConfig
 
 AXES = "xyz"
 NBR = "nbr:"
@@ -95,13 +99,16 @@ class ObsLayout:
     total: int
 
     @classmethod
-    def build(cls, names: Sequence[str], n_free: Sequence[int],
-              neighbours: Sequence[Sequence[int]], options) -> ObsLayout:
+    def build(cls, names: Sequence[str], n_free: Sequence[int] | np.ndarray,
+              neighbours: Sequence[Sequence[int] | np.ndarray],
+              options: EnvConfig) -> ObsLayout:
         """The layout of agents ``names`` with ``n_free[i]`` free coordinates and neighbours
         ``neighbours[i]`` (indices, in observation order); ``options`` has the bool attributes of
         :data:`OBS_OPTIONS` (an :class:`~formation_env.envs.task.EnvConfig`)."""
         optional = [(name, size) for flag, name, size in OPTIONAL_BLOCKS if getattr(options, flag)]
-        blocks, offset, dims = [], [], []
+        blocks: list[tuple[Block, ...]] = []
+        offset: list[int] = []
+        dims: list[int] = []
         start = 0
         for i, nf in enumerate(n_free):
             nf = int(nf)
@@ -109,7 +116,8 @@ class ObsLayout:
             sizes += [(name, int(size(nf))) for name, size in optional]
             if getattr(options, "obs_links", False):
                 sizes += [(f"{LINK}{names[j]}", LINK_SIZE) for j in neighbours[i]]
-            own, k = [], 0
+            own: list[Block] = []
+            k = 0
             for name, size in sizes:
                 own.append(Block(name, size, k))
                 k += size
@@ -164,11 +172,14 @@ class ObsLayout:
         """Where the entries of block ``name`` go: ``(agent, entry, column)`` int64 arrays over
         every agent that has it, so ``obs[:, column] = values[:, agent, entry]`` fills it from
         per-agent values (B, N, k)."""
-        agent, entry, column = [], [], []
+        agent: list[int] = []
+        entry: list[int] = []
+        column: list[int] = []
         for i in range(self.n_agents):
             blk = self.find(i, name)
             if blk is not None:
                 agent += [i] * blk.size
                 entry += range(blk.size)
                 column += range(self.offset[i] + blk.offset, self.offset[i] + blk.stop)
-        return tuple(np.array(x, dtype=np.int64) for x in (agent, entry, column))
+        return (np.array(agent, dtype=np.int64), np.array(entry, dtype=np.int64),
+                np.array(column, dtype=np.int64))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import operator
 import warnings
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from gymnasium import spaces
@@ -17,8 +19,18 @@ from .actions import ActionCheck, to_real_array
 from .arenas import ArenaReserve
 from .task import Batch, EnvConfig, FormationTask, closed_error
 
+if TYPE_CHECKING:
+    from typing import TypeAlias
 
-def pack_actions(actions, task: FormationTask) -> np.ndarray:
+    from ..core.params import Scenario
+    from ..rendering import FormationRenderer
+    from .task import Summary
+
+    AgentObs: TypeAlias = dict[str, np.ndarray]  # one array per agent name
+    AgentInfos: TypeAlias = dict[str, dict[str, Any]]  # one info dict per agent name
+
+
+def pack_actions(actions: object, task: FormationTask) -> np.ndarray:
     """Pack a dict of per-agent actions into a (1, N, 3) float64 array (zero-padded).
 
     Raises ``ValueError`` naming the agent, the expected shape and what was given, for a
@@ -66,11 +78,13 @@ _ONE = {1}
 _DTYPE = operator.attrgetter("dtype")
 
 
-def _joined(values: list[np.ndarray], dtypes: set) -> np.ndarray:
+def _joined(values: list[np.ndarray], dtypes: set[np.dtype[Any]]) -> np.ndarray:
     """The entries of 1-D numeric arrays, concatenated (not converted when of one dtype)."""
     if len(dtypes) == 1:
         try:  # contiguous arrays of one dtype: their bytes, joined (the cheapest copy)
-            return np.frombuffer(b"".join(values), dtype=next(iter(dtypes)))
+            # (an ndarray is a buffer; numpy's stubs do not declare it)
+            return np.frombuffer(b"".join(values),  # type: ignore[arg-type]
+                                 dtype=next(iter(dtypes)))
         except TypeError:  # one is not contiguous
             pass
     return np.concatenate(values, dtype=np.float64)
@@ -84,10 +98,10 @@ class LazySeedBox(spaces.Box):
 
     _pending_seed: int | None = None
 
-    def seed(self, seed: int | None = None):
+    def seed(self, seed: int | None = None) -> int | Any:
         if type(seed) is int and seed >= 0:
             self._pending_seed = seed
-            self._np_random = None
+            self._np_random = None  # type: ignore[assignment]  # (Space's own unset state)
             return seed
         self._pending_seed = None
         return super().seed(seed)
@@ -100,7 +114,7 @@ class LazySeedBox(spaces.Box):
         return super().np_random
 
 
-def _missing_or_unknown(actions: dict, names) -> None:
+def _missing_or_unknown(actions: dict[Any, object], names: Sequence[str]) -> None:
     unknown = [k for k in actions if k not in names]
     if unknown:
         raise ValueError(f"unknown agent(s) {unknown}; the agents are {list(names)}")
@@ -274,18 +288,18 @@ class FormationParallelEnv(ParallelEnv):
                 "is_parallelizable": True, "render_fps": 20}
     _closed = False  # set by close() (a class default: envs pickled before it know it too)
 
-    def __init__(self, scenario="paper_tetrahedron", **options):
+    def __init__(self, scenario: str | Scenario = "paper_tetrahedron", **options: Any) -> None:
         self.task = FormationTask(EnvConfig.make(scenario, **options))
         self.config = self.task.config
         self.render_mode = self.config.render_mode
-        self.possible_agents = list(self.task.names)
-        self.agents = []
+        self.possible_agents: list[str] = list(self.task.names)
+        self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         # every agent's entry False / True, and None (copied per step: a dict's copy takes a
         # fraction of building one key by key, ~28 against ~380 us at 10,000 agents)
         self._flag_dicts = (dict.fromkeys(self.possible_agents, False),
                             dict.fromkeys(self.possible_agents, True))
-        self._none_dict = dict.fromkeys(self.possible_agents)
+        self._none_dict: dict[str, Any] = dict.fromkeys(self.possible_agents)
         self.state_space = spaces.Box(-np.inf, np.inf, (9 * self.task.n_agents,), np.float64)
         self.observation_spaces = {
             ag: LazySeedBox(-np.inf, np.inf, (int(self.task.obs_dims[i]),), np.float32)
@@ -297,11 +311,12 @@ class FormationParallelEnv(ParallelEnv):
         }
         self.np_random, _ = seeding.np_random(None)
         self._batch: Batch | None = None
-        self._summary = None  # of the current state: observations, edge errors, energies
+        # of the current state: observations, edge errors, energies
+        self._summary: Summary | None = None
         self._check = ActionCheck(self.task.names, self.task.n_free,
                                   self.config.on_invalid_action)
         self._n_clipped = 0
-        self._renderer = None
+        self._renderer: FormationRenderer | None = None
         self._obs_slices = [slice(int(x), int(x + d)) for x, d in zip(self.task.obs_off,
                                                                       self.task.obs_dims,
                                                                       strict=True)]
@@ -316,7 +331,7 @@ class FormationParallelEnv(ParallelEnv):
         ends = np.cumsum(counts)
         self._incident_slices = [slice(int(e - k), int(e)) for e, k in zip(ends, counts,
                                                                           strict=True)]
-        self._arenas = _arena_reserve(self.task.n_agents)
+        self._arenas: ArenaReserve | None = _arena_reserve(self.task.n_agents)
 
     def _check_open(self, call: str) -> None:
         """Refuse ``call`` after :meth:`close`."""
@@ -324,25 +339,26 @@ class FormationParallelEnv(ParallelEnv):
             raise closed_error(call)
 
     # -- spaces (built once: the same object on every call) ---------------------------------
-    def observation_space(self, agent):
+    def observation_space(self, agent: str) -> LazySeedBox:
         return self.observation_spaces[self.possible_agents[self._agent_index(agent)]]
 
-    def action_space(self, agent):
+    def action_space(self, agent: str) -> LazySeedBox:
         return self.action_spaces[self.possible_agents[self._agent_index(agent)]]
 
-    def _agent_index(self, agent) -> int:
+    def _agent_index(self, agent: str) -> int:
         try:
             return self._index[agent]
         except KeyError:
             raise ValueError(f"unknown agent {agent!r}; the agents are "
                              f"{self.possible_agents}") from None
 
-    def obs_layout(self, agent) -> list[str]:
+    def obs_layout(self, agent: str) -> list[str]:
         """Names of the entries of ``agent``'s observation, in order."""
         return self.task.layout.entries(self._agent_index(agent))
 
     # -- API ---------------------------------------------------------------------------------
-    def reset(self, seed=None, options=None):
+    def reset(self, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[AgentObs, AgentInfos]:
         self._check_open("reset()")
         checks.options_dict("options", options)  # no option is read (other keys are ignored)
         if seed is not None:
@@ -359,7 +375,8 @@ class FormationParallelEnv(ParallelEnv):
         zeros = np.zeros_like(u_ref)
         return self._obs_dict(summary), self._infos(summary, zeros, zeros[..., 0], u_ref, 0)
 
-    def step(self, actions):
+    def step(self, actions: dict[str, Any]) -> tuple[
+            AgentObs, dict[str, float], dict[str, bool], dict[str, bool], AgentInfos]:
         self._check_open("step()")
         if self._batch is None or not self.agents:
             raise RuntimeError("step() called before reset() or after the episode ended; "
@@ -381,7 +398,7 @@ class FormationParallelEnv(ParallelEnv):
             self.render()
         return obs, rewards, terms, truncs, infos
 
-    def _reward_dict(self, r: np.ndarray) -> dict:
+    def _reward_dict(self, r: np.ndarray) -> dict[str, float]:
         """``{agent: float}`` of one episode's rewards (N,). A reward shared by every agent
         (the default one: the same bits everywhere) is entered once for all keys."""
         if len(r) >= _MIN_AGENTS_AT_ONCE and r.dtype == np.float64 and r.flags.c_contiguous:
@@ -390,12 +407,13 @@ class FormationParallelEnv(ParallelEnv):
                 return dict.fromkeys(self._index, float(r[0]))
         return dict(zip(self.possible_agents, r.tolist(), strict=True))
 
-    def _obs_dict(self, summary) -> dict:
+    def _obs_dict(self, summary: Summary) -> AgentObs:
         o = summary.obs[0]
         return {ag: o[s] for ag, s in zip(self.possible_agents, self._obs_slices, strict=True)}
 
-    def _infos(self, summary, u, lam, u_ref, code: int) -> dict:
-        b = self._batch
+    def _infos(self, summary: Summary, u: np.ndarray, lam: np.ndarray, u_ref: np.ndarray,
+               code: int) -> AgentInfos:
+        b: Batch = self._batch  # type: ignore[assignment]  # (set by reset(), before any call)
         # every agent's dict: its own entries, then the shared ones (one template, copied). The
         # template is an instance's __dict__, which CPython keeps as a split table: its copies
         # share one table of keys, ~290 bytes per agent instead of ~460 (ordinary dicts still)
@@ -435,21 +453,28 @@ class FormationParallelEnv(ParallelEnv):
         u = self.task.reference_force(self._batch)[0]
         return {ag: u[i].copy() for i, ag in enumerate(self.possible_agents)}
 
+    def _current(self, what: str) -> Batch:
+        """The current state; a ``RuntimeError`` naming ``what`` before the first reset."""
+        if self._batch is None:
+            raise RuntimeError(f"{what} read before reset(); call reset() first")
+        return self._batch
+
     @property
     def positions(self) -> np.ndarray:
         """Current positions (N, 3), m (a copy)."""
-        return self._batch.q[0].copy()
+        return self._current("positions").q[0].copy()
 
     @property
     def momenta(self) -> np.ndarray:
-        return self._batch.p[0].copy()
+        """Current momenta (N, 3), kg m/s (a copy)."""
+        return self._current("momenta").p[0].copy()
 
     @property
     def yaw(self) -> np.ndarray:
         """Each agent's frame yaw (N,), rad (0 in the world frame)."""
-        return self._batch.yaw[0].copy()
+        return self._current("yaw").yaw[0].copy()
 
-    def render(self):
+    def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             warnings.warn("render() called with render_mode=None; pass render_mode='rgb_array' "
                           "or 'human'", stacklevel=2)
@@ -460,10 +485,11 @@ class FormationParallelEnv(ParallelEnv):
             from ..rendering import FormationRenderer
 
             self._renderer = FormationRenderer(self.task, self.render_mode)
-        return self._renderer.render(self._batch.q[0], self._summary.err[0],
+        summary: Summary = self._summary  # type: ignore[assignment]  # (set with the batch)
+        return self._renderer.render(self._batch.q[0], summary.err[0],
                                      int(self._batch.steps[0]) * self.config.dt)
 
-    def close(self):
+    def close(self) -> None:
         """Release the renderer and the arena reserve; the env then neither steps nor resets
         (``step()``, ``state()``, ``reset()`` say it is closed). Closing twice is fine."""
         self._closed = True
@@ -472,7 +498,7 @@ class FormationParallelEnv(ParallelEnv):
             self._renderer.close()
             self._renderer = None
 
-    def __getstate__(self):
+    def __getstate__(self) -> dict[str, Any]:
         d = self.__dict__.copy()
         d["_renderer"] = None
         return d
@@ -500,7 +526,8 @@ class _InfoTemplate:
 _OWN_INFO = ("edge_errors", "lambda", "theta", "u_ref", "u")
 
 
-def parallel_env(scenario="paper_tetrahedron", **options) -> FormationParallelEnv:
+def parallel_env(scenario: str | Scenario = "paper_tetrahedron",
+                 **options: Any) -> FormationParallelEnv:
     """The PettingZoo ParallelEnv (see :class:`FormationParallelEnv` for the options)."""
     return FormationParallelEnv(scenario, **options)
 
@@ -509,12 +536,13 @@ class _FormationAEC(parallel_to_aec_wrapper):
     """PettingZoo's ``parallel_to_aec`` conversion, which also refuses a step after ``close()``
     for every agent (the conversion steps the ParallelEnv only at the last agent's turn)."""
 
-    def step(self, action) -> None:
+    def step(self, action: Any) -> None:
         self.env._check_open("step()")
         super().step(action)
 
 
-def env(scenario="paper_tetrahedron", **options):
+def env(scenario: str | Scenario = "paper_tetrahedron",
+        **options: Any) -> OrderEnforcingWrapper:
     """The AEC form, through PettingZoo's ``parallel_to_aec`` conversion (wrapped in its
     ``OrderEnforcingWrapper``, as ``parallel_to_aec`` does)."""
     return OrderEnforcingWrapper(_FormationAEC(parallel_env(scenario, **options)))

@@ -25,7 +25,12 @@ episode early can pay.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    import scipy.sparse
 
 REWARDS = ("bounded", "quadratic")
 R_MIN, R_MAX = 0.0, 1.0
@@ -40,7 +45,9 @@ def edge_scores(err: np.ndarray, d: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + x * x)
 
 
-def bounded(err, d, incidence, action, free_mask, n_free, local_ratio, effort_coef):
+def bounded(err: np.ndarray, d: np.ndarray, incidence: np.ndarray | scipy.sparse.csr_matrix,
+            action: np.ndarray, free_mask: np.ndarray, n_free: np.ndarray, local_ratio: float,
+            effort_coef: float) -> np.ndarray:
     """Per-agent ``bounded`` rewards (B, N) in [0, 1] of a non-terminated step.
 
     ``incidence`` (N, E) is the row-normalised incidence (dense or sparse) that averages over an

@@ -20,6 +20,9 @@ No second physics: every step is one :meth:`BatchedEpisodes.step` on the whole b
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, cast
+
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
@@ -30,6 +33,17 @@ from .batched import BatchedEpisodes
 from .compiled import mean_rows
 from .task import EnvConfig, FormationTask, closed_error
 
+if TYPE_CHECKING:
+    import gymnasium
+    from stable_baselines3.common.vec_env.base_vec_env import (
+        VecEnvIndices,
+        VecEnvObs,
+        VecEnvStepReturn,
+    )
+
+    from ..core.params import Scenario
+    from .layout import Block
+
 VIEWS = ("centralized", "shared")
 
 
@@ -38,8 +52,9 @@ class FormationVecEnv(VecEnv):
 
     closed = False  # set by close()
 
-    def __init__(self, num_envs: int, scenario="paper_tetrahedron", view: str = "centralized",
-                 agent_id: bool = True, seed: int | None = None, **options):
+    def __init__(self, num_envs: int, scenario: str | Scenario = "paper_tetrahedron",
+                 view: str = "centralized", agent_id: bool = True, seed: int | None = None,
+                 **options: Any) -> None:
         if view not in VIEWS:
             raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
         agent_id = checks.flag("agent_id", agent_id)
@@ -62,7 +77,7 @@ class FormationVecEnv(VecEnv):
             # scatter map from the flat observation to the padded rows; a planar agent's
             # entries after its 2 velocity entries move one column right (v_z = 0)
             # (the velocity block's end and the sizes come from the declared layout)
-            v_end = [task.layout.find(i, "v").stop for i in range(n)]
+            v_end = [cast("Block", task.layout.find(i, "v")).stop for i in range(n)]
             cols = [np.arange(int(d)) + (np.arange(int(d)) >= e) * (3 - int(nf))
                     for d, e, nf in zip(task.obs_dims, v_end, task.n_free, strict=True)]
             self._width = int(max(c.max() for c in cols)) + 1
@@ -74,7 +89,7 @@ class FormationVecEnv(VecEnv):
             self._obs_col = np.concatenate(cols)
         self.render_mode = None
         super().__init__(rows, obs_space, act_space)
-        self._actions = None
+        self._actions: np.ndarray | None = None
         self._check = ActionCheck(task.names, task.n_free, task.config.on_invalid_action)
         self._n_clipped = np.zeros(self.n_formations, dtype=np.int64)
         if seed is not None:
@@ -91,7 +106,7 @@ class FormationVecEnv(VecEnv):
             out[:, np.arange(n), self._width + np.arange(n)] = 1.0
         return out.reshape(-1, self._pad)
 
-    def _unpack_actions(self, actions) -> np.ndarray:
+    def _unpack_actions(self, actions: object) -> np.ndarray:
         a = to_real_array(actions, "actions").astype(np.float64, copy=False)
         nb, n = self.n_formations, self.task.n_agents
         if self.view == "centralized":
@@ -109,14 +124,14 @@ class FormationVecEnv(VecEnv):
         return out
 
     # -- VecEnv API --------------------------------------------------------------------------
-    def seed(self, seed: int | None = None):
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0])
         seed = checks.seed("seed", seed, self.n_formations)
         self._seeds = [seed + b for b in range(self.n_formations)]
         return self._seeds
 
-    def reset(self):
+    def reset(self) -> VecEnvObs:
         if self.closed:
             raise closed_error("reset()")
         self.episodes.seed(self._seeds[: self.n_formations])
@@ -125,13 +140,13 @@ class FormationVecEnv(VecEnv):
         self._n_clipped[:] = 0
         return self._to_rows(self.episodes.reset().obs)
 
-    def step_async(self, actions) -> None:
+    def step_async(self, actions: np.ndarray) -> None:
         self._actions = None  # a rejected action leaves nothing for step_wait to step
         if self.closed:
             raise closed_error("step()")
         self._actions = self._unpack_actions(actions)
 
-    def step_wait(self):
+    def step_wait(self) -> VecEnvStepReturn:
         task, ep = self.task, self.episodes
         if self._actions is None:
             raise RuntimeError("step_wait() called without an accepted step_async(actions) "
@@ -146,11 +161,11 @@ class FormationVecEnv(VecEnv):
             rew = tr.rewards.reshape(-1).astype(np.float32)
             dones = np.repeat(done, task.n_agents)
         rows_per = 1 if self.view == "centralized" else task.n_agents
-        infos = [{} for _ in range(self.num_envs)]
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         idx = np.flatnonzero(done)
         if idx.size:
             terminal = self._to_rows(tr.summary.obs[idx])
-            ep.reset(done)
+            summary = ep.reset(done)
             for n_, b in enumerate(idx):
                 for r in range(rows_per):
                     info = infos[b * rows_per + r]
@@ -159,18 +174,20 @@ class FormationVecEnv(VecEnv):
                     info["reason"] = int(tr.reason[b])
                     info["n_clipped"] = int(self._n_clipped[b])
             self._n_clipped[idx] = 0
-        return self._to_rows(ep.summary.obs), rew, dones, infos
+        else:
+            summary = tr.summary
+        return self._to_rows(summary.obs), rew, dones, infos
 
     def close(self) -> None:
         """Release the batch; the env then neither steps nor resets. Closing twice is fine."""
         self.closed = True
         self.episodes.batch = None
 
-    def _get_indices(self, indices) -> list[int]:
+    def _get_indices(self, indices: VecEnvIndices) -> list[int]:
         """The env indices of ``indices`` (None: all), each an int in [-num_envs, num_envs)."""
         return checks.indices(indices, self.num_envs)
 
-    def _whole_batch(self, what: str, indices) -> list[int]:
+    def _whole_batch(self, what: str, indices: VecEnvIndices) -> list[int]:
         """The indices, which must be every env: the batch is one object."""
         idx = self._get_indices(indices)
         if sorted(set(idx)) != list(range(self.num_envs)):
@@ -179,10 +196,10 @@ class FormationVecEnv(VecEnv):
                              f"{indices!r}")
         return idx
 
-    def get_attr(self, attr_name, indices=None):
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         return [getattr(self, attr_name)] * len(self._get_indices(indices))
 
-    def set_attr(self, attr_name, value, indices=None) -> None:
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         """Set an attribute of the batch (one object: ``indices`` must cover every env). What
         the spaces and the layout were built from cannot be set (:data:`FIXED_ATTRS`)."""
         self._whole_batch(f"set_attr({attr_name!r})", indices)
@@ -192,16 +209,18 @@ class FormationVecEnv(VecEnv):
                              f" (fixed: {', '.join(FIXED_ATTRS)} and private attributes)")
         setattr(self, attr_name, value)
 
-    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
         """The batch's method, called once per index: it acts on the whole batch (one object),
         so use it for queries (e.g. ``state``); ``reset`` resets every formation."""
         return [getattr(self, method_name)(*method_args, **method_kwargs)
                 for _ in self._get_indices(indices)]
 
-    def env_is_wrapped(self, wrapper_class, indices=None):
+    def env_is_wrapped(self, wrapper_class: type[gymnasium.Wrapper[Any, Any, Any, Any]],
+                       indices: VecEnvIndices = None) -> list[bool]:
         return [False] * len(self._get_indices(indices))
 
-    def get_images(self):
+    def get_images(self) -> list[np.ndarray | None]:
         return [None] * self.num_envs
 
     # -- extras ------------------------------------------------------------------------------
@@ -219,7 +238,8 @@ FIXED_ATTRS = ("task", "episodes", "n_formations", "num_envs", "view", "agent_id
 """Attributes of :class:`FormationVecEnv` that :meth:`~FormationVecEnv.set_attr` refuses."""
 
 
-def make_vec_env(num_envs: int, scenario="paper_tetrahedron", view="centralized", seed=None,
-                 **options) -> FormationVecEnv:
+def make_vec_env(num_envs: int, scenario: str | Scenario = "paper_tetrahedron",
+                 view: str = "centralized", seed: int | None = None,
+                 **options: Any) -> FormationVecEnv:
     """A seeded :class:`FormationVecEnv` (``seed`` + b seeds formation b at the first reset)."""
     return FormationVecEnv(num_envs, scenario, view=view, seed=seed, **options)

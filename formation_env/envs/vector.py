@@ -38,6 +38,9 @@ importable from here; SB3 is imported only when it is used).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, Union
+
 import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
@@ -49,12 +52,20 @@ from .batched import BatchedEpisodes
 from .compiled import mean_rows, unpack_columns
 from .task import EnvConfig, FormationTask, closed_error
 
+if TYPE_CHECKING:
+    from ..core.params import Scenario
+    from .task import Summary
+
 VIEWS = ("centralized", "grouped")
 KINDS = ("planar", "free")
 _UNPACKED = (np.dtype(np.float32), np.dtype(np.float64))  # compiled unpacking of actions
 
+VecObs = Union[np.ndarray, dict[str, np.ndarray]]  # noqa: UP007 (a runtime alias on 3.10)
+"""A batch of observations or actions: (B, ...) in the centralized view, by group in the
+grouped one."""
 
-class FormationVectorEnv(VectorEnv):
+
+class FormationVectorEnv(VectorEnv[VecObs, VecObs, np.ndarray]):
     """B formations of one task as a Gymnasium ``VectorEnv`` (see the module docstring).
 
     Parameters
@@ -73,11 +84,12 @@ class FormationVectorEnv(VectorEnv):
         Env options (:class:`~formation_env.envs.task.EnvConfig`).
     """
 
-    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int = 1, scenario="paper_tetrahedron", view: str = "centralized",
-                 autoreset_mode=AutoresetMode.NEXT_STEP, max_episode_steps: int | None = None,
-                 **options):
+    def __init__(self, num_envs: int = 1, scenario: str | Scenario = "paper_tetrahedron",
+                 view: str = "centralized",
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+                 max_episode_steps: int | None = None, **options: Any) -> None:
         if view not in VIEWS:
             raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
         try:
@@ -136,7 +148,7 @@ class FormationVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
 
     # -- conversions ---------------------------------------------------------------------------
-    def _obs(self, obs_flat: np.ndarray, copy: bool = True):
+    def _obs(self, obs_flat: np.ndarray, copy: bool = True) -> VecObs:
         """The observations of the view from the flat ones; ``copy=False`` hands ``obs_flat``
         itself out in the centralized view (for the arrays of a step, which the stepper never
         writes to again)."""
@@ -151,7 +163,7 @@ class FormationVectorEnv(VectorEnv):
             out[k] = o
         return out
 
-    def _actions(self, actions, ignored=None) -> np.ndarray:
+    def _actions(self, actions: object, ignored: np.ndarray | None = None) -> np.ndarray:
         """The packed (B, N, 3) actions, checked and clipped. ``ignored`` (B,) bool: formations
         whose actions are not used (being autoreset in NEXT_STEP mode): their rows are zeros,
         so that whatever they hold (NaN, out of range) is neither rejected nor counted, as
@@ -160,7 +172,7 @@ class FormationVectorEnv(VectorEnv):
         task, nb = self.task, self.num_envs
         if self.view == "centralized":
             a = to_real_array(actions, "actions")
-            shape = (nb, self._act_agent.size)
+            shape: tuple[int, ...] = (nb, self._act_agent.size)
             if a.shape != shape:
                 raise ValueError(f"actions must have shape {shape}, got {a.shape}")
             if kernels.available() and a.dtype in _UNPACKED:
@@ -179,7 +191,7 @@ class FormationVectorEnv(VectorEnv):
                                  f"{type(actions).__name__}{given}")
             for k, idx in self.groups.items():
                 a = to_real_array(actions[k], f"actions[{k!r}]")
-                shape = (nb, *self.single_action_space[k].shape)
+                shape = (nb, *self.single_action_space[k].shape)  # type: ignore[index]
                 if a.shape != shape:
                     raise ValueError(f"actions[{k!r}] must have shape {shape}, got {a.shape}")
                 out[:, idx, : shape[2]] = a
@@ -189,7 +201,8 @@ class FormationVectorEnv(VectorEnv):
         self._n_clipped += clipped
         return out
 
-    def _infos(self, tr_reason, summary, mask=None) -> dict:
+    def _infos(self, tr_reason: np.ndarray, summary: Summary,
+               mask: np.ndarray | None = None) -> dict[str, Any]:
         mask = np.ones(self.num_envs, dtype=bool) if mask is None else mask
         info = {"reason": tr_reason.astype(np.int64), "_reason": mask.copy(),
                 "max_error": _max_abs(summary.err), "_max_error": mask.copy(),
@@ -197,7 +210,8 @@ class FormationVectorEnv(VectorEnv):
         return info
 
     # -- VectorEnv API -------------------------------------------------------------------------
-    def reset(self, *, seed=None, options=None):
+    def reset(self, *, seed: int | Sequence[int | None] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[VecObs, dict[str, Any]]:
         """Reset every formation (``seed``: an int >= 0, formation b gets ``seed + b``, or a
         list of one seed or None per formation), or those of ``options["reset_mask"]`` (B,)
         bool. ``options`` is None or a dict; keys other than ``reset_mask`` are ignored.
@@ -228,7 +242,8 @@ class FormationVectorEnv(VectorEnv):
         codes = np.zeros(self.num_envs, dtype=np.int64)
         return self._obs(summary.obs), self._infos(codes, summary, mask)
 
-    def step(self, actions):
+    def step(self, actions: VecObs) -> tuple[VecObs, np.ndarray, np.ndarray, np.ndarray,
+                                              dict[str, Any]]:
         ep = self.episodes
         if self.closed:
             raise closed_error("step()")
@@ -259,7 +274,7 @@ class FormationVectorEnv(VectorEnv):
             self._prev_done = done.copy()
             obs = self._obs(tr.summary.obs, copy=False)
         elif mode == AutoresetMode.SAME_STEP and done.any():
-            final = self._obs(tr.summary.obs, copy=False)
+            final: Any = self._obs(tr.summary.obs, copy=False)  # (an array or a dict: the view's)
             final_obs = np.full(self.num_envs, None, dtype=object)
             for b in np.flatnonzero(done):
                 final_obs[b] = (final[b] if self.view == "centralized"
@@ -269,9 +284,9 @@ class FormationVectorEnv(VectorEnv):
                                    if not k.startswith("_") and k != "final_obs"}
             infos["final_info"].update({f"_{k}": done.copy() for k in list(infos["final_info"])})
             infos["_final_info"] = done.copy()
-            ep.reset(done)
+            reset = ep.reset(done)
             self._n_clipped[done] = 0
-            obs = self._obs(ep.summary.obs, copy=False)
+            obs = self._obs(reset.obs, copy=False)
         else:
             obs = self._obs(tr.summary.obs, copy=False)
         return obs, reward, tr.terminated.copy(), tr.truncated.copy(), infos
@@ -284,7 +299,7 @@ class FormationVectorEnv(VectorEnv):
             raise RuntimeError("state() called before reset(); call reset() first")
         return self.task.state_vector(self.episodes.batch)
 
-    def close_extras(self, **kwargs) -> None:
+    def close_extras(self, **kwargs: Any) -> None:
         self.episodes.batch = None
 
 
@@ -296,12 +311,13 @@ def _max_abs(err: np.ndarray) -> np.ndarray:
     return np.abs(err).max(axis=1)
 
 
-def make_vector_env(num_envs: int, scenario="paper_tetrahedron", **kwargs) -> FormationVectorEnv:
+def make_vector_env(num_envs: int, scenario: str | Scenario = "paper_tetrahedron",
+                    **kwargs: Any) -> FormationVectorEnv:
     """The Gymnasium vector env (what ``gymnasium.make_vec(..., "vector_entry_point")`` builds)."""
     return FormationVectorEnv(num_envs, scenario, **kwargs)
 
 
-def __getattr__(name):  # the SB3 adapter, imported only when asked for
+def __getattr__(name: str) -> Any:  # the SB3 adapter, imported only when asked for
     if name in ("FormationVecEnv", "make_vec_env"):
         from . import sb3
 
