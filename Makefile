@@ -1,6 +1,7 @@
 # make demo: set up .venv if needed, reproduce the paper's Section V (figures + summary)
 # make test: set up .venv if needed, run the test suite
 # make docs: the docs site (strict: any warning fails), docs/_build/html/index.html
+# make lint: ruff, then mypy on the public API (the modules of [tool.mypy] in pyproject.toml)
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -35,6 +36,7 @@ docs: $(DOCS_STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(PY) -m mypy
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .
@@ -88,4 +90,4 @@ sweeps: $(STAMP)
 	$(SWEEP) $(AT100HZ) --axis dropout --values 0 0.1 0.2 0.3 0.5 --out-dir $(OUT)/sweeps/dropout
 
 clean:
-	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache docs/_build docs/_generated docs/tasks docs/_static/tasks
+	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache .mypy_cache docs/_build docs/_generated docs/tasks docs/_static/tasks
