@@ -39,7 +39,7 @@ importable from here; SB3 is imported only when it is used).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, Union
+from typing import TYPE_CHECKING, Any, TypeAlias
 
 import numpy as np
 from gymnasium import spaces
@@ -60,7 +60,7 @@ VIEWS = ("centralized", "grouped")
 KINDS = ("planar", "free")
 _UNPACKED = (np.dtype(np.float32), np.dtype(np.float64))  # compiled unpacking of actions
 
-VecObs = Union[np.ndarray, dict[str, np.ndarray]]  # noqa: UP007 (a runtime alias on 3.10)
+VecObs: TypeAlias = np.ndarray | dict[str, np.ndarray]
 """A batch of observations or actions: (B, ...) in the centralized view, by group in the
 grouped one."""
 
