@@ -358,7 +358,7 @@ def test_docstrings_are_valid_markup():
             self.state.nested_parse(self.content, self.content_offset, node)
             return [node]
 
-    for name in ("attribute", "method", "seealso", "versionadded", "versionchanged"):
+    for name in ("attribute", "method", "seealso", "versionadded", "versionchanged", "py:type"):
         directives.register_directive(name, SphinxDirective)
     config = Config(napoleon_use_param=False, napoleon_use_rtype=False)
     problems = []
