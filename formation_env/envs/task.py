@@ -7,9 +7,10 @@ validate actions and convert between dicts and arrays.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
 
@@ -17,7 +18,7 @@ from ..core import checks, kernels
 from ..core.controllers import CONTROLLERS, Adaptive, make_controller
 from ..core.dynamics import EdgeOps, hamiltonian, kinetic_energy, spring_energy, to_body
 from ..core.integrate import METHODS, State, rates, step
-from ..core.params import DAMPING_MODELS, Scenario
+from ..core.params import DAMPING_MODELS, AgentParams, Scenario
 from ..core.presets import validate_scenario
 from ..task_registry import get_task
 from .actuation import Actuation
@@ -149,7 +150,7 @@ class EnvConfig:
         episode: ClassVar[Episode]
 
     def __post_init__(self) -> None:
-        def put(name, value):
+        def put(name: str, value: object) -> None:
             object.__setattr__(self, name, value)
 
         if not isinstance(self.scenario, (str, Scenario)):
@@ -190,7 +191,7 @@ class EnvConfig:
             put(attr, group)
 
     @classmethod
-    def make(cls, scenario="paper_tetrahedron", **options) -> EnvConfig:
+    def make(cls, scenario: str | Scenario = "paper_tetrahedron", **options: Any) -> EnvConfig:
         """Config for a task of :mod:`formation_env.task_registry` (its default options, then
         ``options``) or for a :class:`~formation_env.core.params.Scenario`.
 
@@ -228,7 +229,7 @@ REASONS = (None, "collision", "non_finite", "time_limit")
 ``"time_limit"``. :func:`reason_name` maps a code to its name."""
 
 
-def reason_name(code) -> str | None:
+def reason_name(code: object) -> str | None:
     """The name of an episode-end code: ``REASONS[code]`` (``None`` while running).
 
     Parameters
@@ -248,7 +249,7 @@ def reason_name(code) -> str | None:
         If ``code`` is not one of 0, 1, 2, 3.
     """
     try:
-        value = int(code.item() if hasattr(code, "item") else code)
+        value = int(code.item() if hasattr(code, "item") else code)  # type: ignore[arg-type]
     except (TypeError, ValueError):
         value = None
     if value is None or not 0 <= value < len(REASONS) or value != code:
@@ -361,8 +362,8 @@ class FormationTask:
         else:
             self._pi, self._pj = self.ops.i, self.ops.j
         self._adaptive = isinstance(self.reference, Adaptive)
-        self._gamma = (np.ascontiguousarray(self.reference.gamma) if self._adaptive
-                       else np.ones((n, 3)))
+        self._gamma = (np.ascontiguousarray(self.reference.gamma)
+                       if isinstance(self.reference, Adaptive) else np.ones((n, 3)))
         self.n_free = np.ascontiguousarray(self.n_free, dtype=np.int64)
         self.action_shapes = [(int(k),) for k in self.n_free]
         self.action_sizes = [int(k) for k in self.n_free]
@@ -512,12 +513,16 @@ class FormationTask:
         )
 
     # ----------------------------------------------------------------------------------------
-    def _plant(self, b: Batch) -> SimpleNamespace:
+    def _plant(self, b: Batch) -> AgentParams:
+        """The batch's plant: the agents' parameters with each episode's masses and damping
+        ((B, N) and (B, N, 3), where :class:`AgentParams` holds (N,) and (N, 3)); the dynamics
+        functions broadcast over the leading batch axis."""
         a = self.agents
-        return SimpleNamespace(m=b.m, c=b.c, planar=a.planar, g=a.g, R_d=a.R_d,
-                               damping=a.damping, free_mask=a.free_mask)
+        return cast("AgentParams", SimpleNamespace(
+            m=b.m, c=b.c, planar=a.planar, g=a.g, R_d=a.R_d, damping=a.damping,
+            free_mask=a.free_mask))
 
-    def _yaw(self, b: Batch):
+    def _yaw(self, b: Batch) -> np.ndarray | None:
         return b.yaw if self.rotate else None
 
     def action_to_force(self, action: np.ndarray, b: Batch) -> np.ndarray:
@@ -525,7 +530,8 @@ class FormationTask:
         (:meth:`Actuation.to_force <formation_env.envs.actuation.Actuation.to_force>`)."""
         return self.actuator.to_force(action, b.yaw)
 
-    def advance(self, b: Batch, u_ext: np.ndarray):
+    def advance(self, b: Batch, u_ext: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Integrate one control period in place; returns ``(u, lam, u_ref)`` at its start.
 
         ``u_ext`` (B, N, 3, world frame) is the command held over the period; with
@@ -544,14 +550,17 @@ class FormationTask:
         info = None
         plant = self._plant(b)
         for k in range(cfg.substeps):
-            u_in = u_ext
+            u_in: np.ndarray | Callable[[float], np.ndarray] = u_ext
             if tau > 0:
-                def u_in(t, t0=k * self.h, x0=b.u_lag):
+                def lagged(t: float, t0: float = k * self.h, x0: np.ndarray = b.u_lag
+                           ) -> np.ndarray:
                     return u_ext + (x0 - u_ext) * np.exp(-(t0 + t) / tau)
+                u_in = lagged
             st, inf = step(st, self.h, plant, self._loop_controller, u_in, cfg.u_sat, cfg.method,
                            yaw=self._yaw(b), apply_controller=apply)
             info = info or inf
         b.q[...], b.p[...], b.theta[...], b.acc[...] = st
+        assert info is not None  # substeps >= 1
         return info.u, info.lam, info.u_ref
 
     def summary_arrays(self, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -574,7 +583,7 @@ class FormationTask:
         return info.u_ref
 
     # ----------------------------------------------------------------------------------------
-    def summarize(self, b: Batch, rng=None) -> Summary:
+    def summarize(self, b: Batch, rng: Rng = None) -> Summary:
         """Observations (flat), edge errors and energies of a batch, in one pass.
 
         Agent i's observation is ``obs[:, obs_off[i]:obs_off[i] + obs_dims[i]]``.
@@ -591,13 +600,14 @@ class FormationTask:
             self.sensor.fill_own_blocks(obs, b, self._u_ref_body(b))
         return Summary(obs, err, stats)
 
-    def _u_ref_body(self, b: Batch):
+    def _u_ref_body(self, b: Batch) -> np.ndarray | None:
         """The u_ref block's values (agent frame), or None when the block is off."""
         if not self.config.obs_u_ref:
             return None
         return to_body(self.reference_force(b), self._yaw(b))
 
-    def _summarize_numpy(self, b: Batch, noise, obs, err, stats) -> None:
+    def _summarize_numpy(self, b: Batch, noise: tuple[np.ndarray, np.ndarray] | None,
+                         obs: np.ndarray, err: np.ndarray, stats: np.ndarray) -> None:
         """The numpy twin of :func:`formation_env.core.kernels.observe_batch`."""
         nb = b.q.shape[0]
         v = b.p / b.m[..., None]
@@ -634,7 +644,8 @@ class FormationTask:
             stats[:, Stat.TEAM_REWARD] = -np.mean(err * err, axis=-1)
 
     # -- the sensing model ------------------------------------------------------------------------
-    def sense(self, b: Batch, summary: Summary, rng=None, first: bool = False) -> Summary:
+    def sense(self, b: Batch, summary: Summary, rng: Rng = None, first: bool = False
+              ) -> Summary:
         """Turn fresh measurements into what the agents observe, in place; returns ``summary``.
 
         ``summary.obs`` holds the measurement of the current state (with ``obs_noise``). Then, in
@@ -670,7 +681,8 @@ class FormationTask:
                 obs[:, col] = u_body[:, agent, entry]
         return summary
 
-    def sampled_reference(self, obs: np.ndarray, b: Batch):
+    def sampled_reference(self, obs: np.ndarray, b: Batch
+                          ) -> tuple[np.ndarray, np.ndarray | None]:
         """The reference controller's sampled-data form from the observations (B, total):
         ``(u, theta_dot)`` (B, N, 3) in each agent's frame, each agent from its own velocity and
         its neighbour blocks only (a masked neighbour, a zero block, exerts no spring force)."""
@@ -692,11 +704,11 @@ class FormationTask:
         theta = b.theta if self.reference.adaptive else None
         return self.reference.sampled(vb, spring, theta)
 
-    def reset_observation(self, b: Batch, rng=None) -> Summary:
+    def reset_observation(self, b: Batch, rng: Rng = None) -> Summary:
         """The first observation of new episodes (measurement, then :meth:`sense`)."""
         return self.sense(b, self.summarize(b, rng), rng, first=True)
 
-    def observe(self, b: Batch, rng=None) -> list[np.ndarray]:
+    def observe(self, b: Batch, rng: Rng = None) -> list[np.ndarray]:
         """Per-agent observations: a list of N float32 arrays of shape (B, obs_dim_i)."""
         obs = self.summarize(b, rng).obs
         return [obs[:, o:o + d] for o, d in zip(self.obs_off, self.obs_dims, strict=True)]
@@ -716,7 +728,7 @@ class FormationTask:
         return FormationTask.episode_energies(stats.T, acc.T.copy())
 
     @staticmethod
-    def episode_energies(stats, acc) -> dict:
+    def episode_energies(stats: np.ndarray, acc: np.ndarray) -> dict[str, np.ndarray]:
         """:meth:`energies` from the columns of ``stats`` and ``acc``: one episode's rows as
         floats (``stats[b].tolist()``, ``acc[b].tolist()``) give floats, the same sums."""
         kin = stats[Stat.KINETIC]
@@ -730,7 +742,7 @@ class FormationTask:
         return np.concatenate([b.q.reshape(nb, -1), b.p.reshape(nb, -1),
                                b.theta.reshape(nb, -1)], axis=-1)
 
-    def transition(self, b: Batch, action: np.ndarray, rng=None) -> Transition:
+    def transition(self, b: Batch, action: np.ndarray, rng: Rng = None) -> Transition:
         """Apply validated actions (B, N, 3) in [-1, 1] for one control period, in place.
 
         An episode whose state stops being finite is put back to its state before the period
@@ -756,7 +768,7 @@ class FormationTask:
             if np.count_nonzero(bad):
                 idx = np.flatnonzero(bad)
                 sub_rng = (rng if rng is None or isinstance(rng, np.random.Generator)
-                           else [rng[i] for i in idx])
+                           else [rng[int(i)] for i in idx])
                 fix = self.summarize(b.take(idx), sub_rng)
                 summary.obs[idx], summary.err[idx], summary.stats[idx] = (fix.obs, fix.err,
                                                                           fix.stats)

@@ -500,7 +500,10 @@ def _compiled_periods(task: FormationTask, episodes: BatchedEpisodes, max_err0: 
     m, n = b.q.shape[:2]
     # the action is zero at every period: its force (frames turned) is that of every period
     u_ext = np.ascontiguousarray(task.action_to_force(np.zeros((m, n, 3)), b))
-    period = task.period  # a FusedPeriod: compiled_rollout_ok said so
+    from ..envs.period import FusedPeriod
+
+    period = task.period
+    assert isinstance(period, FusedPeriod)  # compiled_rollout_ok said so
     nv, nr, cy, sy = period.kernel_inputs(b)
     max_err = np.empty((m, n_steps + 1))  # episode-major: each chunk writes its own rows
     rms_err = np.empty((m, n_steps + 1))
