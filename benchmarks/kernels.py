@@ -47,8 +47,8 @@ def _same(x, y) -> bool:
 
 
 def period(batch: int, task_name: str, method: str, substeps: int, rounds: int) -> dict:
-    from formation_env.core import specialise
-    from formation_env.envs import compiled
+    from formation_env import compiled
+    from formation_env.compiled import specialise
     from formation_env.envs.vector import FormationVectorEnv
 
     env = FormationVectorEnv(batch, task_name, action_mode="residual", method=method,
@@ -89,7 +89,7 @@ def period(batch: int, task_name: str, method: str, substeps: int, rounds: int) 
 
 
 def env_step(batch: int, task_name: str, rounds: int) -> dict:
-    from formation_env.core import specialise
+    from formation_env.compiled import specialise
     from formation_env.envs.vector import FormationVectorEnv
 
     env = FormationVectorEnv(batch, task_name, action_mode="residual")
@@ -114,7 +114,7 @@ def env_step(batch: int, task_name: str, rounds: int) -> dict:
 
 
 def main(argv=None) -> int:
-    from formation_env.core import kernels
+    from formation_env import compiled
     from formation_env.task_registry import TASKS
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
         p.error(f"argument --rounds: must be >= 1, got {args.rounds}")
     if args.task not in TASKS:
         p.error(f"argument --task: one of {', '.join(TASKS)}, got {args.task!r}")
-    if not kernels.available():
+    if not compiled.available():
         print("benchmarks/kernels.py: numba is not installed", file=sys.stderr)
         return 1
     print(f"# B = {args.batch}, {args.task}, control period alone, one thread, "
@@ -144,7 +144,7 @@ def main(argv=None) -> int:
               f"{r['ratio']:.3f} | {ns['generic']:.1f}, {ns['specialised']:.1f} | "
               f"{'yes' if r['bit_equal'] else 'NO'} |")
     r = env_step(args.batch, args.task, args.rounds)
-    print(f"\nFormationVectorEnv.step ({kernels.n_threads()} threads): generic "
+    print(f"\nFormationVectorEnv.step ({compiled.n_threads()} threads): generic "
           f"{r['generic_steps_per_s']:,.0f} env-steps/s, specialised "
           f"{r['specialised_steps_per_s']:,.0f}: {r['ratio']:.2f}x")
     return 0

@@ -6,7 +6,7 @@ median of ``repeats`` timed repeats after a warm-up; the peer benchmarks are
 skipped (with a note) when missing. Only the core dependencies are needed (the batched env is the
 Gymnasium-native :class:`~formation_env.envs.vector.FormationVectorEnv`, no SB3). The machine is
 shared: read the ratios, which are measured side by side, rather than the absolute numbers.
-Batches that our env splits over threads (from ``kernels.STEP_PARALLEL_MIN_BATCH``
+Batches that our env splits over threads (from ``compiled.STEP_PARALLEL_MIN_BATCH``
 formations) are also measured on one thread, beside VMAS's one thread: the per-core comparison.
 """
 
@@ -433,23 +433,23 @@ def _cores():
 
 
 def _specialised() -> bool:
-    """Whether batches of >= 256 episodes run the kernels of :mod:`formation_env.core.specialise`
+    """Whether batches of >= 256 episodes run the kernels of :mod:`formation_env.compiled.specialise`
     (``FORMATION_ENV_SPECIALISE``)."""
-    from .core import specialise
+    from .compiled import specialise
 
     return specialise.enabled()
 
 
 def _threads():
-    from .core import kernels
+    from .compiled import threads
 
-    return kernels.n_threads()
+    return threads.n_threads()
 
 
 def _step_parallel_min_batch() -> int:
-    from .core import kernels
+    from .compiled import threads
 
-    return kernels.STEP_PARALLEL_MIN_BATCH
+    return threads.STEP_PARALLEL_MIN_BATCH
 
 
 def _one_thread():
@@ -457,9 +457,9 @@ def _one_thread():
     import os
     from unittest import mock
 
-    from .core import kernels
+    from .compiled import threads
 
-    return mock.patch.dict(os.environ, {kernels.THREADS_VAR: "1"})
+    return mock.patch.dict(os.environ, {threads.THREADS_VAR: "1"})
 
 
 def _fmt(x):

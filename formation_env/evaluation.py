@@ -652,7 +652,7 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
     initial state and parameters come from ``np_random(s)``, and so does its sensor noise.
 
     ``compiled``: run the whole episode in one compiled call
-    (:func:`~formation_env.envs.compiled.rollout_periods`, the same numbers bit for bit) when
+    (:func:`~formation_env.compiled.period.rollout_periods`, the same numbers bit for bit) when
     :func:`compiled_rollout_ok` (a constant zero action on the fused compiled period, nothing on
     the step that needs Python); ``None`` (default) does so whenever it can, ``False`` always
     steps the batch from Python, ``True`` raises ``ValueError`` when it cannot.
@@ -724,12 +724,12 @@ def rollout(runner: Runner, scenario: str, seeds, t_final: float, tol: float = 0
 
 def compiled_rollout_ok(task, runner: Runner) -> bool:
     """Whether :func:`rollout` can run ``runner`` on ``task`` as one compiled call: the fused
-    compiled period (:class:`~formation_env.envs.compiled.CompiledPeriod`, which also scores the
+    compiled period (:class:`~formation_env.compiled.dispatch.CompiledPeriod`, which also scores the
     default reward), a constant zero action (the plain :class:`Runner`: ``zero`` and the
     privileged analytic controllers) and nothing on the step that needs Python (no sensor
     randomness, action delay, actuator lag, optional observation blocks, sensing model or
-    sampled reference), at most :data:`~formation_env.envs.compiled.PAIRWISE_BLOCK` agents."""
-    from .envs.compiled import PAIRWISE_BLOCK
+    sampled reference), at most :data:`~formation_env.compiled.reduce.PAIRWISE_BLOCK` agents."""
+    from .compiled.reduce import PAIRWISE_BLOCK
 
     cfg = task.config
     return bool(
@@ -744,9 +744,9 @@ def compiled_rollout_ok(task, runner: Runner) -> bool:
 def _compiled_periods(task, episodes, max_err0, rms_err0, q_first0, n_steps: int):
     """The loop of :func:`rollout` as one compiled call (threads claiming chunks of episodes for
     large batches): ``(max_err, rms_err, q_first, reason, peak_lambda, effort, return)`` with the
-    Python loop's bits (see :func:`~formation_env.envs.compiled.rollout_periods`)."""
-    from .core.kernels import PARALLEL_MIN_BATCH, n_threads, run_claimed
-    from .envs.compiled import CLAIM_CHUNK
+    Python loop's bits (see :func:`~formation_env.compiled.period.rollout_periods`)."""
+    from .compiled.dispatch import CLAIM_CHUNK
+    from .compiled.threads import PARALLEL_MIN_BATCH, n_threads, run_claimed
     from .envs.rewards import R_MIN
 
     b = episodes.batch

@@ -1,5 +1,5 @@
 """Large batches on several threads: the threads claim chunks of episodes from one shared counter
-(``kernels.claim``, an atomic add) until none is left, so that a thread slowed by other work on
+(``compiled.claim``, an atomic add) until none is left, so that a thread slowed by other work on
 its core takes fewer chunks. Every index is handed out once, and the numbers are those of one call
 over the whole batch, bit for bit, for every chunk size and thread count, generic and specialised.
 """
@@ -16,16 +16,17 @@ import pytest
 from test_soa import assert_same_bits
 from test_specialise import PERIOD_CASES, _period_inputs, period_task, troubled_batch
 
-from formation_env.core import kernels, specialise
+from formation_env import compiled
+from formation_env.compiled import specialise
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+pytestmark = pytest.mark.skipif(not compiled.available(), reason="numba not installed")
 
 
 @pytest.fixture(autouse=True)
 def _cpus_for_every_thread_count(monkeypatch):
-    """These tests ask for up to 3 threads whatever the machine: kernels.n_threads caps the
+    """These tests ask for up to 3 threads whatever the machine: compiled.n_threads caps the
     thread count at the CPUs the process may use, which here are said to be plenty."""
-    monkeypatch.setattr(kernels, "_usable_cpus", lambda: 64)
+    monkeypatch.setattr(compiled.threads, "_usable_cpus", lambda: 64)
 
 
 def _grab_fn():
@@ -36,7 +37,7 @@ def _grab_fn():
         """Claim indices until ``n``; count each in ``seen``; return how many this thread got."""
         got = 0
         while True:
-            k = kernels.claim(counter)
+            k = compiled.claim(counter)
             if k >= n:
                 return got
             seen[k] += 1
@@ -62,7 +63,7 @@ def test_claim_rejects_a_counter_of_another_type():
 
     for bad in (np.zeros(1, np.int32), np.zeros(1), np.zeros((1, 1), np.int64)):
         with pytest.raises(numba.core.errors.TypingError):
-            kernels.claim(bad)
+            compiled.claim(bad)
 
 
 def _assert_same(xs, ys):
@@ -78,13 +79,11 @@ def test_claimed_period_has_the_bits_of_one_call(case, monkeypatch):
     """The generic and the specialised driver, chunks of 1 episode (every chunk below
     ``lanes_min``: the generic rows), a partial LANES chunk, the default chunk and one larger
     than the batch, on 1 to 3 threads; blown-up, put-back and colliding episodes included."""
-    from formation_env.envs import compiled
-
     task = period_task(case)
     plan = task._period_call.plan
     mod = specialise.load(specialise.structure(plan, noiseless=task._period_call.noiseless))
     rng = np.random.default_rng(11)
-    nb = kernels.PARALLEL_MIN_BATCH + 2 * kernels.LANES + 5
+    nb = compiled.PARALLEL_MIN_BATCH + 2 * compiled.LANES + 5
     b = troubled_batch(task, rng, nb, (1, 200, 3, 290))
     args = _period_inputs(task, b, rng)
 
@@ -93,38 +92,37 @@ def test_claimed_period_has_the_bits_of_one_call(case, monkeypatch):
         if threads is None:
             fn(*head, *a, *plan)
         else:
-            monkeypatch.setenv(kernels.THREADS_VAR, str(threads))
-            kernels.run_claimed(fn, head[0], (*a, *plan))
+            monkeypatch.setenv(compiled.THREADS_VAR, str(threads))
+            compiled.run_claimed(fn, head[0], (*a, *plan))
         return a
 
     ref = run(compiled.control_period)
     for driver in (compiled.control_period_claimed, mod.control_period_claimed):
-        for chunk in (1, kernels.LANES + 3, compiled.CLAIM_CHUNK, 10 * nb):
+        for chunk in (1, compiled.LANES + 3, compiled.CLAIM_CHUNK, 10 * nb):
             _assert_same(ref, run(driver, np.zeros(1, np.int64), chunk))
         for threads in (1, 2, 3):
             _assert_same(ref, run(driver, compiled.CLAIM_CHUNK, threads=threads))
 
 
 def test_period_call_uses_the_claimed_driver_of_its_module(monkeypatch):
-    from formation_env.envs import compiled
     from formation_env.envs.vector import FormationVectorEnv
 
-    env = FormationVectorEnv(kernels.PARALLEL_MIN_BATCH, "tetrahedron", action_mode="residual")
+    env = FormationVectorEnv(compiled.PARALLEL_MIN_BATCH, "tetrahedron", action_mode="residual")
     call = env.task._period_call
     generic = (compiled.control_period_claimed, compiled.rollout_periods_claimed)
-    spec = call.claimed_for(kernels.PARALLEL_MIN_BATCH)  # loads the specialised module
+    spec = call.claimed_for(compiled.PARALLEL_MIN_BATCH)  # loads the specialised module
     mod = call._specialised
     assert spec == (mod.control_period_claimed, mod.rollout_periods_claimed)
     assert spec[0] is not generic[0] and spec[1] is not generic[1]
     assert call.claimed_for(specialise.MIN_BATCH - 1) == generic
     monkeypatch.setenv(specialise.ENV_VAR, "0")
-    assert call.claimed_for(kernels.PARALLEL_MIN_BATCH) == generic
+    assert call.claimed_for(compiled.PARALLEL_MIN_BATCH) == generic
 
 
 def _vector_hash(monkeypatch, threads: str, nb: int, fused: bool = True, **options) -> str:
     from formation_env.envs.vector import FormationVectorEnv
 
-    monkeypatch.setenv(kernels.THREADS_VAR, threads)
+    monkeypatch.setenv(compiled.THREADS_VAR, threads)
     env = FormationVectorEnv(nb, "tetrahedron", action_mode="residual", max_steps=12,
                              u_sat=50.0, obs_noise=0.01, **options)
     assert env.task._fused == fused
@@ -140,28 +138,27 @@ def _vector_hash(monkeypatch, threads: str, nb: int, fused: bool = True, **optio
 
 @pytest.mark.filterwarnings("ignore:actions outside")
 def test_vector_env_is_the_same_on_any_thread_count(monkeypatch):
-    nb = kernels.STEP_PARALLEL_MIN_BATCH + 3 * 128 + 17  # chunks of the default size, a tail
+    nb = compiled.STEP_PARALLEL_MIN_BATCH + 3 * 128 + 17  # chunks of the default size, a tail
     hashes = {t: _vector_hash(monkeypatch, t, nb) for t in ("1", "2", "3")}
     assert len(set(hashes.values())) == 1, hashes
 
 
-@pytest.mark.parametrize("chunk", [1, kernels.LANES + 3, None])
+@pytest.mark.parametrize("chunk", [1, compiled.LANES + 3, None])
 def test_claimed_rollouts_have_the_python_loops_bits(chunk, monkeypatch):
     """``evaluation.rollout`` of a batch large enough for threads: chunks of 1 episode (below
     ``lanes_min``), a partial LANES chunk and the default, on 1 to 3 threads, against the Python
     loop (episodes that blow up and hit the time limit included)."""
     from test_compiled_rollout import assert_same
 
-    from formation_env.envs import compiled
     from formation_env.evaluation import make_runner, rollout
 
     if chunk is not None:
-        monkeypatch.setattr(compiled, "CLAIM_CHUNK", chunk)
-    seeds = range(kernels.PARALLEL_MIN_BATCH + 21)
+        monkeypatch.setattr(compiled.dispatch, "CLAIM_CHUNK", chunk)
+    seeds = range(compiled.PARALLEL_MIN_BATCH + 21)
     slow = rollout(make_runner("ida-pbc", {}), "tetrahedron", seeds, 3.0, compiled=False)
     assert "non_finite" in slow.reason and "time_limit" in slow.reason
     for threads in ("1", "2", "3"):
-        monkeypatch.setenv(kernels.THREADS_VAR, threads)
+        monkeypatch.setenv(compiled.THREADS_VAR, threads)
         assert_same(rollout(make_runner("ida-pbc", {}), "tetrahedron", seeds, 3.0,
                             compiled=True), slow)
 
@@ -173,7 +170,7 @@ def _batch(nb):
 
 def test_run_claimed_shrinks_chunks_for_mid_size_batches(monkeypatch):
     """At least two chunks per thread, in multiples of LANES; never above the given chunk."""
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    monkeypatch.setenv(compiled.THREADS_VAR, "2")
     seen = []
 
     def driver(counter, chunk, arr):
@@ -181,18 +178,18 @@ def test_run_claimed_shrinks_chunks_for_mid_size_batches(monkeypatch):
 
     for nb, expected in ((256, 64), (300, 80), (1024, 128), (8192, 128)):
         seen.clear()
-        kernels.run_claimed(driver, 128, _batch(nb))
+        compiled.run_claimed(driver, 128, _batch(nb))
         assert set(seen) == {expected}, (nb, seen)
     seen.clear()
-    kernels.run_claimed(driver, 128, _batch(kernels.PARALLEL_MIN_BATCH - 1))  # one call
+    compiled.run_claimed(driver, 128, _batch(compiled.PARALLEL_MIN_BATCH - 1))  # one call
     assert seen == [128]
     for bad in (0, -3):
         with pytest.raises(ValueError, match=f"chunk must be >= 1 episode, got {bad}"):
-            kernels.run_claimed(driver, bad, _batch(300))
+            compiled.run_claimed(driver, bad, _batch(300))
 
 
 def test_run_claimed_waits_for_every_started_thread_before_raising(monkeypatch):
-    monkeypatch.setenv(kernels.THREADS_VAR, "3")
+    monkeypatch.setenv(compiled.THREADS_VAR, "3")
     main = threading.get_ident()
     finished, entered = [], []
     both = threading.Barrier(3, timeout=5)
@@ -208,10 +205,10 @@ def test_run_claimed_waits_for_every_started_thread_before_raising(monkeypatch):
         finished.append("pool")
 
     with pytest.raises(RuntimeError, match="pool thread failed"):
-        kernels.run_claimed(pool_fails, 128, _batch(1024))
+        compiled.run_claimed(pool_fails, 128, _batch(1024))
     assert finished == ["pool"]  # the other pool thread was not left running
 
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    monkeypatch.setenv(compiled.THREADS_VAR, "2")
     started = threading.Event()
 
     def caller_fails(counter, chunk, arr):
@@ -224,16 +221,16 @@ def test_run_claimed_waits_for_every_started_thread_before_raising(monkeypatch):
 
     finished.clear()
     with pytest.raises(ValueError, match="caller failed"):  # the caller's error comes first
-        kernels.run_claimed(caller_fails, 128, _batch(1024))
+        compiled.run_claimed(caller_fails, 128, _batch(1024))
     assert finished == ["pool"]
 
 
 def test_run_claimed_cancels_pool_work_that_never_started(monkeypatch):
     """With the pool's threads busy elsewhere, the calling thread claims every chunk and returns
     without waiting for them (a call from a pool thread cannot deadlock on itself)."""
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    monkeypatch.setenv(compiled.THREADS_VAR, "2")
     release = threading.Event()
-    pool = kernels._pool(2)
+    pool = compiled.threads._pool(2)
     blockers = [pool.submit(release.wait, 10) for _ in range(2)]
     try:
         ran = []
@@ -241,11 +238,11 @@ def test_run_claimed_cancels_pool_work_that_never_started(monkeypatch):
 
         def driver(counter, chunk, arr):
             ran.append(threading.get_ident())
-            while kernels.claim(counter) * chunk < arr.shape[0]:
+            while compiled.claim(counter) * chunk < arr.shape[0]:
                 counted.append(1)
 
         t0 = time.perf_counter()
-        kernels.run_claimed(driver, 128, _batch(1024))
+        compiled.run_claimed(driver, 128, _batch(1024))
         assert time.perf_counter() - t0 < 5
         assert ran == [threading.get_ident()] and len(counted) == 8
     finally:
@@ -256,12 +253,12 @@ def test_run_claimed_cancels_pool_work_that_never_started(monkeypatch):
 
 def test_spin_until_reads_the_count_and_gives_up():
     done = np.zeros(1, dtype=np.int64)
-    assert kernels._spin_until(done, 0, 0)
-    assert not kernels._spin_until(done, 1, 1000)
-    kernels._mark_done(done)
-    kernels._mark_done(done)
-    assert int(done[0]) == 2 and kernels._spin_until(done, 2, 0)
-    assert not kernels._spin_until(done, 3, 0)
+    assert compiled.threads._spin_until(done, 0, 0)
+    assert not compiled.threads._spin_until(done, 1, 1000)
+    compiled.threads._mark_done(done)
+    compiled.threads._mark_done(done)
+    assert int(done[0]) == 2 and compiled.threads._spin_until(done, 2, 0)
+    assert not compiled.threads._spin_until(done, 3, 0)
 
 
 @pytest.mark.parametrize(("threads", "spins", "cpus", "blocks"),
@@ -273,21 +270,21 @@ def test_run_claimed_joins_pool_threads_spinning_or_blocking(monkeypatch, thread
     """The calling thread returns once every started pool thread's driver has returned, whether it
     sees that while spinning or, after JOIN_SPINS (at once with more threads than CPUs), blocked
     on the futures; a pool thread's error reaches it either way, and its writes are visible."""
-    if not blocks and not kernels._JIT:
+    if not blocks and not compiled.jit._JIT:
         pytest.skip("NUMBA_DISABLE_JIT: the join blocks on the futures")
-    monkeypatch.setattr(kernels, "n_threads", lambda: threads)  # not capped at cpus: the
+    monkeypatch.setattr(compiled.threads, "n_threads", lambda: threads)  # not capped at cpus: the
     # affinity may shrink after the thread count was read
-    monkeypatch.setattr(kernels, "JOIN_SPINS", spins)  # ~30 s of spinning, or none
-    monkeypatch.setattr(kernels, "_usable_cpus", lambda: cpus)
+    monkeypatch.setattr(compiled.threads, "JOIN_SPINS", spins)  # ~30 s of spinning, or none
+    monkeypatch.setattr(compiled.threads, "_usable_cpus", lambda: cpus)
     blocked, released, lock = [], threading.Event(), threading.Lock()
-    real_wait = kernels._wait_all
+    real_wait = compiled.threads._wait_all
 
     def wait_all(futures, *a):
         blocked.append(1)
         released.set()  # the pool threads of the blocking cases finish only now
         return real_wait(futures, *a)
 
-    monkeypatch.setattr(kernels, "_wait_all", wait_all)
+    monkeypatch.setattr(compiled.threads, "_wait_all", wait_all)
     main = threading.get_ident()
     for fail in (False, True):
         blocked.clear()
@@ -315,9 +312,9 @@ def test_run_claimed_joins_pool_threads_spinning_or_blocking(monkeypatch, thread
 
         if fail:
             with pytest.raises(RuntimeError, match="pool thread failed"):
-                kernels.run_claimed(driver, 128, _batch(1024))
+                compiled.run_claimed(driver, 128, _batch(1024))
         else:
-            kernels.run_claimed(driver, 128, _batch(1024))
+            compiled.run_claimed(driver, 128, _batch(1024))
         assert finished == list(range(threads - 1)) and (out == 1.0).all()
         assert blocked == ([1] if blocks else [])
 
@@ -330,19 +327,19 @@ def test_run_batched_runs_the_first_slice_on_the_calling_thread(monkeypatch):
                               ("2", [(slice(0, nb // 2), True), (slice(nb // 2, nb), False)]),
                               ("3", [(slice(0, 341), True), (slice(341, 682), False),
                                      (slice(682, nb), False)])):
-        monkeypatch.setenv(kernels.THREADS_VAR, threads)
+        monkeypatch.setenv(compiled.THREADS_VAR, threads)
         seen = []
-        kernels.run_batched(lambda sl, seen=seen: seen.append((sl, threading.get_ident() == main)),
+        compiled.run_batched(lambda sl, seen=seen: seen.append((sl, threading.get_ident() == main)),
                             nb)
         assert sorted(seen, key=lambda x: -1 if x[0] is None else x[0].start) == expected
     seen = []
-    kernels.run_batched(lambda sl: seen.append(sl), kernels.PARALLEL_MIN_BATCH - 1)  # one call
+    compiled.run_batched(lambda sl: seen.append(sl), compiled.PARALLEL_MIN_BATCH - 1)  # one call
     assert seen == [None]
 
 
 @pytest.mark.parametrize("where", ["calling", "pool"])
 def test_run_batched_raises_after_every_slice_has_returned(monkeypatch, where):
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    monkeypatch.setenv(compiled.THREADS_VAR, "2")
     main = threading.get_ident()
     finished = []
 
@@ -355,14 +352,14 @@ def test_run_batched_raises_after_every_slice_has_returned(monkeypatch, where):
             raise RuntimeError(f"{where} slice failed")
 
     with pytest.raises(RuntimeError, match=f"{where} slice failed"):
-        kernels.run_batched(fn, 1024)
+        compiled.run_batched(fn, 1024)
     assert sorted(finished) == [0, 512]
 
 
 @pytest.mark.filterwarnings("ignore:actions outside")
 def test_sampled_reference_env_is_the_same_on_any_thread_count(monkeypatch):
     """The step with a sampled reference (its kernel calls split by ``run_split``)."""
-    nb = kernels.PARALLEL_MIN_BATCH + 17
+    nb = compiled.PARALLEL_MIN_BATCH + 17
     hashes = {t: _vector_hash(monkeypatch, t, nb, fused=False, reference_input="measured")
               for t in ("1", "2", "3")}
     assert len(set(hashes.values())) == 1, hashes

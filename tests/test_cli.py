@@ -365,23 +365,22 @@ def test_benchmark_repeats_must_be_positive(capsys):
 def test_benchmark_reports_the_batched_env_per_core(monkeypatch):
     """From STEP_PARALLEL_MIN_BATCH formations the batched env also runs on one thread, beside
     VMAS's one thread; FORMATION_ENV_THREADS is restored afterwards."""
-    from formation_env import benchmark
-    from formation_env.core import kernels
+    from formation_env import benchmark, compiled
 
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    monkeypatch.setenv(compiled.THREADS_VAR, "2")
     seen = []
     real = benchmark.vec_env_step
 
     def spy(b, **kw):
-        seen.append((b, kernels.n_threads()))
+        seen.append((b, compiled.n_threads()))
         return real(b, **kw)
 
     monkeypatch.setattr(benchmark, "vec_env_step", spy)
-    b = kernels.STEP_PARALLEL_MIN_BATCH
+    b = compiled.STEP_PARALLEL_MIN_BATCH
     res = benchmark.run_all(batch_sizes=(4, b - 1, b), scaling_ns=(4,), repeats=1, quick=True,
                             peers=False)
     assert seen == [(4, 2), (b - 1, 2), (b, 2), (b, 1)]
-    assert kernels.n_threads() == 2
+    assert compiled.n_threads() == 2
     assert [("ours_1thread" in row) for row in res["batched"]] == [False, False, True]
     assert "formation_env, 1 thread" not in benchmark.format_tables(res)  # no VMAS: no ratio
     res["batched"][2]["vmas"] = {"steps_per_s": 1000.0}
@@ -605,15 +604,14 @@ def test_benchmark_batched_rows_alternate_with_vmas(monkeypatch):
     import types
 
     import formation_env
-    from formation_env import benchmark
-    from formation_env.core import kernels
+    from formation_env import benchmark, compiled
 
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    monkeypatch.setenv(compiled.THREADS_VAR, "2")
     calls = []
     rates = iter([8.0, 4.0, 2.0, 6.0, 3.0, 4.0, 10.0, 5.0, 1.0])
 
     def ours(b, **kw):
-        calls.append(("ours", kernels.n_threads(), kw["repeats"]))
+        calls.append(("ours", compiled.n_threads(), kw["repeats"]))
         return {"steps_per_s": next(rates)}
 
     def vmas(**kw):
@@ -632,7 +630,7 @@ def test_benchmark_batched_rows_alternate_with_vmas(monkeypatch):
     monkeypatch.setattr(benchmark, "rollout_steps", lambda *a, **k: {
         "steps_per_s": 1.0, "settings": {"steps": 20, "rollouts_per_repeat": 1}})
     monkeypatch.setattr(benchmark, "scaling", lambda *a, **k: [])
-    b = kernels.STEP_PARALLEL_MIN_BATCH
+    b = compiled.STEP_PARALLEL_MIN_BATCH
     res = benchmark.run_all(batch_sizes=(b,), repeats=3, quick=True)
     assert calls == [("ours", 2, 1), ("ours", 1, 1), ("vmas", 1)] * 3
     row = res["batched"][0]

@@ -1,4 +1,4 @@
-"""The compiled control period (formation_env.envs.compiled) equals the numpy path bit for bit.
+"""The compiled control period (formation_env.compiled.period) equals the numpy path bit for bit.
 
 On the numba backend a control period is one compiled call that also judges the step and scores
 the default reward; the numpy backend computes the same step by step. Observations, rewards,
@@ -13,14 +13,14 @@ import pytest
 from test_soa import assert_same_bits
 
 import formation_env
-from formation_env.core import kernels
+from formation_env import compiled
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+pytestmark = pytest.mark.skipif(not compiled.available(), reason="numba not installed")
 
 
 @pytest.mark.parametrize("n", [*range(1, 20), 31, 32, 33, 64, 100, 127, 128])
 def test_block_sum_has_numpy_bits(n):
-    from formation_env.envs.compiled import block_sum
+    from formation_env.compiled import block_sum
 
     rng = np.random.default_rng(n)
     for _ in range(20):
@@ -132,7 +132,7 @@ def test_compiled_period_puts_a_blown_up_episode_back():
 
 
 def test_row_mean_has_numpys_bits():
-    from formation_env.envs.compiled import PAIRWISE_BLOCK, mean_rows, row_mean
+    from formation_env.compiled import PAIRWISE_BLOCK, mean_rows, row_mean
 
     rng = np.random.default_rng(3)
     for k in (1, 2, 3, 4, 7, 8, 9, 15, 16, 17, 63, 100, PAIRWISE_BLOCK):
@@ -150,7 +150,7 @@ def test_row_mean_has_numpys_bits():
 
 
 def test_unpack_columns_is_the_fancy_index():
-    from formation_env.envs.compiled import unpack_columns
+    from formation_env.compiled import unpack_columns
 
     rng = np.random.default_rng(0)
     agent = np.array([0, 0, 1, 1, 2, 2, 2, 4])

@@ -2,7 +2,7 @@
 
 For the plain runners (``zero`` and the privileged analytic controllers: a constant zero action
 on the fused compiled period) :func:`formation_env.evaluation.rollout` runs every control period
-of the episode in one compiled call (:func:`formation_env.envs.compiled.rollout_periods`). Every
+of the episode in one compiled call (:func:`formation_env.compiled.period.rollout_periods`). Every
 recorded array must have the bits of the Python loop (``compiled=False``), including episodes
 that collide, blow up (the put-back of a non-finite state) or all end before ``t_final``.
 Everything else silently takes the Python loop.
@@ -13,12 +13,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from formation_env import evaluation
-from formation_env.core import kernels
+from formation_env import compiled, evaluation
 from formation_env.envs.task import EnvConfig, FormationTask
 from formation_env.evaluation import compiled_rollout_ok, make_runner, rollout
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+pytestmark = pytest.mark.skipif(not compiled.available(), reason="numba not installed")
 
 RUNNERS = ("zero", "adaptive", "ida-pbc", "gradient")
 TASKS = (

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import formation_env
-from formation_env.core import kernels
+from formation_env import compiled
 from formation_env.core.controllers import (
     CONTROLLERS,
     Adaptive,
@@ -31,7 +31,7 @@ from formation_env.envs.task import EnvConfig, FormationTask
 
 TOY = "toy-damping-injection"
 
-needs_numba = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+needs_numba = pytest.mark.skipif(not compiled.available(), reason="numba not installed")
 
 
 # -- the whole of a new controller: a class ----------------------------------------------------
@@ -74,7 +74,7 @@ def test_builtin_controllers_are_registered_in_order_with_compiled_forms():
             assert form is None
         else:
             assert isinstance(form, CompiledForm), name
-    assert not hasattr(kernels, "CONTROLLER_CODE")
+    assert not hasattr(compiled.loop, "CONTROLLER_CODE")
 
 
 def test_compiled_forms_carry_the_parameters():
@@ -183,7 +183,7 @@ def test_toy_reference_with_numba_backend_is_an_error_naming_it(toy):
         FormationTask(EnvConfig.make("tetrahedron", reference=TOY, backend="numba"))
     sc = paper_tetrahedron()
     with pytest.raises(TypeError, match="no compiled form for controller DampingInjection"):
-        kernels.CompiledLoop(sc.agents, sc.formation, make_controller(TOY, sc.formation,
+        compiled.CompiledLoop(sc.agents, sc.formation, make_controller(TOY, sc.formation,
                                                                       sc.agents))
 
 

@@ -307,7 +307,12 @@ API_MODULES = ["formation_env", "formation_env.task_registry", "formation_env.re
                "formation_env.core.presets", "formation_env.core.graph",
                "formation_env.core.dynamics", "formation_env.core.controllers",
                "formation_env.core.integrate", "formation_env.core.simulate",
-               "formation_env.envs.compiled", "formation_env.core.kernels"]
+               "formation_env.compiled", "formation_env.compiled.jit",
+               "formation_env.compiled.threads", "formation_env.compiled.rows",
+               "formation_env.compiled.lanes", "formation_env.compiled.loop",
+               "formation_env.compiled.observe", "formation_env.compiled.reduce",
+               "formation_env.compiled.period", "formation_env.compiled.dispatch",
+               "formation_env.compiled.specialise"]
 
 
 def _docstrings(module):

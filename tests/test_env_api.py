@@ -291,14 +291,13 @@ ONE_SPECIALISATION = """
 import json, pickle
 import numpy as np
 import formation_env
-from formation_env.core import kernels
-from formation_env.envs import compiled
+from formation_env import compiled
 env = formation_env.parallel_env("paper_tetrahedron", backend="numba")
 env.reset(seed=0)
 zero = {a: np.zeros(env.action_space(a).shape) for a in env.possible_agents}
 env.step(zero)
 def n_compiled():
-    return [len(k.signatures) for k in (kernels.integrate, compiled.control_period)]
+    return [len(k.signatures) for k in (compiled.integrate, compiled.control_period)]
 n_fresh = n_compiled()
 twin = pickle.loads(pickle.dumps(env))
 twin.reset(seed=0)
@@ -310,9 +309,9 @@ print(json.dumps([n_fresh, n_compiled()]))
 def test_unpickled_env_reuses_the_compiled_kernel():
     """A pickled or deep-copied env (SubprocVecEnv, SuperSuit) must not compile again: the
     compiled loop keeps writable copies of the parameters, which survive pickling unchanged."""
-    from formation_env.core import kernels
+    from formation_env import compiled
 
-    if not kernels.available():
+    if not compiled.available():
         pytest.skip("numba is not installed")
     out = subprocess.run([sys.executable, "-c", ONE_SPECIALISATION], capture_output=True,
                          text=True, cwd=ROOT, timeout=300, check=False)

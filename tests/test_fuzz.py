@@ -5,7 +5,7 @@
   observations and rewards and a documented ``info["reason"]``; ParallelEnv and VecEnv alike;
 - any option dict is either rejected naming an option, or gives an env that resets and steps;
 - extreme physics inside the accepted limits stays finite;
-- the compiled summary (``kernels.observe_batch``) and transition equal the numpy twin.
+- the compiled summary (``compiled.observe_batch``) and transition equal the numpy twin.
 
 The bottom section reproduces, deterministically, the defects these properties found
 (``xfail(strict=True)``).

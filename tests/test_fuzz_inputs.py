@@ -31,7 +31,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from formation_env.cli import main
-from formation_env.core import specialise
+from formation_env.compiled import specialise
 from formation_env.envs.task import EnvConfig, FormationTask
 
 FUZZ = settings(deadline=None, suppress_health_check=list(HealthCheck), print_blob=True)

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 import formation_env
-from formation_env.core import kernels
+from formation_env import compiled
 from formation_env.core.dynamics import to_body
 from formation_env.envs.layout import NBR_SIZE, OBS_OPTIONS, OPTIONAL_BLOCKS, Block, ObsLayout
 from formation_env.envs.task import STATS_FIELDS, EnvConfig, FormationTask, Stat
 from formation_env.policies import AdaptivePolicy, IdaPbcPolicy
 
-BACKENDS = ["numpy"] + (["numba"] if kernels.available() else [])
+BACKENDS = ["numpy"] + (["numba"] if compiled.available() else [])
 _BLOCK_FLAGS = tuple(flag for flag, _, _ in OPTIONAL_BLOCKS)
 FLAG_SETS = [dict(zip(_BLOCK_FLAGS, bits, strict=True))
              for bits in itertools.product([False, True], repeat=len(_BLOCK_FLAGS))]

@@ -24,7 +24,7 @@ import pytest
 from helpers import canon
 
 import formation_env
-from formation_env.core import kernels
+from formation_env import compiled
 from formation_env.core.params import Formation, Scenario
 from formation_env.core.presets import paper_tetrahedron
 from formation_env.envs.task import EnvConfig, FormationTask
@@ -134,7 +134,7 @@ def test_huge_substeps_is_rejected_up_front():
 # -------------------------------------------------------------------------------------------------
 # 5. FORMATION_ENV_THREADS
 def _vec_rollout(n_steps: int = 2):
-    env = FormationVecEnv(kernels.STEP_PARALLEL_MIN_BATCH, "paper_tetrahedron", seed=0,
+    env = FormationVecEnv(compiled.STEP_PARALLEL_MIN_BATCH, "paper_tetrahedron", seed=0,
                           backend="numba")  # a step reads the thread count
     out = [canon(env.reset())]
     rng = np.random.default_rng(0)
@@ -147,10 +147,10 @@ def _vec_rollout(n_steps: int = 2):
 
 @pytest.mark.parametrize("raw", ["", "abc", "1.5", "0"])
 def test_malformed_thread_count_warns_once_and_changes_nothing(monkeypatch, raw):
-    monkeypatch.delenv(kernels.THREADS_VAR if hasattr(kernels, "THREADS_VAR")
+    monkeypatch.delenv(compiled.THREADS_VAR if hasattr(compiled, "THREADS_VAR")
                        else "FORMATION_ENV_THREADS", raising=False)
     expected = _vec_rollout()
-    monkeypatch.setattr(kernels, "_parsed", {}, raising=False)  # forget earlier parses
+    monkeypatch.setattr(compiled.threads, "_parsed", {}, raising=False)  # forget earlier parses
     monkeypatch.setenv("FORMATION_ENV_THREADS", raw)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -166,21 +166,21 @@ def test_thread_count_is_capped_at_the_usable_cpus_with_one_warning(monkeypatch,
     """FORMATION_ENV_THREADS=99999 was taken as it was: ~2,000 threads, 3 steps of 1,024
     formations in 16-42 s. Now it is capped at the CPUs this process may use (its affinity),
     with one warning; a value that is no integer >= 1 warns once and uses them too."""
-    monkeypatch.setattr(kernels, "_usable_cpus", lambda: 2)
-    monkeypatch.setattr(kernels, "_parsed", {})
-    monkeypatch.delenv(kernels.THREADS_VAR, raising=False)
+    monkeypatch.setattr(compiled.threads, "_usable_cpus", lambda: 2)
+    monkeypatch.setattr(compiled.threads, "_parsed", {})
+    monkeypatch.delenv(compiled.THREADS_VAR, raising=False)
     expected = _vec_rollout()
-    monkeypatch.setenv(kernels.THREADS_VAR, raw)
+    monkeypatch.setenv(compiled.THREADS_VAR, raw)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        assert kernels.n_threads() == 2
+        assert compiled.n_threads() == 2
         got = _vec_rollout()
-        assert kernels.n_threads() == 2
-    msgs = [str(w.message) for w in caught if kernels.THREADS_VAR in str(w.message)]
+        assert compiled.n_threads() == 2
+    msgs = [str(w.message) for w in caught if compiled.THREADS_VAR in str(w.message)]
     assert len(msgs) == 1 and "2" in msgs[0] and len(msgs[0]) < 200, msgs
     assert ("more than the 2 CPUs" if raw in ("99999", "3") else "must be an integer >= 1") \
         in msgs[0]
-    assert kernels._POOL is None or kernels._POOL._max_workers <= 2
+    assert compiled.threads._POOL is None or compiled.threads._POOL._max_workers <= 2
     assert got == expected
 
 

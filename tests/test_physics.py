@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from reference import reference_solution
 
+from formation_env.compiled import CompiledLoop
 from formation_env.core import (
     CONTROLLERS,
     DAMPING_MODELS,
@@ -31,7 +32,6 @@ from formation_env.core import (
 from formation_env.core.controllers import Adaptive
 from formation_env.core.dynamics import spring_energy
 from formation_env.core.integrate import step
-from formation_env.core.kernels import CompiledLoop
 from formation_env.core.presets import G_EARTH, regular_tetrahedron, triangle
 
 PLANAR = np.array([True, True, True, False])  # Section V: agents 1-3 planar, agent 4 free

@@ -13,7 +13,7 @@ import pytest
 from gymnasium.utils import seeding
 
 import formation_env
-from formation_env.core import kernels
+from formation_env import compiled
 from formation_env.core.controllers import (
     CONTROLLERS,
     AdaptiveZoh,
@@ -31,7 +31,7 @@ from formation_env.evaluation import PRIVILEGED, evaluate, make_runner
 
 SAMPLED = ("pid", "adaptive-zoh")
 BACKENDS = ("numba", "numpy")
-needs_numba = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+needs_numba = pytest.mark.skipif(not compiled.available(), reason="numba not installed")
 
 
 def zeros(env):

@@ -1,7 +1,7 @@
-"""The vectorised integrator (episodes innermost, ``kernels.integrate_lanes``) has the bits of the
-episode-by-episode one (``kernels.integrate_rows``).
+"""The vectorised integrator (episodes innermost, ``compiled.integrate_lanes``) has the bits of the
+episode-by-episode one (``compiled.integrate_rows``).
 
-Batches of at least ``kernels.LANES_MIN_BATCH`` episodes take the vectorised kernel, smaller
+Batches of at least ``compiled.LANES_MIN_BATCH`` episodes take the vectorised kernel, smaller
 ones (the single envs, so the trajectory pins) the other: these tests hold the two to the same
 numbers, kernel against kernel and through the envs (the pinned rollouts re-run on the
 vectorised kernel, a threaded batch on both kernels).
@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from trajectory_pins import CASES, load, rollout_hash
 
-from formation_env.core import kernels
+from formation_env import compiled
 from formation_env.core.controllers import make_controller
 from formation_env.core.presets import make_scenario
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+pytestmark = pytest.mark.skipif(not compiled.available(), reason="numba not installed")
 
 
 def assert_same_bits(x, y):
@@ -45,7 +45,7 @@ def _loops():
                 f = dataclasses.replace(sc.formation, ell=ell)
                 c = None if ctrl is None else make_controller(ctrl, f, sc.agents)
                 u_sat = None if rng.random() < 0.5 else 15.0
-                yield kernels.CompiledLoop(sc.agents, f, c, u_sat)
+                yield compiled.CompiledLoop(sc.agents, f, c, u_sat)
 
 
 def _args(rng, nb, n, rot, blow_up):
@@ -83,7 +83,7 @@ def assert_kernels_agree(kernel_fns, state, inputs, u_lag, n_steps, method, appl
         assert_same_bits(x, y)
 
 
-@pytest.mark.parametrize("nb", [1, 5, kernels.LANES, kernels.LANES + 1, 2 * kernels.LANES + 7])
+@pytest.mark.parametrize("nb", [1, 5, compiled.LANES, compiled.LANES + 1, 2 * compiled.LANES + 7])
 def test_lanes_kernel_has_the_bits_of_the_rows_kernel(nb):
     rng = np.random.default_rng(nb)
     for loop in _loops():
@@ -94,7 +94,7 @@ def test_lanes_kernel_has_the_bits_of_the_rows_kernel(nb):
             inv_tau = float(rng.choice([0.0, 10.0]))
             n_steps = int(rng.choice([0, 1, 3]))
             state, inputs, u_lag = _args(rng, nb, n, rot, blow_up=bool(rng.integers(2)))
-            assert_kernels_agree((kernels.integrate_rows, kernels.integrate_lanes), state,
+            assert_kernels_agree((compiled.integrate_rows, compiled.integrate_lanes), state,
                                  inputs, u_lag, n_steps, method, apply, rot, inv_tau, shared)
 
 
@@ -108,12 +108,12 @@ def test_dispatch_by_batch_size():
     for lanes_min in (1, 10**9):
         st = [x.copy() for x in state]
         first = (np.empty((9, n, 3)), np.empty((9, n, 3)), np.empty((9, n)))
-        kernels.integrate(*st, *inputs, *first, u_lag, 4, 0.01, 0, True, True, 0.0,
+        compiled.integrate(*st, *inputs, *first, u_lag, 4, 0.01, 0, True, True, 0.0,
                           *loop.packed[:-1], lanes_min)
         out.append(st + list(first))
     for x, y in zip(*out, strict=True):
         assert_same_bits(x, y)
-    assert loop.lanes_min == kernels.LANES_MIN_BATCH
+    assert loop.lanes_min == compiled.LANES_MIN_BATCH
 
 
 # the pinned cases on the numba backend that differ in what the integrator computes
@@ -126,7 +126,7 @@ PINNED = ["tetrahedron/residual", "tetrahedron/hard_residual", "tetrahedron/loca
 def test_pinned_rollouts_on_the_lanes_kernel(case, monkeypatch):
     """The 600-step pinned rollouts (one env) hash the same with every batch on the vectorised
     kernel."""
-    monkeypatch.setattr(kernels, "LANES_MIN_BATCH", 1)
+    monkeypatch.setattr(compiled.loop, "LANES_MIN_BATCH", 1)
     scenario, options = CASES[case]
     assert rollout_hash(scenario, options, "numba") == load()["numba"][case]
 
@@ -135,11 +135,11 @@ def test_threaded_batch_same_on_both_kernels(monkeypatch):
     """A batch split over threads (>= STEP_PARALLEL_MIN_BATCH) steps the same on both kernels."""
     from formation_env.envs.vector import FormationVectorEnv
 
-    B = kernels.STEP_PARALLEL_MIN_BATCH + 2 * kernels.LANES + 3
+    B = compiled.STEP_PARALLEL_MIN_BATCH + 2 * compiled.LANES + 3
     monkeypatch.setenv("FORMATION_ENV_THREADS", "2")
     runs = []
-    for lanes_min in (kernels.LANES_MIN_BATCH, 10**9):
-        monkeypatch.setattr(kernels, "LANES_MIN_BATCH", lanes_min)
+    for lanes_min in (compiled.LANES_MIN_BATCH, 10**9):
+        monkeypatch.setattr(compiled.loop, "LANES_MIN_BATCH", lanes_min)
         env = FormationVectorEnv(B, "tetrahedron", action_mode="residual", max_steps=15,
                                  u_sat=50.0, obs_noise=0.01)
         assert env.task.loop.lanes_min == lanes_min

@@ -1,4 +1,4 @@
-"""The kernels specialised to one task's structure (``core.specialise``) have the generic kernels'
+"""The kernels specialised to one task's structure (``compiled.specialise``) have the generic kernels'
 bits, kernel against kernel and through the batched env and the evaluation harness; the switch
 and the cache behave as documented.
 
@@ -20,11 +20,12 @@ import numpy as np
 import pytest
 from test_soa import _args, assert_kernels_agree, assert_same_bits
 
-from formation_env.core import kernels, specialise
+from formation_env import compiled
+from formation_env.compiled import specialise
 from formation_env.core.controllers import make_controller
 from formation_env.core.presets import make_scenario
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+pytestmark = pytest.mark.skipif(not compiled.available(), reason="numba not installed")
 
 # (scenario, damping, controller, ell, u_sat, method, rot, apply, lagged, max_agents)
 KERNEL_CASES = {
@@ -54,7 +55,7 @@ def test_specialised_lanes_kernel_has_the_generic_bits(case, monkeypatch):
     sc = make_scenario(scen, damping=damping)
     f = dataclasses.replace(sc.formation, ell=ell)
     c = None if ctrl is None else make_controller(ctrl, f, sc.agents)
-    loop = kernels.CompiledLoop(sc.agents, f, c, u_sat)
+    loop = compiled.CompiledLoop(sc.agents, f, c, u_sat)
     st = specialise.structure(_plan_like(loop, method, rot, apply, lagged))
     src = specialise.lanes_source(st)
     if ctrl is None:
@@ -65,25 +66,24 @@ def test_specialised_lanes_kernel_has_the_generic_bits(case, monkeypatch):
         assert "W[0, 0, _GRAD, l] = g0_0" in src and "F[k, 0, l]" not in src
     mod = specialise.load(st)
     n = loop.n_agents
-    nb = 2 * kernels.LANES + 7  # a partial chunk of episodes too
+    nb = 2 * compiled.LANES + 7  # a partial chunk of episodes too
     rng = np.random.default_rng(7)
     inv_tau = 10.0 if lagged else 0.0
     for trial in range(4):
         n_steps = (0, 1, 3, 2)[trial]
         state, inputs, u_lag = _args(rng, nb, n, rot, blow_up=trial % 2 == 1)
-        assert_kernels_agree((kernels.integrate_lanes, mod.integrate_lanes), state, inputs,
+        assert_kernels_agree((compiled.integrate_lanes, mod.integrate_lanes), state, inputs,
                              u_lag, n_steps, method, apply, rot, inv_tau, loop.packed[:-1])
 
 
 def _vec_run(monkeypatch, on: str, B: int):
-    from formation_env.envs import compiled
     from formation_env.envs.vector import FormationVectorEnv
 
     monkeypatch.setenv(specialise.ENV_VAR, on)
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")  # a threaded step's driver is seen by the spy
+    monkeypatch.setenv(compiled.THREADS_VAR, "2")  # a threaded step's driver is seen by the spy
     drivers = []
     real = compiled.run_claimed
-    monkeypatch.setattr(compiled, "run_claimed",
+    monkeypatch.setattr(compiled.dispatch, "run_claimed",
                         lambda driver, *a: drivers.append(driver) or real(driver, *a))
     env = FormationVectorEnv(B, "tetrahedron", action_mode="residual", max_steps=15, u_sat=50.0,
                              obs_noise=0.01)
@@ -98,7 +98,7 @@ def _vec_run(monkeypatch, on: str, B: int):
         obs, r, term, trunc, info = env.step(
             rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
         out += [obs, r, term, trunc, info["max_error"], env.state()]
-    if B >= kernels.STEP_PARALLEL_MIN_BATCH:
+    if B >= compiled.STEP_PARALLEL_MIN_BATCH:
         assert set(drivers) == {fns[2]}  # every step ran the driver of the module picked
     else:  # every step ran on this thread, the period of the module picked
         assert drivers == [] and len(picked) >= 20 and set(picked) == {B}  # (an autoreset)
@@ -107,9 +107,7 @@ def _vec_run(monkeypatch, on: str, B: int):
 
 @pytest.mark.parametrize("threaded", [False, True])
 def test_batched_env_steps_the_same_specialised(monkeypatch, threaded):
-    from formation_env.envs import compiled
-
-    B = (kernels.STEP_PARALLEL_MIN_BATCH if threaded else specialise.MIN_BATCH) + kernels.LANES + 5
+    B = (compiled.STEP_PARALLEL_MIN_BATCH if threaded else specialise.MIN_BATCH) + compiled.LANES + 5
     fns_on, on = _vec_run(monkeypatch, "1", B)
     fns_off, off = _vec_run(monkeypatch, "0", B)
     assert fns_off == (compiled.control_period, compiled.rollout_periods,
@@ -129,10 +127,10 @@ def test_evaluation_rollout_the_same_specialised(monkeypatch):
     runner = make_runner("adaptive", {})
     seeds = list(range(specialise.MIN_BATCH + 3))
     res = {}
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    monkeypatch.setenv(compiled.THREADS_VAR, "2")
     drivers = []
-    real = kernels.run_claimed
-    monkeypatch.setattr(kernels, "run_claimed",
+    real = compiled.run_claimed
+    monkeypatch.setattr(compiled.threads, "run_claimed",
                         lambda driver, *a: drivers.append(driver) or real(driver, *a))
     for on in ("1", "0"):
         monkeypatch.setenv(specialise.ENV_VAR, on)
@@ -140,8 +138,6 @@ def test_evaluation_rollout_the_same_specialised(monkeypatch):
     dt = EnvConfig.make("paper_tetrahedron", **runner.options).dt
     cfg = EnvConfig.make("paper_tetrahedron", **runner.options, max_steps=round(1.0 / dt))
     period = _task(cfg)._period_call  # the task rollout() used
-    from formation_env.envs import compiled
-
     # the specialised rollout ran with the switch on, the generic one with it off
     assert drivers == [period._specialised.rollout_periods_claimed,
                        compiled.rollout_periods_claimed]
@@ -174,7 +170,6 @@ def test_a_bad_switch_value_is_named_once(monkeypatch):
 
 
 def test_an_unwritable_cache_dir_falls_back_with_a_warning(tmp_path, monkeypatch):
-    from formation_env.envs import compiled
     from formation_env.envs.task import EnvConfig, FormationTask
 
     blocker = tmp_path / "file"
@@ -191,7 +186,6 @@ def test_an_unwritable_cache_dir_falls_back_with_a_warning(tmp_path, monkeypatch
 
 
 def test_small_batches_keep_the_generic_kernels(monkeypatch):
-    from formation_env.envs import compiled
     from formation_env.envs.task import EnvConfig, FormationTask
 
     monkeypatch.setenv(specialise.ENV_VAR, "1")
@@ -205,7 +199,7 @@ def test_modules_are_written_to_the_cache_dir_by_content(tmp_path, monkeypatch):
     monkeypatch.setenv(specialise.CACHE_VAR, str(tmp_path))
     assert specialise.cache_dir() == tmp_path
     sc = make_scenario("triangle", damping="quadratic")
-    loop = kernels.CompiledLoop(sc.agents, sc.formation,
+    loop = compiled.CompiledLoop(sc.agents, sc.formation,
                                 make_controller("adaptive", sc.formation, sc.agents), None)
     st = specialise.structure(_plan_like(loop, 0, False, True, False))
     mod = specialise.load(st)  # imported, not compiled (numba compiles at the first call)
@@ -225,7 +219,7 @@ def test_a_changed_generic_kernel_is_named():
 
 def test_alternating_kinds_keep_one_agent_loop():
     sc = make_scenario("triangle", damping="quadratic")
-    loop = kernels.CompiledLoop(sc.agents, sc.formation,
+    loop = compiled.CompiledLoop(sc.agents, sc.formation,
                                 make_controller("adaptive", sc.formation, sc.agents), None)
     st = specialise.structure(_plan_like(loop, 0, False, True, False))
     alternating = st._replace(planar=(True, False) * (specialise.MAX_RUNS // 2 + 1))
@@ -234,11 +228,10 @@ def test_alternating_kinds_keep_one_agent_loop():
 
 
 def test_formations_off_the_lanes_kernel_are_not_specialised(monkeypatch):
-    from formation_env.envs import compiled
     from formation_env.envs.task import EnvConfig, FormationTask
 
     monkeypatch.setenv(specialise.ENV_VAR, "1")
-    task = FormationTask(EnvConfig.make(f"random_{kernels.LANES_MAX_AGENTS + 2}"))
+    task = FormationTask(EnvConfig.make(f"random_{compiled.LANES_MAX_AGENTS + 2}"))
     assert task.loop.lanes_min > 10**6
     assert task._period_call.kernels_for(10**4) == (compiled.control_period,
                                                      compiled.rollout_periods)
@@ -317,7 +310,8 @@ def _observe_fns(scenario, options, ell):
     assert st.obs is not None and st.obs.ell == sc.formation.ell
     src = specialise.observe_source(st)
     assert "pair_start[" not in src and "v_col[" not in src  # the layout is literal
-    ns = {k: v for k, v in vars(kernels).items() if not k.startswith("__")}
+    ns = {k: v for mod in (compiled.jit, compiled.observe) for k, v in vars(mod).items()
+          if not k.startswith("__")}
     ns["_njit"] = numba.njit  # no disk cache for an exec'd source
     exec(compile(src, "<observe_source>", "exec"), ns)
     return task, plan, ns["observe_batch"]
@@ -343,7 +337,7 @@ def test_written_out_observation_pass_has_the_generic_bits(case):
         if trial == 1:
             p[7] = -0.0
         outs = []
-        for fn in (kernels.observe_batch, written):
+        for fn in (compiled.observe_batch, written):
             out = (np.full((nb, task.obs_total), 7.0, np.float32), np.empty((nb, task._n_edges)),
                    np.empty((nb, 7)))
             fn(q, p, th, c, m, cy, sy, nv, nr, *out, rot, *consts)
@@ -472,8 +466,6 @@ def test_fused_period_has_the_generic_bits(case):
     """The specialised control period (observation from the integrator's lanes, the state of a
     blown-up episode never written back) against the generic one, on a batch with a partial
     chunk, non-finite and too large states, and a batch below ``lanes_min`` (the generic path)."""
-    from formation_env.envs import compiled
-
     task = period_task(case)
     plan = task._period_call.plan
     noiseless = task._period_call.noiseless
@@ -485,7 +477,7 @@ def test_fused_period_has_the_generic_bits(case):
     # without noise the fused pass adds 0.0 (the zeros' value) instead of reading nv and nr
     assert ("nv[b, a, x]" in fused) == (not noiseless)
     rng = np.random.default_rng(5)
-    big = 3 * kernels.LANES + 5  # three chunks and a partial one
+    big = 3 * compiled.LANES + 5  # three chunks and a partial one
     runs = [(big, (1, 2, 3, 4), plan[0]),  # trouble in the first chunk
             # ... in the partial one, whose last episode the spare lanes copy
             (big, (big - 1, big - 2, big - 3, big - 4), plan[0]),
@@ -541,7 +533,7 @@ def test_lane_loops_access_memory_unconditionally(monkeypatch):
     """The generic lanes kernel, and every module generated for the kernel and period cases,
     read and write their lanes with no access under a condition (see
     :func:`conditional_lane_accesses`; the check itself is checked on a planted one)."""
-    generic = inspect.getsource(kernels.integrate_lanes.py_func)
+    generic = inspect.getsource(compiled.integrate_lanes.py_func)
     assert conditional_lane_accesses(generic) == []
     sources = []
     for case in KERNEL_CASES:
@@ -550,7 +542,7 @@ def test_lane_loops_access_memory_unconditionally(monkeypatch):
         sc = make_scenario(scen, damping=damping)
         f = dataclasses.replace(sc.formation, ell=ell)
         c = None if ctrl is None else make_controller(ctrl, f, sc.agents)
-        loop = kernels.CompiledLoop(sc.agents, f, c, u_sat)
+        loop = compiled.CompiledLoop(sc.agents, f, c, u_sat)
         with monkeypatch.context() as mp:
             if max_agents is not None:  # the generic springs kept
                 mp.setattr(specialise, "MAX_AGENTS", max_agents)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import formation_env
-from formation_env.core import graph, kernels
+from formation_env import compiled
+from formation_env.core import graph
 from formation_env.envs.gym_env import FormationGymEnv
 from formation_env.envs.vector import FormationVecEnv
 
@@ -100,7 +101,7 @@ def test_sb3_seed_gives_identical_rollouts():
     assert not np.array_equal(venv_a.reset(), venv_b.reset())
 
 
-@pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+@pytest.mark.skipif(not compiled.available(), reason="numba not installed")
 @pytest.mark.parametrize("case", CASES[:2], ids=["force", "residual-local-noise"])
 def test_numba_and_numpy_backends_agree(case):
     kw = dict(case)
@@ -163,7 +164,7 @@ def test_thousand_agent_formation_steps():
     assert err <= err0  # the reference controller reduces the largest error
 
 
-@pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+@pytest.mark.skipif(not compiled.available(), reason="numba not installed")
 @pytest.mark.parametrize("name", ["adaptive", "ida-pbc", "gradient"])
 @pytest.mark.parametrize("apply", [True, False])
 def test_kernel_matches_numpy_with_yaw_batch_parameters_and_saturation(name, apply):
@@ -192,7 +193,7 @@ def test_kernel_matches_numpy_with_yaw_batch_parameters_and_saturation(name, app
     for _ in range(20):
         st, info = step(st, 1e-2, plant, ctrl, uext, 30.0, "rk4", yaw=yaw, apply_controller=apply)
         info0 = info0 or info
-    loop = kernels.CompiledLoop(a, sc.formation, ctrl, u_sat=30.0)
+    loop = compiled.CompiledLoop(a, sc.formation, ctrl, u_sat=30.0)
     q2, p2, th2, acc2 = q.copy(), p.copy(), np.zeros((B, 4, 3)), np.zeros((B, 3))
     u, lam, ur = loop.advance(q2, p2, th2, acc2, 20, 1e-2, "rk4", uext, m=m, c=c, yaw=yaw,
                               apply_controller=apply)
@@ -205,10 +206,10 @@ def test_kernel_matches_numpy_with_yaw_batch_parameters_and_saturation(name, app
     np.testing.assert_array_equal(info0.lam, lam)
 
 
-@pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+@pytest.mark.skipif(not compiled.available(), reason="numba not installed")
 def test_threaded_large_batch_equals_one_thread(monkeypatch):
     """Batches >= STEP_PARALLEL_MIN_BATCH are split over threads; the numbers do not change."""
-    B = kernels.STEP_PARALLEL_MIN_BATCH + 17
+    B = compiled.STEP_PARALLEL_MIN_BATCH + 17
     out = []
     for threads in ("1", "2"):
         monkeypatch.setenv("FORMATION_ENV_THREADS", threads)

@@ -60,7 +60,7 @@ def register_controller(cls: type[Controller]) -> type[Controller]:
 
 
 class CompiledForm(NamedTuple):
-    """A controller as the compiled integrator (:func:`formation_env.core.kernels.integrate`)
+    """A controller as the compiled integrator (:func:`formation_env.compiled.loop.integrate`)
     evaluates it.
 
     ``kind`` selects the law, with :math:`\\xi` the regressor of damping model ``regressor``

@@ -6,7 +6,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from . import kernels
+from ..compiled.loop import CompiledLoop, use_compiled
 from .controllers import Adaptive, Controller, make_controller
 from .dynamics import EdgeOps, distance_errors, hamiltonian, kinetic_energy, spring_energy
 from .integrate import METHODS, State, StepInfo, step
@@ -29,7 +29,7 @@ class SimulationDiverged(RuntimeError):
 def _use_numba(backend: str, controller: Controller | None = None) -> bool:
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    return kernels.use_compiled(backend, controller, "controller")
+    return use_compiled(backend, controller, "controller")
 
 
 @dataclass
@@ -156,7 +156,7 @@ def simulate(
     use_numba = _use_numba(backend, controller)
     lead = q.shape[:-2]
     if use_numba:
-        loop = kernels.CompiledLoop(agents, scenario.formation, controller, u_sat)
+        loop = CompiledLoop(agents, scenario.formation, controller, u_sat)
         flat = [np.ascontiguousarray(a.reshape((-1,) + a.shape[len(lead):])) for a in state]
         state = State(*flat)
 

@@ -24,10 +24,10 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from ..compiled.reduce import mean_rows
 from ..core import checks
 from .actions import ActionCheck, to_real_array
 from .batched import BatchedEpisodes
-from .compiled import mean_rows
 from .task import EnvConfig, FormationTask, closed_error
 
 VIEWS = ("centralized", "shared")

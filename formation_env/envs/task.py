@@ -14,14 +14,14 @@ from types import SimpleNamespace
 import numpy as np
 import scipy.sparse as sp
 
-from ..core import checks, kernels
+from ..compiled import PAIRWISE_BLOCK, CompiledLoop, CompiledPeriod, Observer, use_compiled
+from ..core import checks
 from ..core.controllers import CONTROLLERS, Adaptive, make_controller
 from ..core.dynamics import EdgeOps, hamiltonian, kinetic_energy, spring_energy, to_body
 from ..core.integrate import METHODS, State, rates, step
 from ..core.params import DAMPING_MODELS, Scenario
 from ..core.presets import validate_scenario
 from ..task_registry import get_task
-from .compiled import PAIRWISE_BLOCK, CompiledPeriod
 from .layout import LINK_SIZE, NBR_SIZE, OBS_OPTIONS, OPTIONAL_BLOCKS, ObsLayout
 from .rewards import ERROR_SCALE, R_MIN, REWARDS, bounded
 
@@ -341,9 +341,9 @@ class FormationTask:
         self._loop_controller = None if self.measured else self.reference
         # a reference in the integrator without a compiled form runs on the numpy path ("auto",
         # one warning); a sampled reference is numpy code between compiled periods
-        self.use_numba = kernels.use_compiled(cfg.backend, self._loop_controller, "reference")
+        self.use_numba = use_compiled(cfg.backend, self._loop_controller, "reference")
         if self.use_numba:
-            self.loop = kernels.CompiledLoop(a, f, self._loop_controller, cfg.u_sat)
+            self.loop = CompiledLoop(a, f, self._loop_controller, cfg.u_sat)
         self.sensing = bool(cfg.dropout > 0 or cfg.sense_radius is not None or cfg.obs_links)
         self.needs_rng = bool(cfg.obs_noise > 0 or cfg.dropout > 0)
         """Whether the sensor model draws random numbers (noise, dropout) at every step."""
@@ -414,7 +414,7 @@ class FormationTask:
         self.pair_start = self.pair_start.astype(np.int64)
         self._zeros = {}
         if self.use_numba:
-            self.observer = kernels.Observer(
+            self.observer = Observer(
                 a.planar, self.n_free, self._v_col, a.g, self._gamma, self._adaptive, self.pair_i,
                 self.pair_j, self._nbr_col, self.pair_d, self.pair_start, self.ops.i, self.ops.j,
                 f.d, f.K, f.ell, self._pi, self._pj)
@@ -562,7 +562,7 @@ class FormationTask:
 
     def _control_period(self, b: Batch, u_ext: np.ndarray, rng):
         """The control period on the compiled path, in one call
-        (:class:`~formation_env.envs.compiled.CompiledPeriod`): ``(u, lam, u_ref, summary,
+        (:class:`~formation_env.compiled.dispatch.CompiledPeriod`): ``(u, lam, u_ref, summary,
         (reason, terminated, truncated))`` as :meth:`_period` returns them, and the rewards of
         the default reward (else None). The sensor noise is drawn first (nothing else draws in
         between)."""
@@ -697,7 +697,7 @@ class FormationTask:
                     obs[:, col] = self._optional_values(name, b, u_ref)[:, agent, entry]
 
     def _summarize_numpy(self, b: Batch, noise, obs, err, stats) -> None:
-        """The numpy twin of :func:`formation_env.core.kernels.observe_batch`."""
+        """The numpy twin of :func:`formation_env.compiled.observe.observe_batch`."""
         nb = b.q.shape[0]
         v = b.p / b.m[..., None]
         v[:, self.agents.planar, 2] = 0.0

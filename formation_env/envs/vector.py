@@ -43,10 +43,11 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..core import checks, kernels
+from ..compiled.jit import available
+from ..compiled.reduce import mean_rows, row_max_abs, unpack_columns
+from ..core import checks
 from .actions import ActionCheck, to_real_array
 from .batched import BatchedEpisodes
-from .compiled import mean_rows, unpack_columns
 from .task import EnvConfig, FormationTask, closed_error
 
 VIEWS = ("centralized", "grouped")
@@ -163,7 +164,7 @@ class FormationVectorEnv(VectorEnv):
             shape = (nb, self._act_agent.size)
             if a.shape != shape:
                 raise ValueError(f"actions must have shape {shape}, got {a.shape}")
-            if kernels.available() and a.dtype in _UNPACKED:
+            if available() and a.dtype in _UNPACKED:
                 out = unpack_columns(np.ascontiguousarray(a), self._act_flat, task.n_agents)
             else:
                 out = np.zeros((nb, task.n_agents, 3))
@@ -291,8 +292,8 @@ class FormationVectorEnv(VectorEnv):
 def _max_abs(err: np.ndarray) -> np.ndarray:
     """max_k |e_k| per formation, (B,): ``np.abs(err).max(axis=1)`` (compiled when numba is
     there: numpy's reduction over rows of a few edges costs more than the rest of the infos)."""
-    if kernels.available() and err.shape[1] > 0:
-        return kernels.row_max_abs(np.ascontiguousarray(err))
+    if available() and err.shape[1] > 0:
+        return row_max_abs(np.ascontiguousarray(err))
     return np.abs(err).max(axis=1)
 
 

@@ -1,6 +1,6 @@
 """The compiled control period specialised to one task's structure, for large batches.
 
-:func:`~formation_env.core.kernels.integrate_lanes` serves every task: the controller's law, the
+:func:`~formation_env.compiled.lanes.integrate_lanes` serves every task: the controller's law, the
 regressors, the frames, saturation, the actuator lag and the integrator are arguments, so inside
 its vectorised episode loops each of them is a select (both sides computed), and the springs run
 over edge indices known only at run time. For one task they are all fixed. This module writes a
@@ -15,7 +15,7 @@ arithmetic is the same, operation for operation, and the numbers the same bit fo
   gradient summed in edge order, as the generic kernel sums it).
 
 For formations of at most :data:`MAX_AGENTS` agents the observation pass that follows the
-integration (:func:`~formation_env.core.kernels.observe_batch`) is written out too
+integration (:func:`~formation_env.compiled.observe.observe_batch`) is written out too
 (:func:`observe_source`): every layout column and index a literal, one episode straight-line
 code. It is a transcription, not a rewrite of the source, so it carries the hash of the source it
 was checked against (:data:`OBSERVE_SHA`); an edit of ``observe_batch`` raises
@@ -27,9 +27,9 @@ selects), and its new state written back only when it is finite, so the period n
 copies of the state nor a put-back. A task without sensor noise adds 0.0 there instead of
 reading its zero noise arrays (``Structure.noiseless``).
 
-The copy, with :func:`~formation_env.core.kernels.integrate`,
-:func:`~formation_env.envs.compiled.control_period` and
-:func:`~formation_env.envs.compiled.rollout_periods` calling it, is written as a module into
+The copy, with :func:`~formation_env.compiled.loop.integrate`,
+:func:`~formation_env.compiled.period.control_period` and
+:func:`~formation_env.compiled.period.rollout_periods` calling it, is written as a module into
 :func:`cache_dir` and compiled by numba with its disk cache, like the package's own kernels: the
 first use of a structure compiles it (25 to 40 s measured on a 2-vCPU machine), later
 processes load it. The file name is a hash of the generated source and of the sources it
@@ -48,6 +48,14 @@ import sys
 import threading
 from pathlib import Path
 from typing import NamedTuple
+
+from .lanes import integrate_lanes
+from .loop import integrate
+from .observe import observe_batch
+from .period import control_period, control_period_claimed, rollout_periods, rollout_periods_claimed
+
+# the package's modules whose names the generated module sees (its callees and constants)
+_NAMESPACE = ("jit", "rows", "lanes", "loop", "observe", "reduce", "threads", "period")
 
 MAX_AGENTS = 8
 """Formations of up to this many agents get the springs written out edge by edge (3 positions
@@ -103,7 +111,7 @@ def cache_dir() -> Path:
 
 class ObsStructure(NamedTuple):
     """What a specialised observation pass fixes: the layout's columns and index arrays (the
-    packed constants of :class:`~formation_env.core.kernels.Observer`; gains, lengths and
+    packed constants of :class:`~formation_env.compiled.observe.Observer`; gains, lengths and
     gravity stay arguments)."""
 
     planar: tuple[bool, ...]
@@ -181,7 +189,7 @@ class GenerationError(RuntimeError):
 def _find(src: str, anchor: str) -> int:
     """The index of ``anchor`` in ``src``, which must hold it exactly once."""
     if src.count(anchor) != 1:
-        raise GenerationError(f"formation_env.core.specialise: the generic kernel changed; "
+        raise GenerationError(f"formation_env.compiled.specialise: the generic kernel changed; "
                               f"{anchor.strip()[:60]!r} occurs {src.count(anchor)} times, "
                               "expected once")
     return src.index(anchor)
@@ -235,11 +243,9 @@ def _edges_source(ei, ej, ell: int) -> str:
 
 def lanes_source(st: Structure) -> str:
     """The source of ``integrate_lanes`` specialised to ``st``."""
-    from . import kernels
-
     planar, ei, ej, ell, kind, creg, damp, rot, apply, lagged, has_sat, method = st[:12]
     ei, ej = list(ei), list(ej)
-    src = inspect.getsource(kernels.integrate_lanes.py_func)
+    src = inspect.getsource(integrate_lanes.py_func)
     # the flags: constants from the first line on (the arguments keep their names and types).
     # An exponent other than 2 stays an argument: a constant one would let LLVM rewrite
     # r ** -1.0 as 1 / r, which need not round as pow does.
@@ -280,17 +286,15 @@ def lanes_source(st: Structure) -> str:
 
 OBSERVE_SHA = "e28dbdfaacd91fc4"
 """sha256 (first 16 hex digits) of the source of
-:func:`~formation_env.core.kernels.observe_batch` that :func:`observe_source` transcribes. When
+:func:`~formation_env.compiled.observe.observe_batch` that :func:`observe_source` transcribes. When
 that source changes, :func:`observe_source` raises :class:`GenerationError` until the
 transcription is checked against it and this hash updated."""
 
 
 def _check_observe_transcription() -> None:
-    from . import kernels
-
-    sha = hashlib.sha256(inspect.getsource(kernels.observe_batch.py_func).encode()).hexdigest()
+    sha = hashlib.sha256(inspect.getsource(observe_batch.py_func).encode()).hexdigest()
     if sha[:16] != OBSERVE_SHA:
-        raise GenerationError("formation_env.core.specialise: kernels.observe_batch changed "
+        raise GenerationError("formation_env.compiled.specialise: observe_batch changed "
                               f"(sha {sha[:16]}, transcribed {OBSERVE_SHA}); check "
                               "observe_source against it, then update OBSERVE_SHA")
 
@@ -441,7 +445,7 @@ def _observe_lanes(st: Structure, pad: str) -> tuple[str, str, int]:
     rows of their own, then a loop that stores an episode's outputs in ``obs``, ``err_out`` and
     ``stats`` (the caller appends the write-back of its state to that loop). ``stats0``:
     ``V``'s row of ``stats``' first column. Every loop but the stores runs over all
-    :data:`~formation_env.core.kernels.LANES` lanes (a constant trip count; the spare lanes of a
+    :data:`~formation_env.compiled.lanes.LANES` lanes (a constant trip count; the spare lanes of a
     last, partial chunk hold copies of its last episode, see :func:`period_lanes_source`); the
     stores run over the chunk's ``nl`` episodes."""
     o = st.obs
@@ -574,13 +578,13 @@ def period_lanes_source(st: Structure) -> str:
     """``period_lanes``: the specialised ``integrate_lanes`` that also observes each episode from
     its lanes at the end of its chunk (the written-out pass of :func:`observe_source`, reading the
     state where the integrator holds it) and writes an episode's new state back only when it is
-    finite by :func:`~formation_env.envs.compiled.control_period`'s test (the largest \\|entry\\|
+    finite by :func:`~formation_env.compiled.period.control_period`'s test (the largest \\|entry\\|
     below ``state_limit``): otherwise the arrays keep the state at the start of the period, which
     is what that function's put-back restores. Its arguments: ``integrate_lanes``' and then
     ``nv, nr, obs, err_out, stats``, the observer's ``agent_vec, pair_d, edge_val, ell`` and
     ``state_limit``.
 
-    Its episode loops run over all :data:`~formation_env.core.kernels.LANES` lanes of every
+    Its episode loops run over all :data:`~formation_env.compiled.lanes.LANES` lanes of every
     chunk, a trip count LLVM knows, so that a loop needs no remainder and no run-time count
     (0.92x to 1.0x of the period's time at B = 8192 on one core, depending on the task,
     measured). The spare lanes of a last, partial chunk (``nl < LANES`` episodes) are loaded
@@ -664,10 +668,8 @@ def period_source(st: Structure) -> str:
     of the state, the integration, the observation pass and the put-back replaced by one call of
     ``period_lanes`` (a batch smaller than ``lanes_min``, which the rows kernel integrates, goes
     to the package's ``control_period``)."""
-    from ..envs import compiled
-
-    src = inspect.getsource(compiled.control_period.py_func)
-    params = ", ".join(inspect.signature(compiled.control_period.py_func).parameters)
+    src = inspect.getsource(control_period.py_func)
+    params = ", ".join(inspect.signature(control_period.py_func).parameters)
     _find(src, _PERIOD_TEST)  # period_lanes writes back exactly the states this test keeps
     i0 = _find(src, _PERIOD_COPIES)
     i1 = _find(src, _PERIOD_OBSERVED) + len(_PERIOD_OBSERVED)
@@ -685,10 +687,10 @@ def period_source(st: Structure) -> str:
 def _imported_sources() -> str:
     """The sources the generated module's compiled code depends on (its callees and the
     constants frozen into it)."""
-    from ..envs import compiled
-    from . import integrate, kernels
+    from ..core import integrate as reference
 
-    return inspect.getsource(kernels) + inspect.getsource(compiled) + inspect.getsource(integrate)
+    mods = [importlib.import_module(f"{__package__}.{name}") for name in _NAMESPACE]
+    return "".join(inspect.getsource(m) for m in (*mods, reference))
 
 
 def _observe_written_out(st: Structure) -> bool:
@@ -699,29 +701,27 @@ def module_source(st: Structure) -> str:
     """The whole generated module: the specialised ``integrate_lanes`` (and ``observe_batch``,
     for small formations) and the package's ``integrate``, ``control_period`` and
     ``rollout_periods`` calling them."""
-    from ..envs import compiled
-    from . import kernels
-
     parts = [
-        '"""Generated by formation_env.core.specialise for the structure\n'
+        '"""Generated by formation_env.compiled.specialise for the structure\n'
         f"{st!r}\n(do not edit: a change of the package's kernels writes a new module).\"\"\"\n",
         "import numpy as np\n",
-        "from formation_env.core import kernels as _kernels\n",
-        "from formation_env.envs import compiled as _compiled\n",
-        "globals().update({k: v for k, v in vars(_kernels).items() if not k.startswith('__')})\n",
-        "globals().update({k: v for k, v in vars(_compiled).items() if not k.startswith('__')})\n",
+        "import importlib as _importlib\n",
+        f"for _name in {_NAMESPACE!r}:\n",
+        f"    _mod = _importlib.import_module('{__package__}.' + _name)\n",
+        "    globals().update({k: v for k, v in vars(_mod).items() if not k.startswith('__')})\n",
         "\n\n" + lanes_source(st),
-        "\n\n" + inspect.getsource(kernels.integrate.py_func),
+        "\n\n" + inspect.getsource(integrate.py_func),
     ]
     if _observe_written_out(st):
         parts += ["\n\n" + observe_source(st), "\n\n" + period_lanes_source(st),
-                  "\n\n_generic_control_period = _compiled.control_period\n",
+                  "\n\n_generic_control_period = "
+                  f"_importlib.import_module('{__package__}.period').control_period\n",
                   "\n\n" + period_source(st)]
     else:
-        parts.append("\n\n" + inspect.getsource(compiled.control_period.py_func))
-    parts.append("\n\n" + inspect.getsource(compiled.control_period_claimed.py_func))
-    parts.append("\n\n" + inspect.getsource(compiled.rollout_periods.py_func))
-    parts.append("\n\n" + inspect.getsource(compiled.rollout_periods_claimed.py_func))
+        parts.append("\n\n" + inspect.getsource(control_period.py_func))
+    parts.append("\n\n" + inspect.getsource(control_period_claimed.py_func))
+    parts.append("\n\n" + inspect.getsource(rollout_periods.py_func))
+    parts.append("\n\n" + inspect.getsource(rollout_periods_claimed.py_func))
     return "".join(parts)
 
 
