@@ -164,3 +164,22 @@ def test_unpack_columns_is_the_fancy_index():
         assert got.shape == want.shape and got.dtype == want.dtype
         assert_same_bits(got, want)
 
+
+
+def test_plans_name_the_kernels_arguments():
+    """PeriodPlan's fields are control_period's arguments after ``rewards`` (and rollout_periods'
+    after ``r_min``), LoopPack's integrate's after ``inv_tau``, ObsPack's observe_batch's after
+    ``rot``: ``*plan`` passes each by its name's position."""
+    import inspect
+
+    from formation_env.compiled.loop import LoopPack
+    from formation_env.compiled.observe import ObsPack
+
+    def after(fn, name):
+        params = list(inspect.signature(getattr(fn, "py_func", fn)).parameters)
+        return tuple(params[params.index(name) + 1:])
+
+    assert compiled.PeriodPlan._fields == after(compiled.control_period, "rewards")
+    assert compiled.PeriodPlan._fields == after(compiled.rollout_periods, "r_min")
+    assert LoopPack._fields == after(compiled.integrate, "inv_tau")
+    assert ObsPack._fields == after(compiled.observe_batch, "rot")

@@ -42,9 +42,11 @@ KERNEL_CASES = {
 
 
 def _plan_like(loop, method, rot, apply, lagged):
-    """The head of a CompiledPeriod plan (what :func:`specialise.structure` reads)."""
-    return (1, 0.01, method, apply, rot, 10.0 if lagged else 0.0, 0, 0, 0, False, None,
-            *loop.packed)
+    """A CompiledPeriod plan without an observer (what :func:`specialise.structure` reads)."""
+    return compiled.PeriodPlan.build(
+        loop.packed, n_steps=1, h=0.01, method=method, apply=apply, rot=rot,
+        inv_tau=10.0 if lagged else 0.0, state_limit=0, collision_dist=0, max_steps=0,
+        score=False, score_scale=None)
 
 
 @pytest.mark.parametrize("case", list(KERNEL_CASES))
@@ -455,7 +457,7 @@ def troubled_batch(task, rng, nb, rows=None):
         i, j, k, l = rows
         b.p[i, 0, 0] = np.nan
         b.q[j, 1, 1] = np.inf
-        b.theta[k, 2, 0] = 10 * task._period_call.plan[6]  # beyond state_limit: put back
+        b.theta[k, 2, 0] = 10 * task._period_call.plan.state_limit  # beyond state_limit: put back
         b.q[l, 0] = b.q[l, 1]  # a collision
     b.steps[:] = rng.integers(0, task.config.max_steps, nb)
     return b

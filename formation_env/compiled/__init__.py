@@ -32,7 +32,13 @@ from .loop import (
     use_compiled,
 )
 from .observe import Observer, observe_batch
-from .period import control_period, control_period_claimed, rollout_periods, rollout_periods_claimed
+from .period import (
+    PeriodPlan,
+    control_period,
+    control_period_claimed,
+    rollout_periods,
+    rollout_periods_claimed,
+)
 from .reduce import PAIRWISE_BLOCK, block_sum, mean_rows, row_max_abs, row_mean, unpack_columns
 from .rows import integrate_rows
 from .threads import (
@@ -60,6 +66,7 @@ __all__ = [
     "CompiledLoop",
     "CompiledPeriod",
     "Observer",
+    "PeriodPlan",
     "available",
     "block_sum",
     "claim",

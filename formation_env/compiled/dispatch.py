@@ -9,6 +9,7 @@ import numpy as np
 from .loop import METHOD_CODE, CompiledLoop
 from .observe import Observer
 from .period import (
+    PeriodPlan,
     control_period,
     control_period_claimed,
     rollout_periods,
@@ -50,10 +51,12 @@ class CompiledPeriod:
         if self.scored and len(score_scale) > PAIRWISE_BLOCK:
             raise ValueError(f"the compiled period scores at most {PAIRWISE_BLOCK} edges")
         scale = np.ones(1) if score_scale is None else np.array(score_scale, np.float64)
-        self.plan = (int(n_steps), float(h), METHOD_CODE[method], bool(apply_controller),
-                     bool(rot), 1.0 / tau if tau > 0 else 0.0, float(state_limit),
-                     float(collision_dist), int(max_steps), self.scored, scale, *loop.packed,
-                     *observer.packed)
+        self.plan = PeriodPlan.build(
+            loop.packed, observer.packed, n_steps=int(n_steps), h=float(h),
+            method=METHOD_CODE[method], apply=bool(apply_controller), rot=bool(rot),
+            inv_tau=1.0 / tau if tau > 0 else 0.0, state_limit=float(state_limit),
+            collision_dist=float(collision_dist), max_steps=int(max_steps), score=self.scored,
+            score_scale=scale)
         self.lanes_min = loop.lanes_min  # smaller batches (or larger formations) run rows
         # the module of compiled.specialise, loaded at the first large batch (False: it could not be)
         self._specialised = None

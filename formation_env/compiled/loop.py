@@ -21,6 +21,8 @@ episode index innermost, so its loops compile to vector instructions (batches fr
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ..core.controllers import CompiledForm, Controller
@@ -113,6 +115,24 @@ LANES_MAX_AGENTS = 128
 longer fits in cache."""
 
 
+class LoopPack(NamedTuple):
+    """The constant arguments of :func:`integrate` after ``inv_tau``, by their parameter names
+    (:attr:`CompiledLoop.packed`; ``tests/test_compiled_period.py`` holds the names to the
+    signature). A tuple: ``integrate(..., *pack)`` passes them in order."""
+
+    planar: np.ndarray
+    vec: np.ndarray
+    scal: np.ndarray
+    edge_idx: np.ndarray
+    edge_val: np.ndarray
+    damp: int
+    kind: int
+    creg: int
+    ell: int
+    has_sat: bool
+    lanes_min: int
+
+
 class CompiledLoop:
     """Packs a plant and a controller into the arrays :func:`integrate` takes.
 
@@ -160,10 +180,10 @@ class CompiledLoop:
         # large for its scratch to stay in cache)
         self.lanes_min = (int(LANES_MIN_BATCH) if n <= LANES_MAX_AGENTS
                           else np.iinfo(np.int64).max)
-        self.packed = (self.planar, _own(np.stack([self.g, self.R_d, cg, cc, cRd, gamma, k_v])),
-                       _own(np.stack([cm, self.usat])), _own(np.stack([ei, ej])),
-                       _own(np.stack([d, K])), self.damp, kind, creg, ell, self.has_sat,
-                       self.lanes_min)
+        self.packed = LoopPack(
+            self.planar, _own(np.stack([self.g, self.R_d, cg, cc, cRd, gamma, k_v])),
+            _own(np.stack([cm, self.usat])), _own(np.stack([ei, ej])), _own(np.stack([d, K])),
+            self.damp, kind, creg, ell, self.has_sat, self.lanes_min)
 
     def _zeros(self, nb: int) -> np.ndarray:
         z = self._zero_cache.get(nb)

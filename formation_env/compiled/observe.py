@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from .jit import _njit, _own
@@ -135,6 +137,22 @@ def observe_batch(q, p, theta, c, m, cy, sy, nv, nr, obs, err_out, stats,
         stats[b, 6] = -sq_err / ne
 
 
+class ObsPack(NamedTuple):
+    """The constant arguments of :func:`observe_batch` after ``rot``, by their parameter names
+    (:attr:`Observer.packed`)."""
+
+    agent: np.ndarray  # (3, N) OBS_AGENT
+    agent_vec: np.ndarray  # (2, N, 3) OBS_AGENT_VEC
+    pair: np.ndarray  # (3, P) OBS_PAIR
+    pair_d: np.ndarray
+    pair_start: np.ndarray
+    edge_idx: np.ndarray
+    edge_val: np.ndarray
+    ell: int
+    adaptive: bool
+    coll: np.ndarray
+
+
 class Observer:
     """The constant arrays of :func:`observe_batch` for one observation layout, packed once.
 
@@ -145,12 +163,11 @@ class Observer:
     def __init__(self, planar, n_free, v_col, g, gamma, adaptive, pair_i, pair_j, nbr_col,
                  pair_d, pair_start, ei, ej, d, K, ell, pi, pj):
         i64, f64 = np.int64, np.float64
-        self.packed = (_own(np.stack([planar, n_free, v_col]), i64),
-                       _own(np.stack([g, gamma]), f64),
-                       _own(np.stack([pair_i, pair_j, nbr_col]), i64), _own(pair_d, f64),
-                       _own(pair_start, i64), _own(np.stack([ei, ej]), i64),
-                       _own(np.stack([d, K]), f64), int(ell), bool(adaptive),
-                       _own(np.stack([pi, pj]), i64))
+        self.packed = ObsPack(
+            _own(np.stack([planar, n_free, v_col]), i64), _own(np.stack([g, gamma]), f64),
+            _own(np.stack([pair_i, pair_j, nbr_col]), i64), _own(pair_d, f64),
+            _own(pair_start, i64), _own(np.stack([ei, ej]), i64), _own(np.stack([d, K]), f64),
+            int(ell), bool(adaptive), _own(np.stack([pi, pj]), i64))
 
     def observe(self, q, p, theta, c, m, cy, sy, rot: bool, nv, nr, obs, err, stats) -> None:
         """Write the observations, edge errors and statistics of a batch into ``obs``, ``err``,

@@ -12,13 +12,73 @@ numpy's order); a step costs one call from Python instead of some forty small nu
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from .jit import _njit
-from .loop import integrate
-from .observe import observe_batch
+from .loop import LoopPack, integrate
+from .observe import ObsPack, observe_batch
 from .reduce import _max_abs, block_sum
 from .threads import claim
+
+
+class PeriodPlan(NamedTuple):
+    """The constant arguments of :func:`control_period` (after ``rewards``), by their parameter
+    names: what :class:`~formation_env.compiled.dispatch.CompiledPeriod` builds once per task
+    and passes as ``*plan`` (a tuple, so the call is positional), and what
+    :func:`~formation_env.compiled.specialise.structure` reads by name. The integrator's part is
+    a :class:`~formation_env.compiled.loop.LoopPack`, the observer's (``o_``...) an
+    :class:`~formation_env.compiled.observe.ObsPack`; :meth:`build` puts them together.
+    ``tests/test_compiled_period.py`` holds the fields to the kernels' signatures."""
+
+    n_steps: int
+    h: float
+    method: int
+    apply: bool
+    rot: bool
+    inv_tau: float
+    state_limit: float
+    collision_dist: float
+    max_steps: int
+    score: bool
+    score_scale: np.ndarray
+    planar: np.ndarray
+    vec: np.ndarray
+    scal: np.ndarray
+    edge_idx: np.ndarray
+    edge_val: np.ndarray
+    damp: int
+    kind: int
+    creg: int
+    ell: int
+    has_sat: bool
+    lanes_min: int
+    o_agent: np.ndarray | None = None
+    o_agent_vec: np.ndarray | None = None
+    o_pair: np.ndarray | None = None
+    o_pair_d: np.ndarray | None = None
+    o_pair_start: np.ndarray | None = None
+    o_edge_idx: np.ndarray | None = None
+    o_edge_val: np.ndarray | None = None
+    o_ell: int | None = None
+    adaptive: bool | None = None
+    coll: np.ndarray | None = None
+
+    @classmethod
+    def build(cls, loop: LoopPack, obs: ObsPack | None = None, **head) -> PeriodPlan:
+        """The plan of the head fields ``n_steps`` ... ``score_scale`` (keywords), the
+        integrator's ``loop`` and the observer's ``obs`` (None: no observer fields, a plan only
+        :func:`~formation_env.compiled.specialise.structure` reads)."""
+        fields = {**head, **loop._asdict()}
+        if obs is not None:
+            fields.update({_OBS_FIELD[k]: v for k, v in obs._asdict().items()})
+        return cls(**fields)
+
+
+_OBS_FIELD = {name: name if name in ("adaptive", "coll") else f"o_{name}"
+              for name in ObsPack._fields}
+""":class:`~formation_env.compiled.observe.ObsPack`'s fields by their :class:`PeriodPlan` names."""
 
 
 @_njit

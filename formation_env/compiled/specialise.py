@@ -154,21 +154,21 @@ def _ints(x) -> tuple[int, ...]:
 
 
 def structure(plan, noiseless: bool = False) -> Structure:
-    """The :class:`Structure` of a ``CompiledPeriod.plan``
-    (``obs`` from its observer's part, when the plan has one). ``noiseless``: the caller's
-    sensor noise arrays ``nv, nr`` are always zeros."""
-    _, _, method, apply, rot, inv_tau = plan[:6]
-    planar, _, _, edge_idx, _, damp, kind, creg, ell, has_sat = plan[11:21]
+    """The :class:`Structure` of a :class:`~formation_env.compiled.period.PeriodPlan` (read
+    by field name; ``obs`` from its observer's fields, when the plan has them). ``noiseless``:
+    the caller's sensor noise arrays ``nv, nr`` are always zeros."""
     obs = None
-    if len(plan) > 22:
-        agent, _, pair, _, pair_start, o_edge_idx, _, o_ell, adaptive, coll = plan[22:32]
+    if plan.o_agent is not None:
+        agent, pair = plan.o_agent, plan.o_pair
         obs = ObsStructure(tuple(bool(x) for x in agent[0]), _ints(agent[1]), _ints(agent[2]),
-                           _ints(pair[0]), _ints(pair[1]), _ints(pair[2]), _ints(pair_start),
-                           _ints(o_edge_idx[0]), _ints(o_edge_idx[1]), int(o_ell),
-                           bool(adaptive), _ints(coll[0]), _ints(coll[1]))
-    return Structure(tuple(bool(x) for x in planar), _ints(edge_idx[0]), _ints(edge_idx[1]),
-                     int(ell), int(kind), int(creg), int(damp), bool(rot), bool(apply),
-                     bool(inv_tau > 0.0), bool(has_sat), int(method), obs,
+                           _ints(pair[0]), _ints(pair[1]), _ints(pair[2]),
+                           _ints(plan.o_pair_start), _ints(plan.o_edge_idx[0]),
+                           _ints(plan.o_edge_idx[1]), int(plan.o_ell), bool(plan.adaptive),
+                           _ints(plan.coll[0]), _ints(plan.coll[1]))
+    return Structure(tuple(bool(x) for x in plan.planar), _ints(plan.edge_idx[0]),
+                     _ints(plan.edge_idx[1]), int(plan.ell), int(plan.kind), int(plan.creg),
+                     int(plan.damp), bool(plan.rot), bool(plan.apply), bool(plan.inv_tau > 0.0),
+                     bool(plan.has_sat), int(plan.method), obs,
                      bool(noiseless) and obs is not None)
 
 
