@@ -215,8 +215,25 @@ def test_modules_are_written_to_the_cache_dir_by_content(tmp_path, monkeypatch):
 
 
 def test_a_changed_generic_kernel_is_named():
-    with pytest.raises(RuntimeError, match="the generic kernel changed.*expected once"):
-        specialise._once("    x = 1\n", "    lagged = inv_tau > 0.0\n", "")
+    """A node the rewrite needs and does not find (or finds twice) is named."""
+    import ast
+
+    tree = ast.parse("def f(inv_tau):\n    x = 1\n")
+    with pytest.raises(specialise.GenerationError, match="the generic kernel changed; the "
+                       "assignment of lagged found 0 times, expected 1"):
+        specialise._splice(tree, lambda s: isinstance(s, ast.Assign)
+                           and specialise._same(s.targets[0], "lagged"), lambda s: [],
+                           "the assignment of lagged")
+
+
+def test_rewrite_reads_the_kernels_structure_not_their_text():
+    """The rewrite matches syntax trees: a statement written with other spacing, line breaks
+    or comments is the same statement."""
+    import ast
+
+    (stmt,) = ast.parse("W[a,0,_GRAD,l]=(\n    0.0)  # zeroed\n").body
+    assert specialise._same(stmt, "W[a, 0, _GRAD, l] = 0.0")
+    assert not specialise._same(stmt, "W[a, 1, _GRAD, l] = 0.0")
 
 
 def test_alternating_kinds_keep_one_agent_loop():
@@ -322,11 +339,12 @@ def _observe_fns(scenario, options, ell):
 @pytest.mark.parametrize("case", list(OBSERVE_CASES))
 def test_written_out_observation_pass_has_the_generic_bits(case):
     task, plan, written = _observe_fns(*OBSERVE_CASES[case])
-    n, n_pairs, rot = task.n_agents, task.pair_i.size, plan[4]
+    n, n_pairs, rot = task.n_agents, task.pair_i.size, plan.rot
     nb = 37
     rng = np.random.default_rng(11)
     # the constants too: gravity, gains, lengths and weights that round differently
-    consts = list(plan[22:32])
+    consts = [getattr(plan, f) for f in compiled.PeriodPlan._fields[22:]]
+    assert compiled.PeriodPlan._fields[22] == "o_agent"
     for k in (1, 3, 6):  # agent_vec (g, gamma), pair_d, edge_val (d, K)
         consts[k] = rng.uniform(0.3, 3.0, consts[k].shape)
     for trial in range(3):
@@ -348,14 +366,23 @@ def test_written_out_observation_pass_has_the_generic_bits(case):
             assert_same_bits(x, y)
 
 
-def test_observation_transcription_is_checked_against_the_generic_source(monkeypatch):
-    task, plan, _ = _observe_fns("triangle", {}, None)
-    st = specialise.structure(plan)
-    monkeypatch.setattr(specialise, "OBSERVE_SHA", "0" * 16)
-    with pytest.raises(specialise.GenerationError, match="observe_batch changed"):
-        specialise.observe_source(st)
-    with pytest.raises(specialise.GenerationError):
-        specialise.module_source(st)
+OBSERVE_BATCH_TREE = "0243f191caafce30"
+"""sha256 (16 hex digits) of the syntax tree of ``observe_batch`` (without its docstring)
+that the written-out pass of ``specialise.observe_source`` was checked against."""
+
+
+def test_observation_pass_template_was_checked_against_the_generic_pass():
+    """The written-out observation pass is the specialiser's own template: the numbers of the
+    generic pass are held to it by test_written_out_observation_pass_has_the_generic_bits, and
+    this test names the template when ``observe_batch`` changes (its syntax tree: formatting,
+    comments and docstrings do not count)."""
+    import hashlib
+
+    tree = specialise._dump(specialise._tree(compiled.observe_batch))
+    digest = hashlib.sha256(tree.encode()).hexdigest()[:16]
+    assert digest == OBSERVE_BATCH_TREE, (
+        "observe_batch changed: check specialise._observe_blocks (the written-out pass) against "
+        f"it, then set OBSERVE_BATCH_TREE = {digest!r}")
 
 
 def test_fused_period_checks_the_generic_periods_test(monkeypatch):
@@ -363,8 +390,8 @@ def test_fused_period_checks_the_generic_periods_test(monkeypatch):
     _, plan, _ = _observe_fns("triangle", {}, None)
     st = specialise.structure(plan)
     assert "period_lanes(" in specialise.period_source(st)
-    monkeypatch.setattr(specialise, "_PERIOD_TEST", "        if not stats[b, 5] <= state_limit:")
-    with pytest.raises(specialise.GenerationError, match="occurs 0 times"):
+    monkeypatch.setattr(specialise, "_PERIOD_TEST", "not stats[b, 5] <= state_limit")
+    with pytest.raises(specialise.GenerationError, match="found 0 times"):
         specialise.period_source(st)
 
 
@@ -382,7 +409,7 @@ def test_fused_period_runs_every_lane_and_stores_the_chunks_episodes(case):
     stores = [after.strip() for bound, _, after in per_episode if bound == "nl"]
     loads = [index for bound, index, _ in per_episode if bound == "LANES"]
     assert [line.split("[")[0] for line in stores] == ["for a in range(n):", "obs"]
-    assert loads == ["min(b0 + l, nb - 1)  # a spare lane: the last one",
+    assert loads == ["min(b0 + l, nb - 1)",  # a spare lane: the last one
                      *(["min(b0 + l, nb - 1)"] if noisy else [])]  # the noise
     assert src.count("range(nl)") == 2  # only those two loops
     # a store into a batch array from a loop over every lane is refused, naming the line

@@ -1,57 +1,74 @@
 """The compiled control period specialised to one task's structure, for large batches.
 
-:func:`~formation_env.compiled.lanes.integrate_lanes` serves every task: the controller's law, the
-regressors, the frames, saturation, the actuator lag and the integrator are arguments, so inside
-its vectorised episode loops each of them is a select (both sides computed), and the springs run
-over edge indices known only at run time. For one task they are all fixed. This module writes a
-copy of the kernel with them fixed, derived from the generic kernel's own source (so the
-arithmetic is the same, operation for operation, and the numbers the same bit for bit):
+:func:`~formation_env.compiled.lanes.integrate_lanes` serves every task: the controller's law,
+the regressors, the frames, saturation, the actuator lag and the integrator are arguments, so
+inside its vectorised episode loops each of them is a select (both sides computed), and the
+springs run over edge indices known only at run time. For one task they are all fixed. This
+module writes a copy of the kernel with them fixed, by a structural transformation of the
+generic kernel (so the arithmetic is the same, operation for operation, and the numbers the same
+bit for bit). The kernel is read as the syntax tree of its Python source (:mod:`ast`) and
+changed at nodes found by their structure, never by their text (formatting, comments and
+docstrings do not count: ``tests/test_specialise_format.py`` generates the modules from a
+``ruff format``-ed copy of the package and compares the trees):
 
-- the flags become constants (LLVM then drops the branches not taken);
-- the agent loop is split into runs of planar and free agents (agents in index order, so every
-  sum over agents keeps its order), each with its planarity a constant;
-- for formations of at most :data:`MAX_AGENTS` agents, the springs are written out edge by edge
-  in one loop over the episodes, positions and gradients held in registers (each agent's
-  gradient summed in edge order, as the generic kernel sums it).
+- the flags become constants, assigned first thing (LLVM then drops the branches not taken),
+  and the assignment of ``lagged`` a constant;
+- the agent loop (the ``for a in range(n)`` whose body starts ``pl = planar[a]``) is split into
+  runs of planar and free agents (agents in index order, so every sum over agents keeps its
+  order), each a copy of the loop with its planarity a constant;
+- for formations of at most :data:`MAX_AGENTS` agents, the springs (the stage's ``if on:``
+  block) are written out edge by edge in one loop over the episodes (:func:`_edges_source`, a
+  template of this module), positions and gradients held in registers (each agent's gradient
+  summed in edge order, as the generic kernel sums it), and the agent loop's zeroing of the
+  gradient rows is dropped.
+
+A node the transformation needs and does not find exactly once raises :class:`GenerationError`
+naming it (the task then keeps the generic kernels, with one warning).
 
 For formations of at most :data:`MAX_AGENTS` agents the observation pass that follows the
 integration (:func:`~formation_env.compiled.observe.observe_batch`) is written out too
 (:func:`observe_source`): every layout column and index a literal, one episode straight-line
-code. It is a transcription, not a rewrite of the source, so it carries the hash of the source it
-was checked against (:data:`OBSERVE_SHA`); an edit of ``observe_batch`` raises
-:class:`GenerationError` (the task then keeps the generic kernels, with a warning) until the
-transcription is checked again. The control period is then fused (:func:`period_lanes_source`,
-:func:`period_source`): each episode is observed from the integrator's lanes at the end of its
-chunk (the pass split into loops over the chunk's episodes that LLVM vectorises, its branches
-selects), and its new state written back only when it is finite, so the period needs neither
-copies of the state nor a put-back. A task without sensor noise adds 0.0 there instead of
-reading its zero noise arrays (``Structure.noiseless``).
+code. That pass is this module's own template (:func:`_observe_blocks`), not derived from the
+generic pass's source: the tests hold its numbers to the generic pass's bit for bit, and name it
+when the generic pass's syntax tree changes (``tests/test_specialise.py``). The control period
+is then fused (:func:`period_lanes_source`, :func:`period_source`, transformations of the
+syntax trees of the specialised ``integrate_lanes`` and of
+:func:`~formation_env.compiled.period.control_period`): each episode is observed from the
+integrator's lanes at the end of its chunk (the pass split into loops over the chunk's episodes
+that LLVM vectorises, its branches selects), and its new state written back only when it is
+finite, so the period needs neither copies of the state nor a put-back. A task without sensor
+noise adds 0.0 there instead of reading its zero noise arrays (``Structure.noiseless``).
+What the fusion reads from the period is named by the plan's fields
+(:class:`~formation_env.compiled.period.PeriodPlan`, :func:`structure`), not by position.
 
 The copy, with :func:`~formation_env.compiled.loop.integrate`,
 :func:`~formation_env.compiled.period.control_period` and
-:func:`~formation_env.compiled.period.rollout_periods` calling it, is written as a module into
-:func:`cache_dir` and compiled by numba with its disk cache, like the package's own kernels: the
-first use of a structure compiles it (25 to 40 s measured on a 2-vCPU machine), later
-processes load it. The file name is a hash of the generated source and of the sources it
-depends on, so an edit of the kernels gives a new module. ``FORMATION_ENV_SPECIALISE=0`` turns
-the specialised path off.
+:func:`~formation_env.compiled.period.rollout_periods` calling it, is unparsed from the trees
+(:func:`module_source`), written as a module into :func:`cache_dir` and compiled by numba with
+its disk cache, like the package's own kernels: the first use of a structure compiles it (25 to
+40 s measured on a 2-vCPU machine), later processes load it. The file name is a hash of the
+generated source and of the sources it depends on, so an edit of the kernels gives a new module.
+``FORMATION_ENV_SPECIALISE=0`` turns the specialised path off.
 """
 
 from __future__ import annotations
 
+import ast
+import copy
 import hashlib
+import importlib
 import importlib.util
 import inspect
 import os
 import re
 import sys
+import textwrap
 import threading
 from pathlib import Path
 from typing import NamedTuple
 
 from .lanes import integrate_lanes
 from .loop import integrate
-from .observe import observe_batch
 from .period import control_period, control_period_claimed, rollout_periods, rollout_periods_claimed
 
 # the package's modules whose names the generated module sees (its callees and constants)
@@ -172,32 +189,96 @@ def structure(plan, noiseless: bool = False) -> Structure:
                      bool(noiseless) and obs is not None)
 
 
-# -- source transformations of integrate_lanes ----------------------------------------------------
-
-_EDGES_START = "                if on:\n                    # the springs in two passes"
-_AGENTS_START = "                for a in range(n):\n                    pl = planar[a]\n"
-_AGENTS_END = "                for l in range(nl):\n                    ka0 = W[n, 0, _ARD, l]"
-_BODY_START = ("    g, R_d, cg, cc, cRd, gamma, k_v = vec[0], vec[1], vec[2], vec[3], vec[4], vec[5], "
-               "vec[6]\n")
-_LAGGED = "    lagged = inv_tau > 0.0\n"
+# -- structural transformations ---------------------------------------------------------------
+# The generic kernels are read as syntax trees (ast) of their Python source, and changed at
+# nodes named by their structure (an assignment to ``lagged``, the ``if on:`` of the springs, the
+# loop over the agents that starts ``pl = planar[a]``, ...), never by their text: formatting,
+# comments and docstrings do not matter. A node the rewrite needs that is missing, or found
+# more than once, raises GenerationError naming it.
 
 
 class GenerationError(RuntimeError):
-    """The generic kernel's source no longer has a place the rewrite expects."""
+    """The generic kernel no longer has a node the rewrite expects (once)."""
 
 
-def _find(src: str, anchor: str) -> int:
-    """The index of ``anchor`` in ``src``, which must hold it exactly once."""
-    if src.count(anchor) != 1:
+def _tree(fn) -> ast.FunctionDef:
+    """The syntax tree of the numba function ``fn``'s Python source, without its docstring."""
+    (node,) = ast.parse(textwrap.dedent(inspect.getsource(fn.py_func))).body
+    _strip_docstring(node)
+    return node
+
+
+def _strip_docstring(node) -> None:
+    body = node.body
+    if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
+            and isinstance(body[0].value.value, str):
+        node.body = body[1:] or [ast.Pass()]
+
+
+def _stmts(src: str) -> list[ast.stmt]:
+    """The statements of a source template (any indentation)."""
+    return ast.parse(textwrap.dedent(src)).body
+
+
+def _expr(src: str) -> ast.expr:
+    return ast.parse(src.strip(), mode="eval").body
+
+
+def _dump(node) -> str:
+    """``ast.dump`` without the load/store contexts (a name read and one assigned compare
+    equal)."""
+    return re.sub(r"(, )?ctx=(Load|Store|Del)\(\)", "", ast.dump(node))
+
+
+def _same(node, template: str) -> bool:
+    """Whether ``node`` (an expression or a statement without a body) is ``template``, as
+    syntax trees."""
+    other = _expr(template) if isinstance(node, ast.expr) else _stmts(template)[0]
+    return _dump(node) == _dump(other)
+
+
+def _lane_loop(node, bound: str | None = None) -> bool:
+    """Whether ``node`` is ``for l in range(bound)`` (any bound when None)."""
+    return (isinstance(node, ast.For) and isinstance(node.target, ast.Name)
+            and node.target.id == "l" and isinstance(node.iter, ast.Call)
+            and _same(node.iter.func, "range") and len(node.iter.args) == 1
+            and (bound is None or _same(node.iter.args[0], bound)))
+
+
+def _bodies(tree):
+    """Every list of statements in ``tree`` (bodies and else branches)."""
+    for node in ast.walk(tree):
+        for field in ("body", "orelse", "finalbody"):
+            stmts = getattr(node, field, None)
+            if isinstance(stmts, list) and stmts and isinstance(stmts[0], ast.stmt):
+                yield stmts
+
+
+def _splice(tree, match, make, what: str, count: int = 1) -> None:
+    """Replace each statement of ``tree`` for which ``match`` holds by the statements
+    ``make(statement)`` returns; :class:`GenerationError` unless there are ``count`` of them."""
+    hits = [(stmts, i) for stmts in _bodies(tree) for i, s in enumerate(stmts) if match(s)]
+    if len(hits) != count:
         raise GenerationError(f"formation_env.compiled.specialise: the generic kernel changed; "
-                              f"{anchor.strip()[:60]!r} occurs {src.count(anchor)} times, "
-                              "expected once")
-    return src.index(anchor)
+                              f"{what} found {len(hits)} times, expected {count}")
+    for stmts, i in sorted(hits, key=lambda h: -h[1]):  # in one list: from the last back
+        stmts[i:i + 1] = make(stmts[i])
+    for node in ast.walk(tree):  # a body left empty
+        if getattr(node, "body", None) == []:
+            node.body = [ast.Pass()]
 
 
-def _once(src: str, old: str, new: str) -> str:
-    _find(src, old)
-    return src.replace(old, new)
+def _find(tree, match, what: str):
+    """The one node of ``tree`` for which ``match`` holds (else :class:`GenerationError`)."""
+    hits = [node for node in ast.walk(tree) if match(node)]
+    if len(hits) != 1:
+        raise GenerationError(f"formation_env.compiled.specialise: the generic kernel changed; "
+                              f"{what} found {len(hits)} times, expected once")
+    return hits[0]
+
+
+def _source(node) -> str:
+    return ast.unparse(ast.fix_missing_locations(node)) + "\n"
 
 
 def _runs(planar) -> list[tuple[int, int, bool]]:
@@ -215,10 +296,9 @@ def _edges_source(ei, ej, ell: int) -> str:
     """The springs, written out: one loop over the episodes, every agent's position and
     gradient in locals, each gradient summed in edge order (i's + before j's -)."""
     agents = sorted(set(ei) | set(ej))
-    pad = " " * 20
-    lines = [f"                dd{k} = d[{k}]\n                KK{k} = K[{k}]\n"
-             for k in range(len(ei))]
-    lines.append("                for l in range(nl):\n")
+    pad = "    "
+    lines = [f"dd{k} = d[{k}]\nKK{k} = K[{k}]\n" for k in range(len(ei))]
+    lines.append("for l in range(nl):\n")
     for a in agents:
         for x in range(3):
             lines.append(f"{pad}q{a}_{x} = W[{a}, {x}, _QS, l]\n{pad}g{a}_{x} = 0.0\n")
@@ -241,63 +321,64 @@ def _edges_source(ei, ej, ell: int) -> str:
     return "".join(lines)
 
 
-def lanes_source(st: Structure) -> str:
-    """The source of ``integrate_lanes`` specialised to ``st``."""
-    planar, ei, ej, ell, kind, creg, damp, rot, apply, lagged, has_sat, method = st[:12]
-    ei, ej = list(ei), list(ej)
-    src = inspect.getsource(integrate_lanes.py_func)
+def _is_agent_loop(node) -> bool:
+    """``for a in range(n):`` whose body starts ``pl = planar[a]``: the right-hand side."""
+    return (isinstance(node, ast.For) and _same(node.target, "a") and _same(node.iter, "range(n)")
+            and bool(node.body) and _same(node.body[0], "pl = planar[a]"))
+
+
+def _lanes_tree(st: Structure) -> tuple[ast.FunctionDef, int]:
+    """``integrate_lanes`` specialised to ``st``, as a syntax tree, and the count of the
+    constants' statements it starts with."""
+    planar, ei, ej = st.planar, list(st.ei), list(st.ej)
+    fn = _tree(integrate_lanes)
     # the flags: constants from the first line on (the arguments keep their names and types).
     # An exponent other than 2 stays an argument: a constant one would let LLVM rewrite
     # r ** -1.0 as 1 / r, which need not round as pow does.
-    consts = (f"    kind, creg, damp = {kind}, {creg}, {damp}\n"
-              f"    rot, apply, has_sat, method = {rot}, {apply}, {has_sat}, {method}\n"
-              + ("    ell = 2\n" if ell == 2 else ""))
-    src = _once(src, _BODY_START, consts + _BODY_START)
-    src = _once(src, _LAGGED, f"    lagged = {lagged}\n")
-    # the springs (before the agent loop is rewritten: it ends their region): written out for
-    # small formations, none without a controller
-    e0, e1 = _find(src, _EDGES_START), _find(src, _AGENTS_START)
-    if kind == 0 or not ei:
-        edges = ""
+    consts = _stmts(f"kind, creg, damp = {st.kind}, {st.creg}, {st.damp}\n"
+                    f"rot, apply, has_sat, method = {st.rot}, {st.apply}, {st.has_sat}, "
+                    f"{st.method}\n" + ("ell = 2\n" if st.ell == 2 else ""))
+    fn.body[0:0] = consts
+    _splice(fn, lambda s: isinstance(s, ast.Assign) and _same(s.targets[0], "lagged"),
+            lambda s: _stmts(f"lagged = {st.lagged}"), "the assignment of lagged")
+    # the springs (the `if on:` block of the stage loop): written out for small formations,
+    # none without a controller
+    springs = lambda s: isinstance(s, ast.If) and _same(s.test, "on")  # noqa: E731
+    if st.kind == 0 or not ei:
+        _splice(fn, springs, lambda s: [], "the springs' `if on:`")
     elif len(planar) <= MAX_AGENTS:
-        edges = _edges_source(ei, ej, ell)
+        _splice(fn, springs, lambda s: _stmts(_edges_source(ei, ej, st.ell)),
+                "the springs' `if on:`")
         # they overwrite the gradient rows of every agent on an edge (the others stay 0.0 from
-        # the chunk's start): the agent loop's zeroing for the next stage is not needed
+        # the chunk's start): the right-hand side's zeroing for the next stage is not needed
+        loop = _find(fn, _is_agent_loop, "the agent loop (`pl = planar[a]`)")
         for x in range(3):
-            src = _once(src, f"                        W[a, {x}, _GRAD, l] = 0.0"
-                        + ("  # for the next stage\n" if x == 0 else "\n"), "")
-        e1 = _find(src, _AGENTS_START)
-    else:
-        edges = src[e0:e1]
-    src = src[:e0] + edges + src[e1:]
+            _splice(loop, lambda s, x=x: _same(s, f"W[a, {x}, _GRAD, l] = 0.0"), lambda s: [],
+                    f"the agent loop's `W[a, {x}, _GRAD, l] = 0.0`")
     # the agent loop: one copy per run of planar / free agents (up to MAX_RUNS of them; more
     # runs keep the per-agent select)
-    i0, i1 = _find(src, _AGENTS_START), _find(src, _AGENTS_END)
     runs = _runs(planar)
     if len(runs) <= MAX_RUNS:
-        body = src[i0 + len(_AGENTS_START):i1]
-        agents = "".join(f"                for a in range({a0}, {a1}):\n"
-                         f"                    pl = {pl}\n" + body for a0, a1, pl in runs)
-        src = src[:i0] + agents + src[i1:]
-    return src
+        def split(loop):
+            out = []
+            for a0, a1, pl in runs:
+                run = copy.deepcopy(loop)
+                run.iter = _expr(f"range({a0}, {a1})")
+                run.body[0] = _stmts(f"pl = {pl}")[0]
+                out.append(run)
+            return out
+
+        _splice(fn, _is_agent_loop, split, "the agent loop (`pl = planar[a]`)")
+    return fn, len(consts)
+
+
+def lanes_source(st: Structure) -> str:
+    """The source of ``integrate_lanes`` specialised to ``st``."""
+    return _source(_lanes_tree(st)[0])
+
 
 
 # -- the observation pass, written out ------------------------------------------------------------
-
-OBSERVE_SHA = "e28dbdfaacd91fc4"
-"""sha256 (first 16 hex digits) of the source of
-:func:`~formation_env.compiled.observe.observe_batch` that :func:`observe_source` transcribes. When
-that source changes, :func:`observe_source` raises :class:`GenerationError` until the
-transcription is checked against it and this hash updated."""
-
-
-def _check_observe_transcription() -> None:
-    sha = hashlib.sha256(inspect.getsource(observe_batch.py_func).encode()).hexdigest()
-    if sha[:16] != OBSERVE_SHA:
-        raise GenerationError("formation_env.compiled.specialise: observe_batch changed "
-                              f"(sha {sha[:16]}, transcribed {OBSERVE_SHA}); check "
-                              "observe_source against it, then update OBSERVE_SHA")
-
 
 # where the written-out pass reads an episode's values: from the batch's arrays (episode b) or
 # from the lanes of integrate_lanes (lane l of the chunk; :func:`_observe_lanes` adds where its
@@ -546,7 +627,6 @@ def observe_source(st: Structure) -> str:
     generic pass's operations in its order, with every layout column and index a literal, so one
     episode is straight-line code. The frames (``rot``), the estimate term (``adaptive``) and an
     exponent of 2 are constants; the masses, noise, gains, lengths and gravity stay arguments."""
-    _check_observe_transcription()
     p4 = " " * 4
     names = {"g": "g", "gamma": "gamma", "d": "d", "K": "K", "pair_d": "pair_d", "ell": "ell",
              "fe": "fe"}
@@ -564,25 +644,84 @@ def observe_source(st: Structure) -> str:
     return "".join(head) + _observe_body(st, " " * 8, _ROWS, names)
 
 
-_LANES_DEF = "def integrate_lanes("
-_LANES_SIGNATURE_END = "damp, kind, creg, ell, has_sat):\n"
-_WRITE_BACK = ("        if n_steps > 0:\n            for l in range(nl):\n                b = b0 + l\n"
-               "                for a in range(n):\n")
-_WRITE_BACK_END = "                    acc[b, x] = W[0, x, _ACC, l]\n"
-_CHUNK_LOADS = "        for l in range(nl):\n            b = b0 + l\n            for a in range(n):\n"
-_FORCE_STORES = ("                if s == 0 and first:\n                    for l in range(nl):\n"
-                 "                        b = b0 + l\n")
+_LANES_PARAMS_EXTRA = ("nv", "nr", "obs", "err_out", "stats", "o_agent_vec", "o_pair_d",
+                       "o_edge_val", "o_ell", "state_limit")
+"""The arguments ``period_lanes`` takes after those of ``integrate_lanes``."""
+
+_BATCH_ARRAYS = frozenset(("q", "p", "th", "acc", "u_first", "uref_first", "lam_first", "obs",
+                           "err_out", "stats"))
+
+
+def _period_lanes_tree(st: Structure) -> ast.FunctionDef:
+    """The syntax tree of :func:`period_lanes_source`."""
+    fn, n_consts = _lanes_tree(st)
+    fn.name = "period_lanes"
+    fn.args.args += [ast.arg(name) for name in _LANES_PARAMS_EXTRA]
+    heads = ("og, ogamma = o_agent_vec[0], o_agent_vec[1]\n"
+             "od, oK = o_edge_val[0], o_edge_val[1]\n"
+             + ("" if st.obs.ell == 2 else "ofe = float(o_ell)\n"))
+    head, lanes_pass, stats0 = _observe_lanes(st, "")
+    fn.body[n_consts:n_consts] = _stmts(heads + textwrap.dedent(head))
+    chunks = _find(fn, lambda s: isinstance(s, ast.For) and _same(s.target, "b0"),
+                   "the loop over the chunks (`for b0 in ...`)")
+    if fn.body[-1] is not chunks:
+        raise GenerationError("period_lanes: a statement after the loop over the chunks")
+    write_back = chunks.body[-1]
+    if not (isinstance(write_back, ast.If) and _same(write_back.test, "n_steps > 0")):
+        raise GenerationError("period_lanes: the chunk loop does not end with the write-back "
+                              "`if n_steps > 0:`")
+    del chunks.body[-1]
+    # every lane of a chunk (see period_lanes_source): the loads repeat the last episode in the
+    # spare lanes, the stores of the first stage's forces keep to the chunk's episodes
+    stores = _find(fn, lambda s: isinstance(s, ast.If) and _same(s.test, "s == 0 and first"),
+                   "the first stage's stores (`if s == 0 and first:`)")
+    _every_lane(fn, skip=stores)
+    loads = [s for s in chunks.body if _lane_loop(s) and s.body and _same(s.body[0], "b = b0 + l")]
+    if len(loads) != 1:
+        raise GenerationError(f"period_lanes: {len(loads)} loops loading a chunk's episodes "
+                              "(`b = b0 + l`), expected one")
+    loads[0].body[0] = _stmts("b = min(b0 + l, nb - 1)")[0]
+    # the observation pass, then the stores and the state written back unless it is not
+    # finite (else the start's state stays)
+    tail = (f"    if n_steps > 0 and V[{stats0 + 5}, l] < state_limit:\n"
+            "        for a in range(n):\n            for x in range(3):\n"
+            "                q[b, a, x] = W[a, x, _Q, l]\n                p[b, a, x] = W[a, x, _P, l]\n"
+            "                th[b, a, x] = W[a, x, _T, l]\n"
+            "        for x in range(3):\n            acc[b, x] = W[0, x, _ACC, l]\n")
+    chunks.body += _stmts(lanes_pass + tail)
+    _check_lane_stores(fn)
+    return fn
+
+
+def _every_lane(fn, skip) -> None:
+    """Every ``for l in range(nl)`` of ``fn`` outside ``skip`` runs over all ``LANES`` lanes,
+    and every call ending ``(..., n, nl)`` (rk5's stage helpers) takes ``LANES``."""
+    def visit(node):
+        for child in ast.iter_child_nodes(node):
+            if child is skip:
+                continue
+            if _lane_loop(child, "nl"):
+                child.iter.args[0] = _expr("LANES")
+            if isinstance(child, ast.Call) and any(_same(a, "nl") for a in child.args):
+                if len(child.args) < 2 or not _same(child.args[-2], "n") \
+                        or not _same(child.args[-1], "nl"):
+                    raise GenerationError("period_lanes: a helper takes the chunk's count of "
+                                          f"episodes: {ast.unparse(child)}")
+                child.args[-1] = _expr("LANES")
+            visit(child)
+
+    visit(fn)
 
 
 def period_lanes_source(st: Structure) -> str:
     """``period_lanes``: the specialised ``integrate_lanes`` that also observes each episode from
     its lanes at the end of its chunk (the written-out pass of :func:`observe_source`, reading the
     state where the integrator holds it) and writes an episode's new state back only when it is
-    finite by :func:`~formation_env.compiled.period.control_period`'s test (the largest \\|entry\\|
-    below ``state_limit``): otherwise the arrays keep the state at the start of the period, which
-    is what that function's put-back restores. Its arguments: ``integrate_lanes``' and then
-    ``nv, nr, obs, err_out, stats``, the observer's ``agent_vec, pair_d, edge_val, ell`` and
-    ``state_limit``.
+    finite by :func:`~formation_env.compiled.period.control_period`'s test (the largest
+    \\|entry\\| below ``state_limit``): otherwise the arrays keep the state at the start of the
+    period, which is what that function's put-back restores. Its arguments: ``integrate_lanes``'
+    and then ``nv, nr, obs, err_out, stats``, the observer's ``agent_vec, pair_d, edge_val, ell``
+    and ``state_limit``.
 
     Its episode loops run over all :data:`~formation_env.compiled.lanes.LANES` lanes of every
     chunk, a trip count LLVM knows, so that a loop needs no remainder and no run-time count
@@ -590,77 +729,81 @@ def period_lanes_source(st: Structure) -> str:
     measured). The spare lanes of a last, partial chunk (``nl < LANES`` episodes) are loaded
     with copies of its last episode and computed like the others; only the ``nl`` episodes are
     stored (each lane is computed alone, so the spare ones cannot change another's numbers).
-    ``_check_lane_stores`` holds the result to that: a store into a batch array from a loop
+    :func:`_check_lane_stores` holds the result to that: a store into a batch array from a loop
     over all lanes (say, one added to ``integrate_lanes`` later) raises
     :class:`GenerationError` instead of writing past the batch."""
-    _check_observe_transcription()
-    src = lanes_source(st)
-    src = _once(src, _LANES_DEF, "def period_lanes(")
-    src = _once(src, _LANES_SIGNATURE_END,
-                "damp, kind, creg, ell, has_sat,\n                 nv, nr, obs, err_out, stats, "
-                "o_agent_vec, o_pair_d, o_edge_val, o_ell,\n                 state_limit):\n")
-    heads = ("    og, ogamma = o_agent_vec[0], o_agent_vec[1]\n"
-             "    od, oK = o_edge_val[0], o_edge_val[1]\n"
-             + ("" if st.obs.ell == 2 else "    ofe = float(o_ell)\n"))
-    head, lanes_pass, stats0 = _observe_lanes(st, " " * 8)
-    src = _once(src, _BODY_START, heads + head + _BODY_START)
-    i0 = _find(src, _WRITE_BACK)
-    i1 = _find(src, _WRITE_BACK_END) + len(_WRITE_BACK_END)
-    p12, p16 = " " * 12, " " * 16
-    # the last loop: the stores, then the state written back unless it is not finite
-    tail = (f"{p12}if n_steps > 0 and V[{stats0 + 5}, l] < state_limit:"
-            "  # else the start's state stays\n"
-            f"{p16}for a in range(n):\n{p16}    for x in range(3):\n"
-            f"{p16}        q[b, a, x] = W[a, x, _Q, l]\n{p16}        p[b, a, x] = W[a, x, _P, l]\n"
-            f"{p16}        th[b, a, x] = W[a, x, _T, l]\n"
-            f"{p16}for x in range(3):\n{p16}    acc[b, x] = W[0, x, _ACC, l]\n")
-    # every lane of a chunk (see above): the loads repeat the last episode in the spare lanes,
-    # the stores of the first stage's forces keep to the chunk's episodes
-    integ = src[:i0].replace("for l in range(nl):\n", "for l in range(LANES):\n")
-    integ = integ.replace(", n, nl)\n", ", n, LANES)\n")  # rk5's stages and steps
-    loads = _CHUNK_LOADS.replace("range(nl)", "range(LANES)")
-    integ = _once(integ, loads, loads.replace(
-        "b = b0 + l\n", "b = min(b0 + l, nb - 1)  # a spare lane: the last one\n"))
-    integ = _once(integ, _FORCE_STORES.replace("range(nl)", "range(LANES)"), _FORCE_STORES)
-    if "range(nl)" in src[i1:]:
-        raise GenerationError("period_lanes: an episode loop after the write-back")
-    if ", nl)" in integ:
-        raise GenerationError("period_lanes: a helper still takes the chunk's count of episodes")
-    return _check_lane_stores(integ + lanes_pass + tail + src[i1:])
+    return _source(_period_lanes_tree(st))
 
 
-_BATCH_STORE = re.compile(r"\s*(q|p|th|acc|u_first|uref_first|lam_first|obs|err_out|stats)"
-                          r"\[b\b[^=]*\]\s*[-+*/]?=[^=]")  # an assignment, augmented or not
-_LANE_LOOP = re.compile(r"for l in range\((\w+)\):")
+def _check_lane_stores(tree):
+    """``tree`` (a generated ``period_lanes``, or its source) when every store into a batch
+    array (``q[b, ...] = ...``, ``obs[b, ...] = ...``, ...) sits in a loop over the chunk's
+    ``nl`` episodes; else :class:`GenerationError` naming the statement (from a loop over all
+    ``LANES`` lanes, a spare lane of the last chunk would write past the batch, or over another
+    thread's episodes)."""
+    if isinstance(tree, str):
+        tree = ast.parse(tree)
+
+    def visit(node, bound):
+        for child in ast.iter_child_nodes(node):
+            inner = bound
+            if _lane_loop(child):
+                inner = ast.unparse(child.iter.args[0])
+            if isinstance(child, (ast.Assign, ast.AugAssign)):
+                for t in (child.targets if isinstance(child, ast.Assign) else [child.target]):
+                    if (isinstance(t, ast.Subscript) and isinstance(t.value, ast.Name)
+                            and t.value.id in _BATCH_ARRAYS and _first_index_is_b(t)
+                            and bound != "nl"):
+                        raise GenerationError(
+                            "period_lanes: a store into a batch array outside a loop over the "
+                            f"chunk's nl episodes: {ast.unparse(child)!r}")
+            visit(child, inner)
+
+    visit(tree, None)
+    return tree
 
 
-def _check_lane_stores(src: str) -> str:
-    """``src`` (a generated ``period_lanes``) when every store into a batch array (``q[b, ...] =
-    ...``, ``obs[b, ...] = ...``, ...) sits in a loop over the chunk's ``nl`` episodes; else
-    :class:`GenerationError` naming the line (from a loop over all ``LANES`` lanes, a spare lane
-    of the last chunk would write past the batch, or over another thread's episodes)."""
-    lanes: list[tuple[int, str]] = []  # the enclosing episode loops: (indent, bound)
-    for number, line in enumerate(src.splitlines(), 1):
-        body = line.lstrip()
-        if not body or body.startswith("#"):
-            continue
-        indent = len(line) - len(body)
-        while lanes and lanes[-1][0] >= indent:
-            lanes.pop()
-        loop = _LANE_LOOP.match(body)
-        if loop:
-            lanes.append((indent, loop[1]))
-        elif _BATCH_STORE.match(line) and (not lanes or lanes[-1][1] != "nl"):
-            raise GenerationError(f"period_lanes line {number}: a store into a batch array "
-                                  f"outside a loop over the chunk's nl episodes: {body!r}")
-    return src
+def _first_index_is_b(target: ast.Subscript) -> bool:
+    index = target.slice
+    first = index.elts[0] if isinstance(index, ast.Tuple) else index
+    return _same(first, "b")
 
 
-_PERIOD_COPIES = "    q0 = q.copy()\n    p0 = p.copy()\n    th0 = th.copy()\n    acc0 = acc.copy()\n"
-_PERIOD_OBSERVED = "o_edge_val, o_ell, adaptive, coll)\n    ne = err_out.shape[1]\n"
-_PERIOD_TEST = "        if not stats[b, 5] < state_limit:"  # the test period_lanes repeats
-_PERIOD_PUT_BACK = ("            q[b] = q0[b]\n            p[b] = p0[b]\n            th[b] = th0[b]\n"
-                    "            acc[b] = acc0[b]\n")
+_PERIOD_TEST = "not stats[b, 5] < state_limit"
+"""The finiteness test of ``control_period`` that ``period_lanes`` repeats (its branch puts a
+blown-up episode back): the fusion needs it, as a syntax tree, once."""
+_COPIES = ("q", "p", "th", "acc")  # the state control_period copies and puts back
+
+
+def _period_tree(st: Structure) -> ast.FunctionDef:
+    """``control_period`` with its copies of the state, the integration, the observation pass
+    and the put-back replaced by one call of ``period_lanes``."""
+    fn = _tree(control_period)
+    params = ", ".join(a.arg for a in fn.args.args)
+    lanes_params = [a.arg for a in _tree(integrate_lanes).args.args]
+    put_back = _find(fn, lambda s: isinstance(s, ast.If) and _same(s.test, _PERIOD_TEST),
+                     f"control_period's test `if {_PERIOD_TEST}:`")
+    for x in _COPIES:
+        _splice(fn, lambda s, x=x: _same(s, f"{x}0 = {x}.copy()"), lambda s: [],
+                f"control_period's copy `{x}0 = {x}.copy()`")
+    call = ", ".join((*lanes_params, *_LANES_PARAMS_EXTRA))
+    fused = _stmts("if q.shape[0] < lanes_min:\n"
+                   f"    _generic_control_period({params})\n    return\n"
+                   f"period_lanes({call})\n")
+    _splice(fn, lambda s: isinstance(s, ast.Expr) and isinstance(s.value, ast.Call)
+            and _same(s.value.func, "integrate"), lambda s: fused, "control_period's integrate()")
+    _splice(fn, lambda s: isinstance(s, ast.Expr) and isinstance(s.value, ast.Call)
+            and _same(s.value.func, "observe_batch"), lambda s: [],
+            "control_period's observe_batch()")
+    # period_lanes kept the start's state of a blown-up episode: no put-back
+    for i, x in enumerate(_COPIES):
+        _splice(put_back, lambda s, x=x: _same(s, f"{x}[b] = {x}0[b]"),
+                lambda s, i=i: [ast.Pass()] if i == 0 else [], f"the put-back of {x}")
+    left = sorted({n.id for n in ast.walk(fn) if isinstance(n, ast.Name)
+                   and n.id in {f"{x}0" for x in _COPIES}})
+    if left:
+        raise GenerationError(f"control_period: the copies {left} are read elsewhere")
+    return fn
 
 
 def period_source(st: Structure) -> str:
@@ -668,20 +811,7 @@ def period_source(st: Structure) -> str:
     of the state, the integration, the observation pass and the put-back replaced by one call of
     ``period_lanes`` (a batch smaller than ``lanes_min``, which the rows kernel integrates, goes
     to the package's ``control_period``)."""
-    src = inspect.getsource(control_period.py_func)
-    params = ", ".join(inspect.signature(control_period.py_func).parameters)
-    _find(src, _PERIOD_TEST)  # period_lanes writes back exactly the states this test keeps
-    i0 = _find(src, _PERIOD_COPIES)
-    i1 = _find(src, _PERIOD_OBSERVED) + len(_PERIOD_OBSERVED)
-    fused = ("    if q.shape[0] < lanes_min:  # the rows kernel: the generic period\n"
-             f"        _generic_control_period({params})\n        return\n"
-             "    period_lanes(q, p, th, acc, uext, m, c, cy, sy, u_first, uref_first, lam_first, "
-             "ulag,\n                 n_steps, h, method, apply, rot, inv_tau,\n"
-             "                 planar, vec, scal, edge_idx, edge_val, damp, kind, creg, ell, "
-             "has_sat,\n                 nv, nr, obs, err_out, stats, o_agent_vec, o_pair_d, "
-             "o_edge_val, o_ell,\n                 state_limit)\n    ne = err_out.shape[1]\n")
-    src = src[:i0] + fused + src[i1:]
-    return _once(src, _PERIOD_PUT_BACK, "            pass  # period_lanes kept its state\n")
+    return _source(_period_tree(st))
 
 
 def _imported_sources() -> str:
@@ -700,29 +830,27 @@ def _observe_written_out(st: Structure) -> bool:
 def module_source(st: Structure) -> str:
     """The whole generated module: the specialised ``integrate_lanes`` (and ``observe_batch``,
     for small formations) and the package's ``integrate``, ``control_period`` and
-    ``rollout_periods`` calling them."""
-    parts = [
+    ``rollout_periods`` calling them, each function unparsed from its syntax tree (so the
+    module does not depend on how the package's source is formatted)."""
+    head = (
         '"""Generated by formation_env.compiled.specialise for the structure\n'
-        f"{st!r}\n(do not edit: a change of the package's kernels writes a new module).\"\"\"\n",
-        "import numpy as np\n",
-        "import importlib as _importlib\n",
-        f"for _name in {_NAMESPACE!r}:\n",
-        f"    _mod = _importlib.import_module('{__package__}.' + _name)\n",
-        "    globals().update({k: v for k, v in vars(_mod).items() if not k.startswith('__')})\n",
-        "\n\n" + lanes_source(st),
-        "\n\n" + inspect.getsource(integrate.py_func),
-    ]
+        f"{st!r}\n(do not edit: a change of the package's kernels writes a new module).\"\"\"\n"
+        "import importlib as _importlib\n\nimport numpy as np\n\n"
+        f"for _name in {_NAMESPACE!r}:\n"
+        f"    _mod = _importlib.import_module('{__package__}.' + _name)\n"
+        "    globals().update({k: v for k, v in vars(_mod).items() if not k.startswith('__')})\n")
+    nodes = [_lanes_tree(st)[0], _tree(integrate)]
     if _observe_written_out(st):
-        parts += ["\n\n" + observe_source(st), "\n\n" + period_lanes_source(st),
-                  "\n\n_generic_control_period = "
-                  f"_importlib.import_module('{__package__}.period').control_period\n",
-                  "\n\n" + period_source(st)]
+        nodes += [*_stmts(observe_source(st)), _period_lanes_tree(st),
+                  *_stmts("_generic_control_period = "
+                          f"_importlib.import_module('{__package__}.period').control_period"),
+                  _period_tree(st)]
     else:
-        parts.append("\n\n" + inspect.getsource(control_period.py_func))
-    parts.append("\n\n" + inspect.getsource(control_period_claimed.py_func))
-    parts.append("\n\n" + inspect.getsource(rollout_periods.py_func))
-    parts.append("\n\n" + inspect.getsource(rollout_periods_claimed.py_func))
-    return "".join(parts)
+        nodes.append(_tree(control_period))
+    nodes += [_tree(control_period_claimed), _tree(rollout_periods),
+              _tree(rollout_periods_claimed)]
+    return head + "".join("\n\n" + _source(node) for node in nodes)
+
 
 
 class CacheError(OSError):
