@@ -1,22 +1,22 @@
 """The compiled (numba) path: the closed-loop integrator, the observation pass, the control period
 as one call, and the copy of it specialised to a task's structure.
 
-- :mod:`~formation_env.compiled.jit`: numba's decorators and atomics, :func:`~formation_env.compiled.jit.available`;
-- :mod:`~formation_env.compiled.threads`: the thread pool, chunks claimed from an atomic counter;
-- :mod:`~formation_env.compiled.rows`, :mod:`~formation_env.compiled.lanes`: the integrator in the
-  batch's layout and on chunks of :data:`~formation_env.compiled.lanes.LANES` episodes (the same numbers bit for bit);
-- :mod:`~formation_env.compiled.loop`: :class:`~formation_env.compiled.loop.CompiledLoop` (the
-packed plant and controller)
-  and :func:`~formation_env.compiled.loop.integrate`, which picks a layout;
-- :mod:`~formation_env.compiled.observe`: :func:`~formation_env.compiled.observe.observe_batch`,
-:class:`~formation_env.compiled.observe.Observer`;
+- :mod:`~formation_env.compiled.jit`: numba's decorators and atomics, ``available()``;
+- :mod:`~formation_env.compiled.threads`: the thread pool, chunks claimed from an atomic
+  counter;
+- :mod:`~formation_env.compiled.rows`, :mod:`~formation_env.compiled.lanes`: the integrator in
+  the batch's layout and on chunks of ``LANES`` episodes (the same numbers bit for bit);
+- :mod:`~formation_env.compiled.loop`: ``CompiledLoop`` (the packed plant and controller) and
+  ``integrate``, which picks a layout;
+- :mod:`~formation_env.compiled.observe`: ``observe_batch``, ``Observer``;
 - :mod:`~formation_env.compiled.reduce`: numpy's reductions with numpy's bits;
-- :mod:`~formation_env.compiled.period`: :func:`~formation_env.compiled.period.control_period`,
-:func:`~formation_env.compiled.period.rollout_periods`;
-- :mod:`~formation_env.compiled.dispatch`: :class:`~formation_env.compiled.dispatch.CompiledPeriod`, a task's period;
+- :mod:`~formation_env.compiled.period`: ``control_period``, ``rollout_periods`` and their
+  constant arguments, ``PeriodPlan``;
+- :mod:`~formation_env.compiled.dispatch`: ``CompiledPeriod``, a task's period;
 - :mod:`~formation_env.compiled.specialise`: the period specialised to a task's structure.
 
-Nothing here imports :mod:`formation_env.envs`.
+The package re-exports the public names of these modules. Nothing here imports
+:mod:`formation_env.envs`.
 """
 
 from .dispatch import CLAIM_CHUNK, CompiledPeriod
