@@ -1,4 +1,4 @@
-"""The kernels specialised to one task's structure (``core.specialise``) have the generic kernels'
+"""The kernels specialised to one task's structure (``compiled.specialise``) have the generic kernels'
 bits, kernel against kernel and through the batched env and the evaluation harness; the switch
 and the cache behave as documented.
 
@@ -20,11 +20,12 @@ import numpy as np
 import pytest
 from test_soa import _args, assert_kernels_agree, assert_same_bits
 
-from formation_env.core import kernels, specialise
+from formation_env import compiled
+from formation_env.compiled import specialise
 from formation_env.core.controllers import make_controller
 from formation_env.core.presets import make_scenario
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+pytestmark = pytest.mark.skipif(not compiled.available(), reason="numba not installed")
 
 # (scenario, damping, controller, ell, u_sat, method, rot, apply, lagged, max_agents)
 KERNEL_CASES = {
@@ -41,9 +42,11 @@ KERNEL_CASES = {
 
 
 def _plan_like(loop, method, rot, apply, lagged):
-    """The head of a CompiledPeriod plan (what :func:`specialise.structure` reads)."""
-    return (1, 0.01, method, apply, rot, 10.0 if lagged else 0.0, 0, 0, 0, False, None,
-            *loop.packed)
+    """A CompiledPeriod plan without an observer (what :func:`specialise.structure` reads)."""
+    return compiled.PeriodPlan.build(
+        loop.packed, n_steps=1, h=0.01, method=method, apply=apply, rot=rot,
+        inv_tau=10.0 if lagged else 0.0, state_limit=0, collision_dist=0, max_steps=0,
+        score=False, score_scale=None)
 
 
 @pytest.mark.parametrize("case", list(KERNEL_CASES))
@@ -54,7 +57,7 @@ def test_specialised_lanes_kernel_has_the_generic_bits(case, monkeypatch):
     sc = make_scenario(scen, damping=damping)
     f = dataclasses.replace(sc.formation, ell=ell)
     c = None if ctrl is None else make_controller(ctrl, f, sc.agents)
-    loop = kernels.CompiledLoop(sc.agents, f, c, u_sat)
+    loop = compiled.CompiledLoop(sc.agents, f, c, u_sat)
     st = specialise.structure(_plan_like(loop, method, rot, apply, lagged))
     src = specialise.lanes_source(st)
     if ctrl is None:
@@ -65,25 +68,24 @@ def test_specialised_lanes_kernel_has_the_generic_bits(case, monkeypatch):
         assert "W[0, 0, _GRAD, l] = g0_0" in src and "F[k, 0, l]" not in src
     mod = specialise.load(st)
     n = loop.n_agents
-    nb = 2 * kernels.LANES + 7  # a partial chunk of episodes too
+    nb = 2 * compiled.LANES + 7  # a partial chunk of episodes too
     rng = np.random.default_rng(7)
     inv_tau = 10.0 if lagged else 0.0
     for trial in range(4):
         n_steps = (0, 1, 3, 2)[trial]
         state, inputs, u_lag = _args(rng, nb, n, rot, blow_up=trial % 2 == 1)
-        assert_kernels_agree((kernels.integrate_lanes, mod.integrate_lanes), state, inputs,
+        assert_kernels_agree((compiled.integrate_lanes, mod.integrate_lanes), state, inputs,
                              u_lag, n_steps, method, apply, rot, inv_tau, loop.packed[:-1])
 
 
 def _vec_run(monkeypatch, on: str, B: int):
-    from formation_env.envs import compiled
     from formation_env.envs.vector import FormationVectorEnv
 
     monkeypatch.setenv(specialise.ENV_VAR, on)
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")  # a threaded step's driver is seen by the spy
+    monkeypatch.setenv(compiled.THREADS_VAR, "2")  # a threaded step's driver is seen by the spy
     drivers = []
     real = compiled.run_claimed
-    monkeypatch.setattr(compiled, "run_claimed",
+    monkeypatch.setattr(compiled.dispatch, "run_claimed",
                         lambda driver, *a: drivers.append(driver) or real(driver, *a))
     env = FormationVectorEnv(B, "tetrahedron", action_mode="residual", max_steps=15, u_sat=50.0,
                              obs_noise=0.01)
@@ -98,7 +100,7 @@ def _vec_run(monkeypatch, on: str, B: int):
         obs, r, term, trunc, info = env.step(
             rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
         out += [obs, r, term, trunc, info["max_error"], env.state()]
-    if B >= kernels.STEP_PARALLEL_MIN_BATCH:
+    if B >= compiled.STEP_PARALLEL_MIN_BATCH:
         assert set(drivers) == {fns[2]}  # every step ran the driver of the module picked
     else:  # every step ran on this thread, the period of the module picked
         assert drivers == [] and len(picked) >= 20 and set(picked) == {B}  # (an autoreset)
@@ -107,9 +109,7 @@ def _vec_run(monkeypatch, on: str, B: int):
 
 @pytest.mark.parametrize("threaded", [False, True])
 def test_batched_env_steps_the_same_specialised(monkeypatch, threaded):
-    from formation_env.envs import compiled
-
-    B = (kernels.STEP_PARALLEL_MIN_BATCH if threaded else specialise.MIN_BATCH) + kernels.LANES + 5
+    B = (compiled.STEP_PARALLEL_MIN_BATCH if threaded else specialise.MIN_BATCH) + compiled.LANES + 5
     fns_on, on = _vec_run(monkeypatch, "1", B)
     fns_off, off = _vec_run(monkeypatch, "0", B)
     assert fns_off == (compiled.control_period, compiled.rollout_periods,
@@ -129,10 +129,10 @@ def test_evaluation_rollout_the_same_specialised(monkeypatch):
     runner = make_runner("adaptive", {})
     seeds = list(range(specialise.MIN_BATCH + 3))
     res = {}
-    monkeypatch.setenv(kernels.THREADS_VAR, "2")
+    monkeypatch.setenv(compiled.THREADS_VAR, "2")
     drivers = []
-    real = kernels.run_claimed
-    monkeypatch.setattr(kernels, "run_claimed",
+    real = compiled.run_claimed
+    monkeypatch.setattr(compiled.threads, "run_claimed",
                         lambda driver, *a: drivers.append(driver) or real(driver, *a))
     for on in ("1", "0"):
         monkeypatch.setenv(specialise.ENV_VAR, on)
@@ -140,8 +140,6 @@ def test_evaluation_rollout_the_same_specialised(monkeypatch):
     dt = EnvConfig.make("paper_tetrahedron", **runner.options).dt
     cfg = EnvConfig.make("paper_tetrahedron", **runner.options, max_steps=round(1.0 / dt))
     period = _task(cfg).period.kernel  # the task rollout() used
-    from formation_env.envs import compiled
-
     # the specialised rollout ran with the switch on, the generic one with it off
     assert drivers == [period._specialised.rollout_periods_claimed,
                        compiled.rollout_periods_claimed]
@@ -174,7 +172,6 @@ def test_a_bad_switch_value_is_named_once(monkeypatch):
 
 
 def test_an_unwritable_cache_dir_falls_back_with_a_warning(tmp_path, monkeypatch):
-    from formation_env.envs import compiled
     from formation_env.envs.task import EnvConfig, FormationTask
 
     blocker = tmp_path / "file"
@@ -191,7 +188,6 @@ def test_an_unwritable_cache_dir_falls_back_with_a_warning(tmp_path, monkeypatch
 
 
 def test_small_batches_keep_the_generic_kernels(monkeypatch):
-    from formation_env.envs import compiled
     from formation_env.envs.task import EnvConfig, FormationTask
 
     monkeypatch.setenv(specialise.ENV_VAR, "1")
@@ -205,7 +201,7 @@ def test_modules_are_written_to_the_cache_dir_by_content(tmp_path, monkeypatch):
     monkeypatch.setenv(specialise.CACHE_VAR, str(tmp_path))
     assert specialise.cache_dir() == tmp_path
     sc = make_scenario("triangle", damping="quadratic")
-    loop = kernels.CompiledLoop(sc.agents, sc.formation,
+    loop = compiled.CompiledLoop(sc.agents, sc.formation,
                                 make_controller("adaptive", sc.formation, sc.agents), None)
     st = specialise.structure(_plan_like(loop, 0, False, True, False))
     mod = specialise.load(st)  # imported, not compiled (numba compiles at the first call)
@@ -219,13 +215,30 @@ def test_modules_are_written_to_the_cache_dir_by_content(tmp_path, monkeypatch):
 
 
 def test_a_changed_generic_kernel_is_named():
-    with pytest.raises(RuntimeError, match="the generic kernel changed.*expected once"):
-        specialise._once("    x = 1\n", "    lagged = inv_tau > 0.0\n", "")
+    """A node the rewrite needs and does not find (or finds twice) is named."""
+    import ast
+
+    tree = ast.parse("def f(inv_tau):\n    x = 1\n")
+    with pytest.raises(specialise.GenerationError, match="the generic kernel changed; the "
+                       "assignment of lagged found 0 times, expected 1"):
+        specialise._splice(tree, lambda s: isinstance(s, ast.Assign)
+                           and specialise._same(s.targets[0], "lagged"), lambda s: [],
+                           "the assignment of lagged")
+
+
+def test_rewrite_reads_the_kernels_structure_not_their_text():
+    """The rewrite matches syntax trees: a statement written with other spacing, line breaks
+    or comments is the same statement."""
+    import ast
+
+    (stmt,) = ast.parse("W[a,0,_GRAD,l]=(\n    0.0)  # zeroed\n").body
+    assert specialise._same(stmt, "W[a, 0, _GRAD, l] = 0.0")
+    assert not specialise._same(stmt, "W[a, 1, _GRAD, l] = 0.0")
 
 
 def test_alternating_kinds_keep_one_agent_loop():
     sc = make_scenario("triangle", damping="quadratic")
-    loop = kernels.CompiledLoop(sc.agents, sc.formation,
+    loop = compiled.CompiledLoop(sc.agents, sc.formation,
                                 make_controller("adaptive", sc.formation, sc.agents), None)
     st = specialise.structure(_plan_like(loop, 0, False, True, False))
     alternating = st._replace(planar=(True, False) * (specialise.MAX_RUNS // 2 + 1))
@@ -234,11 +247,10 @@ def test_alternating_kinds_keep_one_agent_loop():
 
 
 def test_formations_off_the_lanes_kernel_are_not_specialised(monkeypatch):
-    from formation_env.envs import compiled
     from formation_env.envs.task import EnvConfig, FormationTask
 
     monkeypatch.setenv(specialise.ENV_VAR, "1")
-    task = FormationTask(EnvConfig.make(f"random_{kernels.LANES_MAX_AGENTS + 2}"))
+    task = FormationTask(EnvConfig.make(f"random_{compiled.LANES_MAX_AGENTS + 2}"))
     assert task.loop.lanes_min > 10**6
     assert task.period.kernel.kernels_for(10**4) == (compiled.control_period,
                                                      compiled.rollout_periods)
@@ -317,7 +329,8 @@ def _observe_fns(scenario, options, ell):
     assert st.obs is not None and st.obs.ell == sc.formation.ell
     src = specialise.observe_source(st)
     assert "pair_start[" not in src and "v_col[" not in src  # the layout is literal
-    ns = {k: v for k, v in vars(kernels).items() if not k.startswith("__")}
+    ns = {k: v for mod in (compiled.jit, compiled.observe) for k, v in vars(mod).items()
+          if not k.startswith("__")}
     ns["_njit"] = numba.njit  # no disk cache for an exec'd source
     exec(compile(src, "<observe_source>", "exec"), ns)
     return task, plan, ns["observe_batch"]
@@ -326,11 +339,12 @@ def _observe_fns(scenario, options, ell):
 @pytest.mark.parametrize("case", list(OBSERVE_CASES))
 def test_written_out_observation_pass_has_the_generic_bits(case):
     task, plan, written = _observe_fns(*OBSERVE_CASES[case])
-    n, n_pairs, rot = task.n_agents, task.pair_i.size, plan[4]
+    n, n_pairs, rot = task.n_agents, task.pair_i.size, plan.rot
     nb = 37
     rng = np.random.default_rng(11)
     # the constants too: gravity, gains, lengths and weights that round differently
-    consts = list(plan[22:32])
+    consts = [getattr(plan, f) for f in compiled.PeriodPlan._fields[22:]]
+    assert compiled.PeriodPlan._fields[22] == "o_agent"
     for k in (1, 3, 6):  # agent_vec (g, gamma), pair_d, edge_val (d, K)
         consts[k] = rng.uniform(0.3, 3.0, consts[k].shape)
     for trial in range(3):
@@ -343,7 +357,7 @@ def test_written_out_observation_pass_has_the_generic_bits(case):
         if trial == 1:
             p[7] = -0.0
         outs = []
-        for fn in (kernels.observe_batch, written):
+        for fn in (compiled.observe_batch, written):
             out = (np.full((nb, task.obs_total), 7.0, np.float32), np.empty((nb, task.n_edges)),
                    np.empty((nb, 7)))
             fn(q, p, th, c, m, cy, sy, nv, nr, *out, rot, *consts)
@@ -352,14 +366,23 @@ def test_written_out_observation_pass_has_the_generic_bits(case):
             assert_same_bits(x, y)
 
 
-def test_observation_transcription_is_checked_against_the_generic_source(monkeypatch):
-    task, plan, _ = _observe_fns("triangle", {}, None)
-    st = specialise.structure(plan)
-    monkeypatch.setattr(specialise, "OBSERVE_SHA", "0" * 16)
-    with pytest.raises(specialise.GenerationError, match="observe_batch changed"):
-        specialise.observe_source(st)
-    with pytest.raises(specialise.GenerationError):
-        specialise.module_source(st)
+OBSERVE_BATCH_TREE = "0243f191caafce30"
+"""sha256 (16 hex digits) of the syntax tree of ``observe_batch`` (without its docstring)
+that the written-out pass of ``specialise.observe_source`` was checked against."""
+
+
+def test_observation_pass_template_was_checked_against_the_generic_pass():
+    """The written-out observation pass is the specialiser's own template: the numbers of the
+    generic pass are held to it by test_written_out_observation_pass_has_the_generic_bits, and
+    this test names the template when ``observe_batch`` changes (its syntax tree: formatting,
+    comments and docstrings do not count)."""
+    import hashlib
+
+    tree = specialise._dump(specialise._tree(compiled.observe_batch))
+    digest = hashlib.sha256(tree.encode()).hexdigest()[:16]
+    assert digest == OBSERVE_BATCH_TREE, (
+        "observe_batch changed: check specialise._observe_blocks (the written-out pass) against "
+        f"it, then set OBSERVE_BATCH_TREE = {digest!r}")
 
 
 def test_fused_period_checks_the_generic_periods_test(monkeypatch):
@@ -367,8 +390,8 @@ def test_fused_period_checks_the_generic_periods_test(monkeypatch):
     _, plan, _ = _observe_fns("triangle", {}, None)
     st = specialise.structure(plan)
     assert "period_lanes(" in specialise.period_source(st)
-    monkeypatch.setattr(specialise, "_PERIOD_TEST", "        if not stats[b, 5] <= state_limit:")
-    with pytest.raises(specialise.GenerationError, match="occurs 0 times"):
+    monkeypatch.setattr(specialise, "_PERIOD_TEST", "not stats[b, 5] <= state_limit")
+    with pytest.raises(specialise.GenerationError, match="found 0 times"):
         specialise.period_source(st)
 
 
@@ -386,7 +409,7 @@ def test_fused_period_runs_every_lane_and_stores_the_chunks_episodes(case):
     stores = [after.strip() for bound, _, after in per_episode if bound == "nl"]
     loads = [index for bound, index, _ in per_episode if bound == "LANES"]
     assert [line.split("[")[0] for line in stores] == ["for a in range(n):", "obs"]
-    assert loads == ["min(b0 + l, nb - 1)  # a spare lane: the last one",
+    assert loads == ["min(b0 + l, nb - 1)",  # a spare lane: the last one
                      *(["min(b0 + l, nb - 1)"] if noisy else [])]  # the noise
     assert src.count("range(nl)") == 2  # only those two loops
     # a store into a batch array from a loop over every lane is refused, naming the line
@@ -461,7 +484,7 @@ def troubled_batch(task, rng, nb, rows=None):
         i, j, k, l = rows
         b.p[i, 0, 0] = np.nan
         b.q[j, 1, 1] = np.inf
-        b.theta[k, 2, 0] = 10 * task.period.kernel.plan[6]  # beyond state_limit: put back
+        b.theta[k, 2, 0] = 10 * task.period.kernel.plan.state_limit  # beyond state_limit: put back
         b.q[l, 0] = b.q[l, 1]  # a collision
     b.steps[:] = rng.integers(0, task.config.max_steps, nb)
     return b
@@ -472,8 +495,6 @@ def test_fused_period_has_the_generic_bits(case):
     """The specialised control period (observation from the integrator's lanes, the state of a
     blown-up episode never written back) against the generic one, on a batch with a partial
     chunk, non-finite and too large states, and a batch below ``lanes_min`` (the generic path)."""
-    from formation_env.envs import compiled
-
     task = period_task(case)
     plan = task.period.kernel.plan
     noiseless = task.period.kernel.noiseless
@@ -485,7 +506,7 @@ def test_fused_period_has_the_generic_bits(case):
     # without noise the fused pass adds 0.0 (the zeros' value) instead of reading nv and nr
     assert ("nv[b, a, x]" in fused) == (not noiseless)
     rng = np.random.default_rng(5)
-    big = 3 * kernels.LANES + 5  # three chunks and a partial one
+    big = 3 * compiled.LANES + 5  # three chunks and a partial one
     runs = [(big, (1, 2, 3, 4), plan[0]),  # trouble in the first chunk
             # ... in the partial one, whose last episode the spare lanes copy
             (big, (big - 1, big - 2, big - 3, big - 4), plan[0]),
@@ -541,7 +562,7 @@ def test_lane_loops_access_memory_unconditionally(monkeypatch):
     """The generic lanes kernel, and every module generated for the kernel and period cases,
     read and write their lanes with no access under a condition (see
     :func:`conditional_lane_accesses`; the check itself is checked on a planted one)."""
-    generic = inspect.getsource(kernels.integrate_lanes.py_func)
+    generic = inspect.getsource(compiled.integrate_lanes.py_func)
     assert conditional_lane_accesses(generic) == []
     sources = []
     for case in KERNEL_CASES:
@@ -550,7 +571,7 @@ def test_lane_loops_access_memory_unconditionally(monkeypatch):
         sc = make_scenario(scen, damping=damping)
         f = dataclasses.replace(sc.formation, ell=ell)
         c = None if ctrl is None else make_controller(ctrl, f, sc.agents)
-        loop = kernels.CompiledLoop(sc.agents, f, c, u_sat)
+        loop = compiled.CompiledLoop(sc.agents, f, c, u_sat)
         with monkeypatch.context() as mp:
             if max_agents is not None:  # the generic springs kept
                 mp.setattr(specialise, "MAX_AGENTS", max_agents)

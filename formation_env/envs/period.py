@@ -13,7 +13,7 @@ Two backends:
 - :class:`SteppedPeriod` (numpy, and the sampled reference of ``reference_input="measured"``,
   which updates the estimate between the integration and the measurement): the steps one by one.
 - :class:`FusedPeriod` (numba with the reference inside the integrator): the whole period in one
-  compiled call, :class:`~formation_env.envs.compiled.CompiledPeriod`, which also scores the
+  compiled call, :class:`~formation_env.compiled.dispatch.CompiledPeriod`, which also scores the
   default reward. The same numbers, bit for bit.
 
 The task picks the backend when it is built (numba and the reference inside the integrator: fused;
@@ -28,9 +28,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ..compiled import PAIRWISE_BLOCK, CompiledPeriod
 from .actuation import Actuation
 from .batch import Batch, Stat, Summary
-from .compiled import PAIRWISE_BLOCK, CompiledPeriod
 from .options import Episode
 from .sensing import Rng, Sensing
 
@@ -126,7 +126,7 @@ class SteppedPeriod:
 
 class FusedPeriod:
     """The control period as one compiled call
-    (:class:`~formation_env.envs.compiled.CompiledPeriod`): the sensor noise is drawn first
+    (:class:`~formation_env.compiled.dispatch.CompiledPeriod`): the sensor noise is drawn first
     (nothing else draws in between), then the call integrates, observes, judges and
     (``kernel.scored``) scores; the actuator's output and the own-state blocks of the new state
     (its step counted) follow.
@@ -163,7 +163,7 @@ class FusedPeriod:
                 max_steps: int, score_scale: np.ndarray | None,
                 noiseless: bool = False) -> CompiledPeriod:
         """The compiled period of a task's constants (the arguments of
-        :class:`~formation_env.envs.compiled.CompiledPeriod`)."""
+        :class:`~formation_env.compiled.dispatch.CompiledPeriod`)."""
         return CompiledPeriod(loop, observer, n_steps, h, method, rot, apply_controller, tau,
                               state_limit, collision_dist, max_steps, score_scale,
                               noiseless=noiseless)
@@ -191,13 +191,13 @@ class FusedPeriod:
 def scores_default_reward(reward: str, local_ratio: float, effort_coef: float,
                           n_edges: int) -> bool:
     """Whether the compiled period can score the reward: the default ``bounded`` reward without
-    a local share or an effort term, on at most :data:`~formation_env.envs.compiled.PAIRWISE_BLOCK`
+    a local share or an effort term, on at most :data:`~formation_env.compiled.reduce.PAIRWISE_BLOCK`
     edges."""
     return reward == "bounded" and not local_ratio and not effort_coef and n_edges <= PAIRWISE_BLOCK
 
 
 def fits_pairwise_block(n: int) -> bool:
     """Whether ``n`` terms are summed by the compiled kernels in numpy's order (at most
-    :data:`~formation_env.envs.compiled.PAIRWISE_BLOCK`)."""
+    :data:`~formation_env.compiled.reduce.PAIRWISE_BLOCK`)."""
     return n <= PAIRWISE_BLOCK
 

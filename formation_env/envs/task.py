@@ -14,7 +14,8 @@ from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
 
-from ..core import checks, kernels
+from ..compiled import CompiledLoop, Observer, use_compiled
+from ..core import checks
 from ..core.controllers import CONTROLLERS, Adaptive, make_controller
 from ..core.dynamics import EdgeOps, hamiltonian, kinetic_energy, spring_energy, to_body
 from ..core.integrate import METHODS, State, rates, step
@@ -316,9 +317,9 @@ class FormationTask:
         self._loop_controller = None if self.measured else self.reference
         # a reference in the integrator without a compiled form runs on the numpy path ("auto",
         # one warning); a sampled reference is numpy code between compiled periods
-        self.use_numba = kernels.use_compiled(cfg.backend, self._loop_controller, "reference")
+        self.use_numba = use_compiled(cfg.backend, self._loop_controller, "reference")
         if self.use_numba:
-            self.loop = kernels.CompiledLoop(a, f, self._loop_controller, cfg.u_sat)
+            self.loop = CompiledLoop(a, f, self._loop_controller, cfg.u_sat)
         self.sensing = cfg.sensing.model
         """Whether the neighbour blocks go through the sensing model (:meth:`sense`)."""
         self.needs_rng = cfg.sensing.needs_rng
@@ -385,7 +386,7 @@ class FormationTask:
         """The reward (:mod:`formation_env.envs.rewards`)."""
         self.pair_start = self.pair_start.astype(np.int64)
         if self.use_numba:
-            self.observer = kernels.Observer(
+            self.observer = Observer(
                 a.planar, self.n_free, self._v_col, a.g, self._gamma, self._adaptive, self.pair_i,
                 self.pair_j, self._nbr_col, self.pair_d, self.pair_start, self.ops.i, self.ops.j,
                 f.d, f.K, f.ell, self._pi, self._pj)
@@ -425,10 +426,10 @@ class FormationTask:
     def compiled_rollout_applies(self) -> bool:
         """Whether the fused compiled period can run a whole rollout of this task under a
         constant zero action in one compiled call
-        (:func:`~formation_env.envs.compiled.rollout_periods`): a fused period that scores the
+        (:func:`~formation_env.compiled.period.rollout_periods`): a fused period that scores the
         default reward, and nothing on the step that needs Python (no sensor randomness, action
         delay, actuator lag, optional observation blocks, sensing model or sampled reference), at
-        most :data:`~formation_env.envs.compiled.PAIRWISE_BLOCK` agents and edges. Then
+        most :data:`~formation_env.compiled.reduce.PAIRWISE_BLOCK` agents and edges. Then
         :attr:`period` is a :class:`~formation_env.envs.period.FusedPeriod` (its ``kernel`` and
         ``kernel_inputs`` are what the rollout calls)."""
         cfg = self.config
@@ -608,7 +609,7 @@ class FormationTask:
 
     def _summarize_numpy(self, b: Batch, noise: tuple[np.ndarray, np.ndarray] | None,
                          obs: np.ndarray, err: np.ndarray, stats: np.ndarray) -> None:
-        """The numpy twin of :func:`formation_env.core.kernels.observe_batch`."""
+        """The numpy twin of :func:`formation_env.compiled.observe.observe_batch`."""
         nb = b.q.shape[0]
         v = b.p / b.m[..., None]
         v[:, self.agents.planar, 2] = 0.0

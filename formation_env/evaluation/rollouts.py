@@ -404,7 +404,7 @@ def rollout(runner: Runner, scenario: str, seeds: Iterable[int], t_final: float,
     initial state and parameters come from ``np_random(s)``, and so does its sensor noise.
 
     ``compiled``: run the whole episode in one compiled call
-    (:func:`~formation_env.envs.compiled.rollout_periods`, the same numbers bit for bit) when
+    (:func:`~formation_env.compiled.period.rollout_periods`, the same numbers bit for bit) when
     :func:`compiled_rollout_ok` (a constant zero action on the fused compiled period, nothing on
     the step that needs Python); ``None`` (default) does so whenever it can, ``False`` always
     steps the batch from Python, ``True`` raises ``ValueError`` when it cannot.
@@ -490,9 +490,9 @@ def _compiled_periods(task: FormationTask, episodes: BatchedEpisodes, max_err0: 
                       rms_err0: np.ndarray, q_first0: np.ndarray, n_steps: int) -> tuple[Any, ...]:
     """The loop of :func:`rollout` as one compiled call (threads claiming chunks of episodes for
     large batches): ``(max_err, rms_err, q_first, reason, peak_lambda, effort, return)`` with the
-    Python loop's bits (see :func:`~formation_env.envs.compiled.rollout_periods`)."""
-    from ..core.kernels import PARALLEL_MIN_BATCH, n_threads, run_claimed
-    from ..envs.compiled import CLAIM_CHUNK
+    Python loop's bits (see :func:`~formation_env.compiled.period.rollout_periods`)."""
+    from ..compiled.dispatch import CLAIM_CHUNK
+    from ..compiled.threads import PARALLEL_MIN_BATCH, n_threads, run_claimed
     from ..envs.rewards import R_MIN
 
     b = episodes.batch
