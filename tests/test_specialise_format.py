@@ -33,7 +33,7 @@ cases = [("paper_tetrahedron", {}), ("tetrahedron", {"u_sat": 50.0, "obs_noise":
          ("random_12", {})]
 out = {}
 for i, (sc, opt) in enumerate(cases):
-    call = FormationTask(EnvConfig.make(sc, action_mode="residual", **opt))._period_call
+    call = FormationTask(EnvConfig.make(sc, action_mode="residual", **opt)).period.kernel
     st = specialise.structure(call.plan, noiseless=call.noiseless)
     tree = ast.parse(specialise.module_source(st))
     out[str(i)] = [ast.dump(node) for node in tree.body[1:]]  # (the docstring names the structure)
