@@ -6,7 +6,16 @@ Agent i's observation is a sequence of named blocks, in this order:
 |---|---|---|
 | ``v`` | n_i | own velocity (free coordinates) |
 | ``nbr:<name>`` per neighbour (ascending index) | 4 | r_ij = q_j - q_i (3) and the distance error \\|r_ij\\| - d_ij |
+| ``pad:nbr<k>`` per padding slot (option ``obs_pad``) | 4 | zeros: no neighbour in slot k |
 | then the optional blocks of :data:`OPTIONAL_BLOCKS` whose option is on | | |
+| ``link:<name>`` per neighbour (option ``obs_links``) | 2 | ``valid``, ``age`` |
+| ``pad:link<k>`` per padding slot (option ``obs_pad``) | 2 | zeros (``valid`` 0) |
+
+With ``obs_pad`` every agent has as many neighbour slots as the largest degree among the agents
+of its kind (planar or free: the agents with its number of free coordinates), its own neighbours
+first, then padding slots; so all agents of one kind have one observation shape. A padding slot's
+blocks are never written (always zero); its link block's ``valid`` 0 tells it from a neighbour at
+zero offset (``obs_pad`` turns ``obs_links`` on).
 
 :class:`ObsLayout` holds, per agent, its blocks with their offsets inside the agent's observation,
 the agent's offset in the flat (B, total) observation of a batch, its size, and the names of its
@@ -51,9 +60,16 @@ LINK = "link:"
 ``sense_radius`` or never received) and ``age`` (control periods since it was last received)."""
 LINK_SIZE = 2
 
-OBS_OPTIONS: tuple[str, ...] = (*(flag for flag, _, _ in OPTIONAL_BLOCKS), "obs_links")
+PAD_NBR = "pad:nbr"
+"""Prefix of a padding slot's neighbour block (``pad:nbr<k>``, slot k, option ``obs_pad``):
+:data:`NBR_SIZE` zeros after the agent's own neighbour blocks."""
+PAD_LINK = "pad:link"
+"""Prefix of a padding slot's link block (``pad:link<k>``): :data:`LINK_SIZE` zeros (``valid``
+0) after the agent's own link blocks."""
+
+OBS_OPTIONS: tuple[str, ...] = (*(flag for flag, _, _ in OPTIONAL_BLOCKS), "obs_links", "obs_pad")
 """The env options (bool) that switch the optional blocks on (``obs_links``: the link blocks,
-one per neighbour, after the other optional blocks)."""
+one per neighbour, after the other optional blocks; ``obs_pad``: the padding slots)."""
 
 
 @dataclass(frozen=True)
@@ -72,11 +88,13 @@ class Block:
     def entries(self) -> tuple[str, ...]:
         """Names of the block's entries: ``r_<j>_x, r_<j>_y, r_<j>_z, err_<j>`` for a neighbour
         block, the block's name for a block of one entry, else ``<name>_x``, ``<name>_y`` ..."""
-        if self.name.startswith(NBR):
-            nm = self.name[len(NBR):]
+        if self.name.startswith((NBR, PAD_NBR)):
+            nm = (self.name[len(NBR):] if self.name.startswith(NBR)
+                  else f"pad{self.name[len(PAD_NBR):]}")
             return (f"r_{nm}_x", f"r_{nm}_y", f"r_{nm}_z", f"err_{nm}")
-        if self.name.startswith(LINK):
-            nm = self.name[len(LINK):]
+        if self.name.startswith((LINK, PAD_LINK)):
+            nm = (self.name[len(LINK):] if self.name.startswith(LINK)
+                  else f"pad{self.name[len(PAD_LINK):]}")
             return (f"valid_{nm}", f"age_{nm}")
         if self.size == 1:
             return (self.name,)
@@ -104,18 +122,24 @@ class ObsLayout:
               options: EnvConfig) -> ObsLayout:
         """The layout of agents ``names`` with ``n_free[i]`` free coordinates and neighbours
         ``neighbours[i]`` (indices, in observation order); ``options`` has the bool attributes of
-        :data:`OBS_OPTIONS` (an :class:`~formation_env.envs.task.EnvConfig`)."""
+        :data:`OBS_OPTIONS` (an :class:`~formation_env.envs.task.EnvConfig`). With ``obs_pad``
+        agent i has :meth:`slots` neighbour slots, its neighbours' then padding ones."""
         optional = [(name, size) for flag, name, size in OPTIONAL_BLOCKS if getattr(options, flag)]
+        links = bool(getattr(options, "obs_links", False))
+        slots = cls.slots(n_free, neighbours, bool(getattr(options, "obs_pad", False)))
         blocks: list[tuple[Block, ...]] = []
         offset: list[int] = []
         dims: list[int] = []
         start = 0
         for i, nf in enumerate(n_free):
             nf = int(nf)
+            pads = range(len(neighbours[i]), slots[i])
             sizes = [("v", nf)] + [(f"{NBR}{names[j]}", NBR_SIZE) for j in neighbours[i]]
+            sizes += [(f"{PAD_NBR}{k}", NBR_SIZE) for k in pads]
             sizes += [(name, int(size(nf))) for name, size in optional]
-            if getattr(options, "obs_links", False):
+            if links:
                 sizes += [(f"{LINK}{names[j]}", LINK_SIZE) for j in neighbours[i]]
+                sizes += [(f"{PAD_LINK}{k}", LINK_SIZE) for k in pads]
             own: list[Block] = []
             k = 0
             for name, size in sizes:
@@ -126,6 +150,25 @@ class ObsLayout:
             dims.append(k)
             start += k
         return cls(tuple(blocks), tuple(offset), tuple(dims), start)
+
+    @staticmethod
+    def slots(n_free: Sequence[int] | np.ndarray, neighbours: Sequence[Sequence[int] | np.ndarray],
+              pad: bool) -> list[int]:
+        """Neighbour slots of every agent: its degree, or with ``pad`` the largest degree among
+        the agents of its kind (those with its number of free coordinates ``n_free[i]``)."""
+        degree = [len(x) for x in neighbours]
+        if not pad:
+            return degree
+        width: dict[int, int] = {}
+        for nf, k in zip(n_free, degree, strict=True):
+            width[int(nf)] = max(width.get(int(nf), 0), k)
+        return [width[int(nf)] for nf in n_free]
+
+    @property
+    def padded(self) -> bool:
+        """Whether any agent has padding slots (``obs_pad`` on a formation whose agents of one
+        kind have unequal degrees)."""
+        return any(blk.name.startswith(PAD_NBR) for blks in self.blocks for blk in blks)
 
     @property
     def n_agents(self) -> int:

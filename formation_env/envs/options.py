@@ -12,7 +12,7 @@ parts of :class:`~formation_env.envs.task.FormationTask` take the group they nee
 - ``initial`` (:class:`Initial`): init, init_noise, init_speed; ``sample``.
 - ``controller`` (:class:`Reference`): reference, gamma, reference_input; the reference.
 - ``sensing`` (:class:`SensingOptions`): obs_noise, obs_delay, dropout, sense_radius, obs_links,
-  obs_theta, obs_u_ref, obs_time; :class:`~formation_env.envs.sensing.Sensing`.
+  obs_pad, obs_theta, obs_u_ref, obs_time; :class:`~formation_env.envs.sensing.Sensing`.
 - ``actuation`` (:class:`ActuationOptions`): action_mode, u_max, residual_scale, u_sat,
   act_delay, actuator_tau, on_invalid_action; :class:`~formation_env.envs.actuation.Actuation`.
 - ``rewards`` (:class:`RewardOptions`): reward, effort_coef, local_ratio, collision_penalty;
@@ -87,13 +87,15 @@ class Reference:
 @dataclass(frozen=True)
 class SensingOptions:
     """The sensor model: noise (m, m/s), delay (periods), neighbour dropout probability, sensing
-    radius (m, None: unlimited) and the optional observation blocks that are on."""
+    radius (m, None: unlimited) and the optional observation blocks that are on (``obs_pad``: the
+    neighbour slots padded to the largest degree of the agent's kind)."""
 
     obs_noise: float
     obs_delay: int
     dropout: float
     sense_radius: float | None
     obs_links: bool
+    obs_pad: bool
     obs_theta: bool
     obs_u_ref: bool
     obs_time: bool

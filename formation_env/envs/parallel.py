@@ -164,6 +164,13 @@ class FormationParallelEnv(ParallelEnv):
     | theta (``obs_theta``) | 3 | own adaptive estimate of the damping coefficients |
     | u_ref (``obs_u_ref``) | n_i | the reference controller's force at this state, N |
     | time_left (``obs_time``) | 1 | (max_steps - step) / max_steps |
+    | link per neighbour j (``obs_links``) | 2 | valid (1/0), age (periods since received) |
+
+    ``obs_pad=True`` pads every agent's neighbour blocks (and link blocks) with zero blocks up to
+    the largest degree among the agents of its kind (planar or free), right after its own ones,
+    so that all agents of one kind have one observation shape (as TorchRL's
+    ``PettingZooWrapper`` needs to stack them by name prefix); a padding slot's link ``valid`` is
+    0 (``obs_pad`` turns ``obs_links`` on and refuses ``obs_links=False``).
 
     ``obs_noise`` adds Gaussian noise of that std to v and r (the error is computed from the noisy
     r). ``env.obs_layout(agent)`` names every entry.
@@ -251,7 +258,8 @@ class FormationParallelEnv(ParallelEnv):
     | obs_delay, act_delay | 0 | sensing / actuation delay, control periods |
     | dropout | 0.0 | probability of losing a neighbour's measurement per period |
     | sense_radius | None | sensing range, m |
-    | obs_links | None | per-neighbour valid/age entries (None: with dropout or sense_radius) |
+    | obs_links | None | per-neighbour valid/age entries (None: with dropout, sense_radius or obs_pad) |
+    | obs_pad | False | pad neighbour slots to the largest degree of the agent's kind (one shape per kind) |
     | actuator_tau | 0.0 | actuator time constant, s (0: none) |
     | reference_input | "true" | "measured": the reference acts on the observations |
     | reward | "bounded" | or "quadratic" (v0) |

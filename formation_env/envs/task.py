@@ -126,6 +126,7 @@ class EnvConfig:
     dropout: float = 0.0
     sense_radius: float | None = None
     obs_links: bool | None = None
+    obs_pad: bool = False
     act_delay: int = 0
     actuator_tau: float = 0.0
     reference_input: str = "true"
@@ -160,8 +161,14 @@ class EnvConfig:
             put(name, checks.real(name, getattr(self, name), lo, hi, lo_open=lo_open))
         for name, (lo, hi) in _REAL_LIMITS_OPEN_TOP.items():
             put(name, checks.real(name, getattr(self, name), lo, hi, hi_open=True))
+        put("obs_pad", checks.flag("obs_pad", self.obs_pad))
+        if (self.obs_pad and self.obs_links is not None
+                and not checks.flag("obs_links", self.obs_links)):
+            raise ValueError("obs_pad=True needs the link blocks (their valid entry 0 tells a "
+                             "padding slot from a neighbour at zero offset): leave obs_links "
+                             "unset or set it True, got obs_links=False")
         if self.obs_links is None:  # the link blocks come with what makes them informative
-            put("obs_links", bool(self.dropout) or self.sense_radius is not None)
+            put("obs_links", self.obs_pad or bool(self.dropout) or self.sense_radius is not None)
         for name, (lo, hi) in _INT_LIMITS.items():
             put(name, checks.integer(name, getattr(self, name), lo, hi))
         for name in _FLAGS:
@@ -343,6 +350,7 @@ class FormationTask:
         self.obs_max = int(self.obs_dims.max())
         self.obs_off = np.array(lay.offset, dtype=np.int64)
         self.obs_total = lay.total
+        self._padded = lay.padded
         self.sensor = Sensing(cfg.sensing, lay, self.pair_i, self.pair_j, a.free_mask,
                               self.rotate, cfg.max_steps)
         """The sensing model (noise, neighbour model, delay, own-state blocks)."""
@@ -565,8 +573,10 @@ class FormationTask:
 
     def summary_arrays(self, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Fresh ``(obs, err, stats)`` arrays of a summary of ``nb`` episodes: (B, total) float32,
-        (B, E), (B, 7)."""
-        return (np.empty((nb, self.obs_total), dtype=np.float32),
+        (B, E), (B, 7). With padding slots (``obs_pad``) ``obs`` starts as zeros: nothing writes
+        the padding columns."""
+        alloc = np.zeros if self._padded else np.empty
+        return (alloc((nb, self.obs_total), dtype=np.float32),
                 np.empty((nb, self.n_edges)), np.empty((nb, N_STATS)))
 
     def reference_force(self, b: Batch) -> np.ndarray:
