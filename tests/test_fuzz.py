@@ -413,6 +413,7 @@ VALID = {
     "dropout": st.floats(0.0, 0.99),
     "sense_radius": st.one_of(st.none(), st.floats(0.5, 20.0)),
     "obs_links": st.sampled_from([None, True, False]),
+    "obs_pad": st.sampled_from([True, False, np.bool_(False)]),
     "act_delay": st.integers(0, 3),
     "actuator_tau": st.one_of(st.just(0.0), st.floats(1e-3, 100.0)),
     "reference_input": st.sampled_from(["true", "measured"]),
@@ -449,6 +450,8 @@ def option_dicts(draw):
     if draw(st.integers(0, 15)) == 0:
         opts[draw(st.sampled_from(["dT", "seed", "n_agents", "extra"]))] = 1.0
         valid = False
+    if opts.get("obs_pad") is True and opts.get("obs_links") is False:
+        valid = False  # refused: padding needs the link blocks
     if draw(st.integers(0, 9)) > 0:
         scenario = draw(st.sampled_from(["triangle", "paper_tetrahedron", "tetrahedron"]))
     else:

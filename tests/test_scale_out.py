@@ -174,45 +174,63 @@ def test_torchrl_wrapper_matches_parallel_env():
     env.close()
 
 
-def torchrl_env_with_defaults(task: str):
+def torchrl_env_with_defaults(task: str, **options):
     from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
-    return PettingZooWrapper(formation_env.parallel_env(task), use_mask=False)
+    return PettingZooWrapper(formation_env.parallel_env(task, **options), use_mask=False)
 
 
-def has_equal_observations_per_kind(task: str) -> bool:
+def has_equal_observations_per_kind(task: str, **options) -> bool:
     """Whether the agents of each kind (planar, free) have observations of one size: what
     TorchRL's default group map (by name prefix) needs to stack them."""
-    env = formation_env.parallel_env(task)
+    env = formation_env.parallel_env(task, **options)
     sizes: dict[str, set] = {}
     for a in env.possible_agents:
         sizes.setdefault(a.rsplit("_", 1)[0], set()).add(env.observation_space(a).shape)
     return all(len(s) == 1 for s in sizes.values())
 
 
-@pytest.mark.parametrize("task", [t for t in formation_env.task_registry.task_names()
-                                  if t != "random_<N>"])
+EVERY_TASK = [*formation_env.task_registry.TASKS, "random_10"]
+NEEDS_OBS_PAD = ("square", "hexagon", "random_10")
+"""The tasks whose agents of one kind have unequal degrees (docs/trainers.md names them)."""
+
+
+@pytest.mark.parametrize("task", EVERY_TASK)
 def test_check_env_specs_with_torchrl_defaults(task):
-    """TorchRL's own checker on every registered task: every info value is numeric and of a
-    fixed shape (the episode end is the integer ``reason``). Where agents of one kind have
-    different observation sizes (unequal degrees: square, hexagon), the default group map cannot
-    stack them: there the check passes with one group per agent, and the default is shown to
-    fail on the observations, not on the infos."""
+    """TorchRL's own checker on every registered task, with the wrapper's defaults: every info
+    value is numeric and of a fixed shape (the episode end is the integer ``reason``). Where
+    agents of one kind have different observation sizes (unequal degrees: square, hexagon,
+    random_<N>) the default group map cannot stack them: ``obs_pad=True`` gives every agent of
+    a kind one shape, and without it the check fails on the observations, not on the infos."""
     pytest.importorskip("torchrl", reason=TORCHRL_MISSING)
     from torchrl.envs.libs.pettingzoo import PettingZooWrapper
     from torchrl.envs.utils import MarlGroupMapType, check_env_specs
 
-    if has_equal_observations_per_kind(task):
-        env = torchrl_env_with_defaults(task)
-        check_env_specs(env, seed=0)
-        assert {"reason", "n_clipped", "V", "edge_errors"} <= set(
-            env.observation_spec[next(iter(env.group_map)), "info"].keys())
-    else:
+    equal = has_equal_observations_per_kind(task)
+    assert equal == (task not in NEEDS_OBS_PAD)
+    opts = {} if equal else {"obs_pad": True}
+    assert has_equal_observations_per_kind(task, **opts)
+    env = torchrl_env_with_defaults(task, **opts)
+    check_env_specs(env, seed=0)
+    assert {"reason", "n_clipped", "V", "edge_errors"} <= set(
+        env.observation_spec[next(iter(env.group_map)), "info"].keys())
+    env.close()
+    if not equal:
         with pytest.raises(RuntimeError, match="Failed to stack tensors"):
             check_env_specs(torchrl_env_with_defaults(task), seed=0)
         env = PettingZooWrapper(formation_env.parallel_env(task), use_mask=False,
                                 group_map=MarlGroupMapType.ONE_GROUP_PER_AGENT)
         check_env_specs(env, seed=0)
+        env.close()
+
+
+def test_torchrl_defaults_with_obs_pad_roll_out_on_square():
+    """The runnable example of docs/trainers.md: one "planar" group of four agents."""
+    pytest.importorskip("torchrl", reason=TORCHRL_MISSING)
+    env = torchrl_env_with_defaults("square", obs_pad=True, max_steps=5)
+    assert env.group_map == {"planar": ["planar_0", "planar_1", "planar_2", "planar_3"]}
+    td = env.rollout(4)
+    assert td["planar", "observation"].shape == (4, 4, 20)
     env.close()
 
 

@@ -17,6 +17,7 @@ from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 from ..core import checks
 from .actions import ActionCheck, to_real_array
 from .arenas import ArenaReserve
+from .layout import ObsLayout
 from .task import Batch, EnvConfig, FormationTask, closed_error
 
 if TYPE_CHECKING:
@@ -221,7 +222,8 @@ class FormationParallelEnv(ParallelEnv):
     :func:`~formation_env.envs.task.reason_name` maps a code to its name.
 
     ## Info
-    Per agent: ``edge_errors`` (its incident edges, m), ``lambda`` (constraint force, N), ``theta``,
+    Per agent: ``edge_errors`` (its incident edges, m; with ``obs_pad`` followed by a 0 per
+    padding slot, so every agent of a kind has one shape), ``lambda`` (constraint force, N), ``theta``,
     ``u_ref`` and ``u`` (reference and applied force at the start of the step, world frame, N),
     ``reason`` (int code, see Episode End); and the shared ``V``, ``H``, ``dissipated`` (integral
     of v'R_d v), ``damping_work``, ``effort`` (integral of \\|u\\|^2), ``n_clipped`` (clipped
@@ -336,6 +338,15 @@ class FormationParallelEnv(ParallelEnv):
         counts = np.bincount(node, minlength=self.task.n_agents)
         # agent i's edges are self._incident_all[self._incident_slices[i]]: one gather per step
         self._incident_all = eidx[order]
+        self._err_padded = self.task.layout.padded
+        if self._err_padded:  # obs_pad: each agent's edges, then the zero entry E per padding slot
+            slots = ObsLayout.slots(self.task.n_free, self.task.neighbours, True)
+            starts = np.cumsum(counts) - counts
+            n_edges = edges.shape[0]
+            self._incident_all = np.concatenate([
+                np.append(self._incident_all[s0:s0 + k], np.full(w - k, n_edges))
+                for s0, k, w in zip(starts, counts, slots, strict=True)]).astype(np.int64)
+            counts = np.array(slots)
         ends = np.cumsum(counts)
         self._incident_slices = [slice(int(e - k), int(e)) for e, k in zip(ends, counts,
                                                                           strict=True)]
@@ -431,7 +442,10 @@ class FormationParallelEnv(ParallelEnv):
         info.update(self.task.episode_energies(summary.stats.tolist()[0], b.acc.tolist()[0]))
         info["reason"] = code
         info["n_clipped"] = self._n_clipped
-        err = summary.err[0, self._incident_all]  # each agent's incident edges: a slice
+        if self._err_padded:  # (padding slots read the appended zero)
+            err = np.append(summary.err[0], 0.0)[self._incident_all]
+        else:
+            err = summary.err[0, self._incident_all]  # each agent's incident edges: a slice
         infos = self._none_dict.copy()  # every key in place: the loop below only replaces
         copy = info.copy
         # every sequence has one entry per agent; not strict: the names run out first, so the
