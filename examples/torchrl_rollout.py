@@ -28,6 +28,7 @@ def group_by_kind(env) -> dict[str, list[str]]:
     The agents of one group must have the same spaces (TorchRL stacks them). On formations
     where agents of one kind have different numbers of neighbours (``square``, ``hexagon``,
     ``random_<N>``) a kind is split by observation size: ``planar_obs10``, ``planar_obs14``, ...
+    (with ``obs_pad=True`` the agents of a kind have one shape: one group per kind again).
     """
     kinds: dict[str, list[str]] = {}
     for a in env.possible_agents:

@@ -160,6 +160,7 @@ def test_controllers_on_observations_give_the_same_trajectories(spec, backend):
     out = []
     for pad in (False, True):
         runner = make_runner(spec, {"backend": backend, "obs_pad": pad})
+        assert FormationTask(EnvConfig.make("square", **runner.options)).layout.padded == pad
         out.append(rollout(runner, "square", [0, 1], t_final=2.0, compiled=False))
     a, b = out
     np.testing.assert_array_equal(a.q_first, b.q_first)
