@@ -7,6 +7,8 @@ the controllers that read the observations.
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -14,13 +16,12 @@ from hypothesis import strategies as st
 
 import formation_env
 from formation_env import task_registry
-from formation_env.core import kernels
 from formation_env.envs.layout import LINK, NBR, PAD_LINK, PAD_NBR
 from formation_env.envs.task import EnvConfig, FormationTask
 from formation_env.envs.vector import FormationVectorEnv
 from formation_env.evaluation import make_runner, rollout
 
-BACKENDS = ["numpy"] + (["numba"] if kernels.available() else [])
+BACKENDS = ["numpy"] + (["numba"] if importlib.util.find_spec("numba") else [])
 TASKS = [*task_registry.TASKS, "random_10"]
 UNEQUAL = ("square", "hexagon", "random_10")  # agents of one kind of unequal degrees
 
