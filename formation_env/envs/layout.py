@@ -123,7 +123,7 @@ class ObsLayout:
         """The layout of agents ``names`` with ``n_free[i]`` free coordinates and neighbours
         ``neighbours[i]`` (indices, in observation order); ``options`` has the bool attributes of
         :data:`OBS_OPTIONS` (an :class:`~formation_env.envs.task.EnvConfig`). With ``obs_pad``
-        agent i has :meth:`slots` neighbour slots, its neighbours' then padding ones."""
+        agent i has :meth:`ObsLayout.slots` neighbour slots, its neighbours' then padding ones."""
         optional = [(name, size) for flag, name, size in OPTIONAL_BLOCKS if getattr(options, flag)]
         links = bool(getattr(options, "obs_links", False))
         slots = cls.slots(n_free, neighbours, bool(getattr(options, "obs_pad", False)))
