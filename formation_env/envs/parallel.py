@@ -17,6 +17,7 @@ from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 from ..core import checks
 from .actions import ActionCheck, to_real_array
 from .arenas import ArenaReserve
+from .layout import ObsLayout
 from .task import Batch, EnvConfig, FormationTask, closed_error
 
 if TYPE_CHECKING:
@@ -164,6 +165,13 @@ class FormationParallelEnv(ParallelEnv):
     | theta (``obs_theta``) | 3 | own adaptive estimate of the damping coefficients |
     | u_ref (``obs_u_ref``) | n_i | the reference controller's force at this state, N |
     | time_left (``obs_time``) | 1 | (max_steps - step) / max_steps |
+    | link per neighbour j (``obs_links``) | 2 | valid (1/0), age (periods since received) |
+
+    ``obs_pad=True`` pads every agent's neighbour blocks (and link blocks) with zero blocks up to
+    the largest degree among the agents of its kind (planar or free), right after its own ones,
+    so that all agents of one kind have one observation shape (as TorchRL's
+    ``PettingZooWrapper`` needs to stack them by name prefix); a padding slot's link ``valid`` is
+    0 (``obs_pad`` turns ``obs_links`` on and refuses ``obs_links=False``).
 
     ``obs_noise`` adds Gaussian noise of that std to v and r (the error is computed from the noisy
     r). ``env.obs_layout(agent)`` names every entry.
@@ -214,7 +222,8 @@ class FormationParallelEnv(ParallelEnv):
     :func:`~formation_env.envs.task.reason_name` maps a code to its name.
 
     ## Info
-    Per agent: ``edge_errors`` (its incident edges, m), ``lambda`` (constraint force, N), ``theta``,
+    Per agent: ``edge_errors`` (its incident edges, m; with ``obs_pad`` followed by a 0 per
+    padding slot, so every agent of a kind has one shape), ``lambda`` (constraint force, N), ``theta``,
     ``u_ref`` and ``u`` (reference and applied force at the start of the step, world frame, N),
     ``reason`` (int code, see Episode End); and the shared ``V``, ``H``, ``dissipated`` (integral
     of v'R_d v), ``damping_work``, ``effort`` (integral of \\|u\\|^2), ``n_clipped`` (clipped
@@ -251,7 +260,8 @@ class FormationParallelEnv(ParallelEnv):
     | obs_delay, act_delay | 0 | sensing / actuation delay, control periods |
     | dropout | 0.0 | probability of losing a neighbour's measurement per period |
     | sense_radius | None | sensing range, m |
-    | obs_links | None | per-neighbour valid/age entries (None: with dropout or sense_radius) |
+    | obs_links | None | per-neighbour valid/age entries (None: with dropout, sense_radius or obs_pad) |
+    | obs_pad | False | pad neighbour slots to the largest degree of the agent's kind (one shape per kind) |
     | actuator_tau | 0.0 | actuator time constant, s (0: none) |
     | reference_input | "true" | "measured": the reference acts on the observations |
     | reward | "bounded" | or "quadratic" (v0) |
@@ -328,6 +338,15 @@ class FormationParallelEnv(ParallelEnv):
         counts = np.bincount(node, minlength=self.task.n_agents)
         # agent i's edges are self._incident_all[self._incident_slices[i]]: one gather per step
         self._incident_all = eidx[order]
+        self._err_padded = self.task.layout.padded
+        if self._err_padded:  # obs_pad: each agent's edges, then the zero entry E per padding slot
+            slots = ObsLayout.slots(self.task.n_free, self.task.neighbours, True)
+            starts = np.cumsum(counts) - counts
+            n_edges = edges.shape[0]
+            self._incident_all = np.concatenate([
+                np.append(self._incident_all[s0:s0 + k], np.full(w - k, n_edges))
+                for s0, k, w in zip(starts, counts, slots, strict=True)]).astype(np.int64)
+            counts = np.array(slots)
         ends = np.cumsum(counts)
         self._incident_slices = [slice(int(e - k), int(e)) for e, k in zip(ends, counts,
                                                                           strict=True)]
@@ -423,7 +442,10 @@ class FormationParallelEnv(ParallelEnv):
         info.update(self.task.episode_energies(summary.stats.tolist()[0], b.acc.tolist()[0]))
         info["reason"] = code
         info["n_clipped"] = self._n_clipped
-        err = summary.err[0, self._incident_all]  # each agent's incident edges: a slice
+        if self._err_padded:  # (padding slots read the appended zero)
+            err = np.append(summary.err[0], 0.0)[self._incident_all]
+        else:
+            err = summary.err[0, self._incident_all]  # each agent's incident edges: a slice
         infos = self._none_dict.copy()  # every key in place: the loop below only replaces
         copy = info.copy
         # every sequence has one entry per agent; not strict: the names run out first, so the
