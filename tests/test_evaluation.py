@@ -136,9 +136,10 @@ def test_heavy_imports_stay_lazy():
 
     code = ("import sys, formation_env.evaluation, formation_env.cli; "
             "formation_env.cli.build_parser(); "
-            "bad = [m for m in ('torch', 'stable_baselines3', 'matplotlib') if m in sys.modules]; "
-            "assert not bad, bad")
-    subprocess.run([sys.executable, "-c", code], check=True)
+            "print([m for m in ('torch', 'stable_baselines3', 'matplotlib') if m in sys.modules])")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[]", res.stdout  # none of them imported
 
 
 def test_settling_times_equal_the_scalar_definition():

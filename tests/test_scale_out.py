@@ -252,7 +252,7 @@ NEEDS = {"SB3, centralized": [("stable_baselines3", SB3_MISSING)],
 
 
 def test_docs_have_one_snippet_per_trainer():
-    assert [t for t, _ in doc_snippets()] == list(NEEDS)
+    assert [t for t, _ in doc_snippets()] == list(NEEDS) == list(TRAINED)
 
 
 @pytest.mark.parametrize("index", range(len(NEEDS)), ids=list(NEEDS))
@@ -262,7 +262,19 @@ def test_docs_snippet_runs(index, request):
         pytest.importorskip(module, reason=reason)
     if title.startswith("RLlib"):
         request.getfixturevalue("local_ray")
-    exec(compile(code, f"{DOCS}:{title}", "exec"), {"__name__": "docs_snippet"})
+    namespace = {"__name__": "docs_snippet"}
+    exec(compile(code, f"{DOCS}:{title}", "exec"), namespace)
+    assert TRAINED[title](namespace)
+
+
+# what each snippet of docs/trainers.md has done when it ends: the steps it asked for, taken
+TRAINED = {
+    "SB3, centralized": lambda ns: ns["model"].num_timesteps >= 128,
+    "SB3 + SuperSuit, parameter sharing": lambda ns: ns["model"].num_timesteps >= 256,
+    "RLlib, multi-agent":
+        lambda ns: ns["result"]["env_runners"]["num_env_steps_sampled_lifetime"] >= 200,
+    "TorchRL (and BenchMARL)": lambda ns: tuple(ns["td"].batch_size) == (20,),
+}
 
 
 # -- BenchMARL (its 1.5 release needs torchrl<0.12: in practice a separate environment) ----------
