@@ -134,8 +134,10 @@ def test_huge_substeps_is_rejected_up_front():
 # -------------------------------------------------------------------------------------------------
 # 5. FORMATION_ENV_THREADS
 def _vec_rollout(n_steps: int = 2):
+    # a step reads the thread count; residual actions: the specialised module of the other
+    # large-batch tests of paper_tetrahedron (the thread count does not depend on it)
     env = FormationVecEnv(kernels.STEP_PARALLEL_MIN_BATCH, "paper_tetrahedron", seed=0,
-                          backend="numba")  # a step reads the thread count
+                          backend="numba", action_mode="residual")
     out = [canon(env.reset())]
     rng = np.random.default_rng(0)
     for _ in range(n_steps):
