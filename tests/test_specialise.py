@@ -420,8 +420,9 @@ PERIOD_CASES = {
     # noiseless with frames and an actuator lag: the rows integrate_lanes loads only then
     "square_frames_lag": ("square", {"frame": "local", "actuator_tau": 0.2}, None),
     # the other integrators (rk5's stage helpers run over every lane too)
-    # (small formations: each case compiles a module, ~1 min without a cache)
-    "triangle_rk5": ("triangle", {"method": "rk5", "substeps": 2}, None),
+    # (small formations: each case compiles a module, ~1 min without a cache; rk5 x2 on
+    # paper_tetrahedron is the module benchmarks/kernels.py's test compiles as well)
+    "tetrahedron_rk5": ("paper_tetrahedron", {"method": "rk5", "substeps": 2}, None),
     "square_euler_noise": ("square", {"method": "euler", "obs_noise": 0.01}, None),
 }
 
