@@ -5,7 +5,7 @@
 For each integrator setting (RK4 x5, the default, and rk5 x2): one ``FormationVectorEnv`` of
 ``--batch`` episodes (residual mode, a few zero-action steps first), then its control period
 called directly, one thread, on copies of the same batch's arrays, the generic
-``envs.compiled.control_period`` and the one of ``core.specialise`` alternating, in one process;
+``compiled.period.control_period`` and the one of ``compiled.specialise`` alternating, in one process;
 medians over ``--rounds`` rounds, each the fastest of 3 calls. The outputs of the two are
 compared bit for bit. Then the whole env step (``FormationVectorEnv.step``, the thread pool of
 ``FORMATION_ENV_THREADS``) with ``FORMATION_ENV_SPECIALISE`` on and off, alternating. The first
