@@ -201,7 +201,7 @@ autosummary_context = {"exports": {
     m: [(n, _canonical(f"{m}.{n}")) for n in importlib.import_module(m).__all__
         if not n.startswith("_")]
     for m in ("formation_env", "formation_env.envs", "formation_env.core",
-              "formation_env.evaluation")}}
+              "formation_env.evaluation", "formation_env.compiled")}}
 
 
 def setup(app):

@@ -64,7 +64,7 @@ class CompiledPeriod:
     def kernels_for(self, nb: int):
         """``(control_period, rollout_periods)`` for a batch of ``nb`` episodes: from
         :mod:`formation_env.compiled.specialise` (the same numbers, specialised to this task) for
-        batches of at least :data:`~formation_env.core.MIN_BATCH` episodes that run on
+        batches of at least :data:`~formation_env.compiled.specialise.MIN_BATCH` episodes that run on
         the vectorised integrator, unless ``FORMATION_ENV_SPECIALISE=0``; else this module's.
         If the specialised module cannot be made (e.g. its cache directory cannot be written),
         one warning says why and this task keeps the generic kernels."""

@@ -35,6 +35,7 @@ from .threads import run_split
 DAMPING_CODE = {"paper": 0, "quadratic": 1, "linear": 2, "none": 3}
 """The kernels' integer code of each damping model of :data:`~formation_env.core.params.DAMPING_MODELS`."""
 METHOD_CODE = {"rk4": 0, "euler": 1, "rk5": 2}
+"""The kernels' integer code of each integrator method."""
 
 
 def use_compiled(backend: str, controller: Controller | None, option: str = "controller") -> bool:
@@ -117,7 +118,7 @@ longer fits in cache."""
 
 class LoopPack(NamedTuple):
     """The constant arguments of :func:`integrate` after ``inv_tau``, by their parameter names
-    (:attr:`CompiledLoop.packed`; ``tests/test_compiled_period.py`` holds the names to the
+    (``CompiledLoop.packed``; ``tests/test_compiled_period.py`` holds the names to the
     signature). A tuple: ``integrate(..., *pack)`` passes them in order."""
 
     planar: np.ndarray

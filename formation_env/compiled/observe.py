@@ -139,7 +139,7 @@ def observe_batch(q, p, theta, c, m, cy, sy, nv, nr, obs, err_out, stats,
 
 class ObsPack(NamedTuple):
     """The constant arguments of :func:`observe_batch` after ``rot``, by their parameter names
-    (:attr:`Observer.packed`)."""
+    (``Observer.packed``)."""
 
     agent: np.ndarray  # (3, N) OBS_AGENT
     agent_vec: np.ndarray  # (2, N, 3) OBS_AGENT_VEC

@@ -6,7 +6,7 @@ inside its vectorised episode loops each of them is a select (both sides compute
 springs run over edge indices known only at run time. For one task they are all fixed. This
 module writes a copy of the kernel with them fixed, by a structural transformation of the
 generic kernel (so the arithmetic is the same, operation for operation, and the numbers the same
-bit for bit). The kernel is read as the syntax tree of its Python source (:mod:`ast`) and
+bit for bit). The kernel is read as the syntax tree of its Python source (``ast``) and
 changed at nodes found by their structure, never by their text (formatting, comments and
 docstrings do not count: ``tests/test_specialise_format.py`` generates the modules from a
 ``ruff format``-ed copy of the package and compares the trees):
@@ -17,7 +17,7 @@ docstrings do not count: ``tests/test_specialise_format.py`` generates the modul
   runs of planar and free agents (agents in index order, so every sum over agents keeps its
   order), each a copy of the loop with its planarity a constant;
 - for formations of at most :data:`MAX_AGENTS` agents, the springs (the stage's ``if on:``
-  block) are written out edge by edge in one loop over the episodes (:func:`_edges_source`, a
+  block) are written out edge by edge in one loop over the episodes (``_edges_source``, a
   template of this module), positions and gradients held in registers (each agent's gradient
   summed in edge order, as the generic kernel sums it), and the agent loop's zeroing of the
   gradient rows is dropped.
@@ -28,7 +28,7 @@ naming it (the task then keeps the generic kernels, with one warning).
 For formations of at most :data:`MAX_AGENTS` agents the observation pass that follows the
 integration (:func:`~formation_env.compiled.observe.observe_batch`) is written out too
 (:func:`observe_source`): every layout column and index a literal, one episode straight-line
-code. That pass is this module's own template (:func:`_observe_blocks`), not derived from the
+code. That pass is this module's own template (``_observe_blocks``), not derived from the
 generic pass's source: the tests hold its numbers to the generic pass's bit for bit, and name it
 when the generic pass's syntax tree changes (``tests/test_specialise.py``). The control period
 is then fused (:func:`period_lanes_source`, :func:`period_source`, transformations of the
@@ -729,7 +729,7 @@ def period_lanes_source(st: Structure) -> str:
     measured). The spare lanes of a last, partial chunk (``nl < LANES`` episodes) are loaded
     with copies of its last episode and computed like the others; only the ``nl`` episodes are
     stored (each lane is computed alone, so the spare ones cannot change another's numbers).
-    :func:`_check_lane_stores` holds the result to that: a store into a batch array from a loop
+    ``_check_lane_stores`` holds the result to that: a store into a batch array from a loop
     over all lanes (say, one added to ``integrate_lanes`` later) raises
     :class:`GenerationError` instead of writing past the batch."""
     return _source(_period_lanes_tree(st))

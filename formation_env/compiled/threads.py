@@ -29,6 +29,7 @@ _POOL = None
 
 
 THREADS_VAR = "FORMATION_ENV_THREADS"
+"""The environment variable of the thread count of large batches (:func:`n_threads`)."""
 _parsed: dict[tuple[str | None, int], int] = {}  # (variable, usable CPUs) -> threads
 
 
