@@ -7,7 +7,7 @@ Each tree (a checkout, e.g. ``git worktree add --detach ../old <commit>``) is im
 own processes (``PYTHONPATH=<tree>``) with its own ``FORMATION_ENV_CACHE`` (a directory under
 the system's temporary one, kept between runs), so the two never share compiled code. A round
 runs one process per tree, the order alternating from round to round; each process measures
-what ``formation-env benchmark`` measures (``formation_env.benchmark``): env-steps/s of
+what ``formation-env benchmark`` measures (``formation_env.lab.benchmark``): env-steps/s of
 ``FormationVectorEnv.step`` with random actions at every batch size, and of one
 ``ParallelEnv.step`` (the single env), each the median of ``--repeats`` timed runs after a
 warm-up run (compilation, the specialised module, caches: outside the timings). The table gives
@@ -29,7 +29,10 @@ from pathlib import Path
 
 WORKER = """
 import json, sys
-from formation_env import benchmark
+try:
+    from formation_env.lab import benchmark
+except ImportError:  # trees before the benchmark harness moved to formation_env.lab
+    from formation_env import benchmark
 task, repeats = sys.argv[1], int(sys.argv[2])
 batches = [int(b) for b in sys.argv[3:]]
 out = {}
