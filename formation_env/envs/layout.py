@@ -59,6 +59,7 @@ LINK = "link:"
 ``valid`` (1 when the neighbour block holds a measurement, 0 when it is masked: out of
 ``sense_radius`` or never received) and ``age`` (control periods since it was last received)."""
 LINK_SIZE = 2
+"""Entries of a link block (``valid``, ``age``)."""
 
 PAD_NBR = "pad:nbr"
 """Prefix of a padding slot's neighbour block (``pad:nbr<k>``, slot k, option ``obs_pad``):
