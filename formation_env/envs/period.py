@@ -157,23 +157,6 @@ class FusedPeriod:
         self.summary_arrays = summary_arrays
         self.own_blocks = own_blocks
 
-    @staticmethod
-    def compile(loop: Any, observer: Any, n_steps: int, h: float, method: str, rot: bool,
-                apply_controller: bool, tau: float, state_limit: float, collision_dist: float,
-                max_steps: int, score_scale: np.ndarray | None,
-                noiseless: bool = False) -> CompiledPeriod:
-        """The compiled period of a task's constants (the arguments of
-        :class:`~formation_env.compiled.dispatch.CompiledPeriod`)."""
-        return CompiledPeriod(loop, observer, n_steps, h, method, rot, apply_controller, tau,
-                              state_limit, collision_dist, max_steps, score_scale,
-                              noiseless=noiseless)
-
-    def kernel_inputs(self, b: Batch, rng: Rng = None
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The kernels' ``(nv, nr, cos yaw, sin yaw)`` of ``b`` (:meth:`Sensing.kernel_inputs
-        <formation_env.envs.sensing.Sensing.kernel_inputs>`; no noise without ``rng``)."""
-        return self.sensing.kernel_inputs(b.yaw, rng)
-
     def __call__(self, b: Batch, u_ext: np.ndarray, rng: Rng) -> PeriodResult:
         """One period (see the class)."""
         nv, nr, cy, sy = self.sensing.kernel_inputs(b.yaw, rng)

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
 
-from ..compiled import CompiledLoop, Observer, use_compiled
+from ..compiled import CompiledLoop, CompiledPeriod, Observer, use_compiled
 from ..core import checks
 from ..core.controllers import CONTROLLERS, Adaptive, make_controller
 from ..core.dynamics import EdgeOps, hamiltonian, kinetic_energy, spring_energy, to_body
@@ -417,7 +417,7 @@ class FormationTask:
         if self.use_numba and not self.measured:
             scored = scores_default_reward(cfg.reward, cfg.local_ratio, cfg.effort_coef,
                                            f.n_edges)
-            kernel = FusedPeriod.compile(
+            kernel = CompiledPeriod(
                 self.loop, self.observer, cfg.substeps, self.h, cfg.method, self.rotate,
                 self._apply, cfg.actuator_tau, STATE_LIMIT, cfg.collision_dist, cfg.max_steps,
                 ERROR_SCALE * f.d if scored else None, noiseless=not cfg.obs_noise > 0)
@@ -438,8 +438,8 @@ class FormationTask:
         default reward, and nothing on the step that needs Python (no sensor randomness, action
         delay, actuator lag, optional observation blocks, sensing model or sampled reference), at
         most :data:`~formation_env.compiled.reduce.PAIRWISE_BLOCK` agents and edges. Then
-        :attr:`period` is a :class:`~formation_env.envs.period.FusedPeriod` (its ``kernel`` and
-        ``kernel_inputs`` are what the rollout calls)."""
+        :attr:`period` is a :class:`~formation_env.envs.period.FusedPeriod` (the rollout calls its
+        ``kernel`` with :meth:`kernel_inputs`)."""
         cfg = self.config
         period = self.period
         return bool(

@@ -504,7 +504,7 @@ def _compiled_periods(task: FormationTask, episodes: BatchedEpisodes, max_err0: 
 
     period = task.period
     assert isinstance(period, FusedPeriod)  # compiled_rollout_ok said so
-    nv, nr, cy, sy = period.kernel_inputs(b)
+    nv, nr, cy, sy = task.kernel_inputs(b)
     max_err = np.empty((m, n_steps + 1))  # episode-major: each chunk writes its own rows
     rms_err = np.empty((m, n_steps + 1))
     max_err[:, 0], rms_err[:, 0] = max_err0, rms_err0
